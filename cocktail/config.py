@@ -1,0 +1,181 @@
+"""Structured configs: the schema every YAML under ``conf/`` is merged into.
+
+Hydra merges each YAML into these dataclasses, so an unknown key (a typo) or a
+value of the wrong type is refused at composition time by OmegaConf. Values
+that are well-typed but impossible (a negative sampling period, an empty safe
+set, an initial set outside the safe set) are refused by :func:`validate`,
+which names the offending key.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any, Optional
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+
+class ConfigError(ValueError):
+    """A configuration value that is well-typed but impossible."""
+
+
+@dataclass
+class Box:
+    """An axis-aligned box ``{x : low <= x <= high}``; ``.inf`` leaves a side open."""
+
+    low: list[float] = MISSING
+    high: list[float] = MISSING
+
+
+@dataclass
+class RewardConfig:
+    """The paper's reward: ``punishment`` outside X, else ``h(|u|)``.
+
+    ``h(u) = alive - control_weight * |u|/u_max - state_weight * mean((s/scale)^2)``
+    is decreasing in ``|u|``; ``state_weight`` is 0 for mixing (the paper's h
+    depends on u only) and is one of the hyper-parameters the DDPG experts vary.
+    """
+
+    punishment: float = -100.0
+    alive: float = 1.0
+    control_weight: float = 0.5
+    state_weight: float = 0.0
+
+
+@dataclass
+class SystemConfig:
+    """A plant: ``s' = dynamics(s, clip(u, control), tau, **params) + w``.
+
+    ``w`` is uniform in ``[-disturbance, disturbance]`` (per state dimension),
+    sampled fresh at every step.
+    """
+
+    name: str = MISSING
+    dynamics: str = MISSING  # dotted path to a function f(state, u, tau, **params)
+    state_names: list[str] = MISSING
+    tau: float = MISSING
+    horizon: int = MISSING  # T: trajectories are truncated after T steps
+    safe: Box = field(default_factory=Box)  # X
+    init: Box = field(default_factory=Box)  # X0
+    control: Box = field(default_factory=Box)  # U
+    disturbance: list[float] = MISSING
+    params: dict[str, float] = field(default_factory=dict)
+    # Per-dimension scale of observation attacks (eps is a fraction of it);
+    # None means the half-width of X.
+    attack_scale: Optional[list[float]] = None
+
+
+class Stage(str, Enum):
+    all = "all"
+    plant = "plant"
+
+
+@dataclass
+class AttackConfig:
+    name: str = "none"
+    eps: list[float] = field(default_factory=lambda: [0.0])
+
+
+@dataclass
+class VerifierConfig:
+    name: str = "none"
+
+
+@dataclass
+class EvalConfig:
+    num_initial_states: int = 500
+    seed: int = 12345  # the evaluation set is shared by every method and run seed
+
+
+@dataclass
+class Config:
+    system: SystemConfig = MISSING
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    expert: dict[str, Any] = field(default_factory=dict)
+    attack: AttackConfig = field(default_factory=AttackConfig)
+    verifier: VerifierConfig = field(default_factory=VerifierConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    stage: Stage = Stage.all
+    seed: int = 0
+    num_threads: int = 1
+
+
+def register() -> None:
+    """Register the schemas; ``conf/config.yaml`` lists ``base_config`` first."""
+    cs = ConfigStore.instance()
+    cs.store(name="base_config", node=Config)
+
+
+def _require(ok: bool, key: str, message: str) -> None:
+    if not ok:
+        raise ConfigError(f"{key}: {message}")
+
+
+def _validate_box(box: Box, key: str, dim: int) -> None:
+    _require(len(box.low) == dim, f"{key}.low", f"expected {dim} values, got {len(box.low)}")
+    _require(len(box.high) == dim, f"{key}.high", f"expected {dim} values, got {len(box.high)}")
+    for i, (lo, hi) in enumerate(zip(box.low, box.high)):
+        _require(not (math.isnan(lo) or math.isnan(hi)), key, f"dimension {i} is NaN")
+        _require(lo < hi, key, f"empty in dimension {i}: low={lo} >= high={hi}")
+
+
+def validate_system(system: SystemConfig | DictConfig) -> None:
+    """Refuse impossible plant settings, naming the key."""
+    n = len(system.state_names)
+    _require(n > 0, "system.state_names", "a plant needs at least one state")
+    _require(system.tau > 0, "system.tau", f"must be > 0, got {system.tau}")
+    _require(system.horizon > 0, "system.horizon", f"must be > 0, got {system.horizon}")
+    _validate_box(system.safe, "system.safe", n)
+    _validate_box(system.init, "system.init", n)
+    _require(len(system.control.low) > 0, "system.control", "needs at least one control")
+    _validate_box(system.control, "system.control", len(system.control.low))
+    for i in range(n):
+        _require(
+            math.isfinite(system.init.low[i]) and math.isfinite(system.init.high[i]),
+            "system.init",
+            f"X0 must be bounded, dimension {i} is not",
+        )
+        _require(
+            system.safe.low[i] <= system.init.low[i] and system.init.high[i] <= system.safe.high[i],
+            "system.init",
+            f"X0 must lie inside X (system.safe), dimension {i} does not",
+        )
+    for i in range(len(system.control.low)):
+        _require(
+            math.isfinite(system.control.low[i]) and math.isfinite(system.control.high[i]),
+            "system.control",
+            f"U must be bounded, dimension {i} is not",
+        )
+    _require(len(system.disturbance) == n, "system.disturbance", f"expected {n} values")
+    _require(all(d >= 0 for d in system.disturbance), "system.disturbance", "half-widths must be >= 0")
+    if system.attack_scale is not None:
+        _require(len(system.attack_scale) == n, "system.attack_scale", f"expected {n} values")
+        _require(
+            all(math.isfinite(a) and a >= 0 for a in system.attack_scale),
+            "system.attack_scale",
+            "must be finite and >= 0",
+        )
+    else:
+        _require(
+            all(math.isfinite(lo) and math.isfinite(hi) for lo, hi in zip(system.safe.low, system.safe.high)),
+            "system.attack_scale",
+            "must be given when X is unbounded in some dimension",
+        )
+
+
+def validate(cfg: DictConfig) -> None:
+    """Validate a composed config; raises :class:`ConfigError` naming the key."""
+    validate_system(cfg.system)
+    _require(cfg.num_threads > 0, "num_threads", "must be > 0")
+    _require(cfg.eval.num_initial_states > 0, "eval.num_initial_states", "must be > 0")
+    _require(cfg.reward.punishment < 0, "reward.punishment", "must be negative (a punishment)")
+    _require(cfg.reward.control_weight >= 0, "reward.control_weight", "must be >= 0 so h decreases in |u|")
+    _require(cfg.reward.state_weight >= 0, "reward.state_weight", "must be >= 0")
+
+
+def to_container(cfg: DictConfig) -> dict:
+    """Plain-dict copy of a config, for checkpoints and cards."""
+    return OmegaConf.to_container(cfg, resolve=True, enum_to_str=True)

@@ -1,0 +1,41 @@
+"""Closed-loop rollouts from a fixed set of initial states, and their metrics."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+
+def simulate(env: EnvBase, policy, initial_states: torch.Tensor, steps: int | None = None) -> TensorDictBase:
+    """Roll ``policy`` out for the plant's horizon from ``initial_states``; returns ``[B, T]`` data.
+
+    Trajectories that leave X are reset by the rollout and run on; :func:`trajectory_metrics`
+    masks everything after a trajectory's first ``done``.
+    """
+    base = env.base_env if hasattr(env, "base_env") else env
+    steps = base.horizon if steps is None else steps
+    td = env.reset(TensorDict({"state": initial_states}, batch_size=env.batch_size), set_state=True)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        return env.rollout(steps, policy, tensordict=td, auto_reset=False, break_when_any_done=False)
+
+
+def trajectory_metrics(traj: TensorDictBase) -> dict[str, torch.Tensor]:
+    """Per-trajectory ``safe`` (every state inside X for all T steps) and ``energy`` (sum_t |u(t)|_1).
+
+    Energy is summed up to and including the first ``done``.
+    """
+    done = traj["next", "done"][..., 0]
+    # alive[t] is True until (and including) the first done
+    alive = torch.cumprod(torch.cat([torch.ones_like(done[:, :1]), ~done[:, :-1]], dim=1), dim=1).bool()
+    safe = (traj["next", "safe"][..., 0] | ~alive).all(dim=1)
+    energy = (traj["next", "u"].abs().sum(-1) * alive).sum(dim=1)
+    return {"safe": safe, "energy": energy}
+
+
+def summarize(metrics: dict[str, torch.Tensor]) -> dict[str, float]:
+    """Safe rate S_r and energy e (mean over safe trajectories, NaN when none is safe)."""
+    safe = metrics["safe"]
+    energy = metrics["energy"][safe].mean().item() if safe.any() else float("nan")
+    return {"safe_rate": safe.float().mean().item(), "energy": energy}

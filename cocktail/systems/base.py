@@ -1,0 +1,195 @@
+"""The batched plant: a TorchRL ``EnvBase`` around a dynamics function.
+
+The env is stateless in TorchRL's sense (like ``PendulumEnv``): the true state
+travels in the tensordict under ``"state"``, and ``"observation"`` is what a
+controller reads. Both are equal when the plant emits them; an attack transform
+perturbs ``"observation"`` only, so the plant always evolves from the true state.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from hydra.utils import get_method
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from cocktail.config import RewardConfig, SystemConfig, validate_system
+
+# A state beyond this magnitude is treated as a numerical blow-up (unsafe).
+OVERFLOW = 1e6
+
+
+def _tensor(values, dtype=torch.float32) -> torch.Tensor:
+    return torch.tensor(list(values), dtype=dtype)
+
+
+def sample_box(low: torch.Tensor, high: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:
+    """``n`` points uniform in the box ``[low, high]``, shape ``[n, dim]``."""
+    u = torch.rand((n, low.numel()), generator=generator, dtype=low.dtype)
+    return low + (high - low) * u
+
+
+class ControlSystem(EnvBase):
+    """A discrete-time plant ``s' = f(s, clip(u, U), tau, **params) + w``, batched over ``[B]``.
+
+    Keys: ``action`` (the control u, any real value; the plant clips it to U),
+    ``state`` (true state), ``observation`` (the state as a controller sees it),
+    ``u`` (the applied, clipped control), ``safe`` (the state is inside X),
+    ``step_count``. Leaving X terminates a trajectory; reaching ``horizon``
+    truncates it. A non-finite or overflowing state counts as unsafe and is
+    replaced by the previous state, so one blow-up never poisons a batch.
+
+    Reset draws initial states uniformly from X0 with the env's own seeded
+    generator, or takes them from the input's ``"state"`` with
+    ``env.reset(td, set_state=True)``.
+    """
+
+    _supports_set_state = True
+    batch_locked = True
+
+    def __init__(
+        self,
+        cfg: SystemConfig,
+        batch_size: int,
+        reward: RewardConfig | None = None,
+        seed: int | None = 0,
+        device: str | torch.device = "cpu",
+    ):
+        validate_system(cfg)
+        super().__init__(batch_size=torch.Size([batch_size]), device=device)
+        self.cfg = cfg
+        self.reward_cfg = reward if reward is not None else RewardConfig()
+        self.dynamics: Callable[..., torch.Tensor] = get_method(cfg.dynamics)
+        self.params = {k: float(v) for k, v in cfg.params.items()}
+        self.tau = float(cfg.tau)
+        self.horizon = int(cfg.horizon)
+        self.state_dim = len(cfg.state_names)
+        self.control_dim = len(cfg.control.low)
+        for name, values in [
+            ("safe_low", cfg.safe.low),
+            ("safe_high", cfg.safe.high),
+            ("init_low", cfg.init.low),
+            ("init_high", cfg.init.high),
+            ("u_low", cfg.control.low),
+            ("u_high", cfg.control.high),
+            ("disturbance", cfg.disturbance),
+            ("attack_scale", self._attack_scale(cfg)),
+        ]:
+            self.register_buffer(name, _tensor(values))
+        # Scale for the optional state term of the reward: the half-width of X
+        # where X is bounded, of X0 elsewhere.
+        half_x = (self.safe_high - self.safe_low) / 2
+        self.register_buffer("state_scale", torch.where(half_x.isfinite(), half_x, (self.init_high - self.init_low) / 2))
+        self._make_specs()
+        self.set_seed(seed)
+
+    @staticmethod
+    def _attack_scale(cfg: SystemConfig) -> list[float]:
+        if cfg.attack_scale is not None:
+            return list(cfg.attack_scale)
+        return [(hi - lo) / 2 for lo, hi in zip(cfg.safe.low, cfg.safe.high)]
+
+    def _make_specs(self) -> None:
+        B, n, m = *self.batch_size, self.state_dim, self.control_dim
+        u_spec = Bounded(low=self.u_low.expand(B, m), high=self.u_high.expand(B, m), shape=(B, m))
+        self.observation_spec = Composite(
+            observation=Unbounded((B, n)),
+            state=Unbounded((B, n)),
+            u=u_spec.clone(),
+            safe=Categorical(2, shape=(B, 1), dtype=torch.bool),
+            step_count=Unbounded((B, 1), dtype=torch.int64),
+            shape=self.batch_size,
+        )
+        self.state_spec = Composite(
+            state=Unbounded((B, n)),
+            step_count=Unbounded((B, 1), dtype=torch.int64),
+            shape=self.batch_size,
+        )
+        self.action_spec = u_spec
+        self.reward_spec = Unbounded((B, 1))
+        flag = Categorical(2, shape=(B, 1), dtype=torch.bool)
+        self.done_spec = Composite(
+            done=flag.clone(), terminated=flag.clone(), truncated=flag.clone(), shape=self.batch_size
+        )
+
+    # -- plant -------------------------------------------------------------
+
+    def in_safe_set(self, state: torch.Tensor) -> torch.Tensor:
+        """Whether each state is inside X (and finite), shape ``[..., 1]``."""
+        inside = (state >= self.safe_low) & (state <= self.safe_high)
+        return inside.all(-1, keepdim=True)
+
+    def clip_control(self, u: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(torch.minimum(u, self.u_high), self.u_low)
+
+    def sample_disturbance(self, shape: torch.Size) -> torch.Tensor:
+        w = torch.rand((*shape, self.state_dim), generator=self.rng, device=self.device)
+        return (2 * w - 1) * self.disturbance
+
+    def next_state(self, state: torch.Tensor, u: torch.Tensor, disturbance: torch.Tensor | None = None) -> torch.Tensor:
+        """One step of the plant from true states and applied controls; differentiable."""
+        nxt = self.dynamics(state, u, self.tau, **self.params)
+        return nxt if disturbance is None else nxt + disturbance
+
+    def reward_fn(self, next_state: torch.Tensor, u: torch.Tensor, safe: torch.Tensor) -> torch.Tensor:
+        r = self.reward_cfg
+        h = r.alive - r.control_weight * (u.abs() / self.u_high.abs().clamp_min(1e-12)).mean(-1, keepdim=True)
+        if r.state_weight:
+            h = h - r.state_weight * (next_state / self.state_scale).square().mean(-1, keepdim=True)
+        return torch.where(safe, h, torch.full_like(h, r.punishment))
+
+    # -- EnvBase -----------------------------------------------------------
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        state = tensordict["state"]
+        u = self.clip_control(tensordict["action"])
+        nxt = self.next_state(state, u, self.sample_disturbance(state.shape[:-1]))
+        finite = (nxt.isfinite() & (nxt.abs() < OVERFLOW)).all(-1, keepdim=True)
+        fallback = torch.nan_to_num(state, nan=0.0, posinf=OVERFLOW, neginf=-OVERFLOW)
+        nxt = torch.where(finite, nxt, fallback)
+        safe = finite & self.in_safe_set(nxt)
+        step_count = tensordict["step_count"] + 1
+        return TensorDict(
+            {
+                "state": nxt,
+                "observation": nxt.clone(),
+                "u": u,
+                "safe": safe,
+                "step_count": step_count,
+                "reward": self.reward_fn(nxt, u, safe),
+                "terminated": ~safe,
+                "truncated": safe & (step_count >= self.horizon),
+                "done": ~safe | (step_count >= self.horizon),
+            },
+            batch_size=tensordict.batch_size,
+        )
+
+    def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
+        if kwargs.get("set_state") and tensordict is not None and "state" in tensordict.keys():
+            state = tensordict["state"].to(self.init_low.dtype)
+            if state.shape != (*self.batch_size, self.state_dim):
+                raise ValueError(
+                    f"initial states must have shape {(*self.batch_size, self.state_dim)}, got {tuple(state.shape)}"
+                )
+        else:
+            state = sample_box(self.init_low, self.init_high, self.batch_size.numel(), self.rng)
+        return TensorDict(
+            {
+                "state": state,
+                "observation": state.clone(),
+                "u": torch.zeros((*self.batch_size, self.control_dim)),
+                "safe": self.in_safe_set(state),
+                "step_count": torch.zeros((*self.batch_size, 1), dtype=torch.int64),
+            },
+            batch_size=self.batch_size,
+        )
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.rng = torch.Generator(device=self.device)
+        if seed is None:
+            self.rng.seed()
+        else:
+            self.rng.manual_seed(int(seed))

@@ -1,0 +1,2 @@
+name: none
+eps: [0.0]

@@ -1,0 +1,10 @@
+# Van der Pol oscillator (paper Section IV, Eq. 4).
+name: oscillator
+dynamics: cocktail.systems.oscillator.dynamics
+state_names: [s1, s2]
+tau: 0.05
+horizon: 100
+safe: {low: [-2.0, -2.0], high: [2.0, 2.0]}
+init: {low: [-2.0, -2.0], high: [2.0, 2.0]}
+control: {low: [-20.0], high: [20.0]}
+disturbance: [0.0, 0.05]   # w ~ U[-0.05, 0.05] added to s2

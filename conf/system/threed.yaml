@@ -1,0 +1,10 @@
+# 3D polynomial system (paper Section IV; Sassi et al. 2017, example 15), forward Euler.
+name: threed
+dynamics: cocktail.systems.threed.dynamics
+state_names: [x, y, z]
+tau: 0.05
+horizon: 100
+safe: {low: [-0.5, -0.5, -0.5], high: [0.5, 0.5, 0.5]}
+init: {low: [-0.5, -0.5, -0.5], high: [0.5, 0.5, 0.5]}
+control: {low: [-10.0], high: [10.0]}
+disturbance: [0.0, 0.0, 0.0]

@@ -1,0 +1,12 @@
+"""A user's own plant: a damped inverted pendulum, explicit Euler.
+
+theta'' = g/l sin(theta) - b theta' + u / (m l^2)
+"""
+
+import torch
+
+
+def dynamics(s: torch.Tensor, u: torch.Tensor, tau: float, g: float, l: float, m: float, b: float) -> torch.Tensor:
+    theta, omega = s.unbind(-1)
+    alpha = g / l * torch.sin(theta) - b * omega + u[..., 0] / (m * l**2)
+    return torch.stack((theta + tau * omega, omega + tau * alpha), dim=-1)

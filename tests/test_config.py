@@ -1,0 +1,45 @@
+import pytest
+from hydra.errors import ConfigCompositionException, MissingConfigException
+from omegaconf.errors import ValidationError
+
+from cocktail.config import ConfigError, validate
+from cocktail.main import run
+from conftest import SYSTEMS, make_cfg
+
+
+@pytest.mark.parametrize("system", SYSTEMS)
+def test_shipped_systems_validate(system):
+    validate(make_cfg(f"system={system}"))
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("system.tau=-1", "system.tau"),
+        ("system.horizon=0", "system.horizon"),
+        ("system.safe.low=[2.0,-2.0]", "system.safe"),
+        ("system.init.high=[3.0,2.0]", "system.init"),
+        ("system.disturbance=[0.1]", "system.disturbance"),
+        ("system.control.low=[30.0]", "system.control"),
+        ("reward.punishment=5", "reward.punishment"),
+    ],
+)
+def test_impossible_values_name_the_key(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        validate(make_cfg(override))
+
+
+@pytest.mark.parametrize("override", ["system.taux=1", "system.horizon=abc", "stage=bogus", "system=nosuch"])
+def test_typos_and_wrong_types_are_refused_at_composition(override):
+    with pytest.raises((ConfigCompositionException, MissingConfigException, ValidationError)):
+        make_cfg(override)
+
+
+def test_unbounded_X_needs_attack_scale():
+    with pytest.raises(ConfigError, match="system.attack_scale"):
+        validate(make_cfg("system=cartpole", "system.attack_scale=null"))
+
+
+def test_plant_stage_runs():
+    summary = run(make_cfg("system=oscillator", "eval.num_initial_states=50"))
+    assert 0.0 <= summary["safe_rate"] <= 1.0

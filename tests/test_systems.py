@@ -1,0 +1,153 @@
+import math
+import sys
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.envs.utils import check_env_specs
+
+from cocktail.systems import ControlSystem
+from conftest import ROOT, SYSTEMS, make_cfg
+
+
+def plant(system: str, batch: int = 4, seed: int = 0, *overrides: str) -> ControlSystem:
+    cfg = make_cfg(f"system={system}", *overrides)
+    return ControlSystem(cfg.system, batch_size=batch, reward=cfg.reward, seed=seed)
+
+
+def step_from(env: ControlSystem, states, controls):
+    td = env.reset(TensorDict({"state": torch.tensor(states, dtype=torch.float32)}, batch_size=env.batch_size), set_state=True)
+    td["action"] = torch.tensor(controls, dtype=torch.float32)
+    return env.step(td)["next"]
+
+
+@pytest.mark.parametrize("system", SYSTEMS)
+def test_check_env_specs(system):
+    check_env_specs(plant(system))
+
+
+def oscillator_by_hand(s, u, tau=0.05):
+    s1, s2 = s
+    return [s1 + tau * s2, s2 + tau * ((1 - s1**2) * s2 - s1 + u)]
+
+
+def threed_by_hand(s, u, tau=0.05):
+    x, y, z = s
+    return [x + tau * (y + 0.5 * z**2), y + tau * z, z + tau * u]
+
+
+def cartpole_by_hand(s, u, tau=0.02, m_p=0.1, m_t=1.1, g=9.8, l=1.0):
+    x, xd, th, thd = s
+    psi = (u + m_p * l * thd**2 * math.sin(th)) / m_t
+    th_acc = (g * math.sin(th) - math.cos(th) * psi) * m_t / (l * (1.333 - m_p * math.cos(th) ** 2))
+    x_acc = (psi - m_p * l * math.cos(th) * th_acc) / m_t
+    return [x + tau * xd, xd + tau * x_acc, th + tau * thd, thd + tau * th_acc]
+
+
+CASES = {
+    "oscillator": (oscillator_by_hand, [[0.5, -1.2], [1.9, 1.9], [-1.0, 0.3]], [3.0, -20.0, 0.0]),
+    "threed": (threed_by_hand, [[0.1, -0.2, 0.3], [0.4, 0.4, -0.45], [0.0, 0.0, 0.0]], [2.5, -10.0, 0.0]),
+    "cartpole": (cartpole_by_hand, [[0.1, -0.1, 0.05, 0.2], [-0.2, 0.15, -0.19, -0.2], [0.0] * 4], [10.0, -30.0, 0.0]),
+}
+
+
+@pytest.mark.parametrize("system", SYSTEMS)
+def test_step_matches_paper_equations(system):
+    by_hand, states, controls = CASES[system]
+    n = len(states[0])
+    env = plant(system, len(states), 0, f"system.disturbance=[{','.join(['0.0'] * n)}]")
+    nxt = step_from(env, states, [[u] for u in controls])
+    expected = np.array([by_hand(s, u) for s, u in zip(states, controls)])
+    np.testing.assert_allclose(nxt["state"].numpy(), expected, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(nxt["u"].numpy()[:, 0], controls, atol=0)
+
+
+def test_control_is_clipped_to_U():
+    env = plant("oscillator", 2, 0, "system.disturbance=[0.0,0.0]")
+    nxt = step_from(env, [[0.1, 0.1], [0.1, 0.1]], [[100.0], [-100.0]])
+    assert nxt["u"][:, 0].tolist() == [20.0, -20.0]
+    expected = [oscillator_by_hand([0.1, 0.1], 20.0), oscillator_by_hand([0.1, 0.1], -20.0)]
+    np.testing.assert_allclose(nxt["state"].numpy(), expected, atol=1e-6)
+
+
+def test_oscillator_disturbance_is_bounded_and_on_s2_only():
+    env = plant("oscillator", 2000, 0)
+    states = [[0.3, -0.4]] * 2000
+    nxt = step_from(env, states, [[1.0]] * 2000)
+    w = nxt["state"][:, 1] - torch.tensor(oscillator_by_hand([0.3, -0.4], 1.0)[1])
+    assert torch.allclose(nxt["state"][:, 0], torch.tensor(0.3 + 0.05 * -0.4))
+    assert w.abs().max() <= 0.05 + 1e-6
+    assert w.std() > 0.02  # uniform on [-0.05, 0.05] has std 0.029
+
+
+@pytest.mark.parametrize("system", SYSTEMS)
+def test_seeding_reproduces(system):
+    def run(seed):
+        env = plant(system, 8, seed)
+        policy = lambda td: td.set("action", torch.full((8, 1), 0.5))  # noqa: E731
+        return env.rollout(20, policy, break_when_any_done=False)["next", "state"]
+
+    assert torch.equal(run(3), run(3))
+    assert not torch.equal(run(3), run(4))
+
+
+@pytest.mark.parametrize("system", SYSTEMS)
+def test_reset_samples_inside_X0(system):
+    env = plant(system, 1000)
+    s = env.reset()["state"]
+    assert ((s >= env.init_low) & (s <= env.init_high)).all()
+    assert (s.max(0).values - s.min(0).values > 0.9 * (env.init_high - env.init_low)).all()
+
+
+def test_leaving_X_terminates_and_horizon_truncates():
+    env = plant("threed", 2, 0)
+    nxt = step_from(env, [[0.49, 0.49, 0.49], [0.0, 0.0, 0.0]], [[10.0], [0.0]])
+    assert nxt["safe"][:, 0].tolist() == [False, True]
+    assert nxt["terminated"][:, 0].tolist() == [True, False]
+    assert nxt["reward"][0, 0] == env.reward_cfg.punishment
+    traj = env.rollout(env.horizon, lambda td: td.set("action", torch.zeros(2, 1)), tensordict=env.reset(
+        TensorDict({"state": torch.zeros(2, 3)}, batch_size=[2]), set_state=True), auto_reset=False)
+    assert traj.shape[-1] == env.horizon
+    assert traj["next", "truncated"][:, -1].all() and not traj["next", "truncated"][:, :-1].any()
+
+
+def test_partial_reset_keeps_other_trajectories():
+    env = plant("oscillator", 4, 0)
+    start = env.reset(TensorDict({"state": torch.full((4, 2), 0.1)}, batch_size=[4]), set_state=True)
+    zero = lambda td: td.set("action", torch.zeros(4, 1))  # noqa: E731
+    td = env.rollout(5, zero, tensordict=start, auto_reset=False)[..., -1]["next"]
+    before = td["state"].clone()
+    td["_reset"] = torch.tensor([[True], [False], [True], [False]])
+    out = env.reset(td)
+    assert torch.equal(out["state"][[1, 3]], before[[1, 3]])
+    assert not torch.equal(out["state"][[0, 2]], before[[0, 2]])
+    assert out["step_count"][[0, 2]].eq(0).all() and out["step_count"][[1, 3]].eq(5).all()
+
+
+@pytest.mark.parametrize("bad", [float("nan"), 1e30])
+def test_blow_up_is_unsafe_and_contained(bad):
+    env = plant("cartpole", 3, 0)
+    nxt = step_from(env, [[0.0, 0.0, 0.0, 0.0], [0.0, bad, 0.0, bad], [0.1, 0.0, 0.0, 0.0]], [[0.0]] * 3)
+    assert nxt["state"].isfinite().all()
+    assert nxt["safe"][:, 0].tolist() == [True, False, True]
+    assert nxt["terminated"][:, 0].tolist() == [False, True, False]
+
+
+def test_wrong_initial_state_shape_is_refused():
+    env = plant("oscillator", 4, 0)
+    with pytest.raises(ValueError, match="shape"):
+        env.reset(TensorDict({"state": torch.zeros(4, 3)}, batch_size=[4]), set_state=True)
+
+
+def test_user_plant_from_own_config_dir(monkeypatch):
+    example = ROOT / "docs" / "examples" / "user_plant"
+    monkeypatch.syspath_prepend(str(example))
+    cfg = make_cfg("system=pendulum", f"hydra.searchpath=[file://{example / 'conf'}]")
+    env = ControlSystem(cfg.system, batch_size=5, reward=cfg.reward, seed=0)
+    check_env_specs(env)
+    nxt = step_from(env, [[0.1, 0.2]] * 5, [[1.0]] * 5)
+    alpha = 9.8 * math.sin(0.1) - 0.1 * 0.2 + 1.0
+    assert abs(nxt["state"][0, 0].item() - (0.1 + 0.05 * 0.2)) < 1e-6
+    assert abs(nxt["state"][:, 1] - (0.2 + 0.05 * alpha)).max() <= 0.01 + 1e-6
+    sys.modules.pop("my_plants", None)
