@@ -12,7 +12,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any, Optional
+from pathlib import Path
+from typing import Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -68,9 +69,57 @@ class SystemConfig:
     attack_scale: Optional[list[float]] = None
 
 
+class ExpertKind(str, Enum):
+    mlp = "mlp"
+    onnx = "onnx"
+    polynomial = "polynomial"
+    lqr = "lqr"
+
+
+@dataclass
+class DDPGConfig:
+    """How ``stage=experts`` trains a neural expert (TorchRL DDPG)."""
+
+    hidden: list[int] = field(default_factory=lambda: [64, 64])
+    activation: str = "relu"
+    critic_hidden: list[int] = field(default_factory=lambda: [128, 128])
+    seed: int = 0
+    total_frames: int = 100_000
+    num_envs: int = 64
+    frames_per_batch: int = 1024
+    init_random_frames: int = 4096
+    updates_per_batch: int = 64
+    batch_size: int = 256
+    buffer_size: int = 200_000
+    gamma: float = 0.99
+    target_update: float = 0.005  # soft-update rate of the target networks
+    lr_actor: float = 1e-3
+    lr_critic: float = 1e-3
+    noise_sigma: float = 0.3  # exploration noise std, as a fraction of the control bound, annealed to 0.1x
+    # Overrides of the top-level ``reward`` for this expert (experts differ by reward weights).
+    reward: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class ExpertConfig:
+    kind: ExpertKind = MISSING
+    # mlp / onnx: the checkpoint; ${cocktail.zoo:} is the package's shipped zoo.
+    path: Optional[str] = None
+    # polynomial: u = scale * sum_k coefficients[k] * prod_j s_j ** powers[k][j]
+    coefficients: list[float] = field(default_factory=list)
+    powers: list[list[int]] = field(default_factory=list)
+    scale: float = 1.0
+    # lqr: diagonals of Q and R for the plant linearised at the origin
+    q: list[float] = field(default_factory=list)
+    r: list[float] = field(default_factory=list)
+    # mlp experts that ``stage=experts`` can (re)train
+    train: Optional[DDPGConfig] = None
+
+
 class Stage(str, Enum):
     all = "all"
     plant = "plant"
+    experts = "experts"
 
 
 @dataclass
@@ -91,22 +140,34 @@ class EvalConfig:
 
 
 @dataclass
+class ExpertsStageConfig:
+    retrain: bool = False  # stage=all: train the neural experts instead of loading the zoo
+    install: bool = False  # stage=experts: also write the trained experts into the package zoo
+
+
+@dataclass
 class Config:
     system: SystemConfig = MISSING
     reward: RewardConfig = field(default_factory=RewardConfig)
-    expert: dict[str, Any] = field(default_factory=dict)
+    expert: dict[str, ExpertConfig] = field(default_factory=dict)
     attack: AttackConfig = field(default_factory=AttackConfig)
     verifier: VerifierConfig = field(default_factory=VerifierConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    experts: ExpertsStageConfig = field(default_factory=ExpertsStageConfig)
     stage: Stage = Stage.all
     seed: int = 0
     num_threads: int = 1
 
 
+ZOO = Path(__file__).resolve().parent / "zoo"
+
+
 def register() -> None:
-    """Register the schemas; ``conf/config.yaml`` lists ``base_config`` first."""
+    """Register the schemas (``conf/config.yaml`` lists ``base_config`` first) and resolvers."""
     cs = ConfigStore.instance()
     cs.store(name="base_config", node=Config)
+    if not OmegaConf.has_resolver("cocktail.zoo"):
+        OmegaConf.register_new_resolver("cocktail.zoo", lambda: str(ZOO))
 
 
 def _require(ok: bool, key: str, message: str) -> None:
@@ -174,6 +235,35 @@ def validate(cfg: DictConfig) -> None:
     _require(cfg.reward.punishment < 0, "reward.punishment", "must be negative (a punishment)")
     _require(cfg.reward.control_weight >= 0, "reward.control_weight", "must be >= 0 so h decreases in |u|")
     _require(cfg.reward.state_weight >= 0, "reward.state_weight", "must be >= 0")
+    for name, expert in cfg.expert.items():
+        validate_expert(expert, f"expert.{name}", cfg.system)
+
+
+def validate_expert(expert, key: str, system) -> None:
+    n = len(system.state_names)
+    kind = ExpertKind(expert.kind)
+    if kind in (ExpertKind.mlp, ExpertKind.onnx):
+        _require(expert.path is not None, f"{key}.path", f"a {kind.value} expert needs a checkpoint path")
+    if kind is ExpertKind.polynomial:
+        _require(len(expert.coefficients) > 0, f"{key}.coefficients", "needs at least one term")
+        _require(len(expert.powers) == len(expert.coefficients), f"{key}.powers", "needs one row per coefficient")
+        for row in expert.powers:
+            _require(len(row) == n, f"{key}.powers", f"each row needs {n} exponents (one per state)")
+            _require(all(p >= 0 for p in row), f"{key}.powers", "exponents must be >= 0")
+    if kind is ExpertKind.lqr:
+        _require(len(expert.q) in (0, n), f"{key}.q", f"expected {n} values (diagonal of Q) or [] for identity")
+        _require(all(v >= 0 for v in expert.q), f"{key}.q", "must be >= 0")
+        m = len(system.control.low)
+        _require(len(expert.r) in (0, m), f"{key}.r", f"expected {m} values (diagonal of R) or [] for identity")
+        _require(all(v > 0 for v in expert.r), f"{key}.r", "must be > 0")
+    if expert.train is not None:
+        t = expert.train
+        for field_name in ("total_frames", "num_envs", "frames_per_batch", "batch_size", "buffer_size"):
+            _require(getattr(t, field_name) > 0, f"{key}.train.{field_name}", "must be > 0")
+        _require(0 < t.gamma <= 1, f"{key}.train.gamma", "must be in (0, 1]")
+        _require(t.frames_per_batch % t.num_envs == 0, f"{key}.train.frames_per_batch", "must be a multiple of num_envs")
+        unknown = set(t.reward) - set(RewardConfig.__dataclass_fields__)
+        _require(not unknown, f"{key}.train.reward", f"unknown reward keys {sorted(unknown)}")
 
 
 def to_container(cfg: DictConfig) -> dict:

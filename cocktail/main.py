@@ -1,45 +1,97 @@
-"""Entry point: ``python -m cocktail.main system=S [stage=...]``."""
+"""Entry point: ``python -m cocktail.main system=S [stage=...]``.
+
+Each stage reads what earlier stages wrote into the run dir and writes its own artefacts there.
+"""
 
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 
 import hydra
 import torch
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
+from torchrl.record.loggers import TensorboardLogger
 
-from cocktail.config import register, validate
+from cocktail.config import ZOO, Stage, register, validate
+from cocktail.evaluation import as_policy, evaluate_controller, evaluation_states
+from cocktail.experts import build_experts
+from cocktail.experts.ddpg import save_expert, train_card, train_ddpg
 from cocktail.rollout import simulate, summarize, trajectory_metrics
-from cocktail.systems import ControlSystem, sample_box
+from cocktail.systems import ControlSystem
 
 log = logging.getLogger("cocktail")
 register()
 
 
-def evaluation_states(env: ControlSystem, cfg: DictConfig) -> torch.Tensor:
-    """The fixed evaluation set: ``eval.num_initial_states`` points of X0, seeded by ``eval.seed``."""
-    g = torch.Generator().manual_seed(cfg.eval.seed)
-    return sample_box(env.init_low, env.init_high, cfg.eval.num_initial_states, g)
-
-
-def run(cfg: DictConfig) -> dict:
-    validate(cfg)
-    torch.set_num_threads(cfg.num_threads)
-    torch.manual_seed(cfg.seed)
+def stage_plant(cfg: DictConfig, run_dir: Path, logger) -> dict:
+    """Build the plant and roll out the zero controller: a smoke check of a (new) plant."""
     env = ControlSystem(cfg.system, batch_size=cfg.eval.num_initial_states, reward=cfg.reward, seed=cfg.seed)
-    states = evaluation_states(env, cfg)
-    zero = lambda td: td.set("action", torch.zeros(*env.batch_size, env.control_dim))  # noqa: E731
-    summary = summarize(trajectory_metrics(simulate(env, zero, states)))
+    zero = lambda s: torch.zeros(s.shape[0], env.control_dim)  # noqa: E731
+    summary = summarize(trajectory_metrics(simulate(env, as_policy(zero), evaluation_states(env, cfg))))
     log.info(
         "%s: zero controller on %d initial states: safe rate %.3f, energy %.2f",
-        cfg.system.name, len(states), summary["safe_rate"], summary["energy"],
+        cfg.system.name, cfg.eval.num_initial_states, summary["safe_rate"], summary["energy"],
     )
     return summary
 
 
+def stage_experts(cfg: DictConfig, run_dir: Path, logger) -> dict:
+    """Train every selected expert that has a ``train`` section (DDPG) into ``run_dir/experts``."""
+    results = {}
+    for name, expert in cfg.expert.items():
+        if expert.train is None:
+            continue
+        actor, stats = train_ddpg(name, cfg, expert.train, logger)
+        metrics = evaluate_controller(actor, cfg)
+        card = train_card(name, cfg, expert.train, metrics, stats, actor)
+        save_expert(actor, card, run_dir / "experts")
+        if cfg.experts.install:
+            save_expert(actor, card, ZOO / cfg.system.name)
+            log.info("installed %s into the zoo at %s", name, ZOO / cfg.system.name)
+        log.info("expert %s: %s (%.0f s)", name, _fmt(metrics), stats["wall_time_s"])
+        results[name] = metrics
+    return results
+
+
+def stage_evaluate_experts(cfg: DictConfig, run_dir: Path, logger) -> dict:
+    experts = build_experts(cfg, run_dir)
+    results = {f"expert:{name}": evaluate_controller(e, cfg) for name, e in experts.items()}
+    for name, m in results.items():
+        log.info("%s: %s", name, _fmt(m))
+    return results
+
+
+def _fmt(metrics: dict) -> str:
+    return ", ".join(f"{k} {v:.3f}" for k, v in metrics.items())
+
+
+STAGES = {
+    Stage.plant: stage_plant,
+    Stage.experts: stage_experts,
+}
+
+
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    validate(cfg)
+    torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    logger = TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir))
+    stage = Stage(cfg.stage)
+    if stage is Stage.all:
+        out = {"plant": stage_plant(cfg, run_dir, logger)}
+        if cfg.experts.retrain:
+            out["experts"] = stage_experts(cfg, run_dir, logger)
+        out["evaluate"] = stage_evaluate_experts(cfg, run_dir, logger)
+        return out
+    return {stage.value: STAGES[stage](cfg, run_dir, logger)}
+
+
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
-    run(cfg)
+    run(cfg, Path(HydraConfig.get().runtime.output_dir))
 
 
 if __name__ == "__main__":

@@ -31,11 +31,12 @@ def trajectory_metrics(traj: TensorDictBase) -> dict[str, torch.Tensor]:
     alive = torch.cumprod(torch.cat([torch.ones_like(done[:, :1]), ~done[:, :-1]], dim=1), dim=1).bool()
     safe = (traj["next", "safe"][..., 0] | ~alive).all(dim=1)
     energy = (traj["next", "u"].abs().sum(-1) * alive).sum(dim=1)
-    return {"safe": safe, "energy": energy}
+    ret = (traj["next", "reward"][..., 0] * alive).sum(dim=1)
+    return {"safe": safe, "energy": energy, "return": ret}
 
 
 def summarize(metrics: dict[str, torch.Tensor]) -> dict[str, float]:
-    """Safe rate S_r and energy e (mean over safe trajectories, NaN when none is safe)."""
+    """Safe rate S_r, energy e (mean over safe trajectories, NaN when none is safe) and mean return."""
     safe = metrics["safe"]
     energy = metrics["energy"][safe].mean().item() if safe.any() else float("nan")
-    return {"safe_rate": safe.float().mean().item(), "energy": energy}
+    return {"safe_rate": safe.float().mean().item(), "energy": energy, "return": metrics["return"].mean().item()}

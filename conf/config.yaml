@@ -1,5 +1,6 @@
 defaults:
   - base_config
+  - expert: []       # each system's YAML names its default pair
   - system: oscillator
   - attack: none
   - verifier: none

@@ -40,6 +40,7 @@ def test_unbounded_X_needs_attack_scale():
         validate(make_cfg("system=cartpole", "system.attack_scale=null"))
 
 
-def test_plant_stage_runs():
-    summary = run(make_cfg("system=oscillator", "eval.num_initial_states=50"))
-    assert 0.0 <= summary["safe_rate"] <= 1.0
+def test_plant_stage_runs(tmp_path):
+    out = run(make_cfg("system=oscillator", "stage=plant", "eval.num_initial_states=50"), tmp_path)
+    assert 0.0 <= out["plant"]["safe_rate"] <= 1.0
+    assert any(tmp_path.joinpath("tensorboard").iterdir())

@@ -134,6 +134,12 @@ class ControlSystem(EnvBase):
         nxt = self.dynamics(state, u, self.tau, **self.params)
         return nxt if disturbance is None else nxt + disturbance
 
+    def linearize(self, state: torch.Tensor | None = None, u: torch.Tensor | None = None):
+        """Jacobians ``(A, B)`` of the disturbance-free step at ``(state, u)`` (default: the origin)."""
+        state = torch.zeros(self.state_dim) if state is None else state
+        u = torch.zeros(self.control_dim) if u is None else u
+        return torch.autograd.functional.jacobian(lambda s, a: self.next_state(s, a), (state, u))
+
     def reward_fn(self, next_state: torch.Tensor, u: torch.Tensor, safe: torch.Tensor) -> torch.Tensor:
         r = self.reward_cfg
         h = r.alive - r.control_weight * (u.abs() / self.u_high.abs().clamp_min(1e-12)).mean(-1, keepdim=True)

@@ -1,5 +1,8 @@
 # Cartpole as printed in the paper (Section IV). The paper gives no force bound;
 # 30 N is the authors' released setting.
+defaults:
+  - override /expert@_global_.expert: [ddpg_a, ddpg_b]   # the paper's expert pair
+
 name: cartpole
 dynamics: cocktail.systems.cartpole.dynamics
 state_names: [x, x_dot, theta, theta_dot]

@@ -1,4 +1,7 @@
 # Van der Pol oscillator (paper Section IV, Eq. 4).
+defaults:
+  - override /expert@_global_.expert: [ddpg_a, ddpg_b]   # the paper's expert pair
+
 name: oscillator
 dynamics: cocktail.systems.oscillator.dynamics
 state_names: [s1, s2]

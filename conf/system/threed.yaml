@@ -1,4 +1,7 @@
 # 3D polynomial system (paper Section IV; Sassi et al. 2017, example 15), forward Euler.
+defaults:
+  - override /expert@_global_.expert: [ddpg_a, polynomial_threed]   # the paper's expert pair
+
 name: threed
 dynamics: cocktail.systems.threed.dynamics
 state_names: [x, y, z]

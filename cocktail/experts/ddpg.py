@@ -1,0 +1,127 @@
+"""Training neural experts with TorchRL's DDPG (``python -m cocktail.main stage=experts``)."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.modules import MLP, AdditiveGaussianModule, ValueOperator
+from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
+from torchrl.record.loggers import Logger
+from tqdm import tqdm
+
+from cocktail.config import DDPGConfig, RewardConfig
+from cocktail.io import save_json
+from cocktail.machine import machine
+from cocktail.nets import MLPController, MLPSpec
+from cocktail.systems import ControlSystem
+
+log = logging.getLogger(__name__)
+
+
+def expert_reward(cfg: DictConfig, train: DDPGConfig) -> RewardConfig:
+    """The run's reward with this expert's overrides (experts differ by reward weights)."""
+    base = OmegaConf.to_container(cfg.reward, resolve=True)
+    return RewardConfig(**{**base, **train.reward})
+
+
+def train_ddpg(
+    name: str, cfg: DictConfig, train: DDPGConfig, logger: Logger | None = None, progress: bool = True
+) -> tuple[MLPController, dict]:
+    """Train one DDPG actor on the batched plant; returns the actor and training statistics."""
+    torch.manual_seed(train.seed)
+    plant = ControlSystem(cfg.system, batch_size=train.num_envs, reward=expert_reward(cfg, train), seed=train.seed)
+    n, m = plant.state_dim, plant.control_dim
+    actor_net = MLPController(
+        MLPSpec(n, m, list(train.hidden), train.activation, output="tanh", out_scale=plant.u_high.tolist())
+    )
+    actor = TensorDictModule(actor_net, in_keys=["observation"], out_keys=["action"])
+    critic = ValueOperator(
+        MLP(in_features=n + m, out_features=1, num_cells=list(train.critic_hidden)),
+        in_keys=["observation", "action"],
+    )
+    num_batches = max(1, (train.total_frames - train.init_random_frames) // train.frames_per_batch)
+    noise = AdditiveGaussianModule(
+        spec=plant.action_spec,
+        sigma_init=1.0,
+        sigma_end=0.1,
+        annealing_num_steps=num_batches,
+        std=(train.noise_sigma * plant.u_high).tolist(),
+    )
+    explore = TensorDictSequential(actor, noise)
+
+    loss = DDPGLoss(actor, critic, loss_function="l2", delay_actor=True, delay_value=True)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=train.gamma)
+    target = SoftUpdate(loss, tau=train.target_update)
+    opt_actor = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=train.lr_actor)
+    opt_critic = torch.optim.Adam(loss.value_network_params.values(True, True), lr=train.lr_critic)
+
+    buffer = ReplayBuffer(storage=LazyTensorStorage(train.buffer_size), batch_size=train.batch_size)
+    collector = Collector(
+        plant,
+        explore,
+        frames_per_batch=train.frames_per_batch,
+        total_frames=train.total_frames,
+        init_random_frames=train.init_random_frames,
+        auto_register_policy_transforms=False,  # the policy is state-feedback: it needs no InitTracker
+    )
+    start, frames = time.perf_counter(), 0
+    bar = tqdm(total=train.total_frames, desc=f"DDPG {name}", disable=not progress, leave=False)
+    for i, data in enumerate(collector):
+        frames += data.numel()
+        bar.update(data.numel())
+        buffer.extend(data.reshape(-1))
+        if frames < train.init_random_frames:
+            continue
+        for _ in range(train.updates_per_batch):
+            batch = buffer.sample()
+            losses = loss(batch)
+            opt_critic.zero_grad()
+            opt_actor.zero_grad()
+            # DDPGLoss detaches the critic inside the actor loss, so one backward serves both.
+            (losses["loss_value"] + losses["loss_actor"]).backward()
+            opt_critic.step()
+            opt_actor.step()
+            target.step()
+        noise.step()
+        if logger is not None:
+            step_reward = data["next", "reward"].mean().item()
+            logger.log_scalar(f"experts/{name}/reward", step_reward, step=frames)
+            logger.log_scalar(f"experts/{name}/loss_actor", losses["loss_actor"].item(), step=frames)
+            logger.log_scalar(f"experts/{name}/loss_value", losses["loss_value"].item(), step=frames)
+        collector.update_policy_weights_()
+    bar.close()
+    collector.shutdown()
+    stats = {"frames": frames, "wall_time_s": time.perf_counter() - start}
+    return actor_net.eval(), stats
+
+
+def train_card(name: str, cfg: DictConfig, train: DDPGConfig, metrics: dict, stats: dict, actor: MLPController) -> dict:
+    """The JSON card stored next to a trained expert's checkpoint."""
+    return {
+        "name": name,
+        "system": cfg.system.name,
+        "kind": "mlp",
+        "trained_with": "torchrl DDPG (cocktail.experts.ddpg)",
+        "architecture": asdict(actor.spec),
+        "train": OmegaConf.to_container(train, resolve=True),
+        "reward": asdict(expert_reward(cfg, train)),
+        "seed": train.seed,
+        "evaluation": {"num_initial_states": cfg.eval.num_initial_states, "seed": cfg.eval.seed, **metrics},
+        "training": stats,
+        "machine": machine(),
+        "reproduce": f"python -m cocktail.main system={cfg.system.name} stage=experts expert=[{name}]",
+    }
+
+
+def save_expert(actor: MLPController, card: dict, directory: Path) -> Path:
+    path = actor.save(directory / f"{card['name']}.pt", card=card)
+    save_json(card, directory / f"{card['name']}.json")
+    return path

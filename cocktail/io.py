@@ -1,0 +1,68 @@
+"""Artefact I/O: every write is atomic (temp file + rename), every read names the file it failed on."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+
+class ArtefactError(RuntimeError):
+    """A checkpoint or artefact that is missing, truncated or not what it claims to be."""
+
+
+def _atomic(path: Path, write) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def save_torch(obj: Any, path: str | Path) -> Path:
+    return _atomic(Path(path), lambda f: torch.save(obj, f))
+
+
+def save_json(obj: Any, path: str | Path) -> Path:
+    return _atomic(Path(path), lambda f: f.write((json.dumps(obj, indent=2, allow_nan=True) + "\n").encode()))
+
+
+def save_bytes(data: bytes, path: str | Path) -> Path:
+    return _atomic(Path(path), lambda f: f.write(data))
+
+
+def load_torch(path: str | Path, *, kind: str | None = None) -> dict:
+    """Load a checkpoint written by :func:`save_torch`; ``kind`` must match its ``"kind"`` entry."""
+    path = Path(path)
+    if not path.is_file():
+        raise ArtefactError(f"checkpoint not found: {path}")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises several types for truncated/corrupt files
+        raise ArtefactError(f"checkpoint {path} is corrupt or truncated ({type(e).__name__}: {e})") from e
+    if not isinstance(obj, dict) or (kind is not None and obj.get("kind") != kind):
+        found = obj.get("kind") if isinstance(obj, dict) else type(obj).__name__
+        raise ArtefactError(f"checkpoint {path} is not a {kind!r} checkpoint (found {found!r})")
+    return obj
+
+
+def load_json(path: str | Path) -> Any:
+    path = Path(path)
+    if not path.is_file():
+        raise ArtefactError(f"file not found: {path}")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ArtefactError(f"{path} is corrupt or truncated: {e}") from e

@@ -1,0 +1,132 @@
+import numpy as np
+import pytest
+import torch
+
+from cocktail.config import ConfigError, validate
+from cocktail.evaluation import evaluate_controller
+from cocktail.experts import OnnxController, PolynomialController, build_expert, lqr_gain
+from cocktail.experts.ddpg import train_ddpg
+from cocktail.export import export_onnx
+from cocktail.io import ArtefactError
+from cocktail.nets import MLPController, MLPSpec
+from cocktail.systems import ControlSystem
+from conftest import SYSTEMS, make_cfg
+
+
+def plant_of(system):
+    cfg = make_cfg(f"system={system}")
+    return cfg, ControlSystem(cfg.system, batch_size=1, reward=cfg.reward)
+
+
+def random_mlp(plant, tmp_path):
+    torch.manual_seed(0)
+    net = MLPController(MLPSpec(plant.state_dim, plant.control_dim, [16, 16], "tanh", "tanh", plant.u_high.tolist()))
+    return net, net.save(tmp_path / "net.pt")
+
+
+def check_expert(expert, plant, differentiable):
+    states = torch.randn(7, plant.state_dim, requires_grad=True)
+    u = expert(states)
+    assert u.shape == (7, plant.control_dim) and u.dtype == torch.float32
+    assert expert.differentiable is differentiable
+    if differentiable:
+        (grad,) = torch.autograd.grad(u.sum(), states)
+        assert grad.shape == states.shape and grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("system", SYSTEMS)
+def test_mlp_expert(system, tmp_path):
+    cfg, plant = plant_of(system)
+    net, path = random_mlp(plant, tmp_path)
+    expert = build_expert("e", make_cfg(f"system={system}", "expert=[ddpg_a]", f"expert.ddpg_a.path={path}").expert.ddpg_a, plant)
+    check_expert(expert, plant, True)
+    s = torch.randn(4, plant.state_dim)
+    assert torch.equal(expert(s), net(s))
+
+
+@pytest.mark.parametrize("system", SYSTEMS)
+def test_onnx_expert_matches_torch(system, tmp_path):
+    cfg, plant = plant_of(system)
+    net, _ = random_mlp(plant, tmp_path)
+    path = export_onnx(net, plant.state_dim, tmp_path / "net.onnx")
+    expert = build_expert("o", make_cfg(f"system={system}", "expert=[onnx]", f"expert.onnx.path={path}").expert.onnx, plant)
+    check_expert(expert, plant, False)
+    s = torch.randn(9, plant.state_dim)
+    torch.testing.assert_close(expert(s), net(s).detach(), atol=1e-5, rtol=0)
+
+
+def test_polynomial_expert_threed_formula():
+    cfg, plant = plant_of("threed")
+    expert = build_expert("p", cfg.expert.polynomial_threed, plant)
+    check_expert(expert, plant, True)
+    s = torch.tensor([[0.1, -0.2, 0.3], [-0.4, 0.25, -0.1]])
+    x, y, z = s.T.double()
+    expected = 10 * (0.634 * x - 0.296 * y - 0.153 * z + 0.053 * x**2 - 1.215 * x**3)
+    torch.testing.assert_close(expert(s)[:, 0].double(), expected, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("system", SYSTEMS)
+def test_polynomial_expert_on_each_plant(system):
+    _, plant = plant_of(system)
+    n = plant.state_dim
+    expert = PolynomialController([1.0, -2.0], [[1] + [0] * (n - 1), [0] * (n - 1) + [2]], scale=0.5)
+    check_expert(expert, plant, True)
+
+
+def test_polynomial_with_wrong_dimension_is_refused():
+    with pytest.raises(ConfigError, match=r"expert\.polynomial_threed\.powers"):
+        validate(make_cfg("system=oscillator", "expert=[polynomial_threed]"))
+
+
+def test_lqr_gain_known_scalar_case():
+    # a = b = q = r = 1: the DARE is P^2 = P + 1, so P is the golden ratio and K = P / (1 + P).
+    K = lqr_gain(np.eye(1), np.eye(1), np.eye(1), np.eye(1))
+    golden = (1 + 5**0.5) / 2
+    assert abs(K[0, 0] - golden / (1 + golden)) < 1e-9
+
+
+@pytest.mark.parametrize("system", SYSTEMS)
+def test_lqr_expert_stabilises_the_linearisation(system):
+    cfg, plant = plant_of(system)
+    expert = build_expert("lqr", make_cfg(f"system={system}", "expert=[lqr]").expert.lqr, plant)
+    check_expert(expert, plant, True)
+    A, B = plant.linearize()
+    closed = A.double() - B.double() @ expert.gain.double()
+    assert torch.linalg.eigvals(closed).abs().max() < 1.0
+
+
+def test_missing_and_corrupt_checkpoints_name_the_file(tmp_path):
+    cfg, plant = plant_of("oscillator")
+    missing = tmp_path / "nowhere.pt"
+    with pytest.raises(ArtefactError, match="nowhere.pt"):
+        MLPController.load(missing)
+    _, good = random_mlp(plant, tmp_path)
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(good.read_bytes()[:100])
+    with pytest.raises(ArtefactError, match="corrupt.pt"):
+        MLPController.load(corrupt)
+    bad_onnx = tmp_path / "bad.onnx"
+    bad_onnx.write_bytes(b"not an onnx file")
+    with pytest.raises(ArtefactError, match="bad.onnx"):
+        OnnxController(bad_onnx)
+
+
+def test_wrong_output_shape_is_refused(tmp_path):
+    cfg, plant = plant_of("oscillator")
+    net = MLPController(MLPSpec(2, 3, [4]))
+    path = net.save(tmp_path / "three_outputs.pt")
+    ecfg = make_cfg("expert=[ddpg_a]", f"expert.ddpg_a.path={path}").expert.ddpg_a
+    with pytest.raises(ValueError, match="ddpg_a"):
+        build_expert("ddpg_a", ecfg, plant)
+
+
+def test_tiny_ddpg_run_improves_the_return():
+    overrides = ["system=oscillator", "expert=[ddpg_b]", "eval.num_initial_states=200",
+                 "expert.ddpg_b.train.init_random_frames=2048", "expert.ddpg_b.train.frames_per_batch=512"]
+    cfg0 = make_cfg(*overrides, "expert.ddpg_b.train.total_frames=2048")
+    untrained, _ = train_ddpg("ddpg_b", cfg0, cfg0.expert.ddpg_b.train, progress=False)
+    cfg = make_cfg(*overrides, "expert.ddpg_b.train.total_frames=12288")
+    trained, stats = train_ddpg("ddpg_b", cfg, cfg.expert.ddpg_b.train, progress=False)
+    before, after = evaluate_controller(untrained, cfg), evaluate_controller(trained, cfg)
+    assert stats["frames"] >= 12288
+    assert after["return"] > before["return"] + 10, (before, after)
