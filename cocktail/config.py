@@ -116,10 +116,40 @@ class ExpertConfig:
     train: Optional[DDPGConfig] = None
 
 
+@dataclass
+class PPOConfig:
+    """PPO for the mixing policy (``mix``, A_W) and the switching policy (``switch``, A_S)."""
+
+    loss: str = "klpen"  # "klpen": the paper's ratio * A - beta * KL; "clip": PPO-clip
+    hidden: list[int] = field(default_factory=lambda: [64, 64])
+    activation: str = "tanh"
+    bound: float = 2.0  # A_B: each weight in [-A_B, A_B] (the authors' release uses 2)
+    init_weight: float = 0.5  # the weight every expert starts with
+    init_std: float = 0.5  # pre-tanh std of the initial Gaussian policy
+    total_frames: int = 320_000
+    num_envs: int = 64
+    frames_per_batch: int = 3200
+    epochs: int = 4
+    minibatch_size: int = 640
+    lr: float = 3e-4
+    lr_schedule: str = "linear"  # "linear" decay to 0.1 lr, or "constant"
+    gamma: float = 0.99
+    lmbda: float = 0.95
+    beta: float = 1.0  # initial KL weight (KLPENPPOLoss adapts it toward kl_target)
+    kl_target: float = 0.01
+    clip_epsilon: float = 0.2
+    entropy_coeff: float = 1e-3
+    critic_coeff: float = 0.5
+    max_grad_norm: float = 1.0
+    eval_every: int = 10  # iterations between evaluations on the fixed evaluation set
+
+
 class Stage(str, Enum):
     all = "all"
     plant = "plant"
     experts = "experts"
+    mix = "mix"
+    switch = "switch"
 
 
 @dataclass
@@ -154,6 +184,8 @@ class Config:
     verifier: VerifierConfig = field(default_factory=VerifierConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     experts: ExpertsStageConfig = field(default_factory=ExpertsStageConfig)
+    mix: PPOConfig = field(default_factory=PPOConfig)
+    switch: PPOConfig = field(default_factory=PPOConfig)
     stage: Stage = Stage.all
     seed: int = 0
     num_threads: int = 1
@@ -237,6 +269,22 @@ def validate(cfg: DictConfig) -> None:
     _require(cfg.reward.state_weight >= 0, "reward.state_weight", "must be >= 0")
     for name, expert in cfg.expert.items():
         validate_expert(expert, f"expert.{name}", cfg.system)
+    for key in ("mix", "switch"):
+        validate_ppo(cfg[key], key)
+
+
+def validate_ppo(t, key: str) -> None:
+    _require(t.loss in ("klpen", "clip"), f"{key}.loss", f"must be 'klpen' or 'clip', got {t.loss!r}")
+    _require(t.lr_schedule in ("linear", "constant"), f"{key}.lr_schedule", "must be 'linear' or 'constant'")
+    _require(t.activation in ("relu", "tanh", "sigmoid"), f"{key}.activation", "must be relu, tanh or sigmoid")
+    _require(t.bound > 0, f"{key}.bound", "A_B must be > 0")
+    _require(abs(t.init_weight) < t.bound, f"{key}.init_weight", "must lie strictly inside [-bound, bound]")
+    _require(t.init_std > 0, f"{key}.init_std", "must be > 0")
+    for name in ("total_frames", "num_envs", "frames_per_batch", "epochs", "minibatch_size", "eval_every"):
+        _require(t[name] > 0, f"{key}.{name}", "must be > 0")
+    _require(t.frames_per_batch % t.num_envs == 0, f"{key}.frames_per_batch", "must be a multiple of num_envs")
+    _require(t.minibatch_size <= t.frames_per_batch, f"{key}.minibatch_size", "must be <= frames_per_batch")
+    _require(0 < t.gamma <= 1 and 0 <= t.lmbda <= 1, f"{key}.gamma", "gamma in (0, 1] and lmbda in [0, 1]")
 
 
 def validate_expert(expert, key: str, system) -> None:

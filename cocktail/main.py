@@ -18,6 +18,9 @@ from cocktail.config import ZOO, Stage, register, validate
 from cocktail.evaluation import as_policy, evaluate_controller, evaluation_states
 from cocktail.experts import build_experts
 from cocktail.experts.ddpg import save_expert, train_card, train_ddpg
+from cocktail.io import save_json
+from cocktail.machine import machine
+from cocktail.ppo import train_policy
 from cocktail.rollout import simulate, summarize, trajectory_metrics
 from cocktail.systems import ControlSystem
 
@@ -55,6 +58,21 @@ def stage_experts(cfg: DictConfig, run_dir: Path, logger) -> dict:
     return results
 
 
+def stage_mix(cfg: DictConfig, run_dir: Path, logger, mode: str = "weights") -> dict:
+    """Learn A_W (``mode="weights"``) or A_S (``mode="switch"``) with PPO into ``run_dir/mix`` or ``run_dir/switch``."""
+    key = "mix" if mode == "weights" else "switch"
+    experts = build_experts(cfg, run_dir)
+    controller, stats = train_policy(cfg, experts, mode, cfg[key], run_dir / key, logger)
+    save_json({"method": "A_W" if mode == "weights" else "A_S", "experts": list(experts), **stats,
+               "machine": machine()}, run_dir / key / "card.json")
+    log.info("%s: best on evaluation %s (%.0f s)", key, _fmt(stats["best"]), stats["wall_time_s"])
+    return stats["best"]
+
+
+def stage_switch(cfg: DictConfig, run_dir: Path, logger) -> dict:
+    return stage_mix(cfg, run_dir, logger, mode="switch")
+
+
 def stage_evaluate_experts(cfg: DictConfig, run_dir: Path, logger) -> dict:
     experts = build_experts(cfg, run_dir)
     results = {f"expert:{name}": evaluate_controller(e, cfg) for name, e in experts.items()}
@@ -70,6 +88,8 @@ def _fmt(metrics: dict) -> str:
 STAGES = {
     Stage.plant: stage_plant,
     Stage.experts: stage_experts,
+    Stage.mix: stage_mix,
+    Stage.switch: stage_switch,
 }
 
 

@@ -1,0 +1,113 @@
+"""Adaptive mixing (A_W) and the switching baseline (A_S): a TorchRL transform and the controllers it defines.
+
+The policy's action is a weight vector ``a`` over the experts. :class:`MixingTransform` writes the experts'
+controls for the current observation into the tensordict (``"expert_u"``, ``[B, n_experts, m]``) and, before the
+plant steps, turns ``a`` into ``u = clip(sum_i a_i * expert_i(observation), U)``. With ``mode="weights"`` the
+weights are bounded, ``a in [-A_B, A_B]^n`` (A_W); with ``mode="switch"`` the action is one-hot, so ``u`` is exactly
+one expert's control (A_S, Wang et al. ICCAD 2020).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torchrl.data import Bounded, Composite, OneHot, Unbounded
+from torchrl.envs.transforms import Transform
+
+MODES = ("weights", "switch")
+
+
+def expert_controls(experts: nn.ModuleDict, observation: torch.Tensor) -> torch.Tensor:
+    """Every expert's control for ``observation``: ``[..., n_experts, m]``."""
+    return torch.stack([expert(observation) for expert in experts.values()], dim=-2)
+
+
+def mix(weights: torch.Tensor, controls: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    """The paper's Eq. (5): ``clip(sum_i a_i * kappa_i(s), U_inf, U_sup)``."""
+    u = (weights.unsqueeze(-1) * controls).sum(-2)
+    return torch.maximum(torch.minimum(u, high), low)
+
+
+class MixingTransform(Transform):
+    """Wraps experts around a plant; the policy's action becomes the weights of the experts.
+
+    Args:
+        experts: the expert modules, states ``[B, n]`` to controls ``[B, m]``.
+        mode: ``"weights"`` (bounded weights, A_W) or ``"switch"`` (one-hot choice, A_S).
+        bound: A_B, the bound on each weight in ``"weights"`` mode.
+    """
+
+    def __init__(self, experts: nn.ModuleDict, mode: str = "weights", bound: float = 2.0):
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if mode == "weights" and not bound > 0:
+            raise ValueError(f"the weight bound A_B must be > 0, got {bound}")
+        super().__init__(in_keys=["observation"], out_keys=["expert_u"], in_keys_inv=["action"])
+        self.experts = experts
+        self.mode = mode
+        self.bound = float(bound)
+
+    @property
+    def num_experts(self) -> int:
+        return len(self.experts)
+
+    def _write_expert_controls(self, td: TensorDictBase) -> TensorDictBase:
+        with torch.no_grad():  # the experts are fixed; PPO only learns the weights
+            return td.set("expert_u", expert_controls(self.experts, td["observation"]))
+
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return self._write_expert_controls(next_tensordict)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._write_expert_controls(tensordict_reset)
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        base = self.parent.base_env
+        u = mix(tensordict["action"].to(torch.float32), tensordict["expert_u"], base.u_low, base.u_high)
+        return tensordict.set("action", u)
+
+    def transform_action_spec(self, action_spec):
+        # Called with the full action Composite: replace its "action" leaf by the weights' spec.
+        leaf = action_spec["action"] if isinstance(action_spec, Composite) else action_spec
+        shape = (*leaf.shape[:-1], self.num_experts)
+        if self.mode == "switch":
+            weights = OneHot(self.num_experts, shape=shape, dtype=torch.int64)
+        else:
+            weights = Bounded(low=-self.bound, high=self.bound, shape=shape)
+        if not isinstance(action_spec, Composite):
+            return weights
+        action_spec = action_spec.clone()
+        action_spec["action"] = weights
+        return action_spec
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        m = observation_spec["u"].shape[-1]
+        observation_spec["expert_u"] = Unbounded((*observation_spec.shape, self.num_experts, m))
+        return observation_spec
+
+
+class MixedController(nn.Module):
+    """A_W or A_S as one state-feedback controller: ``u = clip(sum_i a_i(s) kappa_i(s), U)``.
+
+    ``weights_net`` maps observations to the deterministic action: the TanhNormal's location squashed to
+    ``A_B * tanh(loc)`` for A_W, the arg-max one-hot for A_S. This is the controller that evaluation, attacks
+    and distillation use, so all of them see the same deterministic policy.
+    """
+
+    def __init__(self, weights_net: nn.Module, experts: nn.ModuleDict, mode: str, bound: float, u_low, u_high):
+        super().__init__()
+        self.weights_net, self.experts, self.mode, self.bound = weights_net, experts, mode, float(bound)
+        self.register_buffer("u_low", torch.as_tensor(u_low, dtype=torch.float32))
+        self.register_buffer("u_high", torch.as_tensor(u_high, dtype=torch.float32))
+        self.differentiable = all(getattr(e, "differentiable", True) for e in experts.values())
+
+    def weights(self, state: torch.Tensor) -> torch.Tensor:
+        out = self.weights_net(state)
+        if self.mode == "switch":
+            return nn.functional.one_hot(out.argmax(-1), out.shape[-1]).to(state.dtype)
+        loc = out[..., : out.shape[-1] // 2]
+        return self.bound * torch.tanh(loc)
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        return mix(self.weights(state), expert_controls(self.experts, state), self.u_low, self.u_high)

@@ -1,0 +1,182 @@
+"""Learning the mixing policy (A_W) or the switching policy (A_S) with TorchRL's PPO.
+
+The loop follows TorchRL's ``sota-implementations/ppo``: a ``Collector`` over the batched, transformed plant,
+``GAE`` advantages, several epochs of minibatches from a ``ReplayBuffer`` per batch, ``KLPENPPOLoss`` (the
+paper's objective, ratio * advantage - beta * KL) or ``ClipPPOLoss``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
+from torchrl.envs import TransformedEnv
+from torchrl.modules import MLP, OneHotCategorical, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import ClipPPOLoss, KLPENPPOLoss
+from torchrl.objectives.value import GAE
+from torchrl.record.loggers import Logger
+from tqdm import tqdm
+
+from cocktail.evaluation import evaluate_controller
+from cocktail.io import load_torch, save_torch
+from cocktail.mixing import MixedController, MixingTransform
+from cocktail.nets import ACTIVATIONS
+from cocktail.systems import ControlSystem
+
+log = logging.getLogger(__name__)
+POLICY_KIND = "cocktail.mixing_policy"
+
+
+def make_weights_net(n_obs: int, n_experts: int, mode: str, train: DictConfig) -> nn.Module:
+    """The policy network: observations to TanhNormal parameters (A_W) or logits (A_S)."""
+    out = 2 * n_experts if mode == "weights" else n_experts
+    net = MLP(in_features=n_obs, out_features=out, num_cells=list(train.hidden),
+              activation_class=ACTIVATIONS[train.activation])
+    last = net[-1]
+    with torch.no_grad():  # start every state at the same action: weights init_weight, or uniform choice
+        last.weight.mul_(0.01)
+        last.bias.zero_()
+        if mode == "weights":
+            last.bias[:n_experts] = math.atanh(train.init_weight / train.bound)
+    return net
+
+
+def make_actor(weights_net: nn.Module, env, mode: str, train: DictConfig) -> ProbabilisticActor:
+    if mode == "weights":
+        module = TensorDictModule(
+            nn.Sequential(weights_net, NormalParamExtractor(scale_mapping=f"biased_softplus_{train.init_std}")),
+            in_keys=["observation"], out_keys=["loc", "scale"],
+        )
+        return ProbabilisticActor(
+            module, in_keys=["loc", "scale"], spec=env.action_spec, distribution_class=TanhNormal,
+            distribution_kwargs={"low": -train.bound, "high": train.bound}, return_log_prob=True,
+        )
+    module = TensorDictModule(weights_net, in_keys=["observation"], out_keys=["logits"])
+    return ProbabilisticActor(
+        module, in_keys=["logits"], spec=env.action_spec, distribution_class=OneHotCategorical, return_log_prob=True
+    )
+
+
+def make_loss(actor, critic, train: DictConfig):
+    common = dict(entropy_coeff=train.entropy_coeff, critic_coeff=train.critic_coeff,
+                  loss_critic_type="l2", normalize_advantage=True)
+    if train.loss == "klpen":
+        return KLPENPPOLoss(actor, critic, beta=train.beta, dtarg=train.kl_target, **common)
+    if train.loss == "clip":
+        return ClipPPOLoss(actor, critic, clip_epsilon=train.clip_epsilon, **common)
+    raise ValueError(f"unknown PPO loss {train.loss!r}: expected 'klpen' or 'clip'")
+
+
+def better(a: dict, b: dict | None) -> bool:
+    """Model selection on the evaluation set: higher safe rate, then lower energy."""
+    if b is None:
+        return True
+    if a["safe_rate"] != b["safe_rate"]:
+        return a["safe_rate"] > b["safe_rate"]
+    return a["energy"] < b["energy"]
+
+
+def train_policy(
+    cfg: DictConfig, experts: nn.ModuleDict, mode: str, train: DictConfig, out_dir: Path,
+    logger: Logger | None = None, progress: bool = True,
+) -> tuple[MixedController, dict]:
+    """Train the mixing (``mode="weights"``) or switching (``mode="switch"``) policy; keep the best on evaluation."""
+    torch.manual_seed(cfg.seed)
+    tag = "mix" if mode == "weights" else "switch"
+    plant = ControlSystem(cfg.system, batch_size=train.num_envs, reward=cfg.reward, seed=cfg.seed)
+    env = TransformedEnv(plant, MixingTransform(experts, mode, train.bound))
+    weights_net = make_weights_net(plant.state_dim, len(experts), mode, train)
+    actor = make_actor(weights_net, env, mode, train)
+    critic = ValueOperator(
+        MLP(in_features=plant.state_dim, out_features=1, num_cells=list(train.hidden),
+            activation_class=ACTIVATIONS[train.activation]),
+        in_keys=["observation"],
+    )
+    advantage = GAE(gamma=train.gamma, lmbda=train.lmbda, value_network=critic, average_gae=False)
+    loss = make_loss(actor, critic, train)
+    optim = torch.optim.Adam(loss.parameters(), lr=train.lr)
+    iterations = max(1, train.total_frames // train.frames_per_batch)
+    end_factor = 0.1 if train.lr_schedule == "linear" else 1.0
+    scheduler = torch.optim.lr_scheduler.LinearLR(optim, 1.0, end_factor, total_iters=iterations)
+    buffer = ReplayBuffer(
+        storage=LazyTensorStorage(train.frames_per_batch), sampler=SamplerWithoutReplacement(),
+        batch_size=train.minibatch_size,
+    )
+    collector = Collector(env, actor, frames_per_batch=train.frames_per_batch,
+                          total_frames=iterations * train.frames_per_batch, auto_register_policy_transforms=False)
+    controller = MixedController(weights_net, experts, mode, train.bound, plant.u_low, plant.u_high)
+
+    best, best_state, history = None, None, []
+    start = time.perf_counter()
+    bar = tqdm(total=iterations, desc=f"PPO {tag}", disable=not progress, leave=False)
+    for it, data in enumerate(collector):
+        with torch.no_grad():
+            advantage(data)
+        buffer.extend(data.reshape(-1))
+        for _ in range(train.epochs):
+            for _ in range(train.frames_per_batch // train.minibatch_size):
+                losses = loss(buffer.sample())
+                total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+                optim.zero_grad()
+                total.backward()
+                nn.utils.clip_grad_norm_(loss.parameters(), train.max_grad_norm)
+                optim.step()
+        scheduler.step()
+        collector.update_policy_weights_()
+        bar.update()
+        frames = (it + 1) * train.frames_per_batch
+        if logger is not None:
+            logger.log_scalar(f"{tag}/reward", data["next", "reward"].mean().item(), step=frames)
+            for k, v in losses.items():
+                if v.numel() == 1:
+                    logger.log_scalar(f"{tag}/{k}", v.item(), step=frames)
+            for i, name in enumerate(experts):
+                logger.log_scalar(f"{tag}/weight/{name}", data["action"][..., i].float().mean().item(), step=frames)
+            logger.log_scalar(f"{tag}/lr", scheduler.get_last_lr()[0], step=frames)
+        if (it + 1) % train.eval_every == 0 or it + 1 == iterations:
+            metrics = evaluate_controller(controller, cfg, seed=cfg.seed)
+            history.append({"frames": frames, **metrics})
+            if logger is not None:
+                for k, v in metrics.items():
+                    logger.log_scalar(f"{tag}/eval/{k}", v, step=frames)
+            if better(metrics, best):
+                best, best_state = metrics, {k: v.clone() for k, v in weights_net.state_dict().items()}
+                save_policy(weights_net, mode, train, list(experts), out_dir / "best.pt", metrics)
+    bar.close()
+    collector.shutdown()
+    weights_net.load_state_dict(best_state)
+    stats = {"wall_time_s": time.perf_counter() - start, "frames": iterations * train.frames_per_batch,
+             "best": best, "history": history}
+    return controller.eval(), stats
+
+
+def save_policy(weights_net: nn.Module, mode: str, train: DictConfig, expert_names: list[str], path: Path,
+                metrics: dict | None = None) -> Path:
+    from omegaconf import OmegaConf
+
+    return save_torch({
+        "kind": POLICY_KIND, "mode": mode, "experts": expert_names, "state_dict": weights_net.state_dict(),
+        "train": OmegaConf.to_container(train, resolve=True), "metrics": metrics,
+    }, path)
+
+
+def load_policy(path: Path, experts: nn.ModuleDict, plant: ControlSystem) -> MixedController:
+    """Rebuild A_W or A_S from ``save_policy``'s checkpoint around the given experts."""
+    from omegaconf import OmegaConf
+
+    ckpt = load_torch(path, kind=POLICY_KIND)
+    if ckpt["experts"] != list(experts):
+        raise ValueError(f"{path} was trained with experts {ckpt['experts']}, but the run selects {list(experts)}")
+    train = OmegaConf.create(ckpt["train"])
+    net = make_weights_net(plant.state_dim, len(experts), ckpt["mode"], train)
+    net.load_state_dict(ckpt["state_dict"])
+    return MixedController(net, experts, ckpt["mode"], train.bound, plant.u_low, plant.u_high).eval()

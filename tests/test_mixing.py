@@ -1,0 +1,87 @@
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
+
+from cocktail.evaluation import evaluate_controller
+from cocktail.experts import LinearController, PolynomialController
+from cocktail.mixing import MixedController, MixingTransform
+from cocktail.ppo import make_actor, make_weights_net, train_policy
+from cocktail.systems import ControlSystem
+from conftest import make_cfg
+
+
+def oscillator_experts():
+    """A decent linear feedback and a destabilising one, so that the weights matter."""
+    good = LinearController(torch.tensor([[2.0, 3.0]]))
+    bad = PolynomialController([6.0], [[1, 0]])
+    return nn.ModuleDict({"good": good, "bad": bad})
+
+
+def mixed_env(mode, batch=4, bound=2.0):
+    cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]")
+    plant = ControlSystem(cfg.system, batch_size=batch, reward=cfg.reward, seed=0)
+    return TransformedEnv(plant, MixingTransform(oscillator_experts(), mode, bound))
+
+
+@pytest.mark.parametrize("mode", ["weights", "switch"])
+def test_transformed_env_specs(mode):
+    env = mixed_env(mode)
+    check_env_specs(env)
+    assert env.action_spec.shape == (4, 2)
+
+
+def test_u_is_the_clipped_weighted_sum():
+    env = mixed_env("weights", batch=3)
+    s = torch.tensor([[0.5, -0.2], [1.9, 0.5], [-0.3, 0.1]])
+    td = env.reset(TensorDict({"state": s}, batch_size=[3]), set_state=True)
+    k_good = -(2.0 * s[:, 0] + 3.0 * s[:, 1])  # -0.4, -5.3, 0.3
+    k_bad = 6.0 * s[:, 0]  # 3.0, 11.4, -1.8
+    torch.testing.assert_close(td["expert_u"][..., 0], torch.stack([k_good, k_bad], -1))
+    a = torch.tensor([[1.0, 0.5], [-2.0, 2.0], [-2.0, 0.0]])  # rows 2 and 3: weights at the bound A_B = 2
+    nxt = env.step(td.set("action", a))["next"]
+    torch.testing.assert_close(nxt["u"][:, 0], torch.tensor([1.1, 20.0, -0.6]))  # row 2: 33.4 clipped to U
+    assert torch.equal(td["action"], a), "the rollout keeps the weights as the action"
+
+
+def test_policy_samples_stay_within_the_weight_bound():
+    env = mixed_env("weights", batch=256, bound=2.0)
+    cfg = make_cfg("mix.init_std=3.0")
+    actor = make_actor(make_weights_net(2, 2, "weights", cfg.mix), env, "weights", cfg.mix)
+    with set_exploration_type(ExplorationType.RANDOM):
+        a = actor(env.reset())["action"]
+    assert a.abs().max() <= 2.0 and a.abs().max() > 1.5
+
+
+def test_switching_applies_exactly_one_expert():
+    env = mixed_env("switch", batch=64)
+    cfg = make_cfg()
+    actor = make_actor(make_weights_net(2, 2, "switch", cfg.switch), env, "switch", cfg.switch)
+    with set_exploration_type(ExplorationType.RANDOM):
+        traj = env.rollout(20, actor, break_when_any_done=False)
+    applied = traj["next", "u"]
+    candidates = traj["expert_u"].clamp(-20, 20)  # [B, T, experts, 1]
+    matches = (candidates == applied.unsqueeze(-2)).all(-1)
+    assert matches.any(-1).all()
+    assert (traj["action"].sum(-1) == 1).all()
+    # the deterministic A_S controller too
+    controller = MixedController(make_weights_net(2, 2, "switch", cfg.switch), oscillator_experts(), "switch", 2.0,
+                                 [-20.0], [20.0])
+    s = torch.rand(100, 2) * 4 - 2
+    u = controller(s)
+    options = torch.stack([e(s) for e in oscillator_experts().values()], -2).clamp(-20, 20)
+    assert (options == u.unsqueeze(-2)).all(-1).any(-1).all()
+
+
+def test_short_ppo_run_increases_the_return(tmp_path):
+    cfg = make_cfg("system=oscillator", "eval.num_initial_states=200", "mix.total_frames=32000",
+                   "mix.frames_per_batch=1600", "mix.minibatch_size=400", "mix.num_envs=32", "mix.eval_every=5")
+    experts = oscillator_experts()
+    untrained = MixedController(make_weights_net(2, 2, "weights", cfg.mix), experts, "weights", 2.0, [-20.0], [20.0])
+    before = evaluate_controller(untrained, cfg)
+    trained, stats = train_policy(cfg, experts, "weights", cfg.mix, tmp_path, progress=False)
+    after = evaluate_controller(trained, cfg)
+    assert after["return"] > before["return"] + 5, (before, after)
+    assert (tmp_path / "best.pt").is_file()
