@@ -35,7 +35,8 @@ class Box:
 class RewardConfig:
     """The paper's reward: ``punishment`` outside X, else ``h(|u|)``.
 
-    ``h(u) = alive - control_weight * |u|/u_max - state_weight * mean((s/scale)^2)``
+    ``h(u) = alive - control_weight * |u|/u_max - state_weight * mean_j((s_j/halfwidth_j)^2)``
+    (the mean over the dimensions where X is bounded)
     is decreasing in ``|u|``; ``state_weight`` is 0 for mixing (the paper's h
     depends on u only) and is one of the hyper-parameters the DDPG experts vary.
     """
@@ -95,7 +96,7 @@ class DDPGConfig:
     target_update: float = 0.005  # soft-update rate of the target networks
     lr_actor: float = 1e-3
     lr_critic: float = 1e-3
-    noise_sigma: float = 0.3  # exploration noise std, as a fraction of the control bound, annealed to 0.1x
+    noise_sigma: float = 0.1  # exploration noise std, as a fraction of the control bound, annealed to 0.1x
     # Overrides of the top-level ``reward`` for this expert (experts differ by reward weights).
     reward: dict[str, float] = field(default_factory=dict)
 
@@ -144,12 +145,34 @@ class PPOConfig:
     eval_every: int = 10  # iterations between evaluations on the fixed evaluation set
 
 
+@dataclass
+class DistillConfig:
+    """Robust distillation of A_W into a student MLP (kappa_D: ``direct``; kappa*: ``robust``)."""
+
+    robust: str = "fgsm_prob"  # the loss of kappa*: "fgsm_prob" (the paper's) or "pgd"
+    hidden: list[int] = field(default_factory=lambda: [25])
+    activation: str = "relu"
+    spectral_norm: bool = False  # Lipschitz-bounded layers (beyond the paper)
+    p: float = 0.5  # probability that a minibatch is replaced by its FGSM perturbation
+    l2: float = 1e-3  # lambda, weight of ||q||_2^2
+    delta: Optional[list[float]] = None  # Delta per state dimension; None: delta_frac * attack scale
+    delta_frac: float = 0.1
+    pgd_steps: int = 5
+    num_rollouts: int = 500  # initial states of the teacher's rollouts
+    noisy_rollouts: bool = True  # as many again with observation noise in the Delta-box
+    steps: int = 20_000
+    batch_size: int = 256
+    lr: float = 3e-3
+    seed: int = 0
+
+
 class Stage(str, Enum):
     all = "all"
     plant = "plant"
     experts = "experts"
     mix = "mix"
     switch = "switch"
+    distill = "distill"
 
 
 @dataclass
@@ -186,6 +209,7 @@ class Config:
     experts: ExpertsStageConfig = field(default_factory=ExpertsStageConfig)
     mix: PPOConfig = field(default_factory=PPOConfig)
     switch: PPOConfig = field(default_factory=PPOConfig)
+    distill: DistillConfig = field(default_factory=DistillConfig)
     stage: Stage = Stage.all
     seed: int = 0
     num_threads: int = 1
@@ -271,6 +295,20 @@ def validate(cfg: DictConfig) -> None:
         validate_expert(expert, f"expert.{name}", cfg.system)
     for key in ("mix", "switch"):
         validate_ppo(cfg[key], key)
+    validate_distill(cfg.distill, len(cfg.system.state_names))
+
+
+def validate_distill(d, n: int) -> None:
+    _require(d.robust in ("fgsm_prob", "pgd"), "distill.robust", f"must be 'fgsm_prob' or 'pgd', got {d.robust!r}")
+    _require(d.activation in ("relu", "tanh", "sigmoid"), "distill.activation", "must be relu, tanh or sigmoid")
+    _require(len(d.hidden) > 0 and all(h > 0 for h in d.hidden), "distill.hidden", "needs positive layer widths")
+    _require(0 <= d.p <= 1, "distill.p", f"is a probability, got {d.p}")
+    _require(d.l2 >= 0, "distill.l2", "must be >= 0")
+    if d.delta is not None:
+        _require(len(d.delta) == n and all(x >= 0 for x in d.delta), "distill.delta", f"needs {n} values >= 0")
+    _require(d.delta_frac >= 0, "distill.delta_frac", "must be >= 0")
+    for name in ("pgd_steps", "num_rollouts", "steps", "batch_size"):
+        _require(d[name] > 0, f"distill.{name}", "must be > 0")
 
 
 def validate_ppo(t, key: str) -> None:

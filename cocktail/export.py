@@ -1,27 +1,95 @@
-"""ONNX export of controllers: input ``state`` float32 [B, n], output ``u`` float32 [B, m]."""
+"""Export of controllers: ``controllers/<method>.onnx`` and ``controllers/<method>.pt`` in the run dir.
+
+The ONNX graph has input ``state`` float32 [B, n] (the raw physical state) and output ``u`` float32 [B, m], the
+physical control already clipped to U, so that external verifiers (alpha-beta-CROWN, NNV, POLAR) read exactly the
+controller the plant sees. The ``.pt`` holds the state dict and the config that rebuilds it.
+"""
 
 from __future__ import annotations
 
+import copy
 import io
+import logging
 from pathlib import Path
 
 import torch
+from omegaconf import DictConfig, OmegaConf
 from torch import nn
+from torch.nn.utils import parametrize
 
-from cocktail.io import save_bytes
+from cocktail.config import to_container
+from cocktail.io import load_torch, save_bytes, save_torch
+
+log = logging.getLogger(__name__)
+EXPORT_KIND = "cocktail.exported_controller"
+
+
+class Clipped(nn.Module):
+    """``clip(controller(s), U)``: the control the plant actually applies."""
+
+    def __init__(self, controller: nn.Module, u_low, u_high):
+        super().__init__()
+        self.controller = controller
+        self.register_buffer("u_low", torch.as_tensor(u_low, dtype=torch.float32).clone())
+        self.register_buffer("u_high", torch.as_tensor(u_high, dtype=torch.float32).clone())
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(torch.minimum(self.controller(state), self.u_high), self.u_low)
+
+
+def frozen(controller: nn.Module) -> nn.Module:
+    """A copy whose parametrised Linear layers (spectral_norm) are plain Linears with the effective weights.
+
+    (``remove_parametrizations`` would edit the parametrised class, which a deep copy shares with the original.)
+    """
+    controller = copy.deepcopy(controller).eval()
+    for parent in list(controller.modules()):
+        for name, child in list(parent.named_children()):
+            if isinstance(child, nn.Linear) and parametrize.is_parametrized(child):
+                plain = nn.Linear(child.in_features, child.out_features, bias=child.bias is not None)
+                with torch.no_grad():
+                    plain.weight.copy_(child.weight)
+                    if child.bias is not None:
+                        plain.bias.copy_(child.bias)
+                setattr(parent, name, plain)
+    return controller
 
 
 def export_onnx(controller: nn.Module, state_dim: int, path: str | Path) -> Path:
     """Write ``controller`` as ONNX with a dynamic batch dimension (atomically)."""
     buffer = io.BytesIO()
-    example = torch.zeros(2, state_dim)
     torch.onnx.export(
-        controller.eval(),
-        (example,),
+        frozen(controller),
+        (torch.zeros(2, state_dim),),
         buffer,
         input_names=["state"],
         output_names=["u"],
         dynamic_axes={"state": {0: "batch"}, "u": {0: "batch"}},
-        dynamo=False,  # the TorchScript exporter handles these small MLPs without extra dependencies
+        dynamo=False,  # the TorchScript exporter handles these small feed-forward graphs without extra tooling
     )
     return save_bytes(buffer.getvalue(), path)
+
+
+def is_exportable(controller: nn.Module) -> bool:
+    """Only controllers built from torch modules (not an onnxruntime expert) can be exported."""
+    return all(getattr(m, "differentiable", True) for m in controller.modules())
+
+
+def export_controller(method: str, controller: nn.Module, cfg: DictConfig, plant, run_dir: Path) -> Path | None:
+    """Write ``controllers/<method>.onnx`` and ``.pt`` (state dict + config); skip non-torch controllers."""
+    if not is_exportable(controller):
+        log.info("%s contains a non-torch expert; not exported", method)
+        return None
+    clipped = Clipped(controller, plant.u_low, plant.u_high).eval()
+    out = run_dir / "controllers"
+    export_onnx(clipped, plant.state_dim, out / f"{method}.onnx")
+    return save_torch(
+        {"kind": EXPORT_KIND, "method": method, "config": to_container(cfg), "state_dict": clipped.state_dict()},
+        out / f"{method}.pt",
+    )
+
+
+def load_exported_state(path: Path) -> tuple[str, DictConfig, dict]:
+    """The method name, config and state dict of an exported ``.pt``."""
+    ckpt = load_torch(path, kind=EXPORT_KIND)
+    return ckpt["method"], OmegaConf.create(ckpt["config"]), ckpt["state_dict"]

@@ -11,16 +11,20 @@ from pathlib import Path
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig
+from dataclasses import asdict
+
+from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import TensorboardLogger
 
 from cocktail.config import ZOO, Stage, register, validate
 from cocktail.evaluation import as_policy, evaluate_controller, evaluation_states
 from cocktail.experts import build_experts
 from cocktail.experts.ddpg import save_expert, train_card, train_ddpg
-from cocktail.io import save_json
+from cocktail.distill import collect_teacher_data, load_buffer, save_buffer, train_student
+from cocktail.export import export_controller
+from cocktail.io import ArtefactError, save_json
 from cocktail.machine import machine
-from cocktail.ppo import train_policy
+from cocktail.ppo import load_policy, train_policy
 from cocktail.rollout import simulate, summarize, trajectory_metrics
 from cocktail.systems import ControlSystem
 
@@ -63,6 +67,8 @@ def stage_mix(cfg: DictConfig, run_dir: Path, logger, mode: str = "weights") -> 
     key = "mix" if mode == "weights" else "switch"
     experts = build_experts(cfg, run_dir)
     controller, stats = train_policy(cfg, experts, mode, cfg[key], run_dir / key, logger)
+    plant = ControlSystem(cfg.system, batch_size=1, reward=cfg.reward)
+    export_controller("A_W" if mode == "weights" else "A_S", controller, cfg, plant, run_dir)
     save_json({"method": "A_W" if mode == "weights" else "A_S", "experts": list(experts), **stats,
                "machine": machine()}, run_dir / key / "card.json")
     log.info("%s: best on evaluation %s (%.0f s)", key, _fmt(stats["best"]), stats["wall_time_s"])
@@ -73,9 +79,49 @@ def stage_switch(cfg: DictConfig, run_dir: Path, logger) -> dict:
     return stage_mix(cfg, run_dir, logger, mode="switch")
 
 
+def load_mixed(cfg: DictConfig, run_dir: Path, key: str = "mix"):
+    """A_W (``key="mix"``) or A_S (``"switch"``) from its stage's checkpoint."""
+    path = run_dir / key / "best.pt"
+    if not path.is_file():
+        raise ArtefactError(f"{key} policy not found at {path}: run stage={key} into this run dir first")
+    plant = ControlSystem(cfg.system, batch_size=1, reward=cfg.reward)
+    return load_policy(path, build_experts(cfg, run_dir), plant)
+
+
+def stage_distill(cfg: DictConfig, run_dir: Path, logger) -> dict:
+    """Distil A_W into kappa_D (direct) and kappa* (``distill.robust``) from a saved replay buffer."""
+    teacher = load_mixed(cfg, run_dir, "mix")
+    out = run_dir / "distill"
+    buffer_path = out / "buffer"
+    if buffer_path.exists():
+        buffer = load_buffer(buffer_path, cfg.distill.batch_size)
+        log.info("distill: reusing %d teacher pairs from %s", len(buffer), buffer_path)
+    else:
+        buffer = collect_teacher_data(teacher, cfg)
+        save_buffer(buffer, buffer_path)
+    plant = ControlSystem(cfg.system, batch_size=1, reward=cfg.reward)
+    results = {}
+    for method, loss in (("kappa_D", "direct"), ("kappa_star", cfg.distill.robust)):
+        student, stats = train_student(buffer, cfg, loss, method, logger)
+        metrics = evaluate_controller(student, cfg)
+        card = {"method": method, "system": cfg.system.name, "seed": cfg.seed, "architecture": asdict(student.spec),
+                "distill": OmegaConf.to_container(cfg.distill, resolve=True), "training": stats,
+                "evaluation": metrics, "machine": machine()}
+        student.save(out / f"{method}.pt", card=card)
+        save_json(card, out / f"{method}.json")
+        export_controller(method, student, cfg, plant, run_dir)
+        log.info("%s: %s (%.0f s)", method, _fmt(metrics), stats["wall_time_s"])
+        results[method] = metrics
+    return results
+
+
 def stage_evaluate_experts(cfg: DictConfig, run_dir: Path, logger) -> dict:
     experts = build_experts(cfg, run_dir)
-    results = {f"expert:{name}": evaluate_controller(e, cfg) for name, e in experts.items()}
+    plant = ControlSystem(cfg.system, batch_size=1, reward=cfg.reward)
+    results = {}
+    for name, expert in experts.items():
+        results[f"expert:{name}"] = evaluate_controller(expert, cfg)
+        export_controller(f"expert_{name}", expert, cfg, plant, run_dir)
     for name, m in results.items():
         log.info("%s: %s", name, _fmt(m))
     return results
@@ -90,6 +136,7 @@ STAGES = {
     Stage.experts: stage_experts,
     Stage.mix: stage_mix,
     Stage.switch: stage_switch,
+    Stage.distill: stage_distill,
 }
 
 
@@ -105,6 +152,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         if cfg.experts.retrain:
             out["experts"] = stage_experts(cfg, run_dir, logger)
         out["evaluate"] = stage_evaluate_experts(cfg, run_dir, logger)
+        out["mix"] = stage_mix(cfg, run_dir, logger)
+        out["switch"] = stage_switch(cfg, run_dir, logger)
+        out["distill"] = stage_distill(cfg, run_dir, logger)
         return out
     return {stage.value: STAGES[stage](cfg, run_dir, logger)}
 

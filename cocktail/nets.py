@@ -28,6 +28,9 @@ class MLPSpec:
     # "tanh": u = out_scale * tanh(net(s)), bounded like a DDPG actor; "linear": u = net(s).
     output: str = "linear"
     out_scale: list[float] | None = None
+    # Spectrally normalised Linear layers (torch's spectral_norm parametrisation): each layer's spectral norm
+    # is held at about 1, which bounds the product of spectral norms by construction.
+    spectral_norm: bool = False
 
     def __post_init__(self):
         if self.activation not in ACTIVATIONS:
@@ -52,6 +55,10 @@ class MLPController(nn.Module):
             num_cells=list(spec.hidden),
             activation_class=ACTIVATIONS[spec.activation],
         )
+        if spec.spectral_norm:
+            for layer in self.net:
+                if isinstance(layer, nn.Linear):
+                    nn.utils.parametrizations.spectral_norm(layer)
         scale = spec.out_scale if spec.out_scale is not None else [1.0] * spec.out_features
         self.register_buffer("out_scale", torch.tensor(scale, dtype=torch.float32))
 

@@ -21,14 +21,18 @@ def simulate(env: EnvBase, policy, initial_states: torch.Tensor, steps: int | No
         return env.rollout(steps, policy, tensordict=td, auto_reset=False, break_when_any_done=False)
 
 
+def alive_mask(traj: TensorDictBase) -> torch.Tensor:
+    """``[B, T]``: True up to and including each trajectory's first ``done`` (later steps belong to a reset)."""
+    done = traj["next", "done"][..., 0]
+    return torch.cumprod(torch.cat([torch.ones_like(done[:, :1]), ~done[:, :-1]], dim=1), dim=1).bool()
+
+
 def trajectory_metrics(traj: TensorDictBase) -> dict[str, torch.Tensor]:
     """Per-trajectory ``safe`` (every state inside X for all T steps) and ``energy`` (sum_t |u(t)|_1).
 
     Energy is summed up to and including the first ``done``.
     """
-    done = traj["next", "done"][..., 0]
-    # alive[t] is True until (and including) the first done
-    alive = torch.cumprod(torch.cat([torch.ones_like(done[:, :1]), ~done[:, :-1]], dim=1), dim=1).bool()
+    alive = alive_mask(traj)
     safe = (traj["next", "safe"][..., 0] | ~alive).all(dim=1)
     energy = (traj["next", "u"].abs().sum(-1) * alive).sum(dim=1)
     ret = (traj["next", "reward"][..., 0] * alive).sum(dim=1)

@@ -79,10 +79,9 @@ class ControlSystem(EnvBase):
             ("attack_scale", self._attack_scale(cfg)),
         ]:
             self.register_buffer(name, _tensor(values))
-        # Scale for the optional state term of the reward: the half-width of X
-        # where X is bounded, of X0 elsewhere.
-        half_x = (self.safe_high - self.safe_low) / 2
-        self.register_buffer("state_scale", torch.where(half_x.isfinite(), half_x, (self.init_high - self.init_low) / 2))
+        # The optional state term of the reward measures the distance to the centre of X in units of X's
+        # half-width, over the dimensions where X is bounded (inf elsewhere, so those terms vanish).
+        self.register_buffer("state_scale", (self.safe_high - self.safe_low) / 2)
         self._make_specs()
         self.set_seed(seed)
 
@@ -144,7 +143,9 @@ class ControlSystem(EnvBase):
         r = self.reward_cfg
         h = r.alive - r.control_weight * (u.abs() / self.u_high.abs().clamp_min(1e-12)).mean(-1, keepdim=True)
         if r.state_weight:
-            h = h - r.state_weight * (next_state / self.state_scale).square().mean(-1, keepdim=True)
+            centre = torch.where(self.state_scale.isfinite(), (self.safe_high + self.safe_low) / 2, 0.0)
+            bounded = self.state_scale.isfinite().sum()
+            h = h - r.state_weight * ((next_state - centre) / self.state_scale).square().sum(-1, keepdim=True) / bounded
         return torch.where(safe, h, torch.full_like(h, r.punishment))
 
     # -- EnvBase -----------------------------------------------------------

@@ -6,5 +6,5 @@ train:
   hidden: [64, 64]
   activation: relu
   seed: 1
-  total_frames: 60000
+  total_frames: 204800
   reward: {state_weight: 1.0, control_weight: 0.1}

@@ -6,5 +6,5 @@ train:
   hidden: [32, 32]
   activation: tanh
   seed: 2
-  total_frames: 40000
+  total_frames: 102400
   reward: {state_weight: 0.5, control_weight: 0.3}

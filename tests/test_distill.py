@@ -1,0 +1,114 @@
+import numpy as np
+import onnxruntime
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+from cocktail.distill import fgsm_step, load_buffer, pgd_step, save_buffer, train_student
+from cocktail.experts import LinearController, PolynomialController
+from cocktail.export import export_controller, load_exported_state
+from cocktail.io import ArtefactError
+from cocktail.main import stage_distill
+from cocktail.mixing import MixedController
+from cocktail.nets import MLPController, MLPSpec
+from cocktail.ppo import make_weights_net
+from cocktail.systems import ControlSystem
+from conftest import make_cfg
+
+TEACHER = LinearController(torch.tensor([[2.0, 3.0]]))
+
+
+def teacher_buffer(n=4000, batch=128):
+    g = torch.Generator().manual_seed(0)
+    s = torch.rand(n, 2, generator=g) * 4 - 2
+    buffer = ReplayBuffer(storage=LazyTensorStorage(n), batch_size=batch)
+    buffer.extend(TensorDict({"state": s, "u": TEACHER(s)}, batch_size=[n]))
+    return buffer
+
+
+def test_fgsm_and_pgd_steps_increase_the_loss():
+    torch.manual_seed(0)
+    student = MLPController(MLPSpec(2, 1, [16]))
+    s = torch.rand(512, 2) * 4 - 2
+    u = TEACHER(s)
+    delta = torch.tensor([0.2, 0.2])
+    mse = lambda x: nn.functional.mse_loss(student(x), u).item()  # noqa: E731
+    adv = fgsm_step(student, s, u, delta)
+    assert mse(adv) > mse(s)
+    assert torch.allclose((adv - s).abs(), delta.expand_as(s))
+    adv_pgd = pgd_step(student, s, u, delta, 5, torch.Generator().manual_seed(0))
+    assert mse(adv_pgd) > mse(s)
+    assert ((adv_pgd - s).abs() <= delta + 1e-6).all()
+
+
+def test_p0_lambda0_is_direct_distillation():
+    cfg = make_cfg("distill.steps=200", "distill.p=0", "distill.l2=0", "distill.delta=[0.2,0.2]")
+    direct, _ = train_student(teacher_buffer(), cfg, "direct", "d", progress=False)
+    fgsm, _ = train_student(teacher_buffer(), cfg, "fgsm_prob", "f", progress=False)
+    for (k, a), b in zip(direct.state_dict().items(), fgsm.state_dict().values()):
+        assert torch.equal(a, b), k
+    cfg_robust = make_cfg("distill.steps=200", "distill.p=1", "distill.l2=0", "distill.delta=[0.2,0.2]")
+    robust, _ = train_student(teacher_buffer(), cfg_robust, "fgsm_prob", "r", progress=False)
+    assert not torch.equal(robust.net[0].weight, direct.net[0].weight)
+
+
+def test_tiny_run_fits_a_known_teacher():
+    cfg = make_cfg("distill.steps=3000", "distill.hidden=[32]")
+    student, stats = train_student(teacher_buffer(), cfg, "direct", "d", progress=False)
+    s = torch.rand(1000, 2) * 4 - 2
+    err = (student(s) - TEACHER(s)).abs().mean().item()
+    scale = TEACHER(s).abs().mean().item()
+    assert err < 0.05 * scale, (err, scale)
+
+
+def test_robust_distillation_lowers_the_lipschitz_constant():
+    base = ["distill.steps=3000", "distill.hidden=[32]", "distill.delta=[0.3,0.3]"]
+    direct, _ = train_student(teacher_buffer(), make_cfg(*base), "direct", "d", progress=False)
+    robust, _ = train_student(teacher_buffer(), make_cfg(*base, "distill.l2=0.01", "distill.p=0.5"),
+                              "fgsm_prob", "r", progress=False)
+    assert robust.lipschitz_spectral_product() < direct.lipschitz_spectral_product()
+
+
+def test_buffer_roundtrip_and_corruption(tmp_path):
+    buffer = teacher_buffer(100)
+    save_buffer(buffer, tmp_path / "buffer")
+    again = load_buffer(tmp_path / "buffer", 16)
+    assert torch.equal(again[:]["state"], buffer[:]["state"])
+    with pytest.raises(ArtefactError, match="nothere"):
+        load_buffer(tmp_path / "nothere", 16)
+
+
+def controllers_to_export():
+    experts = nn.ModuleDict({"lin": TEACHER, "poly": PolynomialController([1.0, -0.5], [[1, 0], [0, 3]], 4.0)})
+    cfg = make_cfg()
+    torch.manual_seed(0)
+    mixed = MixedController(make_weights_net(2, 2, "weights", cfg.mix), experts, "weights", 2.0, [-20.0], [20.0])
+    switch = MixedController(make_weights_net(2, 2, "switch", cfg.switch), experts, "switch", 2.0, [-20.0], [20.0])
+    student = MLPController(MLPSpec(2, 1, [25]))
+    lipschitz = MLPController(MLPSpec(2, 1, [25], spectral_norm=True)).eval()
+    return {"A_W": mixed, "A_S": switch, "kappa": student, "kappa_sn": lipschitz, "poly": experts["poly"]}
+
+
+@pytest.mark.parametrize("method", ["A_W", "A_S", "kappa", "kappa_sn", "poly"])
+def test_onnx_export_matches_torch(method, tmp_path):
+    cfg = make_cfg("system=oscillator")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    controller = controllers_to_export()[method]
+    export_controller(method, controller, cfg, plant, tmp_path)
+    session = onnxruntime.InferenceSession(str(tmp_path / "controllers" / f"{method}.onnx"))
+    assert [i.name for i in session.get_inputs()] == ["state"]
+    s = (torch.rand(300, 2) * 8 - 4).float()  # beyond X too, where clipping to U matters
+    (u_onnx,) = session.run(None, {"state": s.numpy()})
+    with torch.no_grad():
+        u_torch = controller(s).clamp(-20, 20).numpy()
+    assert u_onnx.shape == (300, 1) and u_onnx.dtype == np.float32
+    np.testing.assert_allclose(u_onnx, u_torch, atol=1e-5, rtol=1e-5)
+    name, saved_cfg, state = load_exported_state(tmp_path / "controllers" / f"{method}.pt")
+    assert name == method and saved_cfg.system.name == "oscillator" and state
+
+
+def test_distill_without_teacher_names_the_missing_checkpoint(tmp_path):
+    with pytest.raises(ArtefactError, match=r"mix/best\.pt"):
+        stage_distill(make_cfg("system=oscillator"), tmp_path, None)
