@@ -43,7 +43,7 @@ class RewardConfig:
 
     punishment: float = -100.0
     alive: float = 1.0
-    control_weight: float = 0.5
+    control_weight: float = 2.0
     state_weight: float = 0.0
 
 
@@ -68,6 +68,8 @@ class SystemConfig:
     # Per-dimension scale of observation attacks (eps is a fraction of it);
     # None means the half-width of X.
     attack_scale: Optional[list[float]] = None
+    # Energy is also reported divided by this unit (the paper's cartpole table uses 30 N).
+    energy_unit: Optional[float] = None
 
 
 class ExpertKind(str, Enum):
@@ -125,14 +127,14 @@ class PPOConfig:
     hidden: list[int] = field(default_factory=lambda: [64, 64])
     activation: str = "tanh"
     bound: float = 2.0  # A_B: each weight in [-A_B, A_B] (the authors' release uses 2)
-    init_weight: float = 0.5  # the weight every expert starts with
+    init_weight: float = 0.25  # the weight every expert starts with
     init_std: float = 0.5  # pre-tanh std of the initial Gaussian policy
     total_frames: int = 320_000
     num_envs: int = 64
     frames_per_batch: int = 3200
     epochs: int = 4
     minibatch_size: int = 640
-    lr: float = 3e-4
+    lr: float = 1e-3
     lr_schedule: str = "linear"  # "linear" decay to 0.1 lr, or "constant"
     gamma: float = 0.99
     lmbda: float = 0.95
@@ -173,12 +175,18 @@ class Stage(str, Enum):
     mix = "mix"
     switch = "switch"
     distill = "distill"
+    evaluate = "evaluate"
 
 
 @dataclass
 class AttackConfig:
-    name: str = "none"
-    eps: list[float] = field(default_factory=lambda: [0.0])
+    """A perturbation of the observed state (``conf/attack/``); eps is a fraction of ``system.attack_scale``."""
+
+    kind: str = MISSING  # none | noise | fgsm | pgd | safety
+    eps: list[float] = field(default_factory=lambda: [0.1, 0.15])
+    steps: int = 1  # gradient steps (pgd, safety)
+    horizon: int = 5  # safety: closed-loop steps looked ahead
+    start: float = 0.1  # radius of the random start, as a fraction of the box (fgsm, safety)
 
 
 @dataclass
@@ -203,7 +211,7 @@ class Config:
     system: SystemConfig = MISSING
     reward: RewardConfig = field(default_factory=RewardConfig)
     expert: dict[str, ExpertConfig] = field(default_factory=dict)
-    attack: AttackConfig = field(default_factory=AttackConfig)
+    attack: dict[str, AttackConfig] = field(default_factory=dict)
     verifier: VerifierConfig = field(default_factory=VerifierConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     experts: ExpertsStageConfig = field(default_factory=ExpertsStageConfig)
@@ -296,6 +304,13 @@ def validate(cfg: DictConfig) -> None:
     for key in ("mix", "switch"):
         validate_ppo(cfg[key], key)
     validate_distill(cfg.distill, len(cfg.system.state_names))
+    for name, attack in cfg.attack.items():
+        key = f"attack.{name}"
+        _require(attack.kind in ("none", "noise", "fgsm", "pgd", "safety"), f"{key}.kind",
+                 f"must be none, noise, fgsm, pgd or safety, got {attack.kind!r}")
+        _require(len(attack.eps) > 0 and all(e >= 0 for e in attack.eps), f"{key}.eps", "needs budgets >= 0")
+        _require(attack.steps > 0 and attack.horizon > 0, f"{key}.steps", "steps and horizon must be > 0")
+        _require(0 <= attack.start <= 1, f"{key}.start", "is a fraction of the box, in [0, 1]")
 
 
 def validate_distill(d, n: int) -> None:

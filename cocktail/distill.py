@@ -85,6 +85,7 @@ def collect_teacher_data(teacher: nn.Module, cfg: DictConfig) -> ReplayBuffer:
 def save_buffer(buffer: ReplayBuffer, path: Path) -> None:
     """Write the buffer's storage atomically: dump into a temp dir, then rename it into place."""
     tmp = path.with_name(f".{path.name}.tmp")
+    path.parent.mkdir(parents=True, exist_ok=True)
     shutil.rmtree(tmp, ignore_errors=True)
     buffer.dumps(tmp)
     if path.exists():

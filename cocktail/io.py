@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -35,8 +36,20 @@ def save_torch(obj: Any, path: str | Path) -> Path:
     return _atomic(Path(path), lambda f: torch.save(obj, f))
 
 
+def _strict(obj: Any) -> Any:
+    """NaN and infinities become null, so every JSON we write is standard JSON."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_strict(v) for v in obj]
+    return obj
+
+
 def save_json(obj: Any, path: str | Path) -> Path:
-    return _atomic(Path(path), lambda f: f.write((json.dumps(obj, indent=2, allow_nan=True) + "\n").encode()))
+    text = json.dumps(_strict(obj), indent=2, allow_nan=False) + "\n"
+    return _atomic(Path(path), lambda f: f.write(text.encode()))
 
 
 def save_bytes(data: bytes, path: str | Path) -> Path:

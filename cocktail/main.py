@@ -17,6 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import TensorboardLogger
 
 from cocktail.config import ZOO, Stage, register, validate
+from cocktail.evaluate import evaluate_all
 from cocktail.evaluation import as_policy, evaluate_controller, evaluation_states
 from cocktail.experts import build_experts
 from cocktail.experts.ddpg import save_expert, train_card, train_ddpg
@@ -127,8 +128,16 @@ def stage_evaluate_experts(cfg: DictConfig, run_dir: Path, logger) -> dict:
     return results
 
 
+def stage_evaluate(cfg: DictConfig, run_dir: Path, logger) -> dict:
+    """Every method, clean and under every attack, into ``results.json``."""
+    out = evaluate_all(cfg, run_dir, logger)
+    log.info("evaluate: %d methods x %d settings in %.0f s", len(out["methods"]), 1 + len(out["attacks"]),
+             out["wall_time_s"])
+    return out
+
+
 def _fmt(metrics: dict) -> str:
-    return ", ".join(f"{k} {v:.3f}" for k, v in metrics.items())
+    return ", ".join(f"{k} {v:.3f}" for k, v in metrics.items() if isinstance(v, float))
 
 
 STAGES = {
@@ -137,6 +146,7 @@ STAGES = {
     Stage.mix: stage_mix,
     Stage.switch: stage_switch,
     Stage.distill: stage_distill,
+    Stage.evaluate: stage_evaluate,
 }
 
 
@@ -155,6 +165,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         out["mix"] = stage_mix(cfg, run_dir, logger)
         out["switch"] = stage_switch(cfg, run_dir, logger)
         out["distill"] = stage_distill(cfg, run_dir, logger)
+        out["evaluate"] = stage_evaluate(cfg, run_dir, logger)
         return out
     return {stage.value: STAGES[stage](cfg, run_dir, logger)}
 

@@ -2,7 +2,7 @@ defaults:
   - base_config
   - expert: []       # each system's YAML names its default pair
   - system: oscillator
-  - attack: none
+  - attack: [noise, fgsm, pgd, safety]   # every method is also evaluated clean
   - verifier: none
   - _self_
 

@@ -1,0 +1,158 @@
+"""Perturbations of the *observed* state: random noise and optimised attacks.
+
+An attack maps (controller, true states) to a perturbation ``delta`` inside the box ``|delta_j| <= eps * scale_j``.
+:class:`AttackedController` composes it with a controller, ``u = controller(s + delta)``, so the evaluator runs every
+method, every attack and every budget through the same closed-loop rollout, and the plant always evolves from
+the true state.
+
+Gradients come from autograd where the controller is differentiable and from central finite differences
+otherwise (an ONNX expert), so every attack works on every controller kind, mixtures included.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torch import nn
+
+KINDS = ("none", "noise", "fgsm", "pgd", "safety")
+
+
+def input_gradient(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, differentiable: bool,
+                   h: float = 1e-3) -> torch.Tensor:
+    """``d sum(fn(x)) / dx`` per sample; ``fn`` returns one objective per row of ``x``."""
+    if differentiable:
+        x = x.detach().requires_grad_(True)
+        with torch.enable_grad():
+            (grad,) = torch.autograd.grad(fn(x).sum(), x)
+        return grad
+    # central differences, all dimensions in one batched call
+    n = x.shape[-1]
+    steps = torch.eye(n, dtype=x.dtype) * h  # [n, n]
+    probes = torch.cat([x.unsqueeze(1) + steps, x.unsqueeze(1) - steps], dim=1).reshape(-1, n)
+    with torch.no_grad():
+        values = fn(probes).reshape(x.shape[0], 2, n)
+    return (values[:, 0] - values[:, 1]) / (2 * h)
+
+
+class Attack(nn.Module):
+    """Base: the perturbation box and a seeded generator; subclasses implement :meth:`perturb`."""
+
+    def __init__(self, box: torch.Tensor, seed: int = 0):
+        super().__init__()
+        self.register_buffer("box", box.to(torch.float32))
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def uniform(self, shape, radius: torch.Tensor) -> torch.Tensor:
+        return (torch.rand(shape, generator=self.generator) * 2 - 1) * radius
+
+    def project(self, delta: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(torch.minimum(delta, self.box), -self.box)
+
+    def perturb(self, controller: nn.Module, state: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+
+class NoAttack(Attack):
+    def perturb(self, controller, state):
+        return torch.zeros_like(state)
+
+
+class UniformNoise(Attack):
+    """Measurement noise, uniform in the box and fresh at every step (the paper's)."""
+
+    def perturb(self, controller, state):
+        return self.uniform(state.shape, self.box)
+
+
+class OutputDeviation(Attack):
+    """FGSM (``steps=1``, from a small random start) or PGD (``steps=k``, random start in the box) on the
+    controller's own output deviation ``|kappa(s + delta) - kappa(s)|^2`` (the paper's FGSM attack)."""
+
+    def __init__(self, box, seed=0, steps: int = 1, start: float = 0.1):
+        super().__init__(box, seed)
+        self.steps, self.start = int(steps), float(start)
+
+    def perturb(self, controller, state):
+        differentiable = getattr(controller, "differentiable", True)
+        with torch.no_grad():
+            clean = controller(state)
+        objective = lambda x: (controller(x) - clean).square().sum(-1)  # noqa: E731
+        fgsm = self.steps == 1
+        delta = self.uniform(state.shape, self.box * (self.start if fgsm else 1.0))
+        alpha = self.box if fgsm else 2.5 * self.box / self.steps
+        for _ in range(self.steps):
+            grad = input_gradient(objective, state + delta, differentiable)
+            delta = self.project(delta + alpha * grad.sign())
+        return delta.detach()
+
+
+class SafetyAttack(Attack):
+    """Closed-loop attack: projected sign-gradient ascent, through the differentiable plant, on how far the next
+    ``horizon`` states go toward or past the boundary of X.
+
+    The perturbed observation sets this step's control; the following ``horizon - 1`` steps are the controller
+    acting on true states (disturbance-free). The objective is the largest normalised distance to X's centre,
+    ``max_t max_j |s_j(t) - c_j| / halfwidth_j`` over X's bounded dimensions (> 1 means unsafe).
+    """
+
+    def __init__(self, box, plant, seed=0, steps: int = 5, horizon: int = 5, start: float = 0.5):
+        super().__init__(box, seed)
+        self.plant, self.steps, self.horizon, self.start = plant, int(steps), int(horizon), float(start)
+        half = (plant.safe_high - plant.safe_low) / 2
+        self.register_buffer("bounded", half.isfinite())
+        self.register_buffer("halfwidth", torch.where(self.bounded, half, 1.0))
+        self.register_buffer("centre", torch.where(self.bounded, (plant.safe_high + plant.safe_low) / 2, 0.0))
+
+    def boundary_distance(self, state: torch.Tensor) -> torch.Tensor:
+        return (((state - self.centre).abs() / self.halfwidth) * self.bounded).amax(-1)
+
+    def perturb(self, controller, state):
+        differentiable = getattr(controller, "differentiable", True)
+        plant = self.plant
+
+        def objective(observed: torch.Tensor) -> torch.Tensor:
+            s = state if observed.shape == state.shape else state.repeat_interleave(observed.shape[0] // state.shape[0], 0)
+            s = plant.next_state(s, plant.clip_control(controller(observed)))
+            worst = self.boundary_distance(s)
+            for _ in range(self.horizon - 1):
+                s = plant.next_state(s, plant.clip_control(controller(s)))
+                worst = torch.maximum(worst, self.boundary_distance(s))
+            return worst
+
+        delta = self.uniform(state.shape, self.box * self.start)
+        alpha = 2.5 * self.box / self.steps
+        for _ in range(self.steps):
+            grad = input_gradient(objective, state + delta, differentiable)
+            delta = self.project(delta + alpha * grad.sign())
+        return delta.detach()
+
+
+class AttackedController(nn.Module):
+    """``u = controller(s + attack(s))``: what a controller does when its observation is perturbed."""
+
+    def __init__(self, controller: nn.Module, attack: Attack):
+        super().__init__()
+        self.controller, self.attack = controller, attack
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        delta = self.attack.perturb(self.controller, state)
+        with torch.no_grad():
+            return self.controller(state + delta)
+
+
+def make_attack(cfg, eps: float, plant, seed: int = 0) -> Attack:
+    """An attack from its config (``conf/attack/*.yaml``) at budget ``eps`` (a fraction of the attack scale)."""
+    box = eps * plant.attack_scale
+    if cfg.kind == "none":
+        return NoAttack(box, seed)
+    if cfg.kind == "noise":
+        return UniformNoise(box, seed)
+    if cfg.kind == "fgsm":
+        return OutputDeviation(box, seed, steps=1, start=cfg.start)
+    if cfg.kind == "pgd":
+        return OutputDeviation(box, seed, steps=cfg.steps, start=1.0)
+    if cfg.kind == "safety":
+        return SafetyAttack(box, plant, seed, steps=cfg.steps, horizon=cfg.horizon, start=cfg.start)
+    raise ValueError(f"unknown attack kind {cfg.kind!r}: expected one of {KINDS}")

@@ -1,2 +1,0 @@
-name: none
-eps: [0.0]
