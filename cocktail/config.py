@@ -176,6 +176,7 @@ class Stage(str, Enum):
     switch = "switch"
     distill = "distill"
     evaluate = "evaluate"
+    report = "report"
 
 
 @dataclass

@@ -1,31 +1,34 @@
 """Entry point: ``python -m cocktail.main system=S [stage=...]``.
 
-Each stage reads what earlier stages wrote into the run dir and writes its own artefacts there.
+``stage=all`` runs plant -> (experts, if ``experts.retrain``) -> mix -> switch -> distill -> evaluate -> report.
+Each stage reads what earlier stages wrote into the run dir and writes its own artefacts there; a finished stage
+leaves ``stages/<stage>.json``, so re-running ``stage=all`` into the same run dir (``hydra.run.dir=...``) skips it.
+A stage named explicitly (``stage=mix``) always runs.
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import asdict
 from pathlib import Path
 
 import hydra
 import torch
 from hydra.core.hydra_config import HydraConfig
-from dataclasses import asdict
-
 from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import TensorboardLogger
 
 from cocktail.config import ZOO, Stage, register, validate
-from cocktail.evaluate import evaluate_all
+from cocktail.distill import collect_teacher_data, load_buffer, save_buffer, train_student
+from cocktail.evaluate import evaluate_all, load_methods
 from cocktail.evaluation import as_policy, evaluate_controller, evaluation_states
 from cocktail.experts import build_experts
 from cocktail.experts.ddpg import save_expert, train_card, train_ddpg
-from cocktail.distill import collect_teacher_data, load_buffer, save_buffer, train_student
 from cocktail.export import export_controller
-from cocktail.io import ArtefactError, save_json
+from cocktail.io import ArtefactError, load_json, save_json
 from cocktail.machine import machine
 from cocktail.ppo import load_policy, train_policy
+from cocktail.report import markdown, write_report
 from cocktail.rollout import simulate, summarize, trajectory_metrics
 from cocktail.systems import ControlSystem
 
@@ -33,15 +36,21 @@ log = logging.getLogger("cocktail")
 register()
 
 
+def _plant(cfg: DictConfig, batch: int = 1) -> ControlSystem:
+    return ControlSystem(cfg.system, batch_size=batch, reward=cfg.reward, seed=cfg.seed)
+
+
+def _fmt(metrics: dict) -> str:
+    return ", ".join(f"{k} {v:.3f}" for k, v in metrics.items() if isinstance(v, float))
+
+
 def stage_plant(cfg: DictConfig, run_dir: Path, logger) -> dict:
     """Build the plant and roll out the zero controller: a smoke check of a (new) plant."""
-    env = ControlSystem(cfg.system, batch_size=cfg.eval.num_initial_states, reward=cfg.reward, seed=cfg.seed)
+    env = _plant(cfg, cfg.eval.num_initial_states)
     zero = lambda s: torch.zeros(s.shape[0], env.control_dim)  # noqa: E731
     summary = summarize(trajectory_metrics(simulate(env, as_policy(zero), evaluation_states(env, cfg))))
-    log.info(
-        "%s: zero controller on %d initial states: safe rate %.3f, energy %.2f",
-        cfg.system.name, cfg.eval.num_initial_states, summary["safe_rate"], summary["energy"],
-    )
+    log.info("%s: zero controller on %d initial states: %s", cfg.system.name, cfg.eval.num_initial_states,
+             _fmt(summary))
     return summary
 
 
@@ -67,31 +76,23 @@ def stage_mix(cfg: DictConfig, run_dir: Path, logger, mode: str = "weights") -> 
     """Learn A_W (``mode="weights"``) or A_S (``mode="switch"``) with PPO into ``run_dir/mix`` or ``run_dir/switch``."""
     key = "mix" if mode == "weights" else "switch"
     experts = build_experts(cfg, run_dir)
-    controller, stats = train_policy(cfg, experts, mode, cfg[key], run_dir / key, logger)
-    plant = ControlSystem(cfg.system, batch_size=1, reward=cfg.reward)
-    export_controller("A_W" if mode == "weights" else "A_S", controller, cfg, plant, run_dir)
+    _, stats = train_policy(cfg, experts, mode, cfg[key], run_dir / key, logger)
     save_json({"method": "A_W" if mode == "weights" else "A_S", "experts": list(experts), **stats,
                "machine": machine()}, run_dir / key / "card.json")
     log.info("%s: best on evaluation %s (%.0f s)", key, _fmt(stats["best"]), stats["wall_time_s"])
-    return stats["best"]
+    return {**stats["best"], "wall_time_s": stats["wall_time_s"]}
 
 
 def stage_switch(cfg: DictConfig, run_dir: Path, logger) -> dict:
     return stage_mix(cfg, run_dir, logger, mode="switch")
 
 
-def load_mixed(cfg: DictConfig, run_dir: Path, key: str = "mix"):
-    """A_W (``key="mix"``) or A_S (``"switch"``) from its stage's checkpoint."""
-    path = run_dir / key / "best.pt"
-    if not path.is_file():
-        raise ArtefactError(f"{key} policy not found at {path}: run stage={key} into this run dir first")
-    plant = ControlSystem(cfg.system, batch_size=1, reward=cfg.reward)
-    return load_policy(path, build_experts(cfg, run_dir), plant)
-
-
 def stage_distill(cfg: DictConfig, run_dir: Path, logger) -> dict:
     """Distil A_W into kappa_D (direct) and kappa* (``distill.robust``) from a saved replay buffer."""
-    teacher = load_mixed(cfg, run_dir, "mix")
+    path = run_dir / "mix" / "best.pt"
+    if not path.is_file():
+        raise ArtefactError(f"the teacher A_W was not found at {path}: run stage=mix into this run dir first")
+    teacher = load_policy(path, build_experts(cfg, run_dir), _plant(cfg))
     out = run_dir / "distill"
     buffer_path = out / "buffer"
     if buffer_path.exists():
@@ -100,44 +101,35 @@ def stage_distill(cfg: DictConfig, run_dir: Path, logger) -> dict:
     else:
         buffer = collect_teacher_data(teacher, cfg)
         save_buffer(buffer, buffer_path)
-    plant = ControlSystem(cfg.system, batch_size=1, reward=cfg.reward)
     results = {}
     for method, loss in (("kappa_D", "direct"), ("kappa_star", cfg.distill.robust)):
         student, stats = train_student(buffer, cfg, loss, method, logger)
         metrics = evaluate_controller(student, cfg)
-        card = {"method": method, "system": cfg.system.name, "seed": cfg.seed, "architecture": asdict(student.spec),
-                "distill": OmegaConf.to_container(cfg.distill, resolve=True), "training": stats,
-                "evaluation": metrics, "machine": machine()}
+        card = {"method": method, "system": cfg.system.name, "seed": int(cfg.seed),
+                "architecture": asdict(student.spec), "distill": OmegaConf.to_container(cfg.distill, resolve=True),
+                "training": stats, "evaluation": metrics, "machine": machine()}
         student.save(out / f"{method}.pt", card=card)
         save_json(card, out / f"{method}.json")
-        export_controller(method, student, cfg, plant, run_dir)
         log.info("%s: %s (%.0f s)", method, _fmt(metrics), stats["wall_time_s"])
-        results[method] = metrics
-    return results
-
-
-def stage_evaluate_experts(cfg: DictConfig, run_dir: Path, logger) -> dict:
-    experts = build_experts(cfg, run_dir)
-    plant = ControlSystem(cfg.system, batch_size=1, reward=cfg.reward)
-    results = {}
-    for name, expert in experts.items():
-        results[f"expert:{name}"] = evaluate_controller(expert, cfg)
-        export_controller(f"expert_{name}", expert, cfg, plant, run_dir)
-    for name, m in results.items():
-        log.info("%s: %s", name, _fmt(m))
+        results[method] = {**metrics, "wall_time_s": stats["wall_time_s"]}
     return results
 
 
 def stage_evaluate(cfg: DictConfig, run_dir: Path, logger) -> dict:
-    """Every method, clean and under every attack, into ``results.json``."""
+    """Every method, clean and under every attack, into ``results.json``; every controller exported."""
     out = evaluate_all(cfg, run_dir, logger)
+    plant = _plant(cfg)
+    for name, controller in load_methods(cfg, run_dir).items():
+        export_controller(name.replace(":", "_"), controller, cfg, plant, run_dir)
     log.info("evaluate: %d methods x %d settings in %.0f s", len(out["methods"]), 1 + len(out["attacks"]),
              out["wall_time_s"])
-    return out
+    return {"wall_time_s": out["wall_time_s"]}
 
 
-def _fmt(metrics: dict) -> str:
-    return ", ".join(f"{k} {v:.3f}" for k, v in metrics.items() if isinstance(v, float))
+def stage_report(cfg: DictConfig, run_dir: Path, logger) -> dict:
+    path = write_report(cfg, run_dir, load_methods(cfg, run_dir), logger)
+    log.info("report: %s", path)
+    return {"report": str(path)}
 
 
 STAGES = {
@@ -147,27 +139,36 @@ STAGES = {
     Stage.switch: stage_switch,
     Stage.distill: stage_distill,
     Stage.evaluate: stage_evaluate,
+    Stage.report: stage_report,
 }
 
 
+def pipeline(cfg: DictConfig) -> list[Stage]:
+    stages = [Stage.plant] + ([Stage.experts] if cfg.experts.retrain else [])
+    return stages + [Stage.mix, Stage.switch, Stage.distill, Stage.evaluate, Stage.report]
+
+
 def run(cfg: DictConfig, run_dir: Path) -> dict:
+    """Run ``cfg.stage`` (or the whole pipeline) into ``run_dir``; returns each stage's summary."""
     validate(cfg)
     torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
     run_dir.mkdir(parents=True, exist_ok=True)
     logger = TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir))
-    stage = Stage(cfg.stage)
-    if stage is Stage.all:
-        out = {"plant": stage_plant(cfg, run_dir, logger)}
-        if cfg.experts.retrain:
-            out["experts"] = stage_experts(cfg, run_dir, logger)
-        out["evaluate"] = stage_evaluate_experts(cfg, run_dir, logger)
-        out["mix"] = stage_mix(cfg, run_dir, logger)
-        out["switch"] = stage_switch(cfg, run_dir, logger)
-        out["distill"] = stage_distill(cfg, run_dir, logger)
-        out["evaluate"] = stage_evaluate(cfg, run_dir, logger)
-        return out
-    return {stage.value: STAGES[stage](cfg, run_dir, logger)}
+    requested = Stage(cfg.stage)
+    stages = pipeline(cfg) if requested is Stage.all else [requested]
+    out = {}
+    for stage in stages:
+        marker = run_dir / "stages" / f"{stage.value}.json"
+        if requested is Stage.all and marker.is_file():
+            out[stage.value] = load_json(marker)
+            log.info("%s: finished in an earlier run, reused (%s)", stage.value, marker)
+            continue
+        out[stage.value] = STAGES[stage](cfg, run_dir, logger)
+        save_json(out[stage.value], marker)
+    if (run_dir / "results.json").is_file() and Stage.evaluate.value in out:
+        print(markdown(load_json(run_dir / "results.json")).split("\n## Safe rate")[0])
+    return out
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")

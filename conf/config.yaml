@@ -4,6 +4,7 @@ defaults:
   - system: oscillator
   - attack: [noise, fgsm, pgd, safety]   # every method is also evaluated clean
   - verifier: none
+  - budget: default
   - _self_
 
 seed: 0

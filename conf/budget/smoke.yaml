@@ -1,0 +1,21 @@
+# @package _global_
+# A tiny budget that runs the whole pipeline in about a minute: for end-to-end tests, not for results.
+eval:
+  num_initial_states: 100
+mix:
+  total_frames: 6400
+  num_envs: 32
+  frames_per_batch: 1600
+  minibatch_size: 400
+  epochs: 2
+  eval_every: 2
+switch:
+  total_frames: 6400
+  num_envs: 32
+  frames_per_batch: 1600
+  minibatch_size: 400
+  epochs: 2
+  eval_every: 2
+distill:
+  num_rollouts: 100
+  steps: 300
