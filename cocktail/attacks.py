@@ -19,20 +19,24 @@ from torch import nn
 KINDS = ("none", "noise", "fgsm", "pgd", "safety")
 
 
-def input_gradient(fn: Callable[[torch.Tensor], torch.Tensor], x: torch.Tensor, differentiable: bool,
-                   h: float = 1e-3) -> torch.Tensor:
-    """``d sum(fn(x)) / dx`` per sample; ``fn`` returns one objective per row of ``x``."""
+def input_gradient(fn: Callable[..., torch.Tensor], x: torch.Tensor, context: tuple[torch.Tensor, ...],
+                   differentiable: bool, h: float = 1e-3) -> torch.Tensor:
+    """Per-row gradient of ``fn(x, *context)`` (one objective per row) with respect to ``x``.
+
+    ``context`` holds per-row tensors the objective needs besides ``x`` (the clean output, the true state).
+    """
     if differentiable:
         x = x.detach().requires_grad_(True)
         with torch.enable_grad():
-            (grad,) = torch.autograd.grad(fn(x).sum(), x)
+            (grad,) = torch.autograd.grad(fn(x, *context).sum(), x)
         return grad
-    # central differences, all dimensions in one batched call
+    # central differences: all 2n probes of all rows in one batched call
     n = x.shape[-1]
     steps = torch.eye(n, dtype=x.dtype) * h  # [n, n]
     probes = torch.cat([x.unsqueeze(1) + steps, x.unsqueeze(1) - steps], dim=1).reshape(-1, n)
+    repeated = tuple(c.repeat_interleave(2 * n, dim=0) for c in context)
     with torch.no_grad():
-        values = fn(probes).reshape(x.shape[0], 2, n)
+        values = fn(probes, *repeated).reshape(x.shape[0], 2, n)
     return (values[:, 0] - values[:, 1]) / (2 * h)
 
 
@@ -78,12 +82,12 @@ class OutputDeviation(Attack):
         differentiable = getattr(controller, "differentiable", True)
         with torch.no_grad():
             clean = controller(state)
-        objective = lambda x: (controller(x) - clean).square().sum(-1)  # noqa: E731
+        objective = lambda x, reference: (controller(x) - reference).square().sum(-1)  # noqa: E731
         fgsm = self.steps == 1
         delta = self.uniform(state.shape, self.box * (self.start if fgsm else 1.0))
         alpha = self.box if fgsm else 2.5 * self.box / self.steps
         for _ in range(self.steps):
-            grad = input_gradient(objective, state + delta, differentiable)
+            grad = input_gradient(objective, state + delta, (clean,), differentiable)
             delta = self.project(delta + alpha * grad.sign())
         return delta.detach()
 
@@ -112,9 +116,8 @@ class SafetyAttack(Attack):
         differentiable = getattr(controller, "differentiable", True)
         plant = self.plant
 
-        def objective(observed: torch.Tensor) -> torch.Tensor:
-            s = state if observed.shape == state.shape else state.repeat_interleave(observed.shape[0] // state.shape[0], 0)
-            s = plant.next_state(s, plant.clip_control(controller(observed)))
+        def objective(observed: torch.Tensor, true_state: torch.Tensor) -> torch.Tensor:
+            s = plant.next_state(true_state, plant.clip_control(controller(observed)))
             worst = self.boundary_distance(s)
             for _ in range(self.horizon - 1):
                 s = plant.next_state(s, plant.clip_control(controller(s)))
@@ -124,7 +127,7 @@ class SafetyAttack(Attack):
         delta = self.uniform(state.shape, self.box * self.start)
         alpha = 2.5 * self.box / self.steps
         for _ in range(self.steps):
-            grad = input_gradient(objective, state + delta, differentiable)
+            grad = input_gradient(objective, state + delta, (state,), differentiable)
             delta = self.project(delta + alpha * grad.sign())
         return delta.detach()
 

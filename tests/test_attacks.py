@@ -1,0 +1,100 @@
+import math
+
+import pytest
+import torch
+from torch import nn
+
+from cocktail.attacks import AttackedController, SafetyAttack, make_attack
+from cocktail.experts import LinearController
+from cocktail.systems import ControlSystem
+from conftest import make_cfg
+
+
+class NonDifferentiable(nn.Module):
+    """A controller attacks must treat as a black box (as they do an ONNX expert)."""
+
+    differentiable = False
+
+    def __init__(self, inner):
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, s):
+        with torch.no_grad():
+            return self.inner(s)
+
+
+def setup(system="oscillator"):
+    cfg = make_cfg(f"system={system}")
+    plant = ControlSystem(cfg.system, batch_size=1, reward=cfg.reward)
+    # a steep saturating controller: its output deviation varies strongly with the state
+    n = plant.state_dim
+    gain = torch.linspace(1.0, 3.0, n).unsqueeze(0) * 4
+    controller = nn.Sequential(LinearController(gain), nn.Tanh(), LinearController(-torch.tensor([[15.0]])))
+    g = torch.Generator().manual_seed(1)
+    states = plant.init_low + (plant.init_high - plant.init_low) * torch.rand(400, n, generator=g)
+    return cfg, plant, controller, states
+
+
+@pytest.mark.parametrize("system", ["oscillator", "cartpole"])
+@pytest.mark.parametrize("kind", ["noise", "fgsm", "pgd", "safety"])
+@pytest.mark.parametrize("differentiable", [True, False])
+def test_attack_stays_inside_its_budget(system, kind, differentiable):
+    cfg, plant, controller, states = setup(system)
+    if not differentiable:
+        controller = NonDifferentiable(controller)
+    attack = make_attack(cfg.attack[kind], 0.1, plant, seed=0)
+    delta = attack.perturb(controller, states)
+    box = 0.1 * plant.attack_scale
+    assert (delta.abs() <= box + 1e-6).all()
+    assert delta.abs().max() > 0
+    if system == "cartpole":  # only x and theta are perturbed
+        assert delta[:, [1, 3]].abs().max() == 0
+
+
+def output_deviation(controller, states, delta):
+    with torch.no_grad():
+        return (controller(states + delta) - controller(states)).square().sum(-1).mean().item()
+
+
+@pytest.mark.parametrize("kind", ["fgsm", "pgd"])
+@pytest.mark.parametrize("differentiable", [True, False])
+def test_output_attacks_beat_random_noise(kind, differentiable):
+    cfg, plant, controller, states = setup()
+    if not differentiable:
+        controller = NonDifferentiable(controller)
+    noise = make_attack(cfg.attack.noise, 0.1, plant).perturb(controller, states)
+    adv = make_attack(cfg.attack[kind], 0.1, plant).perturb(controller, states)
+    assert output_deviation(controller, states, adv) > 1.5 * output_deviation(controller, states, noise)
+
+
+def test_safety_attack_pushes_toward_the_boundary_more_than_noise():
+    cfg, plant, controller, states = setup()
+    safety = make_attack(cfg.attack.safety, 0.1, plant)
+    assert isinstance(safety, SafetyAttack)
+    noise = make_attack(cfg.attack.noise, 0.1, plant)
+
+    def lookahead(delta):
+        with torch.no_grad():
+            s = plant.next_state(states, plant.clip_control(controller(states + delta)))
+            worst = safety.boundary_distance(s)
+            for _ in range(safety.horizon - 1):
+                s = plant.next_state(s, plant.clip_control(controller(s)))
+                worst = torch.maximum(worst, safety.boundary_distance(s))
+        return worst.mean().item()
+
+    assert lookahead(safety.perturb(controller, states)) > lookahead(noise.perturb(controller, states))
+
+
+def test_attacked_controller_reads_the_perturbed_state():
+    cfg, plant, controller, states = setup()
+    attack = make_attack(cfg.attack.noise, 0.15, plant, seed=3)
+    expected = controller(states + make_attack(cfg.attack.noise, 0.15, plant, seed=3).perturb(controller, states))
+    torch.testing.assert_close(AttackedController(controller, attack)(states), expected.detach())
+
+
+def test_unknown_attack_kind_is_refused():
+    from cocktail.config import ConfigError, validate
+
+    with pytest.raises(ConfigError, match=r"attack\.noise\.kind"):
+        validate(make_cfg("attack.noise.kind=laser"))

@@ -1,0 +1,52 @@
+import math
+
+import numpy as np
+import torch
+
+from cocktail.evaluation import closed_loop_metrics, sampled_lipschitz_lower_bound, spectral_product, wilson_interval
+from cocktail.experts import LinearController
+from cocktail.nets import MLPController, MLPSpec
+from conftest import make_cfg
+
+
+def test_wilson_interval_known_values():
+    low, high = wilson_interval(0, 10)
+    assert low == 0.0 and abs(high - 1.96**2 / (10 + 1.96**2)) < 1e-12
+    low, high = wilson_interval(50, 100)
+    assert abs(low - 0.4038) < 1e-4 and abs(high - 0.5962) < 1e-4
+
+
+def test_safe_rate_and_energy_equal_a_hand_computation():
+    cfg = make_cfg("system=threed")
+    K = np.array([[3.0, 4.0, 2.5]])
+    controller = LinearController(torch.tensor(K))
+    states = torch.tensor([[0.1, -0.1, 0.2], [0.45, 0.45, 0.45], [-0.3, 0.2, -0.1], [0.0, 0.49, 0.49]])
+    safe, energy = [], []
+    for s0 in states.double().numpy():  # the closed loop by hand, per trajectory
+        s, e, ok = s0.copy(), 0.0, True
+        for _ in range(100):
+            u = float(np.clip(-(K @ s)[0], -10, 10))
+            x, y, z = s
+            s = np.array([x + 0.05 * (y + 0.5 * z**2), y + 0.05 * z, z + 0.05 * u])
+            e += abs(u)
+            if np.any(np.abs(s) > 0.5):
+                ok = False
+                break
+        safe.append(ok)
+        energy.append(e)
+    m = closed_loop_metrics(controller, cfg, states.float())
+    assert m["safe_rate"] == sum(safe) / len(safe)
+    assert 0 < sum(safe) < len(safe), "the case should mix safe and unsafe trajectories"
+    expected_energy = np.mean([e for e, ok in zip(energy, safe) if ok])
+    assert math.isclose(m["energy"], expected_energy, rel_tol=1e-4)
+
+
+def test_lipschitz_figures_bracket_the_truth():
+    torch.manual_seed(0)
+    net = MLPController(MLPSpec(2, 1, [16, 16], "tanh"))
+    upper = spectral_product(net)
+    lower = sampled_lipschitz_lower_bound(net, torch.tensor([-2.0, -2.0]), torch.tensor([2.0, 2.0]))
+    assert 0 < lower <= upper
+    linear = LinearController(torch.tensor([[3.0, 4.0]]))
+    assert math.isclose(spectral_product(linear), 5.0, rel_tol=1e-9)
+    assert math.isclose(sampled_lipschitz_lower_bound(linear, torch.zeros(2) - 1, torch.ones(2)), 5.0, rel_tol=1e-5)

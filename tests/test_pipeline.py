@@ -1,0 +1,62 @@
+"""The whole pipeline end to end, through the real command line, at the smoke budget."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT, SYSTEMS
+
+METHODS = {"A_S", "A_W", "kappa_D", "kappa_star"}
+
+
+def cocktail(*args, cwd=ROOT):
+    return subprocess.run([sys.executable, "-m", "cocktail.main", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=600)
+
+
+@pytest.mark.parametrize("system", SYSTEMS)
+def test_smoke_pipeline_end_to_end(system, tmp_path):
+    run_dir = tmp_path / "run"
+    proc = cocktail(f"system={system}", "budget=smoke", f"hydra.run.dir={run_dir}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    results = json.loads((run_dir / "results.json").read_text())
+    assert results["system"] == system and results["seed"] == 0
+    experts = {m for m in results["methods"] if m.startswith("expert:")}
+    assert len(experts) == 2 and METHODS <= set(results["methods"])
+    attacks = [f"{a}@{e}" for a in ("noise", "fgsm", "pgd", "safety") for e in ("0.1", "0.15")]
+    assert results["attacks"] == attacks
+    for name, entry in results["methods"].items():
+        for setting in ["clean", *attacks]:
+            assert 0.0 <= entry[setting]["safe_rate"] <= 1.0
+            assert entry[setting]["energy"] is None or entry[setting]["energy"] >= 0
+        mixture = name in ("A_S", "A_W")
+        assert (entry["lipschitz"]["spectral_product"] is None) == (mixture or "polynomial" in name)
+    for method in ["A_S", "A_W", "kappa_D", "kappa_star", *(m.replace(":", "_") for m in experts)]:
+        assert (run_dir / "controllers" / f"{method}.onnx").is_file()
+        assert (run_dir / "controllers" / f"{method}.pt").is_file()
+    assert (run_dir / "results.md").read_text().startswith(f"# Results: {system}")
+    assert (run_dir / "figures" / "attack_control.png").stat().st_size > 1000
+    assert (run_dir / "figures" / "phase_kappa_star.png").stat().st_size > 1000
+    assert any((run_dir / "tensorboard").rglob("events.out.tfevents.*"))
+    assert (run_dir / "distill" / "buffer" / "buffer_metadata.json").is_file()
+
+    if system == "oscillator":  # a re-run into the same run dir reuses every finished stage
+        before = (run_dir / "results.json").stat().st_mtime_ns
+        again = cocktail(f"system={system}", "budget=smoke", f"hydra.run.dir={run_dir}")
+        assert again.returncode == 0, again.stderr[-3000:]
+        reused = (again.stdout + again.stderr).count("finished in an earlier run, reused")
+        assert reused == 6  # plant, mix, switch, distill, evaluate, report
+        assert (run_dir / "results.json").stat().st_mtime_ns == before
+
+
+def test_print_config():
+    proc = cocktail("--cfg", "job", "system=cartpole")
+    assert proc.returncode == 0, proc.stderr
+    assert "name: cartpole" in proc.stdout and "ddpg_a:" in proc.stdout
+
+
+def test_bad_value_fails_at_start_up_naming_the_key(tmp_path):
+    proc = cocktail("system.tau=-1", f"hydra.run.dir={tmp_path}")
+    assert proc.returncode != 0 and "system.tau" in proc.stderr
