@@ -129,7 +129,7 @@ class PPOConfig:
     bound: float = 2.0  # A_B: each weight in [-A_B, A_B] (the authors' release uses 2)
     init_weight: float = 0.25  # the weight every expert starts with
     init_std: float = 0.5  # pre-tanh std of the initial Gaussian policy
-    total_frames: int = 320_000
+    total_frames: int = 640_000
     num_envs: int = 64
     frames_per_batch: int = 3200
     epochs: int = 4
@@ -158,7 +158,7 @@ class DistillConfig:
     p: float = 0.5  # probability that a minibatch is replaced by its FGSM perturbation
     l2: float = 1e-3  # lambda, weight of ||q||_2^2
     delta: Optional[list[float]] = None  # Delta per state dimension; None: delta_frac * attack scale
-    delta_frac: float = 0.1
+    delta_frac: float = 0.05
     pgd_steps: int = 5
     num_rollouts: int = 500  # initial states of the teacher's rollouts
     noisy_rollouts: bool = True  # as many again with observation noise in the Delta-box

@@ -2,6 +2,7 @@ defaults:
   - base_config
   - expert: []       # each system's YAML names its default pair
   - system: oscillator
+  - optional tuning: ${system}   # per-system hyper-parameters, conf/tuning/<system>.yaml
   - attack: [noise, fgsm, pgd, safety]   # every method is also evaluated clean
   - verifier: none
   - budget: default
