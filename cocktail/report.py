@@ -1,6 +1,7 @@
 """Reports: the paper's tables and figures from ``results.json``.
 
-``python -m cocktail.report RUN_DIR`` (re)writes ``results.md`` and ``figures/`` for one run dir.
+``python -m cocktail.report PATH`` aggregates every ``results.json`` under PATH (a run dir or a Hydra multirun
+dir) into ``summary.md`` and ``summary.csv``: mean and standard deviation over seeds, and the per-seed values.
 """
 
 from __future__ import annotations
@@ -147,11 +148,80 @@ def write_report(cfg: DictConfig, run_dir: Path, methods: dict, logger=None) -> 
     return save_bytes(text.encode(), run_dir / "results.md")
 
 
+def aggregate(root: Path) -> dict:
+    """Every ``results.json`` under ``root`` grouped by system: per method and setting, the per-seed values."""
+    table: dict = {}
+    for path in sorted(root.rglob("results.json")):
+        r = load_json(path)
+        sys_entry = table.setdefault(r["system"], {"seeds": [], "methods": {}, "attacks": r["attacks"]})
+        sys_entry["seeds"].append(r["seed"])
+        for name, entry in r["methods"].items():
+            m = sys_entry["methods"].setdefault(name, {})
+            for setting, metrics in entry.items():
+                values = metrics if setting == "lipschitz" else {k: v for k, v in metrics.items()
+                                                                  if k in ("safe_rate", "energy", "energy_normalised")}
+                for k, v in values.items():
+                    m.setdefault(setting, {}).setdefault(k, []).append(v)
+    return table
+
+
+def _mean_std(values: list) -> tuple[float, float] | None:
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return None
+    t = torch.tensor(vals, dtype=torch.float64)
+    return t.mean().item(), (t.std(unbiased=True).item() if len(vals) > 1 else 0.0)
+
+
+def _cell(values: list, scale: float = 1.0, fmt: str = ".1f") -> str:
+    ms = _mean_std(values)
+    if ms is None:
+        return "-"
+    if len([v for v in values if v is not None]) == 1:
+        return f"{ms[0] * scale:{fmt}}"
+    return f"{ms[0] * scale:{fmt}} ± {ms[1] * scale:{fmt}}"
+
+
+def aggregate_markdown_csv(table: dict) -> tuple[str, str]:
+    """Mean ± std over seeds (and the per-seed values in the CSV) of S_r, e and L, clean and per attack."""
+    md, rows = [], ["system,method,setting,metric,mean,std,per_seed"]
+    for system, t in table.items():
+        methods = [n for n in t["methods"] if n.startswith("expert:")] + [n for n in ORDER if n in t["methods"]]
+        any_clean = t["methods"][methods[0]]["clean"]
+        ek = "energy_normalised" if "energy_normalised" in any_clean else "energy"
+        md.append(f"\n### {system} (seeds {sorted(t['seeds'])}, mean ± std)\n\n")
+        md.append("| | " + " | ".join(_label(m) for m in methods) + " |\n|---|" + "---|" * len(methods) + "\n")
+        md.append("| S_r (%) | " + " | ".join(_cell(t["methods"][m]["clean"]["safe_rate"], 100) for m in methods) + " |\n")
+        md.append(f"| e{' (/ unit)' if ek != 'energy' else ''} | "
+                  + " | ".join(_cell(t["methods"][m]["clean"][ek]) for m in methods) + " |\n")
+        md.append("| L | " + " | ".join(_cell(t["methods"][m]["lipschitz"]["spectral_product"]) for m in methods) + " |\n")
+        md.append("\nS_r (%) under attack:\n\n| method | " + " | ".join(t["attacks"]) + " |\n|---|"
+                  + "---|" * len(t["attacks"]) + "\n")
+        for m in methods:
+            md.append(f"| {_label(m)} | " + " | ".join(_cell(t["methods"][m][a]["safe_rate"], 100)
+                                                     for a in t["attacks"]) + " |\n")
+        for m in methods:
+            for setting, metrics in t["methods"][m].items():
+                for k, v in metrics.items():
+                    ms = _mean_std(v)
+                    per_seed = ";".join("" if x is None else f"{x:.6g}" for x in v)
+                    rows.append(f"{system},{m},{setting},{k},{'' if ms is None else f'{ms[0]:.6g}'},"
+                                f"{'' if ms is None else f'{ms[1]:.6g}'},{per_seed}")
+    return "".join(md), "\n".join(rows) + "\n"
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description="Rewrite results.md from a run dir's results.json")
-    parser.add_argument("run_dir", type=Path)
+    parser = argparse.ArgumentParser(
+        description="Aggregate every results.json under PATH (a run or multirun dir) into summary.md / summary.csv")
+    parser.add_argument("path", type=Path)
     args = parser.parse_args()
-    print(markdown(load_json(args.run_dir / "results.json")))
+    table = aggregate(args.path)
+    if not table:
+        raise SystemExit(f"no results.json under {args.path}")
+    md, csv = aggregate_markdown_csv(table)
+    save_bytes(md.encode(), args.path / "summary.md")
+    save_bytes(csv.encode(), args.path / "summary.csv")
+    print(md)
 
 
 if __name__ == "__main__":

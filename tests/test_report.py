@@ -1,0 +1,36 @@
+import json
+
+from cocktail.io import save_json
+from cocktail.report import aggregate, aggregate_markdown_csv, markdown
+
+
+def fake_results(seed, rate, energy, lipschitz):
+    setting = lambda r, e: {"safe_rate": r, "energy": e, "safe_rate_ci95": [0, 1]}  # noqa: E731
+    return {
+        "system": "oscillator", "seed": seed, "eval": {"num_initial_states": 10, "seed": 1},
+        "attacks": ["fgsm@0.1"], "wall_time_s": 1.0, "machine": {"processor": "x", "cpus": 2, "torch": "2.13"},
+        "methods": {
+            "expert:a": {"clean": setting(rate, energy), "fgsm@0.1": setting(rate / 2, None),
+                         "lipschitz": {"spectral_product": lipschitz, "sampled_lower": 1.0}},
+            "A_W": {"clean": setting(1.0, 5.0), "fgsm@0.1": setting(0.5, 6.0),
+                    "lipschitz": {"spectral_product": None, "sampled_lower": None}},
+        },
+    }
+
+
+def test_aggregate_mean_std_and_per_seed(tmp_path):
+    save_json(fake_results(0, 0.8, 10.0, 3.0), tmp_path / "0" / "results.json")
+    save_json(fake_results(1, 0.6, 20.0, 5.0), tmp_path / "1" / "results.json")
+    table = aggregate(tmp_path)
+    assert table["oscillator"]["seeds"] == [0, 1]
+    assert table["oscillator"]["methods"]["expert:a"]["clean"]["safe_rate"] == [0.8, 0.6]
+    md, csv = aggregate_markdown_csv(table)
+    assert "70.0 ± 14.1" in md  # mean 0.7, sample std 0.1414 of [0.8, 0.6], in %
+    assert "15.0 ± 7.1" in md and "4.0 ± 1.4" in md
+    assert "oscillator,expert:a,clean,safe_rate,0.7,0.141421,0.8;0.6" in csv
+
+
+def test_single_run_markdown_has_the_paper_tables():
+    text = markdown(fake_results(0, 0.8, 10.0, 3.0))
+    assert "## Table I" in text and "| S_r (%) | 80.0 | 100.0 |" in text
+    assert "| L (spectral product) | 3.0 | - |" in text
