@@ -116,7 +116,20 @@ def train_policy(
     controller = MixedController(weights_net, experts, mode, train.bound, plant.u_low, plant.u_high)
 
     best, best_state, history = None, None, []
+
+    def evaluate(frames: int) -> None:
+        nonlocal best, best_state
+        metrics = evaluate_controller(controller, cfg, seed=cfg.seed)
+        history.append({"frames": frames, **metrics})
+        if logger is not None:
+            for k, v in metrics.items():
+                logger.log_scalar(f"{tag}/eval/{k}", v, step=frames)
+        if better(metrics, best):
+            best, best_state = metrics, {k: v.clone() for k, v in weights_net.state_dict().items()}
+            save_policy(weights_net, mode, train, list(experts), out_dir / "best.pt", metrics)
+
     start = time.perf_counter()
+    evaluate(0)  # the initial policy is a candidate too (every weight init_weight, or a uniform choice)
     bar = tqdm(total=iterations, desc=f"PPO {tag}", disable=not progress, leave=False)
     for it, data in enumerate(collector):
         with torch.no_grad():
@@ -143,14 +156,7 @@ def train_policy(
                 logger.log_scalar(f"{tag}/weight/{name}", data["action"][..., i].float().mean().item(), step=frames)
             logger.log_scalar(f"{tag}/lr", scheduler.get_last_lr()[0], step=frames)
         if (it + 1) % train.eval_every == 0 or it + 1 == iterations:
-            metrics = evaluate_controller(controller, cfg, seed=cfg.seed)
-            history.append({"frames": frames, **metrics})
-            if logger is not None:
-                for k, v in metrics.items():
-                    logger.log_scalar(f"{tag}/eval/{k}", v, step=frames)
-            if better(metrics, best):
-                best, best_state = metrics, {k: v.clone() for k, v in weights_net.state_dict().items()}
-                save_policy(weights_net, mode, train, list(experts), out_dir / "best.pt", metrics)
+            evaluate(frames)
     bar.close()
     collector.shutdown()
     weights_net.load_state_dict(best_state)
