@@ -176,6 +176,7 @@ class Stage(str, Enum):
     switch = "switch"
     distill = "distill"
     evaluate = "evaluate"
+    verify = "verify"
     report = "report"
 
 
@@ -191,8 +192,39 @@ class AttackConfig:
 
 
 @dataclass
+class ReachConfig:
+    init: Optional[Box] = None  # initial box; None: X0 shrunk to init_frac of its size around its centre
+    init_frac: float = 0.05
+    steps: int = 20
+    max_splits: int = 6  # rounds of bisecting the inconclusive initial sub-boxes
+    max_generators: int = 40  # zonotope order reduction
+    samples: int = 10_000  # simulated trajectories (falsification and tightness)
+
+
+@dataclass
+class BernsteinConfig:
+    degree: int = 3
+    target_frac: float = 0.05  # target error bound, as a fraction of the control bound u_max
+    max_partitions: int = 4096
+    region: str = "init"  # the box approximated: "init" (X0) or "safe" (X, where bounded)
+
+
+@dataclass
+class InvariantConfig:
+    cells: int = 64  # grid cells per dimension of X
+
+
+@dataclass
 class VerifierConfig:
-    name: str = "none"
+    """Formal verification of single-network controllers (``conf/verifier/``: none, lipschitz, bernstein, reach,
+    invariant, all)."""
+
+    kinds: list[str] = field(default_factory=list)
+    controllers: list[str] = field(default_factory=lambda: ["kappa_D", "kappa_star"])  # methods of the run dir
+    path: Optional[str] = None  # or one controller file (.onnx or .pt) to verify instead
+    reach: ReachConfig = field(default_factory=ReachConfig)
+    bernstein: BernsteinConfig = field(default_factory=BernsteinConfig)
+    invariant: InvariantConfig = field(default_factory=InvariantConfig)
 
 
 @dataclass
@@ -305,6 +337,15 @@ def validate(cfg: DictConfig) -> None:
     for key in ("mix", "switch"):
         validate_ppo(cfg[key], key)
     validate_distill(cfg.distill, len(cfg.system.state_names))
+    kinds = {"lipschitz", "bernstein", "reach", "invariant"}
+    _require(set(cfg.verifier.kinds) <= kinds, "verifier.kinds", f"must be among {sorted(kinds)}")
+    _require(cfg.verifier.reach.steps > 0, "verifier.reach.steps", "must be > 0")
+    _require(0 < cfg.verifier.reach.init_frac <= 1, "verifier.reach.init_frac", "must be in (0, 1]")
+    _require(cfg.verifier.bernstein.degree > 0, "verifier.bernstein.degree", "must be > 0")
+    _require(cfg.verifier.bernstein.region in ("init", "safe"), "verifier.bernstein.region", "is 'init' or 'safe'")
+    _require(cfg.verifier.invariant.cells > 1, "verifier.invariant.cells", "must be > 1")
+    if cfg.verifier.reach.init is not None:
+        _validate_box(cfg.verifier.reach.init, "verifier.reach.init", len(cfg.system.state_names))
     for name, attack in cfg.attack.items():
         key = f"attack.{name}"
         _require(attack.kind in ("none", "noise", "fgsm", "pgd", "safety"), f"{key}.kind",

@@ -1,6 +1,7 @@
 """Entry point: ``python -m cocktail.main system=S [stage=...]``.
 
-``stage=all`` runs plant -> (experts, if ``experts.retrain``) -> mix -> switch -> distill -> evaluate -> report.
+``stage=all`` runs plant -> (experts, if ``experts.retrain``) -> mix -> switch -> distill -> evaluate -> verify
+-> report.
 Each stage reads what earlier stages wrote into the run dir and writes its own artefacts there; a finished stage
 leaves ``stages/<stage>.json``, so re-running ``stage=all`` into the same run dir (``hydra.run.dir=...``) skips it.
 A stage named explicitly (``stage=mix``) always runs.
@@ -31,6 +32,7 @@ from cocktail.ppo import load_policy, train_policy
 from cocktail.report import markdown, write_report
 from cocktail.rollout import simulate, summarize, trajectory_metrics
 from cocktail.systems import ControlSystem
+from cocktail.verify import verify_controllers
 
 log = logging.getLogger("cocktail")
 register()
@@ -126,6 +128,15 @@ def stage_evaluate(cfg: DictConfig, run_dir: Path, logger) -> dict:
     return {"wall_time_s": out["wall_time_s"]}
 
 
+def stage_verify(cfg: DictConfig, run_dir: Path, logger) -> dict:
+    """The selected verifiers (``verifier=...``) on the students, into ``verification.json``."""
+    if not cfg.verifier.kinds:
+        log.info("verify: no verifier selected (verifier=none)")
+        return {}
+    out = verify_controllers(cfg, run_dir)
+    return {name: {k: v.get("time_s") for k, v in r.items()} for name, r in out["controllers"].items()}
+
+
 def stage_report(cfg: DictConfig, run_dir: Path, logger) -> dict:
     path = write_report(cfg, run_dir, load_methods(cfg, run_dir), logger)
     log.info("report: %s", path)
@@ -139,13 +150,14 @@ STAGES = {
     Stage.switch: stage_switch,
     Stage.distill: stage_distill,
     Stage.evaluate: stage_evaluate,
+    Stage.verify: stage_verify,
     Stage.report: stage_report,
 }
 
 
 def pipeline(cfg: DictConfig) -> list[Stage]:
     stages = [Stage.plant] + ([Stage.experts] if cfg.experts.retrain else [])
-    return stages + [Stage.mix, Stage.switch, Stage.distill, Stage.evaluate, Stage.report]
+    return stages + [Stage.mix, Stage.switch, Stage.distill, Stage.evaluate, Stage.verify, Stage.report]
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:

@@ -4,3 +4,6 @@
 distill:
   hidden: [64]
   l2: 3.0e-4
+verifier:
+  reach:
+    steps: 50

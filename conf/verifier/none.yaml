@@ -1,1 +1,2 @@
-name: none
+# Verifiers run by stage=verify on verifier.controllers (default kappa_D, kappa_star); settings in cocktail/config.py
+kinds: []

@@ -1,0 +1,28 @@
+"""``python -m cocktail.verify system=S verifier=all verifier.path=controller.onnx``: verify any controller file.
+
+The same Hydra config as ``cocktail.main`` (so a user plant and its YAML work here too), running the verify stage
+alone; results go to ``verification.json`` and ``figures/`` in the Hydra run dir.
+"""
+
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig
+
+from cocktail.config import register, validate
+from cocktail.verify import verify_controllers
+
+register()
+
+
+@hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
+def main(cfg: DictConfig) -> None:
+    validate(cfg)
+    out = verify_controllers(cfg, Path(HydraConfig.get().runtime.output_dir))
+    for name, result in out["controllers"].items():
+        print(name, result)
+
+
+if __name__ == "__main__":
+    main()

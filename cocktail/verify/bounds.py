@@ -1,0 +1,171 @@
+"""Sound bounds on a feed-forward controller over input boxes: interval bound propagation and CROWN.
+
+Networks are sequences of ``nn.Linear`` and ``ReLU`` / ``Tanh`` / ``Sigmoid`` layers (:func:`as_layers` turns a
+project controller into one). Everything is batched over ``K`` boxes and computed in float64.
+
+auto_LiRPA implements the same relaxations, but its PyPI release does not run on current torch; these networks are
+small enough that a direct implementation (backward linear relaxation, Zhang et al. 2018) is short.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from cocktail.experts import LinearController
+from cocktail.nets import MLPController
+
+ACTIVATIONS = (nn.ReLU, nn.Tanh, nn.Sigmoid)
+
+
+def as_layers(controller: nn.Module) -> list[nn.Module]:
+    """The controller as ``[Linear, act, Linear, ...]`` in float64; raises for controllers CROWN cannot read."""
+    if isinstance(controller, MLPController):
+        layers = [_to_double(layer) for layer in controller.net]
+        if controller.spec.output == "tanh":
+            scale = nn.Linear(controller.spec.out_features, controller.spec.out_features).double()
+            with torch.no_grad():
+                scale.weight.copy_(torch.diag(controller.out_scale.double()))
+                scale.bias.zero_()
+            layers += [nn.Tanh(), scale]
+        return layers
+    if isinstance(controller, LinearController):
+        m, n = controller.gain.shape
+        lin = nn.Linear(n, m).double()
+        with torch.no_grad():
+            lin.weight.copy_(-controller.gain)
+            lin.bias.zero_()
+        return [lin]
+    if isinstance(controller, nn.Sequential):
+        return [_to_double(x) for x in controller]
+    raise TypeError(
+        f"{type(controller).__name__} is not a feed-forward network of Linear/ReLU/Tanh/Sigmoid layers; "
+        "mixtures (A_W, A_S) and polynomials cannot be bounded by CROWN"
+    )
+
+
+def _to_double(layer: nn.Module) -> nn.Module:
+    """A float64 copy of a Linear (with its effective weight, parametrisations included) or an activation."""
+    if isinstance(layer, nn.Linear):
+        lin = nn.Linear(layer.in_features, layer.out_features).double()
+        with torch.no_grad():
+            lin.weight.copy_(layer.weight)
+            lin.bias.copy_(layer.bias)
+        return lin
+    if isinstance(layer, ACTIVATIONS):
+        return type(layer)()
+    raise TypeError(f"cannot bound layer {layer!r}: only Linear, ReLU, Tanh and Sigmoid")
+
+
+def forward(layers: list[nn.Module], x: torch.Tensor) -> torch.Tensor:
+    for layer in layers:
+        x = layer(x)
+    return x
+
+
+def ibp(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Interval bound propagation: elementwise bounds of the output over the boxes ``[lo, hi]`` ([K, n])."""
+    for layer in layers:
+        if isinstance(layer, nn.Linear):
+            c, r = (lo + hi) / 2, (hi - lo) / 2
+            c = c @ layer.weight.T + layer.bias
+            r = r @ layer.weight.abs().T
+            lo, hi = c - r, c + r
+        else:  # monotone activations
+            lo, hi = layer(lo), layer(hi)
+    return lo, hi
+
+
+@dataclass
+class LinearBounds:
+    """``A_l x + b_l <= f(x) <= A_u x + b_u`` for every x in the box; A: [K, m, n], b: [K, m]."""
+
+    A_l: torch.Tensor
+    b_l: torch.Tensor
+    A_u: torch.Tensor
+    b_u: torch.Tensor
+
+    def concretize(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        c, r = ((lo + hi) / 2).unsqueeze(-1), ((hi - lo) / 2).unsqueeze(-1)
+        lower = (self.A_l @ c - self.A_l.abs() @ r).squeeze(-1) + self.b_l
+        upper = (self.A_u @ c + self.A_u.abs() @ r).squeeze(-1) + self.b_u
+        return lower, upper
+
+
+def _s_shaped_relaxation(f, df, inverse_df, l, u):
+    """Sound lines ``k x + c_l <= f(x) <= k x + c_u`` on [l, u] for tanh / sigmoid: the secant slope, with the
+    exact extreme intercepts of ``f(x) - k x`` (at the endpoints or where f'(x) = k)."""
+    width = u - l
+    mid = (l + u) / 2
+    k = torch.where(width > 1e-9, (f(u) - f(l)) / width.clamp_min(1e-12), df(mid))
+    x_star = inverse_df(k)  # f' is even and unimodal: f'(x) = k at x = +-x_star
+    candidates = torch.stack([l, u, x_star.clamp(l, u), (-x_star).clamp(l, u)])
+    g = f(candidates) - k * candidates
+    eps = 1e-12
+    return k, g.min(0).values - eps, k, g.max(0).values + eps
+
+
+def relaxation(layer: nn.Module, l: torch.Tensor, u: torch.Tensor):
+    """Per-neuron ``(a_l, c_l, a_u, c_u)`` with ``a_l x + c_l <= act(x) <= a_u x + c_u`` on ``[l, u]``."""
+    if isinstance(layer, nn.ReLU):
+        active, inactive = l >= 0, u <= 0
+        unstable = ~(active | inactive)
+        slope = torch.where(unstable, u / (u - l).clamp_min(1e-12), active.to(l.dtype))
+        c_u = torch.where(unstable, -slope * l, torch.zeros_like(l))
+        a_l = torch.where(unstable, (u >= -l).to(l.dtype), active.to(l.dtype))  # CROWN's adaptive lower slope
+        return a_l, torch.zeros_like(l), slope, c_u
+    if isinstance(layer, nn.Tanh):
+        return _s_shaped_relaxation(
+            torch.tanh, lambda x: 1 - torch.tanh(x) ** 2,
+            lambda k: torch.atanh(torch.sqrt((1 - k).clamp(0, 1 - 1e-15))), l, u)
+    if isinstance(layer, nn.Sigmoid):
+        def inverse(k):
+            s = (1 + torch.sqrt((1 - 4 * k).clamp(0, 1))) / 2
+            s = s.clamp(0.5, 1 - 1e-15)
+            return torch.log(s / (1 - s))
+        return _s_shaped_relaxation(torch.sigmoid, lambda x: torch.sigmoid(x) * (1 - torch.sigmoid(x)), inverse, l, u)
+    raise TypeError(f"no relaxation for {layer!r}")
+
+
+def _backward(layers, pre_bounds, out_dim: int, batch: int, dtype) -> LinearBounds:
+    eye = torch.eye(out_dim, dtype=dtype).expand(batch, out_dim, out_dim)
+    A_u, A_l = eye.clone(), eye.clone()
+    b_u = torch.zeros(batch, out_dim, dtype=dtype)
+    b_l = torch.zeros(batch, out_dim, dtype=dtype)
+    act_index = len(pre_bounds)
+    for layer in reversed(layers):
+        if isinstance(layer, nn.Linear):
+            b_u = b_u + A_u @ layer.bias
+            b_l = b_l + A_l @ layer.bias
+            A_u, A_l = A_u @ layer.weight, A_l @ layer.weight
+        else:
+            act_index -= 1
+            l, u = pre_bounds[act_index]
+            a_l, c_l, a_u, c_u = relaxation(layer, l, u)  # [K, h]
+            pos_u, neg_u = A_u.clamp_min(0), A_u.clamp_max(0)
+            pos_l, neg_l = A_l.clamp_min(0), A_l.clamp_max(0)
+            b_u = b_u + (pos_u @ c_u.unsqueeze(-1) + neg_u @ c_l.unsqueeze(-1)).squeeze(-1)
+            b_l = b_l + (pos_l @ c_l.unsqueeze(-1) + neg_l @ c_u.unsqueeze(-1)).squeeze(-1)
+            A_u = pos_u * a_u.unsqueeze(-2) + neg_u * a_l.unsqueeze(-2)
+            A_l = pos_l * a_l.unsqueeze(-2) + neg_l * a_u.unsqueeze(-2)
+    return LinearBounds(A_l, b_l, A_u, b_u)
+
+
+def hidden_bounds(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Pre-activation bounds of every activation layer, each computed by CROWN on the prefix network."""
+    pre_bounds = []
+    for i, layer in enumerate(layers):
+        if isinstance(layer, ACTIVATIONS):
+            prefix = layers[:i]
+            pre_bounds.append(_backward(prefix, pre_bounds, prefix[-1].out_features, lo.shape[0], lo.dtype)
+                              .concretize(lo, hi))
+    return pre_bounds
+
+
+def crown(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor) -> LinearBounds:
+    """CROWN: linear lower and upper bounds of the network over each box ``[lo, hi]`` ([K, n], float64)."""
+    lo, hi = lo.double(), hi.double()
+    out_dim = next(x.out_features for x in reversed(layers) if isinstance(x, nn.Linear))
+    return _backward(layers, hidden_bounds(layers, lo, hi), out_dim, lo.shape[0], lo.dtype)

@@ -1,0 +1,199 @@
+"""Closed-loop reachability and invariant sets, with zonotopes.
+
+One step of the closed loop ``s' = f(s, clip(kappa(s), U)) + w`` maps a zonotope to a zonotope that contains every
+successor: the controller is enclosed by its CROWN linear bounds over the zonotope's box (the gap between the
+lower and upper line becomes a remainder), the plant's own dynamics function is evaluated in affine arithmetic
+(:mod:`cocktail.verify.affine`, which bounds the nonlinear terms soundly), and the disturbance box is added.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from cocktail.systems import ControlSystem, sample_box
+from cocktail.verify.affine import Affine
+from cocktail.verify.bounds import crown, forward
+
+
+def controller_enclosure(layers: list[nn.Module], Z: Affine, u_low: torch.Tensor, u_high: torch.Tensor) -> Affine:
+    """An affine form over Z's symbols containing ``clip(kappa(s), U)`` for every s in Z."""
+    lo, hi = Z.box()
+    b = crown(layers, lo, hi)
+    A, bias = (b.A_l + b.A_u) / 2, (b.b_l + b.b_u) / 2
+    # kappa(s) lies within (A s + bias) +- gap(s), gap(s) = (A_u - A_l)/2 s + (b_u - b_l)/2 >= 0 on the box
+    half_A, half_b = (b.A_u - b.A_l) / 2, (b.b_u - b.b_l) / 2
+    c, rad = ((lo + hi) / 2).unsqueeze(-1), ((hi - lo) / 2).unsqueeze(-1)
+    gap = (half_A @ c + half_A.abs() @ rad).squeeze(-1) + half_b
+    u = Affine((A @ Z.c.unsqueeze(-1)).squeeze(-1) + bias, A @ Z.G, (A.abs() @ Z.r.unsqueeze(-1)).squeeze(-1) + gap)
+    # where the enclosure reaches past U, fall back to the (sound) interval of the clipped control
+    ulo, uhi = u.box()
+    inside = (ulo >= u_low) & (uhi <= u_high)
+    clo, chi = ulo.clamp(u_low, u_high), uhi.clamp(u_low, u_high)
+    return Affine(torch.where(inside, u.c, (clo + chi) / 2),
+                  torch.where(inside.unsqueeze(-1), u.G, torch.zeros_like(u.G)),
+                  torch.where(inside, u.r, (chi - clo) / 2))
+
+
+def closed_loop_step(layers, plant: ControlSystem, Z: Affine, max_generators: int) -> Affine:
+    u = controller_enclosure(layers, Z, plant.u_low.double(), plant.u_high.double())
+    nxt = plant.dynamics(Z, u, plant.tau, **plant.params)
+    nxt = Affine(nxt.c, nxt.G, nxt.r + plant.disturbance.double())
+    return nxt.absorb_remainder().reduce(max_generators)
+
+
+def inside_X(plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+    return ((lo >= plant.safe_low.double()) & (hi <= plant.safe_high.double())).all(-1)
+
+
+@dataclass
+class ReachResult:
+    verdict: str  # "Safe", "Unsafe" or "Unknown"
+    steps: int
+    boxes: list[tuple[torch.Tensor, torch.Tensor]]  # per step: (lo, hi) [K, n] of every initial sub-box
+    partitions: int
+    time_s: float
+    simulated: torch.Tensor | None = None  # [N_sim, steps + 1, n]
+    tightness: list[float] = field(default_factory=list)  # final width / width of the simulated hull, per dim
+
+    def hull(self, t: int) -> tuple[torch.Tensor, torch.Tensor]:
+        lo, hi = self.boxes[t]
+        return lo.min(0).values, hi.max(0).values
+
+
+def _propagate(layers, plant, lo, hi, steps, max_generators):
+    Z = Affine.from_box(lo.double(), hi.double())
+    boxes, ok = [Z.box()], torch.ones(lo.shape[0], dtype=torch.bool)
+    for _ in range(steps):
+        Z = closed_loop_step(layers, plant, Z, max_generators)
+        b = Z.box()
+        ok &= inside_X(plant, *b)
+        boxes.append(b)
+    return boxes, ok
+
+
+def _split(lo, hi):
+    """Halve each box along its widest dimension (relative to the initial box's widths)."""
+    width = hi - lo
+    dim = width.argmax(-1)
+    mid = (lo + hi).gather(-1, dim.unsqueeze(-1)) / 2
+    hi_left, lo_right = hi.clone(), lo.clone()
+    hi_left.scatter_(-1, dim.unsqueeze(-1), mid)
+    lo_right.scatter_(-1, dim.unsqueeze(-1), mid)
+    return torch.cat([lo, lo_right]), torch.cat([hi_left, hi])
+
+
+def simulate(layers, plant: ControlSystem, lo, hi, steps: int, samples: int, seed: int = 0) -> torch.Tensor:
+    """Closed-loop trajectories from uniform samples of the box, disturbance sampled: [samples, steps + 1, n]."""
+    g = torch.Generator().manual_seed(seed)
+    s = sample_box(lo.double(), hi.double(), samples, g)
+    path = [s]
+    with torch.no_grad():
+        for _ in range(steps):
+            u = plant.clip_control(forward(layers, s))
+            w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * plant.disturbance.double()
+            s = plant.dynamics(s, u, plant.tau, **plant.params) + w
+            path.append(s)
+    return torch.stack(path, 1)
+
+
+def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6, max_generators: int = 40,
+          samples: int = 10_000, seed: int = 0) -> ReachResult:
+    """Reachable sets for ``steps`` steps from the box [lo, hi] ([n]); split the initial box where inconclusive."""
+    start = time.perf_counter()
+    todo_lo, todo_hi = lo.double().unsqueeze(0), hi.double().unsqueeze(0)
+    done_boxes: list[list[tuple]] = []
+    safe = True
+    for depth in range(max_splits + 1):
+        boxes, ok = _propagate(layers, plant, todo_lo, todo_hi, steps, max_generators)
+        done_boxes.append([(b_lo[ok], b_hi[ok]) for b_lo, b_hi in boxes])
+        if ok.all():
+            break
+        if depth == max_splits:
+            done_boxes.append([(b_lo[~ok], b_hi[~ok]) for b_lo, b_hi in boxes])
+            safe = False
+            break
+        todo_lo, todo_hi = _split(todo_lo[~ok], todo_hi[~ok])
+    merged = [(torch.cat([d[t][0] for d in done_boxes]), torch.cat([d[t][1] for d in done_boxes]))
+              for t in range(steps + 1)]
+    sims = simulate(layers, plant, lo, hi, steps, samples, seed)
+    if safe:
+        verdict = "Safe"
+    else:
+        left = ~((sims >= plant.safe_low.double()) & (sims <= plant.safe_high.double())).all(-1)
+        verdict = "Unsafe" if left.any() else "Unknown"
+    result = ReachResult(verdict, steps, merged, sum(len(d[0][0]) for d in done_boxes), time.perf_counter() - start,
+                         sims)
+    f_lo, f_hi = result.hull(steps)
+    sim_width = sims[:, -1].amax(0) - sims[:, -1].amin(0)
+    result.tightness = ((f_hi - f_lo) / sim_width.clamp_min(1e-12)).tolist()
+    return result
+
+
+@dataclass
+class InvariantResult:
+    cells: torch.Tensor  # [G1, G2, ...] bool: the certified invariant cells
+    grid_lo: torch.Tensor
+    cell_size: torch.Tensor
+    area_fraction: float
+    iterations: int
+    time_s: float
+
+
+def invariant_set(layers, plant: ControlSystem, cells_per_dim: int, max_generators: int = 40,
+                  max_iterations: int = 1000) -> InvariantResult:
+    """The largest union of grid cells of X whose one-step successors (all disturbances) stay inside the union.
+
+    Each cell's successor box is over-approximated once; then cells whose successor box is not covered by the
+    remaining cells are removed until nothing changes. The remaining union S satisfies successors(S) within S,
+    so it is positively invariant (and inside X) for the closed loop.
+    """
+    start = time.perf_counter()
+    n = plant.state_dim
+    lo_x, hi_x = plant.safe_low.double(), plant.safe_high.double()
+    if not (lo_x.isfinite().all() and hi_x.isfinite().all()):
+        raise ValueError("an invariant set needs a bounded safe set X")
+    size = (hi_x - lo_x) / cells_per_dim
+    index = torch.stack(torch.meshgrid(*[torch.arange(cells_per_dim)] * n, indexing="ij"), -1).reshape(-1, n)
+    c_lo = lo_x + index * size
+    Z = closed_loop_step(layers, plant, Affine.from_box(c_lo, c_lo + size), max_generators)
+    s_lo, s_hi = Z.box()
+    inside = inside_X(plant, s_lo, s_hi)
+    # index range of the cells a successor box touches
+    first = torch.floor((s_lo - lo_x) / size).long().clamp(0, cells_per_dim - 1)
+    last = torch.ceil((s_hi - lo_x) / size).long().clamp(1, cells_per_dim) - 1
+    keep = inside.clone()
+    for iteration in range(1, max_iterations + 1):
+        grid = keep.reshape([cells_per_dim] * n).double()
+        covered = _all_kept(grid, first, last)
+        new_keep = keep & covered
+        if torch.equal(new_keep, keep):
+            break
+        keep = new_keep
+    return InvariantResult(keep.reshape([cells_per_dim] * n), lo_x, size, keep.double().mean().item(), iteration,
+                           time.perf_counter() - start)
+
+
+def _all_kept(grid: torch.Tensor, first: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+    """For each index box [first, last] (inclusive), whether every cell in it is kept: an n-D prefix-sum count."""
+    n = grid.ndim
+    csum = grid
+    for d in range(n):
+        csum = csum.cumsum(d)
+    csum = torch.nn.functional.pad(csum, [1, 0] * n)  # csum[i1+1, ...] = sum of grid[:i1+1, ...]
+    total = torch.zeros(first.shape[0], dtype=grid.dtype)
+    # inclusion-exclusion over the 2^n corners
+    for corner in range(2**n):
+        idx, sign = [], 1
+        for d in range(n):
+            if corner >> d & 1:
+                idx.append(first[:, d])
+                sign = -sign
+            else:
+                idx.append(last[:, d] + 1)
+        total += sign * csum[tuple(idx)]
+    count = (last - first + 1).prod(-1).to(grid.dtype)
+    return total >= count - 0.5

@@ -1,0 +1,149 @@
+"""Soundness of the verifiers: every bound must contain what sampling finds."""
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from torch import nn
+
+from cocktail.export import export_controller
+from cocktail.nets import MLPController, MLPSpec
+from cocktail.systems import ControlSystem
+from cocktail.verify import load_layers, verify_controllers
+from cocktail.verify.affine import Affine
+from cocktail.verify.bernstein import approximate, bernstein_eval, _grid
+from cocktail.verify.bounds import as_layers, crown, forward, ibp
+from cocktail.verify.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
+from cocktail.verify.reach import closed_loop_step, invariant_set, reach, simulate
+from conftest import make_cfg
+
+ACTS = {"relu": nn.ReLU, "tanh": nn.Tanh, "sigmoid": nn.Sigmoid}
+
+
+def random_net(seed, n_in, width, depth, act, n_out=1):
+    torch.manual_seed(seed)
+    layers, d = [], n_in
+    for _ in range(depth):
+        layers += [nn.Linear(d, width), ACTS[act]()]
+        d = width
+    layers.append(nn.Linear(d, n_out))
+    return as_layers(nn.Sequential(*layers))
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), n_in=st.integers(1, 4), width=st.integers(1, 24), depth=st.integers(1, 3),
+       act=st.sampled_from(sorted(ACTS)), scale=st.floats(0.01, 3.0))
+def test_crown_and_ibp_contain_the_network(seed, n_in, width, depth, act, scale):
+    layers = random_net(seed, n_in, width, depth, act, n_out=2)
+    g = torch.Generator().manual_seed(seed)
+    lo = torch.randn(8, n_in, generator=g, dtype=torch.float64) * 2
+    hi = lo + scale * torch.rand(8, n_in, generator=g, dtype=torch.float64)
+    x = lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * torch.rand(8, 500, n_in, generator=g, dtype=torch.float64)
+    y = forward(layers, x)
+    b = crown(layers, lo, hi)
+    lower = (b.A_l.unsqueeze(1) @ x.unsqueeze(-1)).squeeze(-1) + b.b_l.unsqueeze(1)
+    upper = (b.A_u.unsqueeze(1) @ x.unsqueeze(-1)).squeeze(-1) + b.b_u.unsqueeze(1)
+    assert (lower <= y + 1e-9).all() and (y <= upper + 1e-9).all()
+    i_lo, i_hi = ibp(layers, lo, hi)
+    assert (i_lo.unsqueeze(1) <= y + 1e-9).all() and (y <= i_hi.unsqueeze(1) + 1e-9).all()
+    c_lo, c_hi = b.concretize(lo, hi)
+    assert (c_lo.unsqueeze(1) <= y + 1e-9).all() and (y <= c_hi.unsqueeze(1) + 1e-9).all()
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), width=st.integers(2, 16), act=st.sampled_from(sorted(ACTS)))
+def test_lipschitz_bounds_are_ordered(seed, width, act):
+    layers = random_net(seed, 2, width, 2, act)
+    lo, hi = torch.tensor([-1.0, -1.0], dtype=torch.float64), torch.tensor([1.0, 1.0], dtype=torch.float64)
+    sampled = sampled_lower_bound(layers, lo, hi, samples=2000, seed=seed)
+    local = local_lipschitz(layers, lo[None], hi[None]).item()
+    assert sampled <= local * (1 + 1e-9) + 1e-12
+    assert local <= spectral_product(layers) * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("system", ["oscillator", "threed", "cartpole"])
+def test_affine_dynamics_contain_sampled_successors(system):
+    cfg = make_cfg(f"system={system}")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    g = torch.Generator().manual_seed(0)
+    n, K = plant.state_dim, 16
+    lo = plant.init_low.double() + (plant.init_high - plant.init_low).double() * torch.rand(K, n, generator=g) * 0.8
+    hi = lo + 0.1 * (plant.init_high - plant.init_low).double()
+    Z = Affine.from_box(lo, hi)
+    u = Affine(torch.full((K, 1), 3.0, dtype=torch.float64), torch.zeros(K, 1, n, dtype=torch.float64),
+               torch.ones(K, 1, dtype=torch.float64))
+    b_lo, b_hi = plant.dynamics(Z, u, plant.tau, **plant.params).box()
+    x = lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * torch.rand(K, 4000, n, generator=g, dtype=torch.float64)
+    us = 2.0 + 2.0 * torch.rand(K, 4000, 1, generator=g, dtype=torch.float64)
+    y = plant.dynamics(x, us, plant.tau, **plant.params)
+    assert (y >= b_lo.unsqueeze(1) - 1e-12).all() and (y <= b_hi.unsqueeze(1) + 1e-12).all()
+
+
+@pytest.mark.parametrize("system", ["oscillator", "threed"])
+def test_simulated_trajectories_stay_inside_the_reachable_sets(system):
+    cfg = make_cfg(f"system={system}")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = random_net(3, plant.state_dim, 16, 1, "relu")
+    lo = (plant.init_low * 0.1).double()
+    hi = lo + 0.05 * (plant.init_high - plant.init_low).double()
+    result = reach(layers, plant, lo, hi, steps=10, max_splits=0, samples=5000)
+    sims = result.simulated  # disturbance sampled
+    for t in range(11):
+        h_lo, h_hi = result.hull(t)
+        assert (sims[:, t] >= h_lo - 1e-9).all() and (sims[:, t] <= h_hi + 1e-9).all(), t
+    assert min(result.tightness) >= 1 - 1e-9
+
+
+def test_invariant_cells_really_map_into_the_set():
+    cfg = make_cfg("system=oscillator")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    # an LQR-like stabilising feedback gives a non-empty invariant set
+    lin = nn.Linear(2, 1).double()
+    with torch.no_grad():
+        lin.weight.copy_(torch.tensor([[-4.0, -6.0]]))
+        lin.bias.zero_()
+    result = invariant_set([lin], plant, cells_per_dim=32)
+    assert 0.2 < result.area_fraction <= 1.0
+    cells = result.cells
+    idx = cells.nonzero().double()
+    g = torch.Generator().manual_seed(0)
+    s = result.grid_lo + (idx.repeat_interleave(50, 0) + torch.rand(len(idx) * 50, 2, generator=g, dtype=torch.float64)) * result.cell_size
+    w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * plant.disturbance.double()
+    nxt = plant.dynamics(s, plant.clip_control(forward([lin], s)), plant.tau) + w
+    j = torch.floor((nxt - result.grid_lo) / result.cell_size).long()
+    assert ((j >= 0) & (j < 32)).all()
+    assert cells[j[:, 0], j[:, 1]].all()
+
+
+def test_bernstein_error_bound_holds():
+    layers = random_net(1, 2, 12, 1, "tanh")
+    lo, hi = torch.tensor([-1.0, -0.5], dtype=torch.float64), torch.tensor([1.0, 0.5], dtype=torch.float64)
+    result = approximate(layers, lo, hi, degree=4, target=10.0)  # one box
+    assert result.partitions == 1
+    from cocktail.verify.bernstein import _grid as grid
+    nodes = grid(lo[None], hi[None], 5)
+    coeffs = forward(layers, nodes)[..., 0]
+    x = lo + (hi - lo) * torch.rand(20_000, 2, dtype=torch.float64)
+    err = (forward(layers, x)[:, 0] - bernstein_eval(coeffs, lo[None], hi[None], x[None], 4)[0]).abs().max().item()
+    assert err <= result.epsilon
+    finer = approximate(layers, lo, hi, degree=4, target=result.epsilon / 4)
+    assert finer.partitions > 1 and finer.epsilon <= result.epsilon / 4
+
+
+def test_verify_an_onnx_file_end_to_end(tmp_path):
+    cfg = make_cfg("system=threed", "verifier=all", f"verifier.path={tmp_path / 'controllers' / 'k.onnx'}",
+                   "verifier.bernstein.max_partitions=64")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    torch.manual_seed(0)
+    net = MLPController(MLPSpec(3, 1, [10]))
+    with torch.no_grad():
+        net.net[-1].weight.mul_(0.1)
+    export_controller("k", net, cfg, plant, tmp_path)
+    onnx_layers = load_layers(tmp_path / "controllers" / "k.onnx")
+    x = torch.rand(50, 3, dtype=torch.float64) - 0.5
+    torch.testing.assert_close(forward(onnx_layers, x), forward(as_layers(net), x), atol=1e-6, rtol=0)
+    out = verify_controllers(cfg, tmp_path)
+    r = out["controllers"]["k"]
+    assert set(r) == {"lipschitz", "bernstein", "reach", "invariant"}
+    assert r["reach"]["verdict"] in ("Safe", "Unsafe", "Unknown")
+    assert (tmp_path / "verification.json").is_file() and (tmp_path / "figures" / "reach_k.png").is_file()
