@@ -28,6 +28,7 @@ from cocktail.experts.ddpg import save_expert, train_card, train_ddpg
 from cocktail.export import export_controller
 from cocktail.io import ArtefactError, load_json, save_json
 from cocktail.machine import machine
+from cocktail.nets import MLPController
 from cocktail.ppo import load_policy, train_policy
 from cocktail.report import markdown, write_report
 from cocktail.rollout import simulate, summarize, trajectory_metrics
@@ -46,7 +47,7 @@ def _fmt(metrics: dict) -> str:
     return ", ".join(f"{k} {v:.3f}" for k, v in metrics.items() if isinstance(v, float))
 
 
-def stage_plant(cfg: DictConfig, run_dir: Path, logger) -> dict:
+def stage_plant(cfg: DictConfig, run_dir: Path, logger, resume: bool = False) -> dict:
     """Build the plant and roll out the zero controller: a smoke check of a (new) plant."""
     env = _plant(cfg, cfg.eval.num_initial_states)
     zero = lambda s: torch.zeros(s.shape[0], env.control_dim)  # noqa: E731
@@ -56,7 +57,7 @@ def stage_plant(cfg: DictConfig, run_dir: Path, logger) -> dict:
     return summary
 
 
-def stage_experts(cfg: DictConfig, run_dir: Path, logger) -> dict:
+def stage_experts(cfg: DictConfig, run_dir: Path, logger, resume: bool = False) -> dict:
     """Train every selected expert that has a ``train`` section (DDPG) into ``run_dir/experts``."""
     results = {}
     for name, expert in cfg.expert.items():
@@ -74,22 +75,22 @@ def stage_experts(cfg: DictConfig, run_dir: Path, logger) -> dict:
     return results
 
 
-def stage_mix(cfg: DictConfig, run_dir: Path, logger, mode: str = "weights") -> dict:
+def stage_mix(cfg: DictConfig, run_dir: Path, logger, resume: bool = False, mode: str = "weights") -> dict:
     """Learn A_W (``mode="weights"``) or A_S (``mode="switch"``) with PPO into ``run_dir/mix`` or ``run_dir/switch``."""
     key = "mix" if mode == "weights" else "switch"
     experts = build_experts(cfg, run_dir)
-    _, stats = train_policy(cfg, experts, mode, cfg[key], run_dir / key, logger)
+    _, stats = train_policy(cfg, experts, mode, cfg[key], run_dir / key, logger, resume=resume)
     save_json({"method": "A_W" if mode == "weights" else "A_S", "experts": list(experts), **stats,
                "machine": machine()}, run_dir / key / "card.json")
     log.info("%s: best on evaluation %s (%.0f s)", key, _fmt(stats["best"]), stats["wall_time_s"])
     return {**stats["best"], "wall_time_s": stats["wall_time_s"]}
 
 
-def stage_switch(cfg: DictConfig, run_dir: Path, logger) -> dict:
-    return stage_mix(cfg, run_dir, logger, mode="switch")
+def stage_switch(cfg: DictConfig, run_dir: Path, logger, resume: bool = False) -> dict:
+    return stage_mix(cfg, run_dir, logger, resume, mode="switch")
 
 
-def stage_distill(cfg: DictConfig, run_dir: Path, logger) -> dict:
+def stage_distill(cfg: DictConfig, run_dir: Path, logger, resume: bool = False) -> dict:
     """Distil A_W into kappa_D (direct) and kappa* (``distill.robust``) from a saved replay buffer."""
     path = run_dir / "mix" / "best.pt"
     if not path.is_file():
@@ -105,6 +106,11 @@ def stage_distill(cfg: DictConfig, run_dir: Path, logger) -> dict:
         save_buffer(buffer, buffer_path)
     results = {}
     for method, loss in (("kappa_D", "direct"), ("kappa_star", cfg.distill.robust)):
+        if resume and (out / f"{method}.json").is_file():  # finished before the run was interrupted
+            MLPController.load(out / f"{method}.pt")  # refuses a corrupt checkpoint, naming it
+            results[method] = load_json(out / f"{method}.json")["evaluation"]
+            log.info("%s: reused from %s", method, out)
+            continue
         student, stats = train_student(buffer, cfg, loss, method, logger)
         metrics = evaluate_controller(student, cfg)
         card = {"method": method, "system": cfg.system.name, "seed": int(cfg.seed),
@@ -117,7 +123,7 @@ def stage_distill(cfg: DictConfig, run_dir: Path, logger) -> dict:
     return results
 
 
-def stage_evaluate(cfg: DictConfig, run_dir: Path, logger) -> dict:
+def stage_evaluate(cfg: DictConfig, run_dir: Path, logger, resume: bool = False) -> dict:
     """Every method, clean and under every attack, into ``results.json``; every controller exported."""
     out = evaluate_all(cfg, run_dir, logger)
     plant = _plant(cfg)
@@ -128,7 +134,7 @@ def stage_evaluate(cfg: DictConfig, run_dir: Path, logger) -> dict:
     return {"wall_time_s": out["wall_time_s"]}
 
 
-def stage_verify(cfg: DictConfig, run_dir: Path, logger) -> dict:
+def stage_verify(cfg: DictConfig, run_dir: Path, logger, resume: bool = False) -> dict:
     """The selected verifiers (``verifier=...``) on the students, into ``verification.json``."""
     if not cfg.verifier.kinds:
         log.info("verify: no verifier selected (verifier=none)")
@@ -137,7 +143,7 @@ def stage_verify(cfg: DictConfig, run_dir: Path, logger) -> dict:
     return {name: {k: v.get("time_s") for k, v in r.items()} for name, r in out["controllers"].items()}
 
 
-def stage_report(cfg: DictConfig, run_dir: Path, logger) -> dict:
+def stage_report(cfg: DictConfig, run_dir: Path, logger, resume: bool = False) -> dict:
     path = write_report(cfg, run_dir, load_methods(cfg, run_dir), logger)
     log.info("report: %s", path)
     return {"report": str(path)}
@@ -176,7 +182,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
             out[stage.value] = load_json(marker)
             log.info("%s: finished in an earlier run, reused (%s)", stage.value, marker)
             continue
-        out[stage.value] = STAGES[stage](cfg, run_dir, logger)
+        # inside stage=all a stage resumes its own partial work (checkpoints); a stage named explicitly starts afresh
+        out[stage.value] = STAGES[stage](cfg, run_dir, logger, resume=requested is Stage.all)
         save_json(out[stage.value], marker)
     if (run_dir / "results.json").is_file() and Stage.evaluate.value in out:
         print(markdown(load_json(run_dir / "results.json")).split("\n## Safe rate")[0])

@@ -34,6 +34,7 @@ from cocktail.systems import ControlSystem
 
 log = logging.getLogger(__name__)
 POLICY_KIND = "cocktail.mixing_policy"
+CHECKPOINT_KIND = "cocktail.ppo_checkpoint"
 
 
 def make_weights_net(n_obs: int, n_experts: int, mode: str, train: DictConfig) -> nn.Module:
@@ -87,9 +88,12 @@ def better(a: dict, b: dict | None) -> bool:
 
 def train_policy(
     cfg: DictConfig, experts: nn.ModuleDict, mode: str, train: DictConfig, out_dir: Path,
-    logger: Logger | None = None, progress: bool = True,
+    logger: Logger | None = None, progress: bool = True, resume: bool = True,
 ) -> tuple[MixedController, dict]:
-    """Train the mixing (``mode="weights"``) or switching (``mode="switch"``) policy; keep the best on evaluation."""
+    """Train the mixing (``mode="weights"``) or switching (``mode="switch"``) policy; keep the best on evaluation.
+
+    With ``resume``, a checkpoint left in ``out_dir`` by an interrupted run is continued; otherwise it is ignored.
+    """
     torch.manual_seed(cfg.seed)
     tag = "mix" if mode == "weights" else "switch"
     plant = ControlSystem(cfg.system, batch_size=train.num_envs, reward=cfg.reward, seed=cfg.seed)
@@ -111,11 +115,28 @@ def train_policy(
         storage=LazyTensorStorage(train.frames_per_batch), sampler=SamplerWithoutReplacement(),
         batch_size=train.minibatch_size,
     )
-    collector = Collector(env, actor, frames_per_batch=train.frames_per_batch,
-                          total_frames=iterations * train.frames_per_batch, auto_register_policy_transforms=False)
     controller = MixedController(weights_net, experts, mode, train.bound, plant.u_low, plant.u_high)
+    best, best_state, history, done_iterations = None, None, [], 0
+    checkpoint = out_dir / "checkpoint.pt"
+    if resume and checkpoint.is_file():  # a run killed mid-training resumes from its last checkpoint
+        ckpt = load_torch(checkpoint, kind=CHECKPOINT_KIND)
+        loss.load_state_dict(ckpt["loss"])
+        optim.load_state_dict(ckpt["optim"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        best, best_state, history = ckpt["best"], ckpt["best_state"], ckpt["history"]
+        done_iterations = ckpt["iteration"]
+        torch.set_rng_state(ckpt["rng"])
+        plant.rng.set_state(ckpt["plant_rng"])
+        log.info("%s: resuming from iteration %d of %d (%s)", tag, done_iterations, iterations, checkpoint)
+    collector = Collector(env, actor, frames_per_batch=train.frames_per_batch,
+                          total_frames=max(1, iterations - done_iterations) * train.frames_per_batch,
+                          auto_register_policy_transforms=False)
 
-    best, best_state, history = None, None, []
+    def save_checkpoint(iteration: int) -> None:
+        save_torch({"kind": CHECKPOINT_KIND, "iteration": iteration, "loss": loss.state_dict(),
+                    "optim": optim.state_dict(), "scheduler": scheduler.state_dict(), "best": best,
+                    "best_state": best_state, "history": history, "rng": torch.get_rng_state(),
+                    "plant_rng": plant.rng.get_state()}, checkpoint)
 
     def evaluate(frames: int) -> None:
         nonlocal best, best_state
@@ -129,9 +150,12 @@ def train_policy(
             save_policy(weights_net, mode, train, list(experts), out_dir / "best.pt", metrics)
 
     start = time.perf_counter()
-    evaluate(0)  # the initial policy is a candidate too (every weight init_weight, or a uniform choice)
-    bar = tqdm(total=iterations, desc=f"PPO {tag}", disable=not progress, leave=False)
-    for it, data in enumerate(collector):
+    if done_iterations == 0:
+        evaluate(0)  # the initial policy is a candidate too (every weight init_weight, or a uniform choice)
+    bar = tqdm(total=iterations, initial=done_iterations, desc=f"PPO {tag}", disable=not progress, leave=False)
+    for it, data in enumerate(collector, start=done_iterations):
+        if it >= iterations:
+            break
         with torch.no_grad():
             advantage(data)
         buffer.extend(data.reshape(-1))
@@ -157,11 +181,12 @@ def train_policy(
             logger.log_scalar(f"{tag}/lr", scheduler.get_last_lr()[0], step=frames)
         if (it + 1) % train.eval_every == 0 or it + 1 == iterations:
             evaluate(frames)
+            save_checkpoint(it + 1)
     bar.close()
     collector.shutdown()
     weights_net.load_state_dict(best_state)
     stats = {"wall_time_s": time.perf_counter() - start, "frames": iterations * train.frames_per_batch,
-             "best": best, "history": history}
+             "best": best, "history": history, "resumed_from_iteration": done_iterations}
     return controller.eval(), stats
 
 

@@ -85,3 +85,16 @@ def test_short_ppo_run_increases_the_return(tmp_path):
     after = evaluate_controller(trained, cfg)
     assert after["return"] > before["return"] + 5, (before, after)
     assert (tmp_path / "best.pt").is_file()
+
+
+def test_ppo_resumes_from_its_last_checkpoint(tmp_path):
+    base = ["system=oscillator", "eval.num_initial_states=50", "mix.frames_per_batch=1600", "mix.minibatch_size=400",
+            "mix.num_envs=32", "mix.eval_every=2", "mix.epochs=1"]
+    experts = oscillator_experts()
+    short = make_cfg(*base, "mix.total_frames=6400")  # 4 iterations, then "killed"
+    _, first = train_policy(short, experts, "weights", short.mix, tmp_path, progress=False)
+    assert first["resumed_from_iteration"] == 0 and (tmp_path / "checkpoint.pt").is_file()
+    longer = make_cfg(*base, "mix.total_frames=12800")  # the same run, restarted with its full budget
+    _, second = train_policy(longer, experts, "weights", longer.mix, tmp_path, progress=False)
+    assert second["resumed_from_iteration"] == 4
+    assert [h["frames"] for h in second["history"]] == [0, 3200, 6400, 9600, 12800]
