@@ -89,18 +89,22 @@ def figure_attack_control(cfg: DictConfig, methods: dict, attack_name: str = "fg
     plant = ControlSystem(cfg.system, batch_size=cfg.eval.num_initial_states, reward=cfg.reward, seed=cfg.seed)
     states = evaluation_states(plant, cfg)
     fig, ax = plt.subplots(figsize=(7, 3))
-    for name in ("kappa_D", "kappa_star"):
-        if name not in methods or attack_name not in cfg.attack:
-            continue
+    names = [n for n in ("kappa_D", "kappa_star") if n in methods and attack_name in cfg.attack]
+    # the first evaluation state from which both students are safe without attack: the same for both
+    both_safe = torch.ones(len(states), dtype=torch.bool)
+    for name in names:
+        both_safe &= trajectory_metrics(simulate(plant, as_policy(methods[name]), states))["safe"]
+    index = int(both_safe.nonzero()[0]) if both_safe.any() else 0
+    for name in names:
         attack = make_attack(cfg.attack[attack_name], eps, plant, seed=cfg.seed)
         traj = simulate(plant, as_policy(AttackedController(methods[name], attack)), states)
-        index = 0  # the first evaluation state, the same for both controllers
         u = traj["next", "u"][index, :, 0] / plant.u_high[0]
         u = u[alive_mask(traj)[index]]
         ax.plot(u.numpy(), label=_label(name))
     ax.set_xlabel("step t")
     ax.set_ylabel("u(t) / u_max")
-    ax.set_title(f"{cfg.system.name}: control under {attack_name}@{eps:g}")
+    start = ", ".join(f"{v:.2f}" for v in states[index].tolist())
+    ax.set_title(f"{cfg.system.name}: control under {attack_name}@{eps:g} from s(0) = ({start})")
     ax.legend()
     return fig
 
