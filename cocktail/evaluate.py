@@ -16,7 +16,7 @@ from cocktail.evaluation import (
     closed_loop_metrics,
     evaluation_states,
     sampled_lipschitz_lower_bound,
-    spectral_product,
+    controller_spectral_product,
 )
 from cocktail.experts import build_experts
 from cocktail.io import save_json, save_torch
@@ -70,7 +70,7 @@ def evaluate_all(cfg: DictConfig, run_dir: Path, logger=None, progress: bool = T
             bar.update()
         single = not isinstance(controller, MixedController)
         entry["lipschitz"] = {
-            "spectral_product": spectral_product(controller) if single else None,
+            "spectral_product": controller_spectral_product(controller) if single else None,
             "sampled_lower": sampled_lipschitz_lower_bound(controller, plant.init_low, plant.init_high)
             if single else None,
         }

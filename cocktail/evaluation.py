@@ -61,7 +61,7 @@ def closed_loop_metrics(controller: nn.Module, cfg: DictConfig, states: torch.Te
     return out
 
 
-def spectral_product(controller: nn.Module) -> float | None:
+def controller_spectral_product(controller: nn.Module) -> float | None:
     """The paper's L for a single network (product of spectral norms); exact for a linear controller."""
     if hasattr(controller, "lipschitz_spectral_product"):
         return controller.lipschitz_spectral_product()
@@ -75,6 +75,6 @@ def sampled_lipschitz_lower_bound(controller: nn.Module, low: torch.Tensor, high
     """max over samples of X0 of the spectral norm of the Jacobian du/ds: a lower bound on the Lipschitz constant."""
     if not getattr(controller, "differentiable", True):
         return None
-    s = sample_box(low, high, samples, torch.Generator().manual_seed(seed))
+    s = sample_box(low, high, samples, torch.Generator().manual_seed(seed)).to(low.dtype)
     jac = torch.func.vmap(torch.func.jacrev(lambda x: controller(x.unsqueeze(0)).squeeze(0)))(s)  # [N, m, n]
     return torch.linalg.matrix_norm(jac.detach(), ord=2).max().item()

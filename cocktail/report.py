@@ -133,6 +133,14 @@ def figure_phase_portrait(cfg: DictConfig, controller, name: str, max_lines: int
     return fig
 
 
+def png_bytes(fig) -> bytes:
+    """The figure as PNG bytes (written atomically by the caller); closes it."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return buf.getvalue()
+
+
 def write_report(cfg: DictConfig, run_dir: Path, methods: dict, logger=None) -> Path:
     """results.md and figures/*.png into the run dir (and the figures into TensorBoard)."""
     results = load_json(run_dir / "results.json")
@@ -143,12 +151,9 @@ def write_report(cfg: DictConfig, run_dir: Path, methods: dict, logger=None) -> 
     text = markdown(results) + "\n## Figures\n" + "".join(
         f"\n![{k}](figures/{k}.png)\n" for k in figures)
     for key, fig in figures.items():
-        buf = io.BytesIO()
-        fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-        save_bytes(buf.getvalue(), run_dir / "figures" / f"{key}.png")
         if logger is not None:
-            logger.experiment.add_figure(f"report/{key}", fig)  # closes the figure
-        plt.close(fig)
+            logger.experiment.add_figure(f"report/{key}", fig, close=False)
+        save_bytes(png_bytes(fig), run_dir / "figures" / f"{key}.png")
     return save_bytes(text.encode(), run_dir / "results.md")
 
 

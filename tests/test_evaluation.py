@@ -3,7 +3,12 @@ import math
 import numpy as np
 import torch
 
-from cocktail.evaluation import closed_loop_metrics, sampled_lipschitz_lower_bound, spectral_product, wilson_interval
+from cocktail.evaluation import (
+    closed_loop_metrics,
+    controller_spectral_product,
+    sampled_lipschitz_lower_bound,
+    wilson_interval,
+)
 from cocktail.experts import LinearController
 from cocktail.nets import MLPController, MLPSpec
 from conftest import make_cfg
@@ -44,9 +49,9 @@ def test_safe_rate_and_energy_equal_a_hand_computation():
 def test_lipschitz_figures_bracket_the_truth():
     torch.manual_seed(0)
     net = MLPController(MLPSpec(2, 1, [16, 16], "tanh"))
-    upper = spectral_product(net)
+    upper = controller_spectral_product(net)
     lower = sampled_lipschitz_lower_bound(net, torch.tensor([-2.0, -2.0]), torch.tensor([2.0, 2.0]))
     assert 0 < lower <= upper
     linear = LinearController(torch.tensor([[3.0, 4.0]]))
-    assert math.isclose(spectral_product(linear), 5.0, rel_tol=1e-9)
+    assert math.isclose(controller_spectral_product(linear), 5.0, rel_tol=1e-9)
     assert math.isclose(sampled_lipschitz_lower_bound(linear, torch.zeros(2) - 1, torch.ones(2)), 5.0, rel_tol=1e-5)

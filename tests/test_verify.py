@@ -147,3 +147,23 @@ def test_verify_an_onnx_file_end_to_end(tmp_path):
     assert set(r) == {"lipschitz", "bernstein", "reach", "invariant"}
     assert r["reach"]["verdict"] in ("Safe", "Unsafe", "Unknown")
     assert (tmp_path / "verification.json").is_file() and (tmp_path / "figures" / "reach_k.png").is_file()
+
+
+def test_verify_command_line_on_an_onnx_file(tmp_path):
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    cfg = make_cfg("system=oscillator")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    torch.manual_seed(0)
+    export_controller("student", MLPController(MLPSpec(2, 1, [8])), cfg, plant, tmp_path)
+    proc = subprocess.run(
+        [sys.executable, "-m", "cocktail.verify", "system=oscillator", "verifier=reach",
+         f"verifier.path={tmp_path / 'controllers' / 'student.onnx'}", "verifier.reach.steps=5",
+         "verifier.reach.init={low: [0.1, 0.1], high: [0.12, 0.12]}", f"hydra.run.dir={tmp_path / 'run'}"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = (tmp_path / "run" / "verification.json").read_text()
+    assert '"verdict"' in out and '"steps": 5' in out

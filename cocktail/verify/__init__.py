@@ -25,6 +25,7 @@ from torch import nn  # noqa: E402
 from cocktail.io import ArtefactError, save_bytes, save_json  # noqa: E402
 from cocktail.machine import machine  # noqa: E402
 from cocktail.nets import MLPController  # noqa: E402
+from cocktail.report import png_bytes  # noqa: E402
 from cocktail.systems import ControlSystem  # noqa: E402
 from cocktail.verify.bernstein import approximate  # noqa: E402
 from cocktail.verify.bounds import as_layers  # noqa: E402
@@ -110,8 +111,6 @@ def initial_box(cfg: DictConfig, plant: ControlSystem) -> tuple[torch.Tensor, to
 
 
 def _plot_reach(result, plant: ControlSystem, names, title: str) -> bytes:
-    import io
-
     fig, ax = plt.subplots(figsize=(5, 4))
     sims = result.simulated[:300]
     for path in sims:
@@ -124,15 +123,10 @@ def _plot_reach(result, plant: ControlSystem, names, title: str) -> bytes:
     ax.set_ylabel(names[1])
     ax.set_title(title)
     ax.autoscale()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return buf.getvalue()
+    return png_bytes(fig)
 
 
 def _plot_invariant(result, names, title: str) -> bytes:
-    import io
-
     fig, ax = plt.subplots(figsize=(4.5, 4.5))
     lo, size = result.grid_lo, result.cell_size
     extent = [lo[0].item(), (lo[0] + size[0] * result.cells.shape[0]).item(),
@@ -141,10 +135,7 @@ def _plot_invariant(result, names, title: str) -> bytes:
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
     ax.set_title(title)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return buf.getvalue()
+    return png_bytes(fig)
 
 
 def verify_layers(name: str, layers: list[nn.Module], cfg: DictConfig, plant: ControlSystem, out_dir: Path) -> dict:

@@ -6,18 +6,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from cocktail.evaluation import sampled_lipschitz_lower_bound
+from cocktail.nets import spectral_product
 from cocktail.verify.bounds import hidden_bounds
-
-
-def spectral_product(layers: list[nn.Module]) -> float:
-    """prod_i ||W_i||_2 (activations are 1-Lipschitz, sigmoid 1/4): the paper's L."""
-    bound = 1.0
-    for layer in layers:
-        if isinstance(layer, nn.Linear):
-            bound *= torch.linalg.matrix_norm(layer.weight.detach(), ord=2).item()
-        elif isinstance(layer, nn.Sigmoid):
-            bound *= 0.25
-    return bound
 
 
 def _derivative_range(layer: nn.Module, l: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -64,13 +55,4 @@ def local_lipschitz(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor)
 def sampled_lower_bound(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor, samples: int = 10_000,
                         seed: int = 0) -> float:
     """max over uniform samples of the box of ||du/ds||_2: a lower bound on the Lipschitz constant."""
-    g = torch.Generator().manual_seed(seed)
-    x = lo.double() + (hi - lo).double() * torch.rand(samples, lo.numel(), generator=g, dtype=torch.float64)
-
-    def f(s):
-        for layer in layers:
-            s = layer(s)
-        return s
-
-    jac = torch.func.vmap(torch.func.jacrev(lambda s: f(s.unsqueeze(0)).squeeze(0)))(x)
-    return torch.linalg.matrix_norm(jac.detach(), ord=2).max().item()
+    return sampled_lipschitz_lower_bound(nn.Sequential(*layers), lo.double(), hi.double(), samples, seed)
