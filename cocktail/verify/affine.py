@@ -29,6 +29,10 @@ class Affine:
         c, rad = (lo + hi) / 2, (hi - lo) / 2
         return cls(c, torch.diag_embed(rad), torch.zeros_like(c))
 
+    def select(self, mask: torch.Tensor) -> "Affine":
+        """The forms of the boxes where ``mask`` ([K] bool) holds."""
+        return Affine(self.c[mask], self.G[mask], self.r[mask])
+
     def radius(self) -> torch.Tensor:
         return self.G.abs().sum(-1) + self.r
 

@@ -65,13 +65,26 @@ class ReachResult:
 
 
 def _propagate(layers, plant, lo, hi, steps, max_generators):
+    """Per-step boxes of every initial box; a box whose reachable set leaves X is frozen there (inconclusive)."""
     Z = Affine.from_box(lo.double(), hi.double())
-    boxes, ok = [Z.box()], torch.ones(lo.shape[0], dtype=torch.bool)
+    cur_lo, cur_hi = Z.box()
+    boxes = [(cur_lo.clone(), cur_hi.clone())]
+    ok = torch.ones(lo.shape[0], dtype=torch.bool)
+    active = torch.arange(lo.shape[0])
     for _ in range(steps):
-        Z = closed_loop_step(layers, plant, Z, max_generators)
-        b = Z.box()
-        ok &= inside_X(plant, *b)
-        boxes.append(b)
+        if active.numel():
+            try:
+                Z = closed_loop_step(layers, plant, Z, max_generators)
+            except ValueError:  # the enclosure grew so wide that an operation became undefined (1/[-a, b])
+                ok[active] = False
+                active = active[:0]
+            else:
+                b_lo, b_hi = Z.box()
+                cur_lo[active], cur_hi[active] = b_lo, b_hi
+                inside = inside_X(plant, b_lo, b_hi)
+                ok[active[~inside]] = False
+                Z, active = Z.select(inside), active[inside]
+        boxes.append((cur_lo.clone(), cur_hi.clone()))
     return boxes, ok
 
 

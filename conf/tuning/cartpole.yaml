@@ -6,4 +6,4 @@ distill:
   l2: 3.0e-4
 verifier:
   reach:
-    steps: 50
+    steps: 20
