@@ -4,7 +4,7 @@ defaults:
   - system: oscillator
   - optional tuning: ${system}   # per-system hyper-parameters, conf/tuning/<system>.yaml
   - attack: [noise, fgsm, pgd, safety]   # every method is also evaluated clean
-  - verifier: none
+  - verifier: all      # lipschitz, bernstein, reach, invariant on kappa_D and kappa*; verifier=none skips
   - budget: default
   - _self_
 

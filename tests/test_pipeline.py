@@ -41,13 +41,20 @@ def test_smoke_pipeline_end_to_end(system, tmp_path):
     assert (run_dir / "figures" / "phase_kappa_star.png").stat().st_size > 1000
     assert any((run_dir / "tensorboard").rglob("events.out.tfevents.*"))
     assert (run_dir / "distill" / "buffer" / "buffer_metadata.json").is_file()
+    verification = json.loads((run_dir / "verification.json").read_text())
+    for student in ("kappa_D", "kappa_star"):
+        v = verification["controllers"][student]
+        assert v["reach"]["verdict"] in ("Safe", "Unsafe", "Unknown")
+        assert v["lipschitz"]["sampled_lower_X0"] <= v["lipschitz"]["certified_local_X0"] <= v["lipschitz"]["spectral_product"] + 1e-9
+        assert v["bernstein"]["epsilon"] > 0
+        assert ("area_fraction_of_X" in v["invariant"]) == (system != "cartpole")
 
     if system == "oscillator":  # a re-run into the same run dir reuses every finished stage
         before = (run_dir / "results.json").stat().st_mtime_ns
         again = cocktail(f"system={system}", "budget=smoke", f"hydra.run.dir={run_dir}")
         assert again.returncode == 0, again.stderr[-3000:]
         reused = (again.stdout + again.stderr).count("finished in an earlier run, reused")
-        assert reused == 6  # plant, mix, switch, distill, evaluate, report
+        assert reused == 7  # plant, mix, switch, distill, evaluate, verify, report
         assert (run_dir / "results.json").stat().st_mtime_ns == before
 
 

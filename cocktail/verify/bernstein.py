@@ -69,30 +69,40 @@ class BernsteinResult:
     reached_target: bool
 
 
+def error_bounds(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor, degree: int, points: int,
+                 chunk_points: int = 500_000) -> torch.Tensor:
+    """The sound error bound eps of the degree-d Bernstein approximation on each box ([K]), in memory-bounded chunks."""
+    per_box = points ** lo.shape[-1]
+    chunk = max(1, chunk_points // per_box)
+    out = []
+    with torch.no_grad():
+        for i in range(0, lo.shape[0], chunk):
+            b_lo, b_hi = lo[i:i + chunk], hi[i:i + chunk]
+            coeffs = forward(layers, _grid(b_lo, b_hi, degree + 1))[..., 0]
+            grid = _grid(b_lo, b_hi, points)
+            err = (forward(layers, grid)[..., 0] - bernstein_eval(coeffs, b_lo, b_hi, grid, degree)).abs()
+            cell_diag = ((b_hi - b_lo) / (points - 1)).norm(dim=-1)
+            lip = local_lipschitz(layers, b_lo, b_hi) + _derivative_bound(coeffs, b_lo, b_hi, degree)
+            out.append(err.amax(1) + lip * cell_diag / 2)
+    return torch.cat(out)
+
+
 def approximate(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor, degree: int, target: float,
                 max_partitions: int = 4096, grid_points: int | None = None) -> BernsteinResult:
     """Bernstein approximation of the network on [lo, hi] ([n]), partitioned until the error bound <= target."""
     start = time.perf_counter()
     points = grid_points or 2 * degree + 1
     boxes_lo, boxes_hi = lo.double().unsqueeze(0), hi.double().unsqueeze(0)
-    worst = float("inf")
-    with torch.no_grad():
-        while True:
-            nodes = _grid(boxes_lo, boxes_hi, degree + 1)
-            coeffs = forward(layers, nodes)[..., 0]
-            grid = _grid(boxes_lo, boxes_hi, points)
-            err = (forward(layers, grid)[..., 0] - bernstein_eval(coeffs, boxes_lo, boxes_hi, grid, degree)).abs()
-            cell_diag = ((boxes_hi - boxes_lo) / (points - 1)).norm(dim=-1)
-            lip = local_lipschitz(layers, boxes_lo, boxes_hi) + _derivative_bound(coeffs, boxes_lo, boxes_hi, degree)
-            eps = err.amax(1) + lip * cell_diag / 2
-            worst = eps.max().item()
-            bad = eps > target
-            if not bad.any() or len(boxes_lo) * 2 > max_partitions:
-                break
-            # bisect the failing boxes along every dimension at once (2^n children each)
-            keep_lo, keep_hi = boxes_lo[~bad], boxes_hi[~bad]
-            split_lo, split_hi = _bisect_all(boxes_lo[bad], boxes_hi[bad])
-            boxes_lo, boxes_hi = torch.cat([keep_lo, split_lo]), torch.cat([keep_hi, split_hi])
+    n = lo.numel()
+    while True:
+        eps = error_bounds(layers, boxes_lo, boxes_hi, degree, points)
+        bad = eps > target
+        if not bad.any() or len(boxes_lo) + int(bad.sum()) * (2**n - 1) > max_partitions:
+            break
+        # bisect the failing boxes along every dimension at once (2^n children each)
+        split_lo, split_hi = _bisect_all(boxes_lo[bad], boxes_hi[bad])
+        boxes_lo, boxes_hi = torch.cat([boxes_lo[~bad], split_lo]), torch.cat([boxes_hi[~bad], split_hi])
+    worst = eps.max().item()
     return BernsteinResult(worst, degree, len(boxes_lo), time.perf_counter() - start, target, worst <= target)
 
 

@@ -19,3 +19,11 @@ switch:
 distill:
   num_rollouts: 100
   steps: 300
+verifier:
+  bernstein:
+    max_partitions: 64
+  invariant:
+    cells: 16
+  reach:
+    samples: 1000
+    max_splits: 2
