@@ -130,3 +130,24 @@ def test_tiny_ddpg_run_improves_the_return():
     before, after = evaluate_controller(untrained, cfg), evaluate_controller(trained, cfg)
     assert stats["frames"] >= 12288
     assert after["return"] > before["return"] + 10, (before, after)
+
+
+ZOO_ENTRIES = [("oscillator", "ddpg_a"), ("oscillator", "ddpg_b"), ("threed", "ddpg_a"), ("cartpole", "ddpg_a"),
+               ("cartpole", "ddpg_b")]
+
+
+@pytest.mark.parametrize("system, name", ZOO_ENTRIES)
+def test_zoo_cards_are_reproduced_by_the_evaluation_code(system, name):
+    import json
+
+    from cocktail.config import ZOO
+
+    card = json.loads((ZOO / system / f"{name}.json").read_text())
+    assert card["system"] == system and card["name"] == name and card["seed"] == card["train"]["seed"]
+    cfg = make_cfg(f"system={system}")
+    _, plant = plant_of(system)
+    expert = build_expert(name, cfg.expert[name], plant)
+    metrics = evaluate_controller(expert, cfg)
+    assert metrics["safe_rate"] == pytest.approx(card["evaluation"]["safe_rate"], abs=1e-6)
+    assert metrics["energy"] == pytest.approx(card["evaluation"]["energy"], rel=1e-4)
+    assert metrics["lipschitz"] == pytest.approx(card["evaluation"]["lipschitz"], rel=1e-6)
