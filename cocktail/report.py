@@ -219,6 +219,47 @@ def aggregate_markdown_csv(table: dict) -> tuple[str, str]:
     return "".join(md), "\n".join(rows) + "\n"
 
 
+VERIFY_FIELDS = [
+    ("lipschitz", "spectral_product", "L spectral product", ".1f"),
+    ("lipschitz", "certified_local_X0", "L certified on X0", ".1f"),
+    ("lipschitz", "sampled_lower_X0", "L sampled on X0", ".1f"),
+    ("bernstein", "epsilon", "Bernstein eps", ".3f"),
+    ("bernstein", "partitions", "Bernstein partitions", ".0f"),
+    ("bernstein", "time_s", "Bernstein time (s)", ".2f"),
+    ("reach", "time_s", "reach time (s)", ".2f"),
+    ("reach", "partitions", "reach partitions", ".0f"),
+    ("invariant", "area_fraction_of_X", "invariant area / X", ".3f"),
+    ("invariant", "time_s", "invariant time (s)", ".2f"),
+]
+
+
+def verification_markdown(root: Path) -> str:
+    """Mean ± std over seeds of every verifier's figures, per system and student; verdicts listed per seed."""
+    table: dict = {}
+    for path in sorted(root.rglob("verification.json")):
+        v = load_json(path)
+        for name, res in v["controllers"].items():
+            entry = table.setdefault(v["system"], {}).setdefault(name, {"seeds": [], "verdicts": [], "tight": []})
+            entry["seeds"].append(v["seed"])
+            if "reach" in res:
+                entry["verdicts"].append(res["reach"]["verdict"])
+                entry["tight"].append(max(res["reach"]["tightness_final_width_over_simulated"]))
+            for group, key, label, _ in VERIFY_FIELDS:
+                entry.setdefault(label, []).append(res.get(group, {}).get(key))
+    out = []
+    for system, students in table.items():
+        names = list(students)
+        seeds = sorted(students[names[0]]["seeds"])
+        out.append(f"\n### {system} (seeds {seeds}, mean ± std)\n\n| | " + " | ".join(_label(n) for n in names)
+                   + " |\n|---|" + "---|" * len(names) + "\n")
+        for _, _, label, fmt in VERIFY_FIELDS:
+            out.append(f"| {label} | " + " | ".join(_cell(students[n][label], 1.0, fmt) for n in names) + " |\n")
+        out.append("| reach verdicts | " + " | ".join(", ".join(students[n]["verdicts"]) for n in names) + " |\n")
+        out.append("| reach tightness (max over dims) | "
+                   + " | ".join(_cell(students[n]["tight"], 1.0, ".2f") for n in names) + " |\n")
+    return "".join(out)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description="Aggregate every results.json under PATH (a run or multirun dir) into summary.md / summary.csv")
@@ -228,6 +269,9 @@ def main() -> None:
     if not table:
         raise SystemExit(f"no results.json under {args.path}")
     md, csv = aggregate_markdown_csv(table)
+    verification = verification_markdown(args.path)
+    if verification:
+        md += "\n## Verification\n" + verification
     save_bytes(md.encode(), args.path / "summary.md")
     save_bytes(csv.encode(), args.path / "summary.csv")
     print(md)
