@@ -275,7 +275,7 @@ def _require(ok: bool, key: str, message: str) -> None:
 def _validate_box(box: Box, key: str, dim: int) -> None:
     _require(len(box.low) == dim, f"{key}.low", f"expected {dim} values, got {len(box.low)}")
     _require(len(box.high) == dim, f"{key}.high", f"expected {dim} values, got {len(box.high)}")
-    for i, (lo, hi) in enumerate(zip(box.low, box.high)):
+    for i, (lo, hi) in enumerate(zip(box.low, box.high, strict=True)):
         _require(not (math.isnan(lo) or math.isnan(hi)), key, f"dimension {i} is NaN")
         _require(lo < hi, key, f"empty in dimension {i}: low={lo} >= high={hi}")
 
@@ -318,7 +318,7 @@ def validate_system(system: SystemConfig | DictConfig) -> None:
         )
     else:
         _require(
-            all(math.isfinite(lo) and math.isfinite(hi) for lo, hi in zip(system.safe.low, system.safe.high)),
+            all(math.isfinite(lo) and math.isfinite(hi) for lo, hi in zip(system.safe.low, system.safe.high, strict=True)),
             "system.attack_scale",
             "must be given when X is unbounded in some dimension",
         )

@@ -6,7 +6,6 @@ import logging
 import time
 from pathlib import Path
 
-import torch
 from omegaconf import DictConfig
 from torch import nn
 from tqdm import tqdm

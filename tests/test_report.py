@@ -1,4 +1,3 @@
-import json
 
 from cocktail.io import save_json
 from cocktail.report import aggregate, aggregate_markdown_csv, markdown

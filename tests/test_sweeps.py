@@ -5,7 +5,6 @@ import subprocess
 import sys
 
 import pytest
-import torch
 
 from cocktail.io import ArtefactError, load_json
 from cocktail.main import run

@@ -11,10 +11,10 @@ from cocktail.nets import MLPController, MLPSpec
 from cocktail.systems import ControlSystem
 from cocktail.verify import load_layers, verify_controllers
 from cocktail.verify.affine import Affine
-from cocktail.verify.bernstein import approximate, bernstein_eval, _grid
+from cocktail.verify.bernstein import approximate, bernstein_eval
 from cocktail.verify.bounds import as_layers, crown, forward, ibp
 from cocktail.verify.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
-from cocktail.verify.reach import closed_loop_step, invariant_set, reach, simulate
+from cocktail.verify.reach import invariant_set, reach
 from conftest import make_cfg
 
 ACTS = {"relu": nn.ReLU, "tanh": nn.Tanh, "sigmoid": nn.Sigmoid}

@@ -74,7 +74,7 @@ def train_ddpg(
     )
     start, frames = time.perf_counter(), 0
     bar = tqdm(total=train.total_frames, desc=f"DDPG {name}", disable=not progress, leave=False)
-    for i, data in enumerate(collector):
+    for data in collector:
         frames += data.numel()
         bar.update(data.numel())
         buffer.extend(data.reshape(-1))

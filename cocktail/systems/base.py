@@ -89,7 +89,7 @@ class ControlSystem(EnvBase):
     def _attack_scale(cfg: SystemConfig) -> list[float]:
         if cfg.attack_scale is not None:
             return list(cfg.attack_scale)
-        return [(hi - lo) / 2 for lo, hi in zip(cfg.safe.low, cfg.safe.high)]
+        return [(hi - lo) / 2 for lo, hi in zip(cfg.safe.low, cfg.safe.high, strict=True)]
 
     def _make_specs(self) -> None:
         B, n, m = *self.batch_size, self.state_dim, self.control_dim
