@@ -47,7 +47,7 @@ def test_p0_lambda0_is_direct_distillation():
     cfg = make_cfg("distill.steps=200", "distill.p=0", "distill.l2=0", "distill.delta=[0.2,0.2]")
     direct, _ = train_student(teacher_buffer(), cfg, "direct", "d", progress=False)
     fgsm, _ = train_student(teacher_buffer(), cfg, "fgsm_prob", "f", progress=False)
-    for (k, a), b in zip(direct.state_dict().items(), fgsm.state_dict().values(), strict=False):
+    for (k, a), b in zip(direct.state_dict().items(), fgsm.state_dict().values(), strict=True):
         assert torch.equal(a, b), k
     cfg_robust = make_cfg("distill.steps=200", "distill.p=1", "distill.l2=0", "distill.delta=[0.2,0.2]")
     robust, _ = train_student(teacher_buffer(), cfg_robust, "fgsm_prob", "r", progress=False)

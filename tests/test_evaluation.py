@@ -42,7 +42,7 @@ def test_safe_rate_and_energy_equal_a_hand_computation():
     m = closed_loop_metrics(controller, cfg, states.float())
     assert m["safe_rate"] == sum(safe) / len(safe)
     assert 0 < sum(safe) < len(safe), "the case should mix safe and unsafe trajectories"
-    expected_energy = np.mean([e for e, ok in zip(energy, safe, strict=False) if ok])
+    expected_energy = np.mean([e for e, ok in zip(energy, safe, strict=True) if ok])
     assert math.isclose(m["energy"], expected_energy, rel_tol=1e-4)
 
 

@@ -58,7 +58,7 @@ def test_step_matches_paper_equations(system):
     n = len(states[0])
     env = plant(system, len(states), 0, f"system.disturbance=[{','.join(['0.0'] * n)}]")
     nxt = step_from(env, states, [[u] for u in controls])
-    expected = np.array([by_hand(s, u) for s, u in zip(states, controls, strict=False)])
+    expected = np.array([by_hand(s, u) for s, u in zip(states, controls, strict=True)])
     np.testing.assert_allclose(nxt["state"].numpy(), expected, atol=1e-6, rtol=0)
     np.testing.assert_allclose(nxt["u"].numpy()[:, 0], controls, atol=0)
 
