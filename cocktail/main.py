@@ -87,6 +87,9 @@ def stage_mix(cfg: DictConfig, run_dir: Path, logger, resume: bool = False, mode
 
 
 def stage_switch(cfg: DictConfig, run_dir: Path, logger, resume: bool = False) -> dict:
+    if len(cfg.expert) < 2:
+        log.info("switch: A_S needs at least two experts to choose from; skipped")
+        return {"skipped": "fewer than two experts"}
     return stage_mix(cfg, run_dir, logger, resume, mode="switch")
 
 

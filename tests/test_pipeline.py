@@ -1,6 +1,7 @@
 """The whole pipeline end to end, through the real command line, at the smoke budget."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -67,3 +68,17 @@ def test_print_config():
 def test_bad_value_fails_at_start_up_naming_the_key(tmp_path):
     proc = cocktail("system.tau=-1", f"hydra.run.dir={tmp_path}")
     assert proc.returncode != 0 and "system.tau" in proc.stderr
+
+
+def test_user_plant_whole_pipeline(tmp_path):
+    example = ROOT / "docs" / "examples" / "user_plant"
+    proc = subprocess.run(
+        [sys.executable, "-m", "cocktail.main", "--config-dir", "conf", "system=pendulum", "expert=[lqr]",
+         "budget=smoke", f"hydra.run.dir={tmp_path}"],
+        cwd=example, env={**os.environ, "PYTHONPATH": str(example)}, capture_output=True, text=True,
+        timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert results["system"] == "pendulum"
+    assert {"expert:lqr", "A_W", "kappa_D", "kappa_star"} == set(results["methods"])
+    assert json.loads((tmp_path / "stages" / "switch.json").read_text())["skipped"]
