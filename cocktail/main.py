@@ -63,6 +63,12 @@ def stage_experts(cfg: DictConfig, run_dir: Path, logger, resume: bool = False) 
     for name, expert in cfg.expert.items():
         if expert.train is None:
             continue
+        card_path = run_dir / "experts" / f"{name}.json"
+        if resume and card_path.is_file():  # trained before the run was interrupted
+            MLPController.load(run_dir / "experts" / f"{name}.pt")  # refuses a corrupt checkpoint, naming it
+            results[name] = load_json(card_path)["evaluation"]
+            log.info("expert %s: reused from %s", name, card_path.parent)
+            continue
         actor, stats = train_ddpg(name, cfg, expert.train, logger)
         metrics = evaluate_controller(actor, cfg)
         card = train_card(name, cfg, expert.train, metrics, stats, actor)

@@ -151,3 +151,22 @@ def test_zoo_cards_are_reproduced_by_the_evaluation_code(system, name):
     assert metrics["safe_rate"] == pytest.approx(card["evaluation"]["safe_rate"], abs=1e-6)
     assert metrics["energy"] == pytest.approx(card["evaluation"]["energy"], rel=1e-4)
     assert metrics["lipschitz"] == pytest.approx(card["evaluation"]["lipschitz"], rel=1e-6)
+
+
+def test_experts_stage_trains_into_the_run_dir_and_resumes(tmp_path):
+    from cocktail.experts import build_experts
+    from cocktail.main import run
+
+    overrides = ["system=oscillator", "stage=experts", "expert=[ddpg_b,lqr]", "eval.num_initial_states=50",
+                 "expert.ddpg_b.train.total_frames=2048", "expert.ddpg_b.train.init_random_frames=1024",
+                 "expert.ddpg_b.train.frames_per_batch=512", "expert.ddpg_b.train.updates_per_batch=4"]
+    out = run(make_cfg(*overrides), tmp_path)["experts"]
+    assert set(out) == {"ddpg_b"} and (tmp_path / "experts" / "ddpg_b.pt").is_file()
+    experts = build_experts(make_cfg(*overrides), tmp_path)  # the run dir's expert wins over the zoo
+    zoo = build_experts(make_cfg(*overrides))
+    s = torch.rand(5, 2)
+    assert not torch.equal(experts["ddpg_b"](s), zoo["ddpg_b"](s))
+    # inside stage=all, a finished expert is reused rather than retrained
+    resumed = run(make_cfg(*[o for o in overrides if o != "stage=experts"], "stage=all", "experts.retrain=true",
+                           "budget=smoke", "eval.num_initial_states=20"), tmp_path)
+    assert resumed["experts"]["ddpg_b"] == out["ddpg_b"]
