@@ -12,6 +12,7 @@ from typing import Callable
 
 import torch
 from hydra.utils import get_method
+from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
@@ -61,7 +62,9 @@ class ControlSystem(EnvBase):
         validate_system(cfg)
         super().__init__(batch_size=torch.Size([batch_size]), device=device)
         self.cfg = cfg
-        self.reward_cfg = reward if reward is not None else RewardConfig()
+        # a plain dataclass: reading an OmegaConf node at every step costs more than the step itself
+        self.reward_cfg = RewardConfig(**OmegaConf.to_container(reward)) if isinstance(reward, DictConfig) else (
+            reward if reward is not None else RewardConfig())
         self.dynamics: Callable[..., torch.Tensor] = get_method(cfg.dynamics)
         self.params = {k: float(v) for k, v in cfg.params.items()}
         self.tau = float(cfg.tau)
