@@ -99,7 +99,7 @@ def _split(lo, hi):
     return torch.cat([lo, lo_right]), torch.cat([hi_left, hi])
 
 
-def simulate(layers, plant: ControlSystem, lo, hi, steps: int, samples: int, seed: int = 0) -> torch.Tensor:
+def sample_trajectories(layers, plant: ControlSystem, lo, hi, steps: int, samples: int, seed: int = 0) -> torch.Tensor:
     """Closed-loop trajectories from uniform samples of the box, disturbance sampled: [samples, steps + 1, n]."""
     g = torch.Generator().manual_seed(seed)
     s = sample_box(lo.double(), hi.double(), samples, g)
@@ -132,7 +132,7 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
         todo_lo, todo_hi = _split(todo_lo[~ok], todo_hi[~ok])
     merged = [(torch.cat([d[t][0] for d in done_boxes]), torch.cat([d[t][1] for d in done_boxes]))
               for t in range(steps + 1)]
-    sims = simulate(layers, plant, lo, hi, steps, samples, seed)
+    sims = sample_trajectories(layers, plant, lo, hi, steps, samples, seed)
     if safe:
         verdict = "Safe"
     else:
