@@ -98,6 +98,7 @@ class DDPGConfig:
     target_update: float = 0.005  # soft-update rate of the target networks
     lr_actor: float = 1e-3
     lr_critic: float = 1e-3
+    checkpoint_every: int = 50  # batches between training checkpoints (used when a stage=all run can resume)
     noise_sigma: float = 0.1  # exploration noise std, as a fraction of the control bound, annealed to 0.1x
     # Overrides of the top-level ``reward`` for this expert (experts differ by reward weights).
     reward: dict[str, float] = field(default_factory=dict)

@@ -10,6 +10,7 @@ A stage named explicitly (``stage=mix``) always runs.
 from __future__ import annotations
 
 import logging
+import shutil
 from dataclasses import asdict
 from pathlib import Path
 
@@ -69,7 +70,10 @@ def stage_experts(cfg: DictConfig, run_dir: Path, logger, resume: bool = False) 
             results[name] = load_json(card_path)["evaluation"]
             log.info("expert %s: reused from %s", name, card_path.parent)
             continue
-        actor, stats = train_ddpg(name, cfg, expert.train, logger)
+        checkpoint = run_dir / "experts" / f".{name}.checkpoint"
+        if not resume:
+            shutil.rmtree(checkpoint, ignore_errors=True)
+        actor, stats = train_ddpg(name, cfg, expert.train, logger, checkpoint=checkpoint)
         metrics = evaluate_controller(actor, cfg)
         card = train_card(name, cfg, expert.train, metrics, stats, actor)
         save_expert(actor, card, run_dir / "experts")

@@ -170,3 +170,16 @@ def test_experts_stage_trains_into_the_run_dir_and_resumes(tmp_path):
     resumed = run(make_cfg(*[o for o in overrides if o != "stage=experts"], "stage=all", "experts.retrain=true",
                            "budget=smoke", "eval.num_initial_states=20"), tmp_path)
     assert resumed["experts"]["ddpg_b"] == out["ddpg_b"]
+
+
+def test_ddpg_resumes_from_its_last_checkpoint(tmp_path):
+    base = ["system=oscillator", "expert=[ddpg_b]", "expert.ddpg_b.train.init_random_frames=1024",
+            "expert.ddpg_b.train.frames_per_batch=512", "expert.ddpg_b.train.updates_per_batch=4",
+            "expert.ddpg_b.train.checkpoint_every=2"]
+    short = make_cfg(*base, "expert.ddpg_b.train.total_frames=4096")  # then "killed"
+    _, first = train_ddpg("ddpg_b", short, short.expert.ddpg_b.train, progress=False, checkpoint=tmp_path)
+    assert first["resumed_from_frame"] == 0 and (tmp_path / "state.pt").is_file()
+    assert (tmp_path / "buffer" / "buffer_metadata.json").is_file()
+    longer = make_cfg(*base, "expert.ddpg_b.train.total_frames=8192")
+    _, second = train_ddpg("ddpg_b", longer, longer.expert.ddpg_b.train, progress=False, checkpoint=tmp_path)
+    assert second["resumed_from_frame"] == 4096 and second["frames"] == 8192

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -18,12 +19,13 @@ from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
 from cocktail.config import DDPGConfig, RewardConfig
-from cocktail.io import save_json
+from cocktail.io import load_torch, save_json, save_torch
 from cocktail.machine import machine
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.systems import ControlSystem
 
 log = logging.getLogger(__name__)
+CHECKPOINT_KIND = "cocktail.ddpg_checkpoint"
 
 
 def expert_reward(cfg: DictConfig, train: DDPGConfig) -> RewardConfig:
@@ -33,9 +35,14 @@ def expert_reward(cfg: DictConfig, train: DDPGConfig) -> RewardConfig:
 
 
 def train_ddpg(
-    name: str, cfg: DictConfig, train: DDPGConfig, logger: Logger | None = None, progress: bool = True
+    name: str, cfg: DictConfig, train: DDPGConfig, logger: Logger | None = None, progress: bool = True,
+    checkpoint: Path | None = None,
 ) -> tuple[MLPController, dict]:
-    """Train one DDPG actor on the batched plant; returns the actor and training statistics."""
+    """Train one DDPG actor on the batched plant; returns the actor and training statistics.
+
+    With ``checkpoint`` (a directory), the training state and the replay buffer are saved there every
+    ``train.checkpoint_every`` batches, and a training interrupted after a save continues from it.
+    """
     torch.manual_seed(train.seed)
     plant = ControlSystem(cfg.system, batch_size=train.num_envs, reward=expert_reward(cfg, train), seed=train.seed)
     n, m = plant.state_dim, plant.control_dim
@@ -64,17 +71,45 @@ def train_ddpg(
     opt_critic = torch.optim.Adam(loss.value_network_params.values(True, True), lr=train.lr_critic)
 
     buffer = ReplayBuffer(storage=LazyTensorStorage(train.buffer_size), batch_size=train.batch_size)
+    frames, resumed_from = 0, 0
+    state_path = checkpoint / "state.pt" if checkpoint is not None else None
+    if state_path is not None and state_path.is_file():
+        state = load_torch(state_path, kind=CHECKPOINT_KIND)
+        loss.load_state_dict(state["loss"])
+        opt_actor.load_state_dict(state["opt_actor"])
+        opt_critic.load_state_dict(state["opt_critic"])
+        noise.sigma.copy_(state["sigma"])
+        buffer.loads(checkpoint / "buffer")
+        torch.set_rng_state(state["rng"])
+        plant.rng.set_state(state["plant_rng"])
+        frames = resumed_from = state["frames"]
+        log.info("DDPG %s: resuming at frame %d of %d (%s)", name, frames, train.total_frames, checkpoint)
+
+    def save_checkpoint() -> None:
+        checkpoint.mkdir(parents=True, exist_ok=True)
+        tmp = checkpoint / ".buffer.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        buffer.dumps(tmp)
+        shutil.rmtree(checkpoint / "buffer", ignore_errors=True)
+        tmp.rename(checkpoint / "buffer")  # the state below is written last: it is what marks the pair complete
+        save_torch({"kind": CHECKPOINT_KIND, "frames": frames, "loss": loss.state_dict(),
+                    "opt_actor": opt_actor.state_dict(), "opt_critic": opt_critic.state_dict(),
+                    "sigma": noise.sigma.clone(), "rng": torch.get_rng_state(), "plant_rng": plant.rng.get_state()},
+                   state_path)
+
     collector = Collector(
         plant,
         explore,
         frames_per_batch=train.frames_per_batch,
-        total_frames=train.total_frames,
-        init_random_frames=train.init_random_frames,
+        total_frames=max(train.frames_per_batch, train.total_frames - frames),
+        init_random_frames=max(0, train.init_random_frames - frames),
         auto_register_policy_transforms=False,  # the policy is state-feedback: it needs no InitTracker
     )
-    start, frames = time.perf_counter(), 0
-    bar = tqdm(total=train.total_frames, desc=f"DDPG {name}", disable=not progress, leave=False)
+    start, batches = time.perf_counter(), 0
+    bar = tqdm(total=train.total_frames, initial=frames, desc=f"DDPG {name}", disable=not progress, leave=False)
     for data in collector:
+        if frames >= train.total_frames:
+            break
         frames += data.numel()
         bar.update(data.numel())
         buffer.extend(data.reshape(-1))
@@ -97,9 +132,14 @@ def train_ddpg(
             logger.log_scalar(f"experts/{name}/loss_actor", losses["loss_actor"].item(), step=frames)
             logger.log_scalar(f"experts/{name}/loss_value", losses["loss_value"].item(), step=frames)
         collector.update_policy_weights_()
+        batches += 1
+        if state_path is not None and batches % train.checkpoint_every == 0:
+            save_checkpoint()
     bar.close()
     collector.shutdown()
-    stats = {"frames": frames, "wall_time_s": time.perf_counter() - start}
+    if state_path is not None:
+        save_checkpoint()
+    stats = {"frames": frames, "wall_time_s": time.perf_counter() - start, "resumed_from_frame": resumed_from}
     return actor_net.eval(), stats
 
 
