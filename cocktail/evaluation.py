@@ -29,10 +29,9 @@ def as_policy(controller: nn.Module) -> TensorDictModule:
 
 
 def evaluate_controller(controller: nn.Module, cfg: DictConfig, seed: int = 0) -> dict[str, float]:
-    """Safe rate and energy of ``controller`` on the evaluation set (plant seeded by ``seed``)."""
-    plant = ControlSystem(cfg.system, batch_size=cfg.eval.num_initial_states, reward=cfg.reward, seed=seed)
-    states = evaluation_states(plant, cfg)
-    metrics = summarize(trajectory_metrics(simulate(plant, as_policy(controller), states)))
+    """:func:`closed_loop_metrics` on the fixed evaluation set, plus L for a single network."""
+    plant = ControlSystem(cfg.system, batch_size=cfg.eval.num_initial_states, reward=cfg.reward)
+    metrics = closed_loop_metrics(controller, cfg, evaluation_states(plant, cfg), seed=seed)
     if hasattr(controller, "lipschitz_spectral_product"):
         metrics["lipschitz"] = controller.lipschitz_spectral_product()
     return metrics

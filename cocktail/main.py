@@ -23,7 +23,7 @@ from torchrl.record.loggers import TensorboardLogger
 from cocktail.config import ZOO, Stage, register, validate
 from cocktail.distill import collect_teacher_data, load_buffer, save_buffer, train_student
 from cocktail.evaluate import evaluate_all, load_methods
-from cocktail.evaluation import as_policy, evaluate_controller, evaluation_states
+from cocktail.evaluation import evaluate_controller
 from cocktail.experts import build_experts
 from cocktail.experts.ddpg import save_expert, train_card, train_ddpg
 from cocktail.export import export_controller
@@ -32,7 +32,6 @@ from cocktail.machine import machine
 from cocktail.nets import MLPController
 from cocktail.ppo import load_policy, train_policy
 from cocktail.report import markdown, write_report
-from cocktail.rollout import simulate, summarize, trajectory_metrics
 from cocktail.systems import ControlSystem
 from cocktail.verify import verify_controllers
 
@@ -50,9 +49,8 @@ def _fmt(metrics: dict) -> str:
 
 def stage_plant(cfg: DictConfig, run_dir: Path, logger, resume: bool = False) -> dict:
     """Build the plant and roll out the zero controller: a smoke check of a (new) plant."""
-    env = _plant(cfg, cfg.eval.num_initial_states)
-    zero = lambda s: torch.zeros(s.shape[0], env.control_dim)  # noqa: E731
-    summary = summarize(trajectory_metrics(simulate(env, as_policy(zero), evaluation_states(env, cfg))))
+    m = len(cfg.system.control.low)
+    summary = evaluate_controller(lambda s: torch.zeros(s.shape[0], m), cfg, seed=cfg.seed)
     log.info("%s: zero controller on %d initial states: %s", cfg.system.name, cfg.eval.num_initial_states,
              _fmt(summary))
     return summary

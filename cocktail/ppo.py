@@ -144,7 +144,8 @@ def train_policy(
         history.append({"frames": frames, **metrics})
         if logger is not None:
             for k, v in metrics.items():
-                logger.log_scalar(f"{tag}/eval/{k}", v, step=frames)
+                if isinstance(v, float):
+                    logger.log_scalar(f"{tag}/eval/{k}", v, step=frames)
         if better(metrics, best):
             best, best_state = metrics, {k: v.clone() for k, v in weights_net.state_dict().items()}
             save_policy(weights_net, mode, train, list(experts), out_dir / "best.pt", metrics)
