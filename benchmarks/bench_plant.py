@@ -18,7 +18,7 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
 from cocktail.config import register
-from cocktail.evaluation import as_policy
+from cocktail.metrics import as_policy
 from cocktail.experts import LinearController
 from cocktail.machine import machine
 from cocktail.systems import ControlSystem, sample_box

@@ -16,7 +16,10 @@ from typing import Callable
 import torch
 from torch import nn
 
-KINDS = ("none", "noise", "fgsm", "pgd", "safety")
+from cocktail.registry import Registry
+
+# kind -> factory(box, plant, seed, cfg) for ``conf/attack/<name>.yaml``'s ``kind``
+ATTACKS = Registry("attack kind")
 
 
 def input_gradient(fn: Callable[..., torch.Tensor], x: torch.Tensor, context: tuple[torch.Tensor, ...],
@@ -145,17 +148,18 @@ class AttackedController(nn.Module):
             return self.controller(state + delta)
 
 
+ATTACKS.register("none", lambda box, plant, seed, cfg: NoAttack(box, seed), label="clean", doc="no perturbation")
+ATTACKS.register("noise", lambda box, plant, seed, cfg: UniformNoise(box, seed), label="noise",
+                 doc=UniformNoise.__doc__.split("\n")[0])
+ATTACKS.register("fgsm", lambda box, plant, seed, cfg: OutputDeviation(box, seed, steps=1, start=cfg.start),
+                 label="FGSM", doc="one sign-gradient step on the output deviation (the paper's)")
+ATTACKS.register("pgd", lambda box, plant, seed, cfg: OutputDeviation(box, seed, steps=cfg.steps, start=1.0),
+                 label="PGD", doc="k projected sign-gradient steps on the output deviation")
+ATTACKS.register("safety", lambda box, plant, seed, cfg: SafetyAttack(
+    box, plant, seed, steps=cfg.steps, horizon=cfg.horizon, start=cfg.start), label="closed-loop safety",
+    doc="sign-gradient ascent through the plant on the distance to X's boundary")
+
+
 def make_attack(cfg, eps: float, plant, seed: int = 0) -> Attack:
     """An attack from its config (``conf/attack/*.yaml``) at budget ``eps`` (a fraction of the attack scale)."""
-    box = eps * plant.attack_scale
-    if cfg.kind == "none":
-        return NoAttack(box, seed)
-    if cfg.kind == "noise":
-        return UniformNoise(box, seed)
-    if cfg.kind == "fgsm":
-        return OutputDeviation(box, seed, steps=1, start=cfg.start)
-    if cfg.kind == "pgd":
-        return OutputDeviation(box, seed, steps=cfg.steps, start=1.0)
-    if cfg.kind == "safety":
-        return SafetyAttack(box, plant, seed, steps=cfg.steps, horizon=cfg.horizon, start=cfg.start)
-    raise ValueError(f"unknown attack kind {cfg.kind!r}: expected one of {KINDS}")
+    return ATTACKS[cfg.kind].entry(eps * plant.attack_scale, plant, seed, cfg)

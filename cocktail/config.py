@@ -124,7 +124,7 @@ class ExpertConfig:
 class PPOConfig:
     """PPO for the mixing policy (``mix``, A_W) and the switching policy (``switch``, A_S)."""
 
-    loss: str = "klpen"  # "klpen": the paper's ratio * A - beta * KL; "clip": PPO-clip
+    loss: str = "klpen"  # cocktail.ppo.LOSSES: "klpen" (the paper's ratio * A - beta * KL) or "clip" (PPO-clip)
     hidden: list[int] = field(default_factory=lambda: [64, 64])
     activation: str = "tanh"
     bound: float = 2.0  # A_B: each weight in [-A_B, A_B] (the authors' release uses 2)
@@ -152,7 +152,7 @@ class PPOConfig:
 class DistillConfig:
     """Robust distillation of A_W into a student MLP (kappa_D: ``direct``; kappa*: ``robust``)."""
 
-    robust: str = "fgsm_prob"  # the loss of kappa*: "fgsm_prob" (the paper's) or "pgd"
+    robust: str = "fgsm_prob"  # the loss of kappa*, from cocktail.distill.LOSSES: "fgsm_prob" (the paper's), "pgd"
     hidden: list[int] = field(default_factory=lambda: [25])
     activation: str = "relu"
     spectral_norm: bool = False  # Lipschitz-bounded layers (beyond the paper)
@@ -185,7 +185,7 @@ class Stage(str, Enum):
 class AttackConfig:
     """A perturbation of the observed state (``conf/attack/``); eps is a fraction of ``system.attack_scale``."""
 
-    kind: str = MISSING  # none | noise | fgsm | pgd | safety
+    kind: str = MISSING  # a kind of cocktail.attacks.ATTACKS: none | noise | fgsm | pgd | safety
     eps: list[float] = field(default_factory=lambda: [0.1, 0.15])
     steps: int = 1  # gradient steps (pgd, safety)
     horizon: int = 5  # safety: closed-loop steps looked ahead
@@ -220,7 +220,7 @@ class VerifierConfig:
     """Formal verification of single-network controllers (``conf/verifier/``: none, lipschitz, bernstein, reach,
     invariant, all)."""
 
-    kinds: list[str] = field(default_factory=list)
+    kinds: list[str] = field(default_factory=list)  # names of cocktail.verify.run.VERIFIERS
     controllers: list[str] = field(default_factory=lambda: ["kappa_D", "kappa_star"])  # methods of the run dir
     path: Optional[str] = None  # or one controller file (.onnx or .pt) to verify instead
     reach: ReachConfig = field(default_factory=ReachConfig)
@@ -237,7 +237,9 @@ class EvalConfig:
 @dataclass
 class ExpertsStageConfig:
     retrain: bool = False  # stage=all: train the neural experts instead of loading the zoo
-    install: bool = False  # stage=experts: also write the trained experts into the package zoo
+    # stage=experts: also write the trained experts (checkpoint + card) here, e.g. cocktail/zoo/<system> of a source
+    # checkout to update the shipped zoo; None writes them to the run dir only
+    install_dir: Optional[str] = None
 
 
 @dataclass
@@ -326,7 +328,13 @@ def validate_system(system: SystemConfig | DictConfig) -> None:
 
 
 def validate(cfg: DictConfig) -> None:
-    """Validate a composed config; raises :class:`ConfigError` naming the key."""
+    """Validate a composed config; raises :class:`ConfigError` naming the key.
+
+    Choices (attack kinds, losses, verifiers) are checked against their registries, the one list of each.
+    """
+    from cocktail.attacks import ATTACKS
+    from cocktail.verify.run import VERIFIERS
+
     validate_system(cfg.system)
     _require(cfg.num_threads > 0, "num_threads", "must be > 0")
     _require(cfg.eval.num_initial_states > 0, "eval.num_initial_states", "must be > 0")
@@ -338,8 +346,8 @@ def validate(cfg: DictConfig) -> None:
     for key in ("mix", "switch"):
         validate_ppo(cfg[key], key)
     validate_distill(cfg.distill, len(cfg.system.state_names))
-    kinds = {"lipschitz", "bernstein", "reach", "invariant"}
-    _require(set(cfg.verifier.kinds) <= kinds, "verifier.kinds", f"must be among {sorted(kinds)}")
+    for kind in cfg.verifier.kinds:
+        VERIFIERS.check(kind, "verifier.kinds", ConfigError)
     _require(cfg.verifier.reach.steps > 0, "verifier.reach.steps", "must be > 0")
     _require(0 < cfg.verifier.reach.init_frac <= 1, "verifier.reach.init_frac", "must be in (0, 1]")
     _require(cfg.verifier.bernstein.degree > 0, "verifier.bernstein.degree", "must be > 0")
@@ -349,15 +357,16 @@ def validate(cfg: DictConfig) -> None:
         _validate_box(cfg.verifier.reach.init, "verifier.reach.init", len(cfg.system.state_names))
     for name, attack in cfg.attack.items():
         key = f"attack.{name}"
-        _require(attack.kind in ("none", "noise", "fgsm", "pgd", "safety"), f"{key}.kind",
-                 f"must be none, noise, fgsm, pgd or safety, got {attack.kind!r}")
+        ATTACKS.check(attack.kind, f"{key}.kind", ConfigError)
         _require(len(attack.eps) > 0 and all(e >= 0 for e in attack.eps), f"{key}.eps", "needs budgets >= 0")
         _require(attack.steps > 0 and attack.horizon > 0, f"{key}.steps", "steps and horizon must be > 0")
         _require(0 <= attack.start <= 1, f"{key}.start", "is a fraction of the box, in [0, 1]")
 
 
 def validate_distill(d, n: int) -> None:
-    _require(d.robust in ("fgsm_prob", "pgd"), "distill.robust", f"must be 'fgsm_prob' or 'pgd', got {d.robust!r}")
+    from cocktail.distill import LOSSES
+
+    LOSSES.check(d.robust, "distill.robust", ConfigError)
     _require(d.activation in ("relu", "tanh", "sigmoid"), "distill.activation", "must be relu, tanh or sigmoid")
     _require(len(d.hidden) > 0 and all(h > 0 for h in d.hidden), "distill.hidden", "needs positive layer widths")
     _require(0 <= d.p <= 1, "distill.p", f"is a probability, got {d.p}")
@@ -370,7 +379,9 @@ def validate_distill(d, n: int) -> None:
 
 
 def validate_ppo(t, key: str) -> None:
-    _require(t.loss in ("klpen", "clip"), f"{key}.loss", f"must be 'klpen' or 'clip', got {t.loss!r}")
+    from cocktail.ppo import LOSSES
+
+    LOSSES.check(t.loss, f"{key}.loss", ConfigError)
     _require(t.lr_schedule in ("linear", "constant"), f"{key}.lr_schedule", "must be 'linear' or 'constant'")
     _require(t.activation in ("relu", "tanh", "sigmoid"), f"{key}.activation", "must be relu, tanh or sigmoid")
     _require(t.bound > 0, f"{key}.bound", "A_B must be > 0")

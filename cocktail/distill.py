@@ -3,7 +3,7 @@
 A separate trainer, not part of the PPO loop: it reads a TorchRL replay buffer of (state, teacher control) pairs
 collected from closed-loop rollouts of A_W, and fits a student with one of these losses (``distill.robust``):
 
-* ``direct``: MSE to the teacher (kappa_D);
+* ``mse``: MSE to the teacher (kappa_D);
 * ``fgsm_prob`` (the paper's, kappa*): with probability p a minibatch is replaced by its FGSM perturbation
   ``s + Delta * sign(grad_s MSE(student(s), u))`` (an ascent step on the loss), plus ``lambda * ||q||^2``;
 * ``pgd``: k steps of projected sign-gradient ascent from a random start in the Delta-box, plus the L2 term.
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 import time
 from pathlib import Path
 
@@ -28,14 +27,18 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
-from cocktail.evaluation import as_policy
+from cocktail.checkpoint import atomic_dir, seeded
 from cocktail.io import ArtefactError
+from cocktail.keys import KEYS
+from cocktail.metrics import as_policy
 from cocktail.nets import MLPController, MLPSpec
+from cocktail.registry import Registry
 from cocktail.rollout import alive_mask, simulate
 from cocktail.systems import ControlSystem, sample_box
 
 log = logging.getLogger(__name__)
-LOSSES = ("direct", "fgsm_prob", "pgd")
+# A loss is the inputs a minibatch is fitted on (clean or adversarial) and whether the L2 term is added.
+LOSSES = Registry("distillation loss")
 
 
 class ObservationNoise(nn.Module):
@@ -50,47 +53,40 @@ class ObservationNoise(nn.Module):
         return self.controller(state + noise * self.scale)
 
 
-def perturbation_box(cfg: DictConfig, plant: ControlSystem) -> torch.Tensor:
+def perturbation_box(d: DictConfig, plant: ControlSystem) -> torch.Tensor:
     """Delta: ``distill.delta`` if given, else ``distill.delta_frac`` times the attack scale, per dimension."""
-    if cfg.distill.delta is not None:
-        return torch.tensor(list(cfg.distill.delta), dtype=torch.float32)
-    return cfg.distill.delta_frac * plant.attack_scale
+    if d.delta is not None:
+        return torch.tensor(list(d.delta), dtype=torch.float32)
+    return d.delta_frac * plant.attack_scale
 
 
-def collect_teacher_data(teacher: nn.Module, cfg: DictConfig) -> ReplayBuffer:
+def collect_teacher_data(teacher: nn.Module, d: DictConfig, plant: ControlSystem) -> ReplayBuffer:
     """(state, teacher control) pairs along A_W's closed-loop trajectories from sampled initial states.
 
     With ``distill.noisy_rollouts`` as many rollouts again run with uniform observation noise in the Delta-box,
     so the data also covers the neighbourhood of the nominal trajectories. The label is always the teacher's
-    control at the *true* visited state. Only states before a trajectory leaves X are kept.
+    control at the *true* visited state. Only states before a trajectory leaves X are kept. ``plant`` is batched
+    over ``d.num_rollouts`` trajectories.
     """
-    d = cfg.distill
-    plant = ControlSystem(cfg.system, batch_size=d.num_rollouts, reward=cfg.reward, seed=d.seed)
     g = torch.Generator().manual_seed(d.seed)
     behaviours = [teacher]
     if d.noisy_rollouts:
-        behaviours.append(ObservationNoise(teacher, perturbation_box(cfg, plant), g))
+        behaviours.append(ObservationNoise(teacher, perturbation_box(d, plant), g))
     states = []
     for behaviour in behaviours:
         traj = simulate(plant, as_policy(behaviour), sample_box(plant.init_low, plant.init_high, d.num_rollouts, g))
-        states.append(traj["state"][alive_mask(traj)])
+        states.append(traj[KEYS.state][alive_mask(traj)])
     states = torch.cat(states)
     with torch.no_grad():
-        data = TensorDict({"state": states, "u": teacher(states)}, batch_size=[len(states)])
+        data = TensorDict({KEYS.state: states, KEYS.u: teacher(states)}, batch_size=[len(states)])
     buffer = ReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=d.batch_size)
     buffer.extend(data)
     return buffer
 
 
 def save_buffer(buffer: ReplayBuffer, path: Path) -> None:
-    """Write the buffer's storage atomically: dump into a temp dir, then rename it into place."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    shutil.rmtree(tmp, ignore_errors=True)
-    buffer.dumps(tmp)
-    if path.exists():
-        shutil.rmtree(path)
-    tmp.rename(path)
+    """Write the buffer's storage atomically (it appears complete or not at all)."""
+    atomic_dir(path, buffer.dumps)
 
 
 def load_buffer(path: Path, batch_size: int) -> ReplayBuffer:
@@ -105,8 +101,7 @@ def load_buffer(path: Path, batch_size: int) -> ReplayBuffer:
     return buffer
 
 
-def make_student(cfg: DictConfig, plant: ControlSystem) -> nn.Module:
-    d = cfg.distill
+def make_student(d: DictConfig, plant: ControlSystem) -> MLPController:
     spec = MLPSpec(plant.state_dim, plant.control_dim, list(d.hidden), d.activation, spectral_norm=d.spectral_norm)
     return MLPController(spec)
 
@@ -130,42 +125,55 @@ def pgd_step(student: nn.Module, s: torch.Tensor, u: torch.Tensor, delta: torch.
     return (s + offset).detach()
 
 
+@LOSSES.register("mse", label="MSE", l2=False)
+def clean_inputs(student, s, u, delta, d, generator):
+    """MSE to the teacher on the visited states (kappa_D)."""
+    return s
+
+
+@LOSSES.register("fgsm_prob", label="probabilistic FGSM + L2", l2=True)
+def fgsm_prob_inputs(student, s, u, delta, d, generator):
+    """The paper's: with probability p the minibatch is replaced by its FGSM perturbation, plus lambda ||q||^2."""
+    return fgsm_step(student, s, u, delta) if torch.rand((), generator=generator) < d.p else s
+
+
+@LOSSES.register("pgd", label="PGD + L2", l2=True)
+def pgd_inputs(student, s, u, delta, d, generator):
+    """k steps of projected sign-gradient ascent from a random start, plus lambda ||q||^2."""
+    return pgd_step(student, s, u, delta, d.pgd_steps, generator)
+
+
 def l2_penalty(student: nn.Module) -> torch.Tensor:
     return sum(p.square().sum() for p in student.parameters())
 
 
-def train_student(buffer: ReplayBuffer, cfg: DictConfig, robust: str, tag: str, logger: Logger | None = None,
-                  progress: bool = True) -> tuple[nn.Module, dict]:
-    """Fit a student to the buffer's teacher labels with loss ``robust`` (``direct``, ``fgsm_prob``, ``pgd``)."""
-    if robust not in LOSSES:
-        raise ValueError(f"unknown distillation loss {robust!r}: expected one of {LOSSES}")
-    d = cfg.distill
-    torch.manual_seed(d.seed)
-    plant = ControlSystem(cfg.system, batch_size=1, reward=cfg.reward)
-    student = make_student(cfg, plant)
-    delta = perturbation_box(cfg, plant)
-    optim = torch.optim.Adam(student.parameters(), lr=d.lr)
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=d.steps, eta_min=0.05 * d.lr)
-    g = torch.Generator().manual_seed(d.seed)
-    lam = 0.0 if robust == "direct" else d.l2
-    start = time.perf_counter()
-    for step in tqdm(range(d.steps), desc=f"distill {tag}", disable=not progress, leave=False):
-        batch = buffer.sample()
-        s, u = batch["state"], batch["u"]
-        if robust == "fgsm_prob" and torch.rand((), generator=g) < d.p:
-            s = fgsm_step(student, s, u, delta)
-        elif robust == "pgd":
-            s = pgd_step(student, s, u, delta, d.pgd_steps, g)
-        fit = nn.functional.mse_loss(student(s), u)
-        loss = fit + lam * l2_penalty(student) if lam else fit
-        optim.zero_grad()
-        loss.backward()
-        optim.step()
-        scheduler.step()
-        if logger is not None and step % 200 == 0:
-            logger.log_scalar(f"distill/{tag}/mse", fit.item(), step=step)
+def train_student(buffer: ReplayBuffer, d: DictConfig, plant: ControlSystem, loss: str, tag: str,
+                  logger: Logger | None = None, progress: bool = True) -> tuple[MLPController, dict]:
+    """Fit a student to the buffer's teacher labels with the registered loss ``loss`` (``mse``, ``fgsm_prob``,
+    ``pgd``); ``plant`` gives the dimensions and the attack scale."""
+    inputs = LOSSES[loss]
+    with seeded(d.seed):  # the student's initialisation and the buffer's sampler draw from the global RNG
+        student = make_student(d, plant)
+        delta = perturbation_box(d, plant)
+        optim = torch.optim.Adam(student.parameters(), lr=d.lr)
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=d.steps, eta_min=0.05 * d.lr)
+        g = torch.Generator().manual_seed(d.seed)
+        lam = d.l2 if inputs.extra["l2"] else 0.0
+        start = time.perf_counter()
+        for step in tqdm(range(d.steps), desc=f"distill {tag}", disable=not progress, leave=False):
+            batch = buffer.sample()
+            s, u = batch[KEYS.state], batch[KEYS.u]
+            s = inputs.entry(student, s, u, delta, d, g)
+            fit = nn.functional.mse_loss(student(s), u)
+            objective = fit + lam * l2_penalty(student) if lam else fit
+            optim.zero_grad()
+            objective.backward()
+            optim.step()
+            scheduler.step()
+            if logger is not None and step % 200 == 0:
+                logger.log_scalar(f"distill/{tag}/mse", fit.item(), step=step)
     with torch.no_grad():
         data = buffer[:]
-        mse = nn.functional.mse_loss(student(data["state"]), data["u"]).item()
-    return student.eval(), {"wall_time_s": time.perf_counter() - start, "train_mse": mse, "loss": robust,
+        mse = nn.functional.mse_loss(student(data[KEYS.state]), data[KEYS.u]).item()
+    return student.eval(), {"wall_time_s": time.perf_counter() - start, "train_mse": mse, "loss": loss,
                             "pairs": len(buffer)}

@@ -19,6 +19,7 @@ from torch.nn.utils import parametrize
 
 from cocktail.config import to_container
 from cocktail.io import load_torch, save_bytes, save_torch
+from cocktail.systems import clip_box
 
 log = logging.getLogger(__name__)
 EXPORT_KIND = "cocktail.exported_controller"
@@ -34,7 +35,7 @@ class Clipped(nn.Module):
         self.register_buffer("u_high", torch.as_tensor(u_high, dtype=torch.float32).clone())
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        return torch.maximum(torch.minimum(self.controller(state), self.u_high), self.u_low)
+        return clip_box(self.controller(state), self.u_low, self.u_high)
 
 
 def frozen(controller: nn.Module) -> nn.Module:

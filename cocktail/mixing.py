@@ -15,6 +15,9 @@ from torch import nn
 from torchrl.data import Bounded, Composite, OneHot, Unbounded
 from torchrl.envs.transforms import Transform
 
+from cocktail.keys import KEYS, Keys
+from cocktail.systems import clip_box
+
 MODES = ("weights", "switch")
 
 
@@ -25,8 +28,7 @@ def expert_controls(experts: nn.ModuleDict, observation: torch.Tensor) -> torch.
 
 def mix(weights: torch.Tensor, controls: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
     """The paper's Eq. (5): ``clip(sum_i a_i * kappa_i(s), U_inf, U_sup)``."""
-    u = (weights.unsqueeze(-1) * controls).sum(-2)
-    return torch.maximum(torch.minimum(u, high), low)
+    return clip_box((weights.unsqueeze(-1) * controls).sum(-2), low, high)
 
 
 class MixingTransform(Transform):
@@ -34,19 +36,36 @@ class MixingTransform(Transform):
 
     Args:
         experts: the expert modules, states ``[B, n]`` to controls ``[B, m]``.
+        u_low, u_high: the control bound U that the mixture is clipped to.
         mode: ``"weights"`` (bounded weights, A_W) or ``"switch"`` (one-hot choice, A_S).
         bound: A_B, the bound on each weight in ``"weights"`` mode.
+        keys: the tensordict keys read and written (``observation``, ``expert_u``, ``action``).
+
+    Example:
+        >>> import torch
+        >>> from torch import nn
+        >>> from torchrl.envs import TransformedEnv
+        >>> from cocktail.experts import LinearController
+        >>> experts = nn.ModuleDict({"a": LinearController(torch.tensor([[1.0, 1.0]])),
+        ...                          "b": LinearController(torch.tensor([[0.0, 2.0]]))})
+        >>> env = TransformedEnv(plant, MixingTransform(experts, plant.u_low, plant.u_high))  # doctest: +SKIP
+        >>> env.action_spec.shape  # doctest: +SKIP
+        torch.Size([8, 2])
     """
 
-    def __init__(self, experts: nn.ModuleDict, mode: str = "weights", bound: float = 2.0):
+    def __init__(self, experts: nn.ModuleDict, u_low: torch.Tensor, u_high: torch.Tensor, mode: str = "weights",
+                 bound: float = 2.0, keys: Keys = KEYS):
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if mode == "weights" and not bound > 0:
             raise ValueError(f"the weight bound A_B must be > 0, got {bound}")
-        super().__init__(in_keys=["observation"], out_keys=["expert_u"], in_keys_inv=["action"])
+        super().__init__(in_keys=[keys.observation], out_keys=[keys.expert_u], in_keys_inv=[keys.action])
         self.experts = experts
         self.mode = mode
         self.bound = float(bound)
+        self.keys = keys
+        self.register_buffer("u_low", torch.as_tensor(u_low, dtype=torch.float32).clone())
+        self.register_buffer("u_high", torch.as_tensor(u_high, dtype=torch.float32).clone())
 
     @property
     def num_experts(self) -> int:
@@ -54,7 +73,7 @@ class MixingTransform(Transform):
 
     def _write_expert_controls(self, td: TensorDictBase) -> TensorDictBase:
         with torch.no_grad():  # the experts are fixed; PPO only learns the weights
-            return td.set("expert_u", expert_controls(self.experts, td["observation"]))
+            return td.set(self.keys.expert_u, expert_controls(self.experts, td[self.keys.observation]))
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
         return self._write_expert_controls(next_tensordict)
@@ -63,13 +82,13 @@ class MixingTransform(Transform):
         return self._write_expert_controls(tensordict_reset)
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        base = self.parent.base_env
-        u = mix(tensordict["action"].to(torch.float32), tensordict["expert_u"], base.u_low, base.u_high)
-        return tensordict.set("action", u)
+        k = self.keys
+        u = mix(tensordict[k.action].to(torch.float32), tensordict[k.expert_u], self.u_low, self.u_high)
+        return tensordict.set(k.action, u)
 
     def transform_action_spec(self, action_spec):
         # Called with the full action Composite: replace its "action" leaf by the weights' spec.
-        leaf = action_spec["action"] if isinstance(action_spec, Composite) else action_spec
+        leaf = action_spec[self.keys.action] if isinstance(action_spec, Composite) else action_spec
         shape = (*leaf.shape[:-1], self.num_experts)
         if self.mode == "switch":
             weights = OneHot(self.num_experts, shape=shape, dtype=torch.int64)
@@ -78,12 +97,12 @@ class MixingTransform(Transform):
         if not isinstance(action_spec, Composite):
             return weights
         action_spec = action_spec.clone()
-        action_spec["action"] = weights
+        action_spec[self.keys.action] = weights
         return action_spec
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        m = observation_spec["u"].shape[-1]
-        observation_spec["expert_u"] = Unbounded((*observation_spec.shape, self.num_experts, m))
+        m = self.u_high.shape[-1]
+        observation_spec[self.keys.expert_u] = Unbounded((*observation_spec.shape, self.num_experts, m))
         return observation_spec
 
 
@@ -94,6 +113,8 @@ class MixedController(nn.Module):
     ``A_B * tanh(loc)`` for A_W, the arg-max one-hot for A_S. This is the controller that evaluation, attacks
     and distillation use, so all of them see the same deterministic policy.
     """
+
+    mixture = True  # not a single network: no Lipschitz product, not verifiable by CROWN
 
     def __init__(self, weights_net: nn.Module, experts: nn.ModuleDict, mode: str, bound: float, u_low, u_high):
         super().__init__()

@@ -11,9 +11,10 @@ import logging
 import math
 import time
 from pathlib import Path
+from typing import Callable
 
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.collectors import Collector
@@ -26,15 +27,25 @@ from torchrl.objectives.value import GAE
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
-from cocktail.evaluation import evaluate_controller
+from cocktail.checkpoint import Checkpoint, seeded
 from cocktail.io import load_torch, save_torch
+from cocktail.keys import KEYS
 from cocktail.mixing import MixedController, MixingTransform
 from cocktail.nets import ACTIVATIONS
+from cocktail.registry import Registry
 from cocktail.systems import ControlSystem
 
 log = logging.getLogger(__name__)
 POLICY_KIND = "cocktail.mixing_policy"
 CHECKPOINT_KIND = "cocktail.ppo_checkpoint"
+Selector = Callable[[nn.Module], dict]  # a controller -> its metrics on the validation states
+
+LOSSES = Registry("PPO loss")
+LOSSES.register("klpen", lambda actor, critic, train, **common: KLPENPPOLoss(
+    actor, critic, beta=train.beta, dtarg=train.kl_target, **common), label="KL-penalised PPO",
+    doc="the paper's objective: ratio * A - beta * KL, beta adapted toward kl_target")
+LOSSES.register("clip", lambda actor, critic, train, **common: ClipPPOLoss(
+    actor, critic, clip_epsilon=train.clip_epsilon, **common), label="PPO-clip", doc="PPO's clipped surrogate")
 
 
 def make_weights_net(n_obs: int, n_experts: int, mode: str, train: DictConfig) -> nn.Module:
@@ -55,30 +66,25 @@ def make_actor(weights_net: nn.Module, env, mode: str, train: DictConfig) -> Pro
     if mode == "weights":
         module = TensorDictModule(
             nn.Sequential(weights_net, NormalParamExtractor(scale_mapping=f"biased_softplus_{train.init_std}")),
-            in_keys=["observation"], out_keys=["loc", "scale"],
+            in_keys=[KEYS.observation], out_keys=["loc", "scale"],
         )
         return ProbabilisticActor(
             module, in_keys=["loc", "scale"], spec=env.action_spec, distribution_class=TanhNormal,
             distribution_kwargs={"low": -train.bound, "high": train.bound}, return_log_prob=True,
         )
-    module = TensorDictModule(weights_net, in_keys=["observation"], out_keys=["logits"])
+    module = TensorDictModule(weights_net, in_keys=[KEYS.observation], out_keys=["logits"])
     return ProbabilisticActor(
         module, in_keys=["logits"], spec=env.action_spec, distribution_class=OneHotCategorical, return_log_prob=True
     )
 
 
 def make_loss(actor, critic, train: DictConfig):
-    common = dict(entropy_coeff=train.entropy_coeff, critic_coeff=train.critic_coeff,
-                  loss_critic_type="l2", normalize_advantage=True)
-    if train.loss == "klpen":
-        return KLPENPPOLoss(actor, critic, beta=train.beta, dtarg=train.kl_target, **common)
-    if train.loss == "clip":
-        return ClipPPOLoss(actor, critic, clip_epsilon=train.clip_epsilon, **common)
-    raise ValueError(f"unknown PPO loss {train.loss!r}: expected 'klpen' or 'clip'")
+    return LOSSES[train.loss].entry(actor, critic, train, entropy_coeff=train.entropy_coeff,
+                                    critic_coeff=train.critic_coeff, loss_critic_type="l2", normalize_advantage=True)
 
 
 def better(a: dict, b: dict | None) -> bool:
-    """Model selection on the evaluation set: higher safe rate, then lower energy."""
+    """Model selection: higher safe rate, then lower energy."""
     if b is None:
         return True
     if a["safe_rate"] != b["safe_rate"]:
@@ -87,23 +93,27 @@ def better(a: dict, b: dict | None) -> bool:
 
 
 def train_policy(
-    cfg: DictConfig, experts: nn.ModuleDict, mode: str, train: DictConfig, out_dir: Path,
-    logger: Logger | None = None, progress: bool = True, resume: bool = True,
+    plant: ControlSystem, experts: nn.ModuleDict, mode: str, train: DictConfig, out_dir: Path, select: Selector,
+    seed: int = 0, logger: Logger | None = None, progress: bool = True, resume: bool = True,
 ) -> tuple[MixedController, dict]:
-    """Train the mixing (``mode="weights"``) or switching (``mode="switch"``) policy; keep the best on evaluation.
+    """Train the mixing (``mode="weights"``) or switching (``mode="switch"``) policy on ``plant`` (batched over the
+    parallel environments); keep the iterate that ``select`` (metrics on validation states) ranks best.
 
     With ``resume``, a checkpoint left in ``out_dir`` by an interrupted run is continued; otherwise it is ignored.
     """
-    torch.manual_seed(cfg.seed)
+    with seeded(seed):
+        return _train_policy(plant, experts, mode, train, out_dir, select, logger, progress, resume)
+
+
+def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress, resume):
     tag = "mix" if mode == "weights" else "switch"
-    plant = ControlSystem(cfg.system, batch_size=train.num_envs, reward=cfg.reward, seed=cfg.seed)
-    env = TransformedEnv(plant, MixingTransform(experts, mode, train.bound))
+    env = TransformedEnv(plant, MixingTransform(experts, plant.u_low, plant.u_high, mode, train.bound))
     weights_net = make_weights_net(plant.state_dim, len(experts), mode, train)
     actor = make_actor(weights_net, env, mode, train)
     critic = ValueOperator(
         MLP(in_features=plant.state_dim, out_features=1, num_cells=list(train.hidden),
             activation_class=ACTIVATIONS[train.activation]),
-        in_keys=["observation"],
+        in_keys=[KEYS.observation],
     )
     advantage = GAE(gamma=train.gamma, lmbda=train.lmbda, value_network=critic, average_gae=False)
     loss = make_loss(actor, critic, train)
@@ -117,35 +127,32 @@ def train_policy(
     )
     controller = MixedController(weights_net, experts, mode, train.bound, plant.u_low, plant.u_high)
     best, best_state, history, done_iterations = None, None, [], 0
-    checkpoint = out_dir / "checkpoint.pt"
-    if resume and checkpoint.is_file():  # a run killed mid-training resumes from its last checkpoint
-        ckpt = load_torch(checkpoint, kind=CHECKPOINT_KIND)
+    checkpoint = Checkpoint(out_dir / "checkpoint.pt", CHECKPOINT_KIND)
+    if resume and checkpoint.exists():  # a run killed mid-training resumes from its last checkpoint
+        ckpt = checkpoint.load(generators={"plant": plant.rng})
         loss.load_state_dict(ckpt["loss"])
         optim.load_state_dict(ckpt["optim"])
         scheduler.load_state_dict(ckpt["scheduler"])
         best, best_state, history = ckpt["best"], ckpt["best_state"], ckpt["history"]
         done_iterations = ckpt["iteration"]
-        torch.set_rng_state(ckpt["rng"])
-        plant.rng.set_state(ckpt["plant_rng"])
-        log.info("%s: resuming from iteration %d of %d (%s)", tag, done_iterations, iterations, checkpoint)
+        log.info("%s: resuming from iteration %d of %d (%s)", tag, done_iterations, iterations, checkpoint.path)
     collector = Collector(env, actor, frames_per_batch=train.frames_per_batch,
                           total_frames=max(1, iterations - done_iterations) * train.frames_per_batch,
                           auto_register_policy_transforms=False)
 
     def save_checkpoint(iteration: int) -> None:
-        save_torch({"kind": CHECKPOINT_KIND, "iteration": iteration, "loss": loss.state_dict(),
-                    "optim": optim.state_dict(), "scheduler": scheduler.state_dict(), "best": best,
-                    "best_state": best_state, "history": history, "rng": torch.get_rng_state(),
-                    "plant_rng": plant.rng.get_state()}, checkpoint)
+        checkpoint.save({"iteration": iteration, "loss": loss.state_dict(), "optim": optim.state_dict(),
+                         "scheduler": scheduler.state_dict(), "best": best, "best_state": best_state,
+                         "history": history}, generators={"plant": plant.rng})
 
     def evaluate(frames: int) -> None:
         nonlocal best, best_state
-        metrics = evaluate_controller(controller, cfg, seed=cfg.seed)
+        metrics = select(controller)
         history.append({"frames": frames, **metrics})
         if logger is not None:
             for k, v in metrics.items():
                 if isinstance(v, float):
-                    logger.log_scalar(f"{tag}/eval/{k}", v, step=frames)
+                    logger.log_scalar(f"{tag}/validation/{k}", v, step=frames)
         if better(metrics, best):
             best, best_state = metrics, {k: v.clone() for k, v in weights_net.state_dict().items()}
             save_policy(weights_net, mode, train, list(experts), out_dir / "best.pt", metrics)
@@ -178,7 +185,7 @@ def train_policy(
                 if v.numel() == 1:
                     logger.log_scalar(f"{tag}/{k}", v.item(), step=frames)
             for i, name in enumerate(experts):
-                logger.log_scalar(f"{tag}/weight/{name}", data["action"][..., i].float().mean().item(), step=frames)
+                logger.log_scalar(f"{tag}/weight/{name}", data[KEYS.action][..., i].float().mean().item(), step=frames)
             logger.log_scalar(f"{tag}/lr", scheduler.get_last_lr()[0], step=frames)
         if (it + 1) % train.eval_every == 0 or it + 1 == iterations:
             evaluate(frames)
@@ -193,8 +200,6 @@ def train_policy(
 
 def save_policy(weights_net: nn.Module, mode: str, train: DictConfig, expert_names: list[str], path: Path,
                 metrics: dict | None = None) -> Path:
-    from omegaconf import OmegaConf
-
     return save_torch({
         "kind": POLICY_KIND, "mode": mode, "experts": expert_names, "state_dict": weights_net.state_dict(),
         "train": OmegaConf.to_container(train, resolve=True), "metrics": metrics,
@@ -203,8 +208,6 @@ def save_policy(weights_net: nn.Module, mode: str, train: DictConfig, expert_nam
 
 def load_policy(path: Path, experts: nn.ModuleDict, plant: ControlSystem) -> MixedController:
     """Rebuild A_W or A_S from ``save_policy``'s checkpoint around the given experts."""
-    from omegaconf import OmegaConf
-
     ckpt = load_torch(path, kind=POLICY_KIND)
     if ckpt["experts"] != list(experts):
         raise ValueError(f"{path} was trained with experts {ckpt['experts']}, but the run selects {list(experts)}")

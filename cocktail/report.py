@@ -7,35 +7,25 @@ dir) into ``summary.md`` and ``summary.csv``: mean and standard deviation over s
 from __future__ import annotations
 
 import argparse
-import io
 import logging
 from pathlib import Path
 
-import matplotlib
+import torch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
-from omegaconf import DictConfig  # noqa: E402
-
-from cocktail.attacks import AttackedController, make_attack  # noqa: E402
-from cocktail.evaluation import as_policy, evaluation_states  # noqa: E402
-from cocktail.io import load_json, save_bytes  # noqa: E402
-from cocktail.rollout import alive_mask, simulate, trajectory_metrics  # noqa: E402
-from cocktail.systems import ControlSystem  # noqa: E402
+from cocktail.attacks import AttackedController, make_attack
+from cocktail.io import load_json, save_bytes
+from cocktail.methods import label as _label
+from cocktail.methods import order as _order
+from cocktail.metrics import as_policy
+from cocktail.plots import control_signals, phase_portrait, png_bytes
+from cocktail.rollout import alive_mask, simulate, trajectory_metrics
+from cocktail.systems import ControlSystem
 
 log = logging.getLogger(__name__)
-ORDER = ["A_S", "A_W", "kappa_D", "kappa_star"]
-LABEL = {"A_S": "A_S", "A_W": "A_W", "kappa_D": "κ_D", "kappa_star": "κ*"}
-
-
-def _label(name: str) -> str:
-    return LABEL.get(name, name.replace("expert:", ""))
 
 
 def _methods(results: dict) -> list[str]:
-    names = list(results["methods"])
-    return [n for n in names if n.startswith("expert:")] + [n for n in ORDER if n in names]
+    return _order(results["methods"])
 
 
 def _num(v, fmt: str) -> str:
@@ -47,7 +37,7 @@ def energy_key(results: dict) -> str:
     return "energy_normalised" if "energy_normalised" in any_clean else "energy"
 
 
-def markdown(results: dict) -> str:
+def markdown(results: dict, tables: tuple[str, ...] = ("I", "II", "attacks")) -> str:
     """Table I (S_r, e, L of every method), Table II (kappa_D vs kappa* under attack), and every setting."""
     methods, ek = _methods(results), energy_key(results)
     unit = " (/ unit)" if ek == "energy_normalised" else ""
@@ -55,7 +45,10 @@ def markdown(results: dict) -> str:
     rows = {
         "S_r (%)": [_num(100 * results["methods"][m]["clean"]["safe_rate"], ".1f") for m in methods],
         f"e{unit}": [_num(results["methods"][m]["clean"][ek], ".1f") for m in methods],
-        "L (spectral product)": [_num(results["methods"][m]["lipschitz"]["spectral_product"], ".1f") for m in methods],
+        "L (spectral product, u in physical units)": [
+            _num(results["methods"][m]["lipschitz"]["spectral_product"], ".1f") for m in methods],
+        "L (spectral product, u / u_max: the paper's unit)": [
+            _num(results["methods"][m]["lipschitz"].get("spectral_product_normalised"), ".2f") for m in methods],
         "L (sampled lower bound)": [_num(results["methods"][m]["lipschitz"]["sampled_lower"], ".1f") for m in methods],
     }
     out = [f"# Results: {results['system']}, seed {results['seed']}\n",
@@ -64,13 +57,15 @@ def markdown(results: dict) -> str:
            "## Table I: clean\n", head + "".join(f"| {k} | " + " | ".join(v) + " |\n" for k, v in rows.items())]
     attacks = results["attacks"]
     pair = [m for m in ("kappa_D", "kappa_star") if m in results["methods"]]
-    if pair and attacks:
+    if "II" in tables and pair and attacks:
         out.append("\n## Table II: κ_D against κ* under attack and noise (S_r % / e)\n")
         out.append("| setting | " + " | ".join(_label(m) for m in pair) + " |\n|---|" + "---|" * len(pair) + "\n")
         for a in attacks:
             cells = [f"{_num(100 * results['methods'][m][a]['safe_rate'], '.1f')} / "
                      f"{_num(results['methods'][m][a][ek], '.1f')}" for m in pair]
             out.append(f"| {a} | " + " | ".join(cells) + " |\n")
+    if "attacks" not in tables:
+        return "".join(out)
     out.append("\n## Safe rate (%) of every method in every setting, and the worst case over attacks\n")
     out.append("| method | clean | " + " | ".join(attacks) + " | worst |\n|---|---|" + "---|" * (len(attacks) + 1) + "\n")
     for m in methods:
@@ -84,70 +79,39 @@ def markdown(results: dict) -> str:
     return "".join(out)
 
 
-def figure_attack_control(cfg: DictConfig, methods: dict, attack_name: str = "fgsm", eps: float = 0.1):
+def figure_attack_control(plant: ControlSystem, states: torch.Tensor, methods: dict, attack_cfg, attack_name: str,
+                          eps: float, seed: int, system_name: str):
     """Fig. 3 of the paper: the normalised control signal u(t)/u_max under attack, kappa_D against kappa*."""
-    plant = ControlSystem(cfg.system, batch_size=cfg.eval.num_initial_states, reward=cfg.reward, seed=cfg.seed)
-    states = evaluation_states(plant, cfg)
-    fig, ax = plt.subplots(figsize=(7, 3))
-    names = [n for n in ("kappa_D", "kappa_star") if n in methods and attack_name in cfg.attack]
+    names = [n for n in ("kappa_D", "kappa_star") if n in methods]
     # the first evaluation state from which both students are safe without attack: the same for both
     both_safe = torch.ones(len(states), dtype=torch.bool)
     for name in names:
         both_safe &= trajectory_metrics(simulate(plant, as_policy(methods[name]), states))["safe"]
     index = int(both_safe.nonzero()[0]) if both_safe.any() else 0
+    signals = {}
     for name in names:
-        attack = make_attack(cfg.attack[attack_name], eps, plant, seed=cfg.seed)
+        attack = make_attack(attack_cfg, eps, plant, seed=seed)
         traj = simulate(plant, as_policy(AttackedController(methods[name], attack)), states)
         u = traj["next", "u"][index, :, 0] / plant.u_high[0]
-        u = u[alive_mask(traj)[index]]
-        ax.plot(u.numpy(), label=_label(name))
-    ax.set_xlabel("step t")
-    ax.set_ylabel("u(t) / u_max")
+        signals[_label(name)] = u[alive_mask(traj)[index]]
     start = ", ".join(f"{v:.2f}" for v in states[index].tolist())
-    ax.set_title(f"{cfg.system.name}: control under {attack_name}@{eps:g} from s(0) = ({start})")
-    ax.legend()
-    return fig
+    return control_signals(signals, f"{system_name}: control under {attack_name}@{eps:g} from s(0) = ({start})")
 
 
-def figure_phase_portrait(cfg: DictConfig, controller, name: str, max_lines: int = 60):
+def figure_phase_portrait(plant: ControlSystem, states: torch.Tensor, controller, name: str, state_names: list[str],
+                          system_name: str, max_lines: int = 60):
     """Trajectories from the evaluation set in the first two state dimensions; initial states marked safe/unsafe."""
-    plant = ControlSystem(cfg.system, batch_size=cfg.eval.num_initial_states, reward=cfg.reward, seed=cfg.seed)
-    states = evaluation_states(plant, cfg)
     traj = simulate(plant, as_policy(controller), states)
     safe = trajectory_metrics(traj)["safe"]
     alive = alive_mask(traj)
-    fig, ax = plt.subplots(figsize=(5, 5))
-    for i in range(min(max_lines, len(states))):
-        path = traj["next", "state"][i][alive[i]]
-        ax.plot(path[:, 0].numpy(), path[:, 1].numpy(), lw=0.6, color="tab:green" if safe[i] else "tab:red", alpha=0.6)
-    ax.scatter(states[safe, 0], states[safe, 1], s=6, c="tab:green", label="safe initial state")
-    ax.scatter(states[~safe, 0], states[~safe, 1], s=10, c="tab:red", marker="x", label="unsafe initial state")
-    lo, hi = plant.safe_low[:2], plant.safe_high[:2]
-    if torch.isfinite(lo).all() and torch.isfinite(hi).all():
-        ax.add_patch(plt.Rectangle(lo.tolist(), *(hi - lo).tolist(), fill=False, ls="--", color="k", label="X"))
-    names = list(cfg.system.state_names)
-    ax.set_xlabel(names[0])
-    ax.set_ylabel(names[1])
-    ax.set_title(f"{cfg.system.name}: {_label(name)}, S_r {100 * safe.float().mean():.1f}%")
-    ax.legend(loc="upper right", fontsize=7)
-    return fig
+    shown = range(min(max_lines, len(states)))
+    paths = [traj["next", "state"][i][alive[i]] for i in shown]
+    return phase_portrait(paths, [bool(safe[i]) for i in shown], states, safe, plant.safe_low, plant.safe_high,
+                          state_names, f"{system_name}: {_label(name)}, S_r {100 * safe.float().mean():.1f}%")
 
 
-def png_bytes(fig) -> bytes:
-    """The figure as PNG bytes (written atomically by the caller); closes it."""
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return buf.getvalue()
-
-
-def write_report(cfg: DictConfig, run_dir: Path, methods: dict, logger=None) -> Path:
+def write_report(results: dict, figures: dict, run_dir: Path, logger=None) -> Path:
     """results.md and figures/*.png into the run dir (and the figures into TensorBoard)."""
-    results = load_json(run_dir / "results.json")
-    figures = {"attack_control": figure_attack_control(cfg, methods)}
-    for name in ("kappa_star", "A_W"):
-        if name in methods:
-            figures[f"phase_{name}"] = figure_phase_portrait(cfg, methods[name], name)
     text = markdown(results) + "\n## Figures\n" + "".join(
         f"\n![{k}](figures/{k}.png)\n" for k in figures)
     for key, fig in figures.items():
@@ -195,7 +159,7 @@ def aggregate_markdown_csv(table: dict) -> tuple[str, str]:
     """Mean ± std over seeds (and the per-seed values in the CSV) of S_r, e and L, clean and per attack."""
     md, rows = [], ["system,method,setting,metric,mean,std,per_seed"]
     for system, t in table.items():
-        methods = [n for n in t["methods"] if n.startswith("expert:")] + [n for n in ORDER if n in t["methods"]]
+        methods = _order(t["methods"])
         any_clean = t["methods"][methods[0]]["clean"]
         ek = "energy_normalised" if "energy_normalised" in any_clean else "energy"
         md.append(f"\n### {system} (seeds {sorted(t['seeds'])}, mean ± std)\n\n")

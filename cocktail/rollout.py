@@ -7,6 +7,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from cocktail.keys import KEYS
+
 
 def simulate(env: EnvBase, policy, initial_states: torch.Tensor, steps: int | None = None) -> TensorDictBase:
     """Roll ``policy`` out for the plant's horizon from ``initial_states``; returns ``[B, T]`` data.
@@ -16,7 +18,7 @@ def simulate(env: EnvBase, policy, initial_states: torch.Tensor, steps: int | No
     """
     base = env.base_env if hasattr(env, "base_env") else env
     steps = base.horizon if steps is None else steps
-    td = env.reset(TensorDict({"state": initial_states}, batch_size=env.batch_size), set_state=True)
+    td = env.reset(TensorDict({KEYS.state: initial_states}, batch_size=env.batch_size), set_state=True)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         return env.rollout(steps, policy, tensordict=td, auto_reset=False, break_when_any_done=False)
 
@@ -33,8 +35,8 @@ def trajectory_metrics(traj: TensorDictBase) -> dict[str, torch.Tensor]:
     Energy is summed up to and including the first ``done``.
     """
     alive = alive_mask(traj)
-    safe = (traj["next", "safe"][..., 0] | ~alive).all(dim=1)
-    energy = (traj["next", "u"].abs().sum(-1) * alive).sum(dim=1)
+    safe = (traj["next", KEYS.safe][..., 0] | ~alive).all(dim=1)
+    energy = (traj["next", KEYS.u].abs().sum(-1) * alive).sum(dim=1)
     ret = (traj["next", "reward"][..., 0] * alive).sum(dim=1)
     return {"safe": safe, "energy": energy, "return": ret}
 

@@ -6,10 +6,13 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
 from cocktail.config import register
+from cocktail.metrics import Scorer, evaluation_states
+from cocktail.systems import make_plant
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
-SYSTEMS = ["oscillator", "threed", "cartpole"]
+# every plant shipped in conf/system/
+SYSTEMS = sorted(p.stem for p in (CONF / "system").glob("*.yaml"))
 
 register()
 
@@ -19,6 +22,11 @@ def make_cfg(*overrides: str, config_dir: Path = CONF):
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
         return compose(config_name="config", overrides=list(overrides))
+
+
+def eval_scorer(cfg) -> Scorer:
+    """Metrics on the config's evaluation set, as the evaluate stage computes them."""
+    return Scorer(cfg.system, cfg.reward, evaluation_states(make_plant(cfg.system), cfg.eval), seed=0)
 
 
 @pytest.fixture(autouse=True)

@@ -3,7 +3,7 @@ from hydra.errors import ConfigCompositionException, MissingConfigException
 from omegaconf.errors import ValidationError
 
 from cocktail.config import ConfigError, validate
-from cocktail.main import run
+from cocktail.stages import run
 from conftest import SYSTEMS, make_cfg
 
 

@@ -10,11 +10,12 @@ from cocktail.distill import fgsm_step, load_buffer, pgd_step, save_buffer, trai
 from cocktail.experts import LinearController, PolynomialController
 from cocktail.export import export_controller, load_exported_state
 from cocktail.io import ArtefactError
-from cocktail.main import stage_distill
 from cocktail.mixing import MixedController
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.ppo import make_weights_net
-from cocktail.systems import ControlSystem
+from cocktail.lipschitz import controller_spectral_product
+from cocktail.stages import Context, stage_distill
+from cocktail.systems import ControlSystem, make_plant
 from conftest import make_cfg
 
 TEACHER = LinearController(torch.tensor([[2.0, 3.0]]))
@@ -45,18 +46,19 @@ def test_fgsm_and_pgd_steps_increase_the_loss():
 
 def test_p0_lambda0_is_direct_distillation():
     cfg = make_cfg("distill.steps=200", "distill.p=0", "distill.l2=0", "distill.delta=[0.2,0.2]")
-    direct, _ = train_student(teacher_buffer(), cfg, "direct", "d", progress=False)
-    fgsm, _ = train_student(teacher_buffer(), cfg, "fgsm_prob", "f", progress=False)
+    plant = make_plant(cfg.system)
+    direct, _ = train_student(teacher_buffer(), cfg.distill, plant, "mse", "d", progress=False)
+    fgsm, _ = train_student(teacher_buffer(), cfg.distill, plant, "fgsm_prob", "f", progress=False)
     for (k, a), b in zip(direct.state_dict().items(), fgsm.state_dict().values(), strict=True):
         assert torch.equal(a, b), k
     cfg_robust = make_cfg("distill.steps=200", "distill.p=1", "distill.l2=0", "distill.delta=[0.2,0.2]")
-    robust, _ = train_student(teacher_buffer(), cfg_robust, "fgsm_prob", "r", progress=False)
+    robust, _ = train_student(teacher_buffer(), cfg_robust.distill, plant, "fgsm_prob", "r", progress=False)
     assert not torch.equal(robust.net[0].weight, direct.net[0].weight)
 
 
 def test_tiny_run_fits_a_known_teacher():
     cfg = make_cfg("distill.steps=3000", "distill.hidden=[32]")
-    student, stats = train_student(teacher_buffer(), cfg, "direct", "d", progress=False)
+    student, stats = train_student(teacher_buffer(), cfg.distill, make_plant(cfg.system), "mse", "d", progress=False)
     s = torch.rand(1000, 2) * 4 - 2
     err = (student(s) - TEACHER(s)).abs().mean().item()
     scale = TEACHER(s).abs().mean().item()
@@ -65,10 +67,11 @@ def test_tiny_run_fits_a_known_teacher():
 
 def test_robust_distillation_lowers_the_lipschitz_constant():
     base = ["distill.steps=3000", "distill.hidden=[32]", "distill.delta=[0.3,0.3]"]
-    direct, _ = train_student(teacher_buffer(), make_cfg(*base), "direct", "d", progress=False)
-    robust, _ = train_student(teacher_buffer(), make_cfg(*base, "distill.l2=0.01", "distill.p=0.5"),
+    plant = make_plant(make_cfg().system)
+    direct, _ = train_student(teacher_buffer(), make_cfg(*base).distill, plant, "mse", "d", progress=False)
+    robust, _ = train_student(teacher_buffer(), make_cfg(*base, "distill.l2=0.01", "distill.p=0.5").distill, plant,
                               "fgsm_prob", "r", progress=False)
-    assert robust.lipschitz_spectral_product() < direct.lipschitz_spectral_product()
+    assert controller_spectral_product(robust) < controller_spectral_product(direct)
 
 
 def test_buffer_roundtrip_and_corruption(tmp_path):
@@ -111,4 +114,4 @@ def test_onnx_export_matches_torch(method, tmp_path):
 
 def test_distill_without_teacher_names_the_missing_checkpoint(tmp_path):
     with pytest.raises(ArtefactError, match=r"mix/best\.pt"):
-        stage_distill(make_cfg("system=oscillator"), tmp_path, None)
+        stage_distill(Context(make_cfg("system=oscillator"), tmp_path))

@@ -3,14 +3,21 @@ import pytest
 import torch
 
 from cocktail.config import ConfigError, validate
-from cocktail.evaluation import evaluate_controller
 from cocktail.experts import OnnxController, PolynomialController, build_expert, lqr_gain
 from cocktail.experts.ddpg import train_ddpg
 from cocktail.export import export_onnx
 from cocktail.io import ArtefactError
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.systems import ControlSystem
-from conftest import SYSTEMS, make_cfg
+from cocktail.experts.ddpg import expert_reward
+from cocktail.lipschitz import controller_spectral_product
+from cocktail.systems import make_plant
+from conftest import SYSTEMS, eval_scorer, make_cfg
+
+
+def ddpg_plant(cfg, name):
+    train = cfg.expert[name].train
+    return make_plant(cfg.system, expert_reward(cfg.reward, train), train.num_envs, train.seed)
 
 
 def plant_of(system):
@@ -124,10 +131,10 @@ def test_tiny_ddpg_run_improves_the_return():
     overrides = ["system=oscillator", "expert=[ddpg_b]", "eval.num_initial_states=200",
                  "expert.ddpg_b.train.init_random_frames=2048", "expert.ddpg_b.train.frames_per_batch=512"]
     cfg0 = make_cfg(*overrides, "expert.ddpg_b.train.total_frames=2048")
-    untrained, _ = train_ddpg("ddpg_b", cfg0, cfg0.expert.ddpg_b.train, progress=False)
+    untrained, _ = train_ddpg("ddpg_b", ddpg_plant(cfg0, "ddpg_b"), cfg0.expert.ddpg_b.train, progress=False)
     cfg = make_cfg(*overrides, "expert.ddpg_b.train.total_frames=12288")
-    trained, stats = train_ddpg("ddpg_b", cfg, cfg.expert.ddpg_b.train, progress=False)
-    before, after = evaluate_controller(untrained, cfg), evaluate_controller(trained, cfg)
+    trained, stats = train_ddpg("ddpg_b", ddpg_plant(cfg, "ddpg_b"), cfg.expert.ddpg_b.train, progress=False)
+    before, after = eval_scorer(cfg)(untrained), eval_scorer(cfg)(trained)
     assert stats["frames"] >= 12288
     assert after["return"] > before["return"] + 10, (before, after)
 
@@ -147,23 +154,24 @@ def test_zoo_cards_are_reproduced_by_the_evaluation_code(system, name):
     cfg = make_cfg(f"system={system}")
     _, plant = plant_of(system)
     expert = build_expert(name, cfg.expert[name], plant)
-    metrics = evaluate_controller(expert, cfg)
+    metrics = eval_scorer(cfg)(expert)
     assert metrics["safe_rate"] == pytest.approx(card["evaluation"]["safe_rate"], abs=1e-6)
     assert metrics["energy"] == pytest.approx(card["evaluation"]["energy"], rel=1e-4)
-    assert metrics["lipschitz"] == pytest.approx(card["evaluation"]["lipschitz"], rel=1e-6)
+    assert controller_spectral_product(expert) == pytest.approx(card["evaluation"]["lipschitz"], rel=1e-6)
 
 
 def test_experts_stage_trains_into_the_run_dir_and_resumes(tmp_path):
     from cocktail.experts import build_experts
-    from cocktail.main import run
+    from cocktail.stages import run
 
     overrides = ["system=oscillator", "stage=experts", "expert=[ddpg_b,lqr]", "eval.num_initial_states=50",
                  "expert.ddpg_b.train.total_frames=2048", "expert.ddpg_b.train.init_random_frames=1024",
                  "expert.ddpg_b.train.frames_per_batch=512", "expert.ddpg_b.train.updates_per_batch=4"]
     out = run(make_cfg(*overrides), tmp_path)["experts"]
     assert set(out) == {"ddpg_b"} and (tmp_path / "experts" / "ddpg_b.pt").is_file()
-    experts = build_experts(make_cfg(*overrides), tmp_path)  # the run dir's expert wins over the zoo
-    zoo = build_experts(make_cfg(*overrides))
+    cfg = make_cfg(*overrides)
+    experts = build_experts(cfg.expert, make_plant(cfg.system), tmp_path)  # the run dir's expert wins over the zoo
+    zoo = build_experts(cfg.expert, make_plant(cfg.system))
     s = torch.rand(5, 2)
     assert not torch.equal(experts["ddpg_b"](s), zoo["ddpg_b"](s))
     # inside stage=all, a finished expert is reused rather than retrained
@@ -177,9 +185,11 @@ def test_ddpg_resumes_from_its_last_checkpoint(tmp_path):
             "expert.ddpg_b.train.frames_per_batch=512", "expert.ddpg_b.train.updates_per_batch=4",
             "expert.ddpg_b.train.checkpoint_every=2"]
     short = make_cfg(*base, "expert.ddpg_b.train.total_frames=4096")  # then "killed"
-    _, first = train_ddpg("ddpg_b", short, short.expert.ddpg_b.train, progress=False, checkpoint=tmp_path)
+    _, first = train_ddpg("ddpg_b", ddpg_plant(short, "ddpg_b"), short.expert.ddpg_b.train, progress=False,
+                          checkpoint=tmp_path)
     assert first["resumed_from_frame"] == 0 and (tmp_path / "state.pt").is_file()
     assert (tmp_path / "buffer" / "buffer_metadata.json").is_file()
     longer = make_cfg(*base, "expert.ddpg_b.train.total_frames=8192")
-    _, second = train_ddpg("ddpg_b", longer, longer.expert.ddpg_b.train, progress=False, checkpoint=tmp_path)
+    _, second = train_ddpg("ddpg_b", ddpg_plant(longer, "ddpg_b"), longer.expert.ddpg_b.train, progress=False,
+                           checkpoint=tmp_path)
     assert second["resumed_from_frame"] == 4096 and second["frames"] == 8192

@@ -5,12 +5,11 @@ from torch import nn
 from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
-from cocktail.evaluation import evaluate_controller
 from cocktail.experts import LinearController, PolynomialController
 from cocktail.mixing import MixedController, MixingTransform
 from cocktail.ppo import make_actor, make_weights_net, train_policy
-from cocktail.systems import ControlSystem
-from conftest import make_cfg
+from cocktail.systems import ControlSystem, make_plant
+from conftest import eval_scorer, make_cfg
 
 
 def oscillator_experts():
@@ -23,7 +22,7 @@ def oscillator_experts():
 def mixed_env(mode, batch=4, bound=2.0):
     cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]")
     plant = ControlSystem(cfg.system, batch_size=batch, reward=cfg.reward, seed=0)
-    return TransformedEnv(plant, MixingTransform(oscillator_experts(), mode, bound))
+    return TransformedEnv(plant, MixingTransform(oscillator_experts(), plant.u_low, plant.u_high, mode, bound))
 
 
 @pytest.mark.parametrize("mode", ["weights", "switch"])
@@ -80,9 +79,11 @@ def test_short_ppo_run_increases_the_return(tmp_path):
                    "mix.frames_per_batch=1600", "mix.minibatch_size=400", "mix.num_envs=32", "mix.eval_every=5")
     experts = oscillator_experts()
     untrained = MixedController(make_weights_net(2, 2, "weights", cfg.mix), experts, "weights", 2.0, [-20.0], [20.0])
-    before = evaluate_controller(untrained, cfg)
-    trained, stats = train_policy(cfg, experts, "weights", cfg.mix, tmp_path, progress=False)
-    after = evaluate_controller(trained, cfg)
+    score = eval_scorer(cfg)
+    before = score(untrained)
+    plant = make_plant(cfg.system, cfg.reward, cfg.mix.num_envs)
+    trained, stats = train_policy(plant, experts, "weights", cfg.mix, tmp_path, score, progress=False)
+    after = score(trained)
     assert after["return"] > before["return"] + 5, (before, after)
     assert (tmp_path / "best.pt").is_file()
 
@@ -92,9 +93,10 @@ def test_ppo_resumes_from_its_last_checkpoint(tmp_path):
             "mix.num_envs=32", "mix.eval_every=2", "mix.epochs=1"]
     experts = oscillator_experts()
     short = make_cfg(*base, "mix.total_frames=6400")  # 4 iterations, then "killed"
-    _, first = train_policy(short, experts, "weights", short.mix, tmp_path, progress=False)
+    plant = lambda: make_plant(short.system, short.reward, short.mix.num_envs)  # noqa: E731
+    _, first = train_policy(plant(), experts, "weights", short.mix, tmp_path, eval_scorer(short), progress=False)
     assert first["resumed_from_iteration"] == 0 and (tmp_path / "checkpoint.pt").is_file()
     longer = make_cfg(*base, "mix.total_frames=12800")  # the same run, restarted with its full budget
-    _, second = train_policy(longer, experts, "weights", longer.mix, tmp_path, progress=False)
+    _, second = train_policy(plant(), experts, "weights", longer.mix, tmp_path, eval_scorer(longer), progress=False)
     assert second["resumed_from_iteration"] == 4
     assert [h["frames"] for h in second["history"]] == [0, 3200, 6400, 9600, 12800]

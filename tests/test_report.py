@@ -32,4 +32,4 @@ def test_aggregate_mean_std_and_per_seed(tmp_path):
 def test_single_run_markdown_has_the_paper_tables():
     text = markdown(fake_results(0, 0.8, 10.0, 3.0))
     assert "## Table I" in text and "| S_r (%) | 80.0 | 100.0 |" in text
-    assert "| L (spectral product) | 3.0 | - |" in text
+    assert "| L (spectral product, u in physical units) | 3.0 | - |" in text

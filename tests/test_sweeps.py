@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from cocktail.io import ArtefactError, load_json
-from cocktail.main import run
+from cocktail.stages import run
 from conftest import ROOT, make_cfg
 
 

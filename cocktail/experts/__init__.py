@@ -115,9 +115,8 @@ def _check_shapes(name: str, expert: nn.Module, plant: ControlSystem) -> None:
         )
 
 
-def build_experts(cfg: DictConfig, run_dir: Path | None = None) -> nn.ModuleDict:
-    """All experts of ``cfg.expert``, in config order."""
-    if not cfg.expert:
+def build_experts(experts: DictConfig, plant: ControlSystem, run_dir: Path | None = None) -> nn.ModuleDict:
+    """All experts of ``cfg.expert``, in config order, for ``plant``."""
+    if not experts:
         raise ValueError("no experts selected: choose some, e.g. expert=[ddpg_a,ddpg_b]")
-    plant = ControlSystem(cfg.system, batch_size=1, reward=cfg.reward)
-    return nn.ModuleDict({name: build_expert(name, e, plant, run_dir) for name, e in cfg.expert.items()})
+    return nn.ModuleDict({name: build_expert(name, e, plant, run_dir) for name, e in experts.items()})

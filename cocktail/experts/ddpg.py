@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -18,8 +17,10 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
+from cocktail.checkpoint import Checkpoint, atomic_dir, seeded
 from cocktail.config import DDPGConfig, RewardConfig
-from cocktail.io import load_torch, save_json, save_torch
+from cocktail.io import save_json
+from cocktail.keys import KEYS
 from cocktail.machine import machine
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.systems import ControlSystem
@@ -28,31 +29,35 @@ log = logging.getLogger(__name__)
 CHECKPOINT_KIND = "cocktail.ddpg_checkpoint"
 
 
-def expert_reward(cfg: DictConfig, train: DDPGConfig) -> RewardConfig:
+def expert_reward(reward: DictConfig, train: DDPGConfig) -> RewardConfig:
     """The run's reward with this expert's overrides (experts differ by reward weights)."""
-    base = OmegaConf.to_container(cfg.reward, resolve=True)
+    base = OmegaConf.to_container(reward, resolve=True)
     return RewardConfig(**{**base, **train.reward})
 
 
 def train_ddpg(
-    name: str, cfg: DictConfig, train: DDPGConfig, logger: Logger | None = None, progress: bool = True,
+    name: str, plant: ControlSystem, train: DDPGConfig, logger: Logger | None = None, progress: bool = True,
     checkpoint: Path | None = None,
 ) -> tuple[MLPController, dict]:
-    """Train one DDPG actor on the batched plant; returns the actor and training statistics.
+    """Train one DDPG actor on ``plant`` (batched over ``train.num_envs``, with the expert's reward); returns the
+    actor and training statistics.
 
     With ``checkpoint`` (a directory), the training state and the replay buffer are saved there every
     ``train.checkpoint_every`` batches, and a training interrupted after a save continues from it.
     """
-    torch.manual_seed(train.seed)
-    plant = ControlSystem(cfg.system, batch_size=train.num_envs, reward=expert_reward(cfg, train), seed=train.seed)
+    with seeded(train.seed):
+        return _train_ddpg(name, plant, train, logger, progress, checkpoint)
+
+
+def _train_ddpg(name, plant, train, logger, progress, checkpoint):
     n, m = plant.state_dim, plant.control_dim
     actor_net = MLPController(
         MLPSpec(n, m, list(train.hidden), train.activation, output="tanh", out_scale=plant.u_high.tolist())
     )
-    actor = TensorDictModule(actor_net, in_keys=["observation"], out_keys=["action"])
+    actor = TensorDictModule(actor_net, in_keys=[KEYS.observation], out_keys=[KEYS.action])
     critic = ValueOperator(
         MLP(in_features=n + m, out_features=1, num_cells=list(train.critic_hidden)),
-        in_keys=["observation", "action"],
+        in_keys=[KEYS.observation, KEYS.action],
     )
     num_batches = max(1, (train.total_frames - train.init_random_frames) // train.frames_per_batch)
     noise = AdditiveGaussianModule(
@@ -72,30 +77,23 @@ def train_ddpg(
 
     buffer = ReplayBuffer(storage=LazyTensorStorage(train.buffer_size), batch_size=train.batch_size)
     frames, resumed_from = 0, 0
-    state_path = checkpoint / "state.pt" if checkpoint is not None else None
-    if state_path is not None and state_path.is_file():
-        state = load_torch(state_path, kind=CHECKPOINT_KIND)
+    # the buffer is a directory of its own; the state file, written last, marks the pair complete
+    state_file = Checkpoint(checkpoint / "state.pt", CHECKPOINT_KIND) if checkpoint is not None else None
+    if state_file is not None and state_file.exists():
+        state = state_file.load(generators={"plant": plant.rng})
         loss.load_state_dict(state["loss"])
         opt_actor.load_state_dict(state["opt_actor"])
         opt_critic.load_state_dict(state["opt_critic"])
         noise.sigma.copy_(state["sigma"])
         buffer.loads(checkpoint / "buffer")
-        torch.set_rng_state(state["rng"])
-        plant.rng.set_state(state["plant_rng"])
         frames = resumed_from = state["frames"]
         log.info("DDPG %s: resuming at frame %d of %d (%s)", name, frames, train.total_frames, checkpoint)
 
     def save_checkpoint() -> None:
-        checkpoint.mkdir(parents=True, exist_ok=True)
-        tmp = checkpoint / ".buffer.tmp"
-        shutil.rmtree(tmp, ignore_errors=True)
-        buffer.dumps(tmp)
-        shutil.rmtree(checkpoint / "buffer", ignore_errors=True)
-        tmp.rename(checkpoint / "buffer")  # the state below is written last: it is what marks the pair complete
-        save_torch({"kind": CHECKPOINT_KIND, "frames": frames, "loss": loss.state_dict(),
-                    "opt_actor": opt_actor.state_dict(), "opt_critic": opt_critic.state_dict(),
-                    "sigma": noise.sigma.clone(), "rng": torch.get_rng_state(), "plant_rng": plant.rng.get_state()},
-                   state_path)
+        atomic_dir(checkpoint / "buffer", buffer.dumps)
+        state_file.save({"frames": frames, "loss": loss.state_dict(), "opt_actor": opt_actor.state_dict(),
+                         "opt_critic": opt_critic.state_dict(), "sigma": noise.sigma.clone()},
+                        generators={"plant": plant.rng})
 
     collector = Collector(
         plant,
@@ -133,17 +131,18 @@ def train_ddpg(
             logger.log_scalar(f"experts/{name}/loss_value", losses["loss_value"].item(), step=frames)
         collector.update_policy_weights_()
         batches += 1
-        if state_path is not None and batches % train.checkpoint_every == 0:
+        if state_file is not None and batches % train.checkpoint_every == 0:
             save_checkpoint()
     bar.close()
     collector.shutdown()
-    if state_path is not None:
+    if state_file is not None:
         save_checkpoint()
     stats = {"frames": frames, "wall_time_s": time.perf_counter() - start, "resumed_from_frame": resumed_from}
     return actor_net.eval(), stats
 
 
 def train_card(name: str, cfg: DictConfig, train: DDPGConfig, metrics: dict, stats: dict, actor: MLPController) -> dict:
+    """(``cfg`` is the run's root config: a card records the system, the reward and the evaluation set.)"""
     """The JSON card stored next to a trained expert's checkpoint."""
     return {
         "name": name,
@@ -152,7 +151,7 @@ def train_card(name: str, cfg: DictConfig, train: DDPGConfig, metrics: dict, sta
         "trained_with": "torchrl DDPG (cocktail.experts.ddpg)",
         "architecture": asdict(actor.spec),
         "train": OmegaConf.to_container(train, resolve=True),
-        "reward": asdict(expert_reward(cfg, train)),
+        "reward": asdict(expert_reward(cfg.reward, train)),
         "seed": train.seed,
         "evaluation": {"num_initial_states": cfg.eval.num_initial_states, "seed": cfg.eval.seed, **metrics},
         "training": stats,

@@ -17,6 +17,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from cocktail.keys import KEYS
+
 from cocktail.config import RewardConfig, SystemConfig, validate_system
 
 # A state beyond this magnitude is treated as a numerical blow-up (unsafe).
@@ -25,6 +27,11 @@ OVERFLOW = 1e6
 
 def _tensor(values, dtype=torch.float32) -> torch.Tensor:
     return torch.tensor(list(values), dtype=dtype)
+
+
+def clip_box(x: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    """``x`` clipped to the box ``[low, high]`` elementwise: the one clip to U every module uses."""
+    return torch.maximum(torch.minimum(x, high), low)
 
 
 def sample_box(low: torch.Tensor, high: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:
@@ -36,6 +43,8 @@ def sample_box(low: torch.Tensor, high: torch.Tensor, n: int, generator: torch.G
 class ControlSystem(EnvBase):
     """A discrete-time plant ``s' = f(s, clip(u, U), tau, **params) + w``, batched over ``[B]``.
 
+    Build it with :func:`make_plant` (``system`` is a ``conf/system/*.yaml`` node or a :class:`SystemConfig`).
+
     Keys: ``action`` (the control u, any real value; the plant clips it to U),
     ``state`` (true state), ``observation`` (the state as a controller sees it),
     ``u`` (the applied, clipped control), ``safe`` (the state is inside X),
@@ -46,6 +55,17 @@ class ControlSystem(EnvBase):
     Reset draws initial states uniformly from X0 with the env's own seeded
     generator, or takes them from the input's ``"state"`` with
     ``env.reset(td, set_state=True)``.
+
+    Example:
+        >>> from omegaconf import OmegaConf
+        >>> system = OmegaConf.create({"name": "vdp", "dynamics": "cocktail.systems.oscillator.dynamics",
+        ...     "state_names": ["s1", "s2"], "tau": 0.05, "horizon": 100, "disturbance": [0.0, 0.05],
+        ...     "safe": {"low": [-2, -2], "high": [2, 2]}, "init": {"low": [-2, -2], "high": [2, 2]},
+        ...     "control": {"low": [-20], "high": [20]}, "params": {}, "attack_scale": None})
+        >>> plant = make_plant(system, batch_size=8, seed=0)
+        >>> traj = plant.rollout(100, break_when_any_done=False)
+        >>> traj["next", "safe"].shape
+        torch.Size([8, 100, 1])
     """
 
     _supports_set_state = True
@@ -125,7 +145,7 @@ class ControlSystem(EnvBase):
         return inside.all(-1, keepdim=True)
 
     def clip_control(self, u: torch.Tensor) -> torch.Tensor:
-        return torch.maximum(torch.minimum(u, self.u_high), self.u_low)
+        return clip_box(u, self.u_low, self.u_high)
 
     def sample_disturbance(self, shape: torch.Size) -> torch.Tensor:
         w = torch.rand((*shape, self.state_dim), generator=self.rng, device=self.device)
@@ -154,21 +174,21 @@ class ControlSystem(EnvBase):
     # -- EnvBase -----------------------------------------------------------
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        state = tensordict["state"]
-        u = self.clip_control(tensordict["action"])
+        state = tensordict[KEYS.state]
+        u = self.clip_control(tensordict[KEYS.action])
         nxt = self.next_state(state, u, self.sample_disturbance(state.shape[:-1]))
         finite = (nxt.isfinite() & (nxt.abs() < OVERFLOW)).all(-1, keepdim=True)
         fallback = torch.nan_to_num(state, nan=0.0, posinf=OVERFLOW, neginf=-OVERFLOW)
         nxt = torch.where(finite, nxt, fallback)
         safe = finite & self.in_safe_set(nxt)
-        step_count = tensordict["step_count"] + 1
+        step_count = tensordict[KEYS.step_count] + 1
         return TensorDict(
             {
-                "state": nxt,
-                "observation": nxt.clone(),
-                "u": u,
-                "safe": safe,
-                "step_count": step_count,
+                KEYS.state: nxt,
+                KEYS.observation: nxt.clone(),
+                KEYS.u: u,
+                KEYS.safe: safe,
+                KEYS.step_count: step_count,
                 "reward": self.reward_fn(nxt, u, safe),
                 "terminated": ~safe,
                 "truncated": safe & (step_count >= self.horizon),
@@ -178,8 +198,8 @@ class ControlSystem(EnvBase):
         )
 
     def _reset(self, tensordict: TensorDictBase | None, **kwargs) -> TensorDictBase:
-        if kwargs.get("set_state") and tensordict is not None and "state" in tensordict.keys():
-            state = tensordict["state"].to(self.init_low.dtype)
+        if kwargs.get("set_state") and tensordict is not None and KEYS.state in tensordict.keys():
+            state = tensordict[KEYS.state].to(self.init_low.dtype)
             if state.shape != (*self.batch_size, self.state_dim):
                 raise ValueError(
                     f"initial states must have shape {(*self.batch_size, self.state_dim)}, got {tuple(state.shape)}"
@@ -188,11 +208,11 @@ class ControlSystem(EnvBase):
             state = sample_box(self.init_low, self.init_high, self.batch_size.numel(), self.rng)
         return TensorDict(
             {
-                "state": state,
-                "observation": state.clone(),
-                "u": torch.zeros((*self.batch_size, self.control_dim)),
-                "safe": self.in_safe_set(state),
-                "step_count": torch.zeros((*self.batch_size, 1), dtype=torch.int64),
+                KEYS.state: state,
+                KEYS.observation: state.clone(),
+                KEYS.u: torch.zeros((*self.batch_size, self.control_dim)),
+                KEYS.safe: self.in_safe_set(state),
+                KEYS.step_count: torch.zeros((*self.batch_size, 1), dtype=torch.int64),
             },
             batch_size=self.batch_size,
         )
@@ -203,3 +223,9 @@ class ControlSystem(EnvBase):
             self.rng.seed()
         else:
             self.rng.manual_seed(int(seed))
+
+
+def make_plant(system: SystemConfig, reward: RewardConfig | None = None, batch_size: int = 1,
+               seed: int | None = 0) -> ControlSystem:
+    """The one way to build a plant: ``system`` (``cfg.system``), ``reward`` (``cfg.reward``), a batch, a seed."""
+    return ControlSystem(system, batch_size=batch_size, reward=reward, seed=seed)

@@ -11,7 +11,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from cocktail.config import register, validate
-from cocktail.verify import verify_controllers
+from cocktail.verify.run import verify_controllers
 
 register()
 

@@ -3,13 +3,9 @@ import math
 import numpy as np
 import torch
 
-from cocktail.evaluation import (
-    closed_loop_metrics,
-    controller_spectral_product,
-    sampled_lipschitz_lower_bound,
-    wilson_interval,
-)
 from cocktail.experts import LinearController
+from cocktail.lipschitz import controller_spectral_product, sampled_lower_bound
+from cocktail.metrics import Scorer, wilson_interval
 from cocktail.nets import MLPController, MLPSpec
 from conftest import make_cfg
 
@@ -39,7 +35,7 @@ def test_safe_rate_and_energy_equal_a_hand_computation():
                 break
         safe.append(ok)
         energy.append(e)
-    m = closed_loop_metrics(controller, cfg, states.float())
+    m = Scorer(cfg.system, cfg.reward, states.float())(controller)
     assert m["safe_rate"] == sum(safe) / len(safe)
     assert 0 < sum(safe) < len(safe), "the case should mix safe and unsafe trajectories"
     expected_energy = np.mean([e for e, ok in zip(energy, safe, strict=True) if ok])
@@ -50,8 +46,8 @@ def test_lipschitz_figures_bracket_the_truth():
     torch.manual_seed(0)
     net = MLPController(MLPSpec(2, 1, [16, 16], "tanh"))
     upper = controller_spectral_product(net)
-    lower = sampled_lipschitz_lower_bound(net, torch.tensor([-2.0, -2.0]), torch.tensor([2.0, 2.0]))
+    lower = sampled_lower_bound(net, torch.tensor([-2.0, -2.0]), torch.tensor([2.0, 2.0]))
     assert 0 < lower <= upper
     linear = LinearController(torch.tensor([[3.0, 4.0]]))
     assert math.isclose(controller_spectral_product(linear), 5.0, rel_tol=1e-9)
-    assert math.isclose(sampled_lipschitz_lower_bound(linear, torch.zeros(2) - 1, torch.ones(2)), 5.0, rel_tol=1e-5)
+    assert math.isclose(sampled_lower_bound(linear, torch.zeros(2) - 1, torch.ones(2)), 5.0, rel_tol=1e-5)

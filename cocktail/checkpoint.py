@@ -1,0 +1,74 @@
+"""Seeding and training checkpoints, shared by every training stage (PPO, DDPG, distillation, refinement).
+
+* :func:`seeded`: run a block with the global torch RNG seeded, restoring the caller's RNG afterwards, so a library
+  function never leaves the global RNG changed behind the caller's back.
+* :class:`Checkpoint`: an atomic ``.pt`` of a training state plus the RNG states it needs to continue exactly.
+* :func:`atomic_dir`: write a directory (a TorchRL buffer dump) so that it appears complete or not at all.
+
+Example:
+    >>> import torch, tempfile, pathlib
+    >>> ckpt = Checkpoint(pathlib.Path(tempfile.mkdtemp()) / "state.pt", kind="demo")
+    >>> g = torch.Generator().manual_seed(0)
+    >>> ckpt.save({"step": 3}, generators={"plant": g})
+    >>> _ = torch.rand(1, generator=g)
+    >>> ckpt.load(generators={"plant": g})["step"]
+    3
+"""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+from pathlib import Path
+from typing import Iterator
+
+import torch
+
+from cocktail.io import load_torch, save_torch
+
+
+@contextlib.contextmanager
+def seeded(seed: int) -> Iterator[None]:
+    """``torch.manual_seed(seed)`` inside the block only (``torch.random.fork_rng``)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        yield
+
+
+class Checkpoint:
+    """A training state at ``path`` (``kind`` names what it is), saved with the global torch RNG and any generators."""
+
+    def __init__(self, path: Path, kind: str):
+        self.path, self.kind = Path(path), kind
+
+    def exists(self) -> bool:
+        return self.path.is_file()
+
+    def save(self, state: dict, generators: dict[str, torch.Generator] | None = None) -> None:
+        rng = {name: g.get_state() for name, g in (generators or {}).items()}
+        save_torch({"kind": self.kind, "state": state, "torch_rng": torch.get_rng_state(), "generators": rng},
+                   self.path)
+
+    def load(self, generators: dict[str, torch.Generator] | None = None) -> dict:
+        """The saved state; the global RNG and the given generators are set back to where they were."""
+        ckpt = load_torch(self.path, kind=self.kind)
+        torch.set_rng_state(ckpt["torch_rng"])
+        for name, g in (generators or {}).items():
+            g.set_state(ckpt["generators"][name])
+        return ckpt["state"]
+
+    def clear(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+def atomic_dir(path: Path, write) -> Path:
+    """``write(tmp)`` fills a temporary sibling directory, which then replaces ``path``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    shutil.rmtree(tmp, ignore_errors=True)
+    write(tmp)
+    if path.exists():
+        shutil.rmtree(path)
+    tmp.rename(path)
+    return path

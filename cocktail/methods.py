@@ -1,0 +1,62 @@
+"""The methods a run compares, and where each one's artefact lives in the run dir.
+
+``METHODS`` is the one table of learned methods (name -> label, artefact, kind); every expert of the run is a method
+too, named ``expert:<name>``. Evaluation, export, the report and verification read this table.
+
+Example:
+    >>> METHODS.label("kappa_star"), METHODS["A_W"].extra["path"]
+    ('κ*', 'mix/best.pt')
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from torch import nn
+
+from cocktail.nets import MLPController
+from cocktail.ppo import load_policy
+from cocktail.registry import Registry
+from cocktail.systems import ControlSystem
+
+log = logging.getLogger(__name__)
+EXPERT_PREFIX = "expert:"
+
+METHODS = Registry("method")
+METHODS.register("A_S", None, label="A_S", path="switch/best.pt", kind="mixture",
+                 doc="switching: PPO picks one expert per step")
+METHODS.register("A_W", None, label="A_W", path="mix/best.pt", kind="mixture",
+                 doc="adaptive mixing: PPO weights the experts per step")
+METHODS.register("kappa_D", None, label="κ_D", path="distill/kappa_D.pt", kind="network",
+                 doc="A_W distilled with plain MSE")
+METHODS.register("kappa_star", None, label="κ*", path="distill/kappa_star.pt", kind="network",
+                 doc="A_W distilled robustly (the paper's kappa*)")
+
+
+def label(name: str) -> str:
+    """How tables print a method: its registered label, or the expert's name."""
+    return METHODS.label(name) if name in METHODS else name.removeprefix(EXPERT_PREFIX)
+
+
+def order(names) -> list[str]:
+    """Experts first (in the run's order), then the learned methods in registry order."""
+    names = list(names)
+    return [n for n in names if n.startswith(EXPERT_PREFIX)] + [n for n in METHODS if n in names]
+
+
+def artefact(run_dir: Path, name: str) -> Path:
+    return run_dir / METHODS[name].extra["path"]
+
+
+def load_methods(experts: nn.ModuleDict, plant: ControlSystem, run_dir: Path) -> dict[str, nn.Module]:
+    """Each expert alone, then every learned method whose artefact exists in ``run_dir``."""
+    methods: dict[str, nn.Module] = {f"{EXPERT_PREFIX}{name}": e for name, e in experts.items()}
+    for name in METHODS:
+        path = artefact(run_dir, name)
+        if not path.is_file():
+            log.warning("%s not found (%s); skipped", name, path)
+            continue
+        mixture = METHODS[name].extra["kind"] == "mixture"
+        methods[name] = load_policy(path, experts, plant) if mixture else MLPController.load(path)
+    return methods

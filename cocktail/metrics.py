@@ -1,0 +1,76 @@
+"""Closed-loop metrics of a controller on a fixed set of initial states: safe rate S_r, energy e, return.
+
+* :func:`evaluation_states`: the reported evaluation set (``eval.seed``), read by the evaluate stage alone;
+* :class:`Scorer`: S_r (with its Wilson interval), e and the return of any controller on given initial states,
+  with common random numbers (the plant's disturbance is re-seeded for every controller).
+
+Example:
+    >>> import torch
+    >>> from cocktail.config import SystemConfig, Box
+    >>> sys_cfg = SystemConfig(name="line", dynamics="cocktail.systems.oscillator.dynamics", state_names=["a", "b"],
+    ...     tau=0.05, horizon=5, safe=Box([-2.0, -2.0], [2.0, 2.0]), init=Box([-1.0, -1.0], [1.0, 1.0]),
+    ...     control=Box([-1.0], [1.0]), disturbance=[0.0, 0.0])
+    >>> scorer = Scorer(sys_cfg, None, torch.zeros(4, 2))
+    >>> scorer(lambda s: torch.zeros(len(s), 1))["safe_rate"]
+    1.0
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from cocktail.keys import KEYS
+from cocktail.rollout import simulate, summarize, trajectory_metrics
+from cocktail.systems import ControlSystem, make_plant, sample_box
+
+
+def evaluation_states(plant: ControlSystem, eval_cfg) -> torch.Tensor:
+    """The fixed evaluation set: ``eval.num_initial_states`` points of X0, seeded by ``eval.seed``.
+
+    It depends only on the plant and ``eval``, never on the run seed, so every method and every seed is
+    evaluated from the same initial states.
+    """
+    g = torch.Generator().manual_seed(eval_cfg.seed)
+    return sample_box(plant.init_low, plant.init_high, eval_cfg.num_initial_states, g)
+
+
+def as_policy(controller: nn.Module) -> TensorDictModule:
+    """A state-feedback controller as a TorchRL policy: ``observation -> action``."""
+    return TensorDictModule(controller, in_keys=[KEYS.observation], out_keys=[KEYS.action])
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = successes / n
+    denom = 1 + z**2 / n
+    centre = (p + z**2 / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+class Scorer:
+    """S_r with its Wilson interval, e (mean over safe trajectories of sum_t |u(t)|_1) and the mean return of a
+    controller from ``states``; the disturbance is drawn with ``seed`` afresh for every controller."""
+
+    def __init__(self, system, reward, states: torch.Tensor, seed: int = 0):
+        self.states, self.seed = states, int(seed)
+        self.plant = make_plant(system, reward, batch_size=len(states), seed=seed)
+        self.energy_unit = system.energy_unit
+
+    def per_trajectory(self, controller: nn.Module) -> dict[str, torch.Tensor]:
+        self.plant.set_seed(self.seed)
+        return trajectory_metrics(simulate(self.plant, as_policy(controller), self.states))
+
+    def __call__(self, controller: nn.Module) -> dict:
+        per_traj = self.per_trajectory(controller)
+        out = summarize(per_traj)
+        out["safe_rate_ci95"] = list(wilson_interval(int(per_traj["safe"].sum()), len(self.states)))
+        if self.energy_unit:
+            out["energy_normalised"] = out["energy"] / self.energy_unit
+        return out

@@ -1,0 +1,83 @@
+"""Every figure the project draws, as PNG bytes (written atomically by the caller) or a matplotlib Figure.
+
+Figures are built with matplotlib's object-oriented API (``matplotlib.figure.Figure``), which needs no pyplot state
+and no global backend: nothing here changes matplotlib's configuration at import.
+"""
+
+from __future__ import annotations
+
+import io
+
+import torch
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
+
+
+def png_bytes(fig: Figure) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    return buf.getvalue()
+
+
+def control_signals(signals: dict[str, torch.Tensor], title: str) -> Figure:
+    """Fig. 3 of the paper: ``u(t) / u_max`` of several controllers from one initial state."""
+    fig = Figure(figsize=(7, 3))
+    ax = fig.subplots()
+    for label, u in signals.items():
+        ax.plot(u.numpy(), label=label)
+    ax.set_xlabel("step t")
+    ax.set_ylabel("u(t) / u_max")
+    ax.set_title(title)
+    ax.legend()
+    return fig
+
+
+def _safe_box(ax, low: torch.Tensor, high: torch.Tensor) -> None:
+    if torch.isfinite(low).all() and torch.isfinite(high).all():
+        ax.add_patch(Rectangle(low.tolist(), *(high - low).tolist(), fill=False, ls="--", color="k", label="X"))
+
+
+def phase_portrait(paths: list[torch.Tensor], path_safe: list[bool], states: torch.Tensor, safe: torch.Tensor,
+                   safe_low: torch.Tensor, safe_high: torch.Tensor, names: list[str], title: str) -> Figure:
+    """Trajectories in the first two state dimensions, initial states marked safe / unsafe."""
+    fig = Figure(figsize=(5, 5))
+    ax = fig.subplots()
+    for path, ok in zip(paths, path_safe, strict=True):
+        ax.plot(path[:, 0].numpy(), path[:, 1].numpy(), lw=0.6, color="tab:green" if ok else "tab:red", alpha=0.6)
+    ax.scatter(states[safe, 0], states[safe, 1], s=6, c="tab:green", label="safe initial state")
+    ax.scatter(states[~safe, 0], states[~safe, 1], s=10, c="tab:red", marker="x", label="unsafe initial state")
+    _safe_box(ax, safe_low[:2], safe_high[:2])
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=7)
+    return fig
+
+
+def reach_sets(simulated: torch.Tensor | None, hulls: list[tuple[torch.Tensor, torch.Tensor]], names: list[str],
+               title: str) -> Figure:
+    """Simulated trajectories (grey) and the box hull of the reachable set at every step (blue)."""
+    fig = Figure(figsize=(5, 4))
+    ax = fig.subplots()
+    for path in ([] if simulated is None else simulated[:300]):
+        ax.plot(path[:, 0], path[:, 1], lw=0.3, color="tab:gray", alpha=0.5)
+    for lo, hi in hulls:
+        ax.add_patch(Rectangle((lo[0].item(), lo[1].item()), (hi - lo)[0].item(), (hi - lo)[1].item(),
+                               fill=False, color="tab:blue", lw=0.7))
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    ax.set_title(title)
+    ax.autoscale()
+    return fig
+
+
+def grid_image(cells: torch.Tensor, extent: list[float], names: list[str], title: str, cmap: str = "Greens",
+               vmax: float = 1.5) -> Figure:
+    """A 2-D grid of cell values (an invariant set, a safe-region map) over ``extent = [x0, x1, y0, y1]``."""
+    fig = Figure(figsize=(4.5, 4.5))
+    ax = fig.subplots()
+    ax.imshow(cells.T.numpy(), origin="lower", extent=extent, cmap=cmap, vmin=0, vmax=vmax)
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    ax.set_title(title)
+    return fig

@@ -1,0 +1,266 @@
+"""The pipeline's stages: each reads what earlier stages wrote into the run dir and writes its own artefacts.
+
+``stage=all`` runs :func:`pipeline`'s list; a finished stage leaves ``stages/<stage>.json``, so re-running
+``stage=all`` into the same run dir skips it, and a training stage continues from its checkpoint. A stage named
+explicitly (``stage=mix``) always starts afresh. Stages are the only code that reads the root config: they hand
+library code its own section (``cfg.distill``, ``cfg.mix``, ...), a plant and the states to select on.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+from dataclasses import asdict, dataclass, field
+from functools import cached_property
+from pathlib import Path
+from typing import Callable
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from torch import nn
+from torchrl.record.loggers import TensorboardLogger
+
+from cocktail.config import Stage, validate
+from cocktail.distill import collect_teacher_data, load_buffer, save_buffer, train_student
+from cocktail.evaluate import evaluate_methods, evaluation_set_record
+from cocktail.experts import build_experts
+from cocktail.experts.ddpg import expert_reward, save_expert, train_card, train_ddpg
+from cocktail.export import export_controller
+from cocktail.io import ArtefactError, load_json, save_json, save_torch
+from cocktail.machine import machine
+from cocktail.methods import artefact, load_methods
+from cocktail.metrics import Scorer, evaluation_states
+from cocktail.nets import MLPController
+from cocktail.ppo import load_policy, train_policy
+from cocktail.report import figure_attack_control, figure_phase_portrait, markdown, write_report
+from cocktail.systems import ControlSystem, make_plant
+from cocktail.verify.run import verify_controllers
+
+log = logging.getLogger("cocktail")
+
+
+@dataclass
+class Context:
+    """What every stage gets: the composed config, the run dir, the logger, and whether to resume."""
+
+    cfg: DictConfig
+    run_dir: Path
+    logger: TensorboardLogger | None = None
+    resume: bool = False
+    _scorers: dict = field(default_factory=dict)
+
+    def plant(self, batch_size: int = 1, seed: int | None = None, reward=None) -> ControlSystem:
+        cfg = self.cfg
+        return make_plant(cfg.system, cfg.reward if reward is None else reward, batch_size,
+                          cfg.seed if seed is None else seed)
+
+    @cached_property
+    def experts(self) -> nn.ModuleDict:
+        return build_experts(self.cfg.expert, self.plant(), self.run_dir)
+
+    @property
+    def selection(self) -> Scorer:
+        """The states every model selection is made on."""
+        return self._scorer("selection")
+
+    @property
+    def evaluation(self) -> Scorer:
+        """The reported evaluation set: read by the evaluate and report stages only."""
+        return self._scorer("evaluation")
+
+    def _scorer(self, which: str) -> Scorer:
+        if which not in self._scorers:
+            cfg = self.cfg
+            states = evaluation_states(self.plant(), cfg.eval)
+            self._scorers[which] = Scorer(cfg.system, cfg.reward, states, seed=cfg.seed)
+        return self._scorers[which]
+
+
+def _fmt(metrics: dict) -> str:
+    return ", ".join(f"{k} {v:.3f}" for k, v in metrics.items() if isinstance(v, float))
+
+
+def stage_plant(ctx: Context) -> dict:
+    """Build the plant and roll out the zero controller: a smoke check of a (new) plant."""
+    m = len(ctx.cfg.system.control.low)
+    summary = Scorer(ctx.cfg.system, ctx.cfg.reward, ctx.selection.states, seed=ctx.cfg.seed)(
+        lambda s: torch.zeros(s.shape[0], m))
+    log.info("%s: zero controller on %d initial states: %s", ctx.cfg.system.name, len(ctx.selection.states),
+             _fmt(summary))
+    return summary
+
+
+def stage_experts(ctx: Context) -> dict:
+    """Train every selected expert that has a ``train`` section (DDPG) into ``run_dir/experts``."""
+    cfg, results = ctx.cfg, {}
+    for name, expert in cfg.expert.items():
+        if expert.train is None:
+            continue
+        out = ctx.run_dir / "experts"
+        card_path = out / f"{name}.json"
+        if ctx.resume and card_path.is_file():  # trained before the run was interrupted
+            MLPController.load(out / f"{name}.pt")  # refuses a corrupt checkpoint, naming it
+            results[name] = load_json(card_path)["evaluation"]
+            log.info("expert %s: reused from %s", name, out)
+            continue
+        checkpoint = out / f".{name}.checkpoint"
+        if not ctx.resume:
+            shutil.rmtree(checkpoint, ignore_errors=True)
+        train = expert.train
+        plant = ctx.plant(train.num_envs, seed=train.seed, reward=expert_reward(cfg.reward, train))
+        actor, stats = train_ddpg(name, plant, train, ctx.logger, checkpoint=checkpoint)
+        metrics = ctx.selection(actor)
+        card = train_card(name, cfg, train, metrics, stats, actor)
+        save_expert(actor, card, out)
+        if cfg.experts.install_dir:
+            save_expert(actor, card, Path(cfg.experts.install_dir))
+            log.info("expert %s also written to %s", name, cfg.experts.install_dir)
+        log.info("expert %s: %s (%.0f s)", name, _fmt(metrics), stats["wall_time_s"])
+        results[name] = metrics
+    return results
+
+
+def _mixing(ctx: Context, mode: str) -> dict:
+    key = "mix" if mode == "weights" else "switch"
+    train = ctx.cfg[key]
+    plant = ctx.plant(train.num_envs)
+    _, stats = train_policy(plant, ctx.experts, mode, train, ctx.run_dir / key, ctx.selection, seed=ctx.cfg.seed,
+                            logger=ctx.logger, resume=ctx.resume)
+    save_json({"method": "A_W" if mode == "weights" else "A_S", "experts": list(ctx.experts), **stats,
+               "machine": machine()}, ctx.run_dir / key / "card.json")
+    log.info("%s: best on validation %s (%.0f s)", key, _fmt(stats["best"]), stats["wall_time_s"])
+    return {**stats["best"], "wall_time_s": stats["wall_time_s"]}
+
+
+def stage_mix(ctx: Context) -> dict:
+    """Learn A_W with PPO into ``run_dir/mix``."""
+    return _mixing(ctx, "weights")
+
+
+def stage_switch(ctx: Context) -> dict:
+    """Learn A_S with PPO into ``run_dir/switch`` (needs two experts or more)."""
+    if len(ctx.cfg.expert) < 2:
+        log.info("switch: A_S needs at least two experts to choose from; skipped")
+        return {"skipped": "fewer than two experts"}
+    return _mixing(ctx, "switch")
+
+
+def stage_distill(ctx: Context) -> dict:
+    """Distil A_W into kappa_D (MSE) and kappa* (``distill.robust``) from a saved replay buffer."""
+    cfg, d = ctx.cfg, ctx.cfg.distill
+    path = artefact(ctx.run_dir, "A_W")
+    if not path.is_file():
+        raise ArtefactError(f"the teacher A_W was not found at {path}: run stage=mix into this run dir first")
+    teacher = load_policy(path, ctx.experts, ctx.plant())
+    out = ctx.run_dir / "distill"
+    buffer_path = out / "buffer"
+    if buffer_path.exists():
+        buffer = load_buffer(buffer_path, d.batch_size)
+        log.info("distill: reusing %d teacher pairs from %s", len(buffer), buffer_path)
+    else:
+        buffer = collect_teacher_data(teacher, d, ctx.plant(d.num_rollouts, seed=d.seed))
+        save_buffer(buffer, buffer_path)
+    results = {}
+    for method, loss in (("kappa_D", "mse"), ("kappa_star", d.robust)):
+        if ctx.resume and (out / f"{method}.json").is_file():  # finished before the run was interrupted
+            MLPController.load(out / f"{method}.pt")  # refuses a corrupt checkpoint, naming it
+            results[method] = load_json(out / f"{method}.json")["evaluation"]
+            log.info("%s: reused from %s", method, out)
+            continue
+        student, stats = train_student(buffer, d, ctx.plant(), loss, method, ctx.logger)
+        metrics = ctx.selection(student)
+        card = {"method": method, "system": cfg.system.name, "seed": int(cfg.seed),
+                "architecture": asdict(student.spec), "distill": OmegaConf.to_container(d, resolve=True),
+                "training": stats, "evaluation": metrics, "machine": machine()}
+        student.save(out / f"{method}.pt", card=card)
+        save_json(card, out / f"{method}.json")
+        log.info("%s: %s (%.0f s)", method, _fmt(metrics), stats["wall_time_s"])
+        results[method] = {**metrics, "wall_time_s": stats["wall_time_s"]}
+    return results
+
+
+def stage_evaluate(ctx: Context) -> dict:
+    """Every method, clean and under every attack, into ``results.json``; every controller exported."""
+    cfg, scorer = ctx.cfg, ctx.evaluation
+    save_torch(evaluation_set_record(scorer.states, cfg.eval), ctx.run_dir / "evaluation_states.pt")
+    methods = load_methods(ctx.experts, ctx.plant(), ctx.run_dir)
+    out = evaluate_methods(methods, scorer, cfg.attack, seed=int(cfg.seed), logger=ctx.logger)
+    results = {"system": cfg.system.name, "seed": int(cfg.seed),
+               "eval": {"num_initial_states": int(cfg.eval.num_initial_states), "seed": int(cfg.eval.seed)}, **out}
+    save_json(results, ctx.run_dir / "results.json")
+    plant = ctx.plant()
+    for name, controller in methods.items():
+        export_controller(name.replace(":", "_"), controller, cfg, plant, ctx.run_dir)
+    log.info("evaluate: %d methods x %d settings in %.0f s", len(out["methods"]), 1 + len(out["attacks"]),
+             out["wall_time_s"])
+    return {"wall_time_s": out["wall_time_s"]}
+
+
+def stage_verify(ctx: Context) -> dict:
+    """The selected verifiers (``verifier=...``) on the students, into ``verification.json``."""
+    if not ctx.cfg.verifier.kinds:
+        log.info("verify: no verifier selected (verifier=none)")
+        return {}
+    out = verify_controllers(ctx.cfg, ctx.run_dir)
+    return {name: {k: v.get("time_s") for k, v in r.items()} for name, r in out["controllers"].items()}
+
+
+def stage_report(ctx: Context) -> dict:
+    """results.md and the figures, from results.json and the run's controllers."""
+    cfg = ctx.cfg
+    methods = load_methods(ctx.experts, ctx.plant(), ctx.run_dir)
+    states = ctx.evaluation.states
+    plant = ctx.plant(len(states))
+    figures = {}
+    if "fgsm" in cfg.attack:
+        figures["attack_control"] = figure_attack_control(plant, states, methods, cfg.attack.fgsm, "fgsm", 0.1,
+                                                          int(cfg.seed), cfg.system.name)
+    for name in ("kappa_star", "A_W"):
+        if name in methods:
+            figures[f"phase_{name}"] = figure_phase_portrait(plant, states, methods[name], name,
+                                                             list(cfg.system.state_names), cfg.system.name)
+    path = write_report(load_json(ctx.run_dir / "results.json"), figures, ctx.run_dir, ctx.logger)
+    log.info("report: %s", path)
+    return {"report": str(path)}
+
+
+STAGES: dict[Stage, Callable[[Context], dict]] = {
+    Stage.plant: stage_plant,
+    Stage.experts: stage_experts,
+    Stage.mix: stage_mix,
+    Stage.switch: stage_switch,
+    Stage.distill: stage_distill,
+    Stage.evaluate: stage_evaluate,
+    Stage.verify: stage_verify,
+    Stage.report: stage_report,
+}
+
+
+def pipeline(cfg: DictConfig) -> list[Stage]:
+    stages = [Stage.plant] + ([Stage.experts] if cfg.experts.retrain else [])
+    return stages + [Stage.mix, Stage.switch, Stage.distill, Stage.evaluate, Stage.verify, Stage.report]
+
+
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    """Run ``cfg.stage`` (or the whole pipeline) into ``run_dir``; returns each stage's summary."""
+    validate(cfg)
+    torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)  # the one global seed of a run; library code seeds its own blocks (checkpoint.seeded)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    requested = Stage(cfg.stage)
+    ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)),
+                  resume=requested is Stage.all)
+    stages = pipeline(cfg) if requested is Stage.all else [requested]
+    out = {}
+    for stage in stages:
+        marker = run_dir / "stages" / f"{stage.value}.json"
+        if requested is Stage.all and marker.is_file():
+            out[stage.value] = load_json(marker)
+            log.info("%s: finished in an earlier run, reused (%s)", stage.value, marker)
+            continue
+        # inside stage=all a stage resumes its own partial work (checkpoints); a stage named explicitly starts afresh
+        out[stage.value] = STAGES[stage](ctx)
+        save_json(out[stage.value], marker)
+    if (run_dir / "results.json").is_file() and Stage.evaluate.value in out:
+        print(markdown(load_json(run_dir / "results.json"), tables=("I", "II")))
+    return out

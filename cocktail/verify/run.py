@@ -1,0 +1,191 @@
+"""The ``verify`` stage: the registered verifiers (``VERIFIERS``) on single-network controllers.
+
+``python -m cocktail.verify`` runs it on any controller file; ``cocktail.main stage=verify`` on a run dir's students.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+from torch import nn
+
+from cocktail.io import ArtefactError, save_bytes, save_json
+from cocktail.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
+from cocktail.machine import machine
+from cocktail.nets import MLPController
+from cocktail.plots import grid_image, png_bytes, reach_sets
+from cocktail.registry import Registry
+from cocktail.systems import ControlSystem, make_plant
+from cocktail.verify.bernstein import approximate
+from cocktail.verify.bounds import as_layers
+from cocktail.verify.reach import invariant_set, reach
+
+log = logging.getLogger(__name__)
+
+
+def layers_from_onnx(path: Path) -> list[nn.Module]:
+    """Read a feed-forward ONNX controller (Gemm / MatMul+Add, Relu, Tanh, Sigmoid, Mul by a constant), ignoring a
+    final clip (Min/Max/Clip: the closed-loop verifiers clip to U themselves)."""
+    import onnx
+    from onnx import numpy_helper
+
+    try:
+        model = onnx.load(str(path))
+    except Exception as e:
+        raise ArtefactError(f"ONNX file {path} cannot be read: {e}") from e
+    consts = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
+    for node in model.graph.node:
+        if node.op_type == "Constant":
+            consts[node.output[0]] = numpy_helper.to_array(node.attribute[0].t)
+    layers: list[nn.Module] = []
+
+    def linear(W: np.ndarray, b: np.ndarray) -> nn.Linear:
+        lin = nn.Linear(W.shape[1], W.shape[0]).double()
+        with torch.no_grad():
+            lin.weight.copy_(torch.from_numpy(np.array(W, dtype=np.float64)))
+            lin.bias.copy_(torch.from_numpy(np.array(b, dtype=np.float64)))
+        return lin
+
+    acts = {"Relu": nn.ReLU, "Tanh": nn.Tanh, "Sigmoid": nn.Sigmoid}
+    pending = None  # a MatMul waiting for its Add
+    for node in model.graph.node:
+        op = node.op_type
+        if op == "Constant":
+            continue
+        if op == "Gemm":
+            attrs = {a.name: a for a in node.attribute}
+            W = consts[node.input[1]]
+            if not (attrs.get("transB") and attrs["transB"].i):
+                W = W.T
+            b = consts[node.input[2]] if len(node.input) > 2 else np.zeros(W.shape[0])
+            layers.append(linear(W, b))
+        elif op == "MatMul":
+            pending = consts[node.input[1]].T
+        elif op == "Add" and pending is not None:
+            layers.append(linear(pending, consts[node.input[1]]))
+            pending = None
+        elif op in acts:
+            layers.append(acts[op]())
+        elif op == "Mul":
+            scale = next(consts[i] for i in node.input if i in consts).reshape(-1)
+            layers.append(linear(np.diag(scale), np.zeros(len(scale))))
+        elif op in ("Min", "Max", "Clip"):
+            continue
+        else:
+            raise ArtefactError(f"{path}: ONNX operator {op} is not supported by the verifiers "
+                                "(feed-forward Gemm/MatMul/Add/Relu/Tanh/Sigmoid/Mul networks only)")
+    if pending is not None:
+        layers.append(linear(pending, np.zeros(pending.shape[0])))
+    return layers
+
+
+def load_layers(path: Path) -> list[nn.Module]:
+    """A controller file as layers: ONNX, or a project checkpoint (distill/*.pt, experts, zoo)."""
+    path = Path(path)
+    if path.suffix == ".onnx":
+        if not path.is_file():
+            raise ArtefactError(f"ONNX file not found: {path}")
+        return layers_from_onnx(path)
+    return as_layers(MLPController.load(path))
+
+
+def initial_box(cfg: DictConfig, plant: ControlSystem) -> tuple[torch.Tensor, torch.Tensor]:
+    r = cfg.verifier.reach
+    if r.init is not None:
+        return torch.tensor(list(r.init.low), dtype=torch.float64), torch.tensor(list(r.init.high), dtype=torch.float64)
+    c = (plant.init_low + plant.init_high).double() / 2
+    half = (plant.init_high - plant.init_low).double() / 2 * r.init_frac
+    return c - half, c + half
+
+
+# name -> verifier(layers, cfg, plant, name, out_dir) -> its figures for verification.json
+VERIFIERS = Registry("verifier")
+
+
+@VERIFIERS.register("lipschitz", label="Lipschitz bounds")
+def verify_lipschitz(layers, cfg, plant, name, out_dir) -> dict:
+    """Spectral product, certified local bound and sampled lower bound over X0."""
+    start = time.perf_counter()
+    lo, hi = plant.init_low.double(), plant.init_high.double()
+    return {
+        "spectral_product": spectral_product(layers),
+        "certified_local_X0": local_lipschitz(layers, lo[None], hi[None]).item(),
+        "sampled_lower_X0": sampled_lower_bound(layers, lo, hi),
+        "time_s": time.perf_counter() - start,
+    }
+
+
+@VERIFIERS.register("bernstein", label="Bernstein approximation")
+def verify_bernstein(layers, cfg, plant, name, out_dir) -> dict:
+    """ReachNN's Bernstein polynomial approximation with a sound error bound."""
+    b = cfg.verifier.bernstein
+    lo, hi = (plant.init_low, plant.init_high) if b.region == "init" else (plant.safe_low, plant.safe_high)
+    if not (lo.isfinite().all() and hi.isfinite().all()):
+        raise ValueError("verifier.bernstein.region must be bounded; use region=init")
+    r = approximate(layers, lo.double(), hi.double(), b.degree, b.target_frac * plant.u_high.abs().max().item(),
+                    b.max_partitions)
+    return {"epsilon": r.epsilon, "degree": r.degree, "partitions": r.partitions,
+            "target": r.target, "reached_target": r.reached_target, "time_s": r.time_s}
+
+
+@VERIFIERS.register("reach", label="reachable sets")
+def verify_reach(layers, cfg, plant, name, out_dir) -> dict:
+    """Zonotope reachability of the closed loop from an initial box, with splitting."""
+    v, names = cfg.verifier, list(cfg.system.state_names)
+    lo, hi = initial_box(cfg, plant)
+    r = reach(layers, plant, lo, hi, v.reach.steps, v.reach.max_splits, v.reach.max_generators, v.reach.samples,
+              seed=int(cfg.seed))
+    final_lo, final_hi = r.hull(r.steps)
+    fig = reach_sets(r.simulated, [r.hull(t) for t in range(len(r.boxes))], names,
+                     f"{cfg.system.name}: {name}, {r.steps} steps, {r.verdict}")
+    save_bytes(png_bytes(fig), out_dir / f"reach_{name}.png")
+    return {"verdict": r.verdict, "steps": r.steps, "initial_box": [lo.tolist(), hi.tolist()],
+            "partitions": r.partitions, "time_s": r.time_s, "final_box": [final_lo.tolist(), final_hi.tolist()],
+            "tightness_final_width_over_simulated": r.tightness}
+
+
+@VERIFIERS.register("invariant", label="invariant sets")
+def verify_invariant(layers, cfg, plant, name, out_dir) -> dict:
+    """A grid union of cells of X that the closed loop maps into itself."""
+    v, names = cfg.verifier, list(cfg.system.state_names)
+    if not (plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all()):
+        return {"skipped": "X is unbounded"}
+    r = invariant_set(layers, plant, v.invariant.cells, v.reach.max_generators)
+    if plant.state_dim == 2:
+        lo, size = r.grid_lo, r.cell_size
+        extent = [lo[0].item(), (lo[0] + size[0] * r.cells.shape[0]).item(),
+                  lo[1].item(), (lo[1] + size[1] * r.cells.shape[1]).item()]
+        fig = grid_image(r.cells, extent, names, f"{cfg.system.name}: {name}, invariant {100 * r.area_fraction:.1f}% of X")
+        save_bytes(png_bytes(fig), out_dir / f"invariant_{name}.png")
+    return {"area_fraction_of_X": r.area_fraction, "cells_per_dim": v.invariant.cells,
+            "iterations": r.iterations, "time_s": r.time_s, "certified": r.area_fraction > 0}
+
+
+def verify_layers(name: str, layers: list[nn.Module], cfg: DictConfig, plant: ControlSystem, out_dir: Path) -> dict:
+    """Run every verifier in ``cfg.verifier.kinds`` (in registry order) on one network."""
+    return {kind: VERIFIERS[kind].entry(layers, cfg, plant, name, out_dir)
+            for kind in VERIFIERS if kind in cfg.verifier.kinds}
+
+
+def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
+    """(The stage's implementation, shared with ``python -m cocktail.verify``: it reads the root config.) The ``verify`` stage: ``verifier.path``, or each of ``verifier.controllers`` from the run dir."""
+    from cocktail.methods import artefact  # (methods imports ppo; only this stage needs it)
+
+    plant = make_plant(cfg.system, cfg.reward)
+    if cfg.verifier.path:
+        targets = {Path(cfg.verifier.path).stem: Path(cfg.verifier.path)}
+    else:
+        targets = {m: artefact(run_dir, m) for m in cfg.verifier.controllers}
+    results = {}
+    for name, path in targets.items():
+        results[name] = verify_layers(name, load_layers(path), cfg, plant, run_dir / "figures")
+        log.info("verify %s: %s", name, {k: v.get("time_s") for k, v in results[name].items()})
+    out = {"system": cfg.system.name, "seed": int(cfg.seed), "kinds": list(cfg.verifier.kinds), "controllers": results,
+           "machine": machine()}
+    save_json(out, run_dir / "verification.json")
+    return out
