@@ -230,8 +230,12 @@ class VerifierConfig:
 
 @dataclass
 class EvalConfig:
+    """The reported evaluation set, and the separate validation set every model selection is made on."""
+
     num_initial_states: int = 500
-    seed: int = 12345  # the evaluation set is shared by every method and run seed
+    seed: int = 12345  # the evaluation set is shared by every method and run seed; read by the evaluate stage alone
+    num_validation_states: int = 500
+    validation_seed: int = 2024  # another draw from X0: PPO iterates, students, refinement are selected on it
 
 
 @dataclass
@@ -338,6 +342,9 @@ def validate(cfg: DictConfig) -> None:
     validate_system(cfg.system)
     _require(cfg.num_threads > 0, "num_threads", "must be > 0")
     _require(cfg.eval.num_initial_states > 0, "eval.num_initial_states", "must be > 0")
+    _require(cfg.eval.num_validation_states > 0, "eval.num_validation_states", "must be > 0")
+    _require(cfg.eval.validation_seed != cfg.eval.seed, "eval.validation_seed",
+             "must differ from eval.seed (selection must not see the evaluation states)")
     _require(cfg.reward.punishment < 0, "reward.punishment", "must be negative (a punishment)")
     _require(cfg.reward.control_weight >= 0, "reward.control_weight", "must be >= 0 so h decreases in |u|")
     _require(cfg.reward.state_weight >= 0, "reward.state_weight", "must be >= 0")

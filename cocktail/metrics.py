@@ -1,6 +1,7 @@
 """Closed-loop metrics of a controller on a fixed set of initial states: safe rate S_r, energy e, return.
 
 * :func:`evaluation_states`: the reported evaluation set (``eval.seed``), read by the evaluate stage alone;
+* :func:`validation_states`: the set every model selection is made on (``eval.validation_seed``);
 * :class:`Scorer`: S_r (with its Wilson interval), e and the return of any controller on given initial states,
   with common random numbers (the plant's disturbance is re-seeded for every controller).
 
@@ -36,6 +37,12 @@ def evaluation_states(plant: ControlSystem, eval_cfg) -> torch.Tensor:
     """
     g = torch.Generator().manual_seed(eval_cfg.seed)
     return sample_box(plant.init_low, plant.init_high, eval_cfg.num_initial_states, g)
+
+
+def validation_states(plant: ControlSystem, eval_cfg) -> torch.Tensor:
+    """The validation set: ``eval.num_validation_states`` points of X0 drawn with ``eval.validation_seed``."""
+    g = torch.Generator().manual_seed(eval_cfg.validation_seed)
+    return sample_box(plant.init_low, plant.init_high, eval_cfg.num_validation_states, g)
 
 
 def as_policy(controller: nn.Module) -> TensorDictModule:

@@ -27,9 +27,10 @@ from cocktail.experts import build_experts
 from cocktail.experts.ddpg import expert_reward, save_expert, train_card, train_ddpg
 from cocktail.export import export_controller
 from cocktail.io import ArtefactError, load_json, save_json, save_torch
+from cocktail.lipschitz import controller_spectral_product
 from cocktail.machine import machine
 from cocktail.methods import artefact, load_methods
-from cocktail.metrics import Scorer, evaluation_states
+from cocktail.metrics import Scorer, evaluation_states, validation_states
 from cocktail.nets import MLPController
 from cocktail.ppo import load_policy, train_policy
 from cocktail.report import figure_attack_control, figure_phase_portrait, markdown, write_report
@@ -59,21 +60,20 @@ class Context:
         return build_experts(self.cfg.expert, self.plant(), self.run_dir)
 
     @property
-    def selection(self) -> Scorer:
-        """The states every model selection is made on."""
-        return self._scorer("selection")
+    def validation(self) -> Scorer:
+        """The validation states: every model selection (PPO iterates, students, refinement) is made on them."""
+        return self._scorer(validation_states)
 
     @property
     def evaluation(self) -> Scorer:
         """The reported evaluation set: read by the evaluate and report stages only."""
-        return self._scorer("evaluation")
+        return self._scorer(evaluation_states)
 
-    def _scorer(self, which: str) -> Scorer:
-        if which not in self._scorers:
+    def _scorer(self, states_of) -> Scorer:
+        if states_of not in self._scorers:
             cfg = self.cfg
-            states = evaluation_states(self.plant(), cfg.eval)
-            self._scorers[which] = Scorer(cfg.system, cfg.reward, states, seed=cfg.seed)
-        return self._scorers[which]
+            self._scorers[states_of] = Scorer(cfg.system, cfg.reward, states_of(self.plant(), cfg.eval), seed=cfg.seed)
+        return self._scorers[states_of]
 
 
 def _fmt(metrics: dict) -> str:
@@ -83,9 +83,8 @@ def _fmt(metrics: dict) -> str:
 def stage_plant(ctx: Context) -> dict:
     """Build the plant and roll out the zero controller: a smoke check of a (new) plant."""
     m = len(ctx.cfg.system.control.low)
-    summary = Scorer(ctx.cfg.system, ctx.cfg.reward, ctx.selection.states, seed=ctx.cfg.seed)(
-        lambda s: torch.zeros(s.shape[0], m))
-    log.info("%s: zero controller on %d initial states: %s", ctx.cfg.system.name, len(ctx.selection.states),
+    summary = ctx.validation(lambda s: torch.zeros(s.shape[0], m))
+    log.info("%s: zero controller on %d validation states: %s", ctx.cfg.system.name, len(ctx.validation.states),
              _fmt(summary))
     return summary
 
@@ -109,7 +108,7 @@ def stage_experts(ctx: Context) -> dict:
         train = expert.train
         plant = ctx.plant(train.num_envs, seed=train.seed, reward=expert_reward(cfg.reward, train))
         actor, stats = train_ddpg(name, plant, train, ctx.logger, checkpoint=checkpoint)
-        metrics = ctx.selection(actor)
+        metrics = {**ctx.validation(actor), "lipschitz": controller_spectral_product(actor)}
         card = train_card(name, cfg, train, metrics, stats, actor)
         save_expert(actor, card, out)
         if cfg.experts.install_dir:
@@ -124,7 +123,7 @@ def _mixing(ctx: Context, mode: str) -> dict:
     key = "mix" if mode == "weights" else "switch"
     train = ctx.cfg[key]
     plant = ctx.plant(train.num_envs)
-    _, stats = train_policy(plant, ctx.experts, mode, train, ctx.run_dir / key, ctx.selection, seed=ctx.cfg.seed,
+    _, stats = train_policy(plant, ctx.experts, mode, train, ctx.run_dir / key, ctx.validation, seed=ctx.cfg.seed,
                             logger=ctx.logger, resume=ctx.resume)
     save_json({"method": "A_W" if mode == "weights" else "A_S", "experts": list(ctx.experts), **stats,
                "machine": machine()}, ctx.run_dir / key / "card.json")
@@ -168,7 +167,7 @@ def stage_distill(ctx: Context) -> dict:
             log.info("%s: reused from %s", method, out)
             continue
         student, stats = train_student(buffer, d, ctx.plant(), loss, method, ctx.logger)
-        metrics = ctx.selection(student)
+        metrics = ctx.validation(student)
         card = {"method": method, "system": cfg.system.name, "seed": int(cfg.seed),
                 "architecture": asdict(student.spec), "distill": OmegaConf.to_container(d, resolve=True),
                 "training": stats, "evaluation": metrics, "machine": machine()}

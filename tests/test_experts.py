@@ -151,7 +151,9 @@ def test_zoo_cards_are_reproduced_by_the_evaluation_code(system, name):
 
     card = json.loads((ZOO / system / f"{name}.json").read_text())
     assert card["system"] == system and card["name"] == name and card["seed"] == card["train"]["seed"]
-    cfg = make_cfg(f"system={system}")
+    evaluated_on = card["evaluation"]  # the states the card was measured on
+    cfg = make_cfg(f"system={system}", f"eval.seed={evaluated_on['seed']}",
+                   f"eval.num_initial_states={evaluated_on['num_initial_states']}")
     _, plant = plant_of(system)
     expert = build_expert(name, cfg.expert[name], plant)
     metrics = eval_scorer(cfg)(expert)

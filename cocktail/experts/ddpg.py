@@ -153,7 +153,9 @@ def train_card(name: str, cfg: DictConfig, train: DDPGConfig, metrics: dict, sta
         "train": OmegaConf.to_container(train, resolve=True),
         "reward": asdict(expert_reward(cfg.reward, train)),
         "seed": train.seed,
-        "evaluation": {"num_initial_states": cfg.eval.num_initial_states, "seed": cfg.eval.seed, **metrics},
+        # measured on the validation states (the reported evaluation set is the evaluate stage's alone)
+        "evaluation": {"num_initial_states": cfg.eval.num_validation_states, "seed": cfg.eval.validation_seed,
+                       **metrics},
         "training": stats,
         "machine": machine(),
         "reproduce": f"python -m cocktail.main system={cfg.system.name} stage=experts expert=[{name}]",

@@ -1,0 +1,50 @@
+"""Model selection never sees the reported evaluation states: only the evaluate and report stages read them."""
+
+import pytest
+import torch
+
+import cocktail.metrics
+import cocktail.stages
+from cocktail.metrics import evaluation_states, validation_states
+from cocktail.stages import run
+from cocktail.systems import make_plant
+from conftest import make_cfg
+
+TRAINING_STAGES = ["plant", "mix", "switch", "distill"]
+
+
+class EvaluationStatesRead(AssertionError):
+    pass
+
+
+def forbid_evaluation_states(monkeypatch):
+    def refuse(*args, **kwargs):
+        raise EvaluationStatesRead("a stage read the reported evaluation states")
+
+    monkeypatch.setattr(cocktail.metrics, "evaluation_states", refuse)
+    monkeypatch.setattr(cocktail.stages, "evaluation_states", refuse)
+
+
+def test_training_stages_never_touch_the_evaluation_states(tmp_path, monkeypatch):
+    overrides = ["system=oscillator", "budget=smoke", "verifier=none"]
+    forbid_evaluation_states(monkeypatch)
+    for stage in TRAINING_STAGES:
+        run(make_cfg(*overrides, f"stage={stage}"), tmp_path)
+    assert (tmp_path / "distill" / "kappa_star.pt").is_file()
+    with pytest.raises(EvaluationStatesRead):  # the guard is live: the evaluate stage does read them
+        run(make_cfg(*overrides, "stage=evaluate"), tmp_path)
+
+
+def test_validation_and_evaluation_sets_are_disjoint():
+    cfg = make_cfg("system=threed")
+    plant = make_plant(cfg.system)
+    evaluation, validation = evaluation_states(plant, cfg.eval), validation_states(plant, cfg.eval)
+    assert len(validation) == cfg.eval.num_validation_states
+    assert not (evaluation.unsqueeze(1) == validation.unsqueeze(0)).all(-1).any()
+
+
+def test_the_same_seed_for_both_sets_is_refused(tmp_path):
+    from cocktail.config import ConfigError
+
+    with pytest.raises(ConfigError, match="eval.validation_seed"):
+        run(make_cfg("stage=plant", "eval.validation_seed=12345"), tmp_path)
