@@ -35,7 +35,7 @@ class Box:
 class RewardConfig:
     """The paper's reward: ``punishment`` outside X, else ``h(|u|)``.
 
-    ``h(u) = alive - control_weight * |u|/u_max - state_weight * mean_j((s_j/halfwidth_j)^2)``
+    ``h(u) = alive - control_weight * |u|_1 / max|u_max| - state_weight * mean_j((s_j/halfwidth_j)^2)``
     (the mean over the dimensions where X is bounded)
     is decreasing in ``|u|``; ``state_weight`` is 0 for mixing (the paper's h
     depends on u only) and is one of the hyper-parameters the DDPG experts vary.
@@ -128,7 +128,11 @@ class PPOConfig:
     hidden: list[int] = field(default_factory=lambda: [64, 64])
     activation: str = "tanh"
     bound: float = 2.0  # A_B: each weight in [-A_B, A_B] (the authors' release uses 2)
-    init_weight: float = 0.25  # the weight every expert starts with
+    init_weight: float = 0.25  # the weight every expert starts with (without warm_start)
+    # A_W only: start PPO at the best single expert on validation (weight 1 on it, 0 on the others), and return the
+    # best on validation among the PPO iterates, every single expert and A_S: the mixture then cannot end below
+    # the special cases it contains (the paper's Proposition 1)
+    warm_start: bool = True
     init_std: float = 0.5  # pre-tanh std of the initial Gaussian policy
     total_frames: int = 640_000
     num_envs: int = 64
@@ -173,8 +177,8 @@ class Stage(str, Enum):
     all = "all"
     plant = "plant"
     experts = "experts"
-    mix = "mix"
     switch = "switch"
+    mix = "mix"
     distill = "distill"
     evaluate = "evaluate"
     verify = "verify"

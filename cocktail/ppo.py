@@ -48,18 +48,31 @@ LOSSES.register("clip", lambda actor, critic, train, **common: ClipPPOLoss(
     actor, critic, clip_epsilon=train.clip_epsilon, **common), label="PPO-clip", doc="PPO's clipped surrogate")
 
 
-def make_weights_net(n_obs: int, n_experts: int, mode: str, train: DictConfig) -> nn.Module:
-    """The policy network: observations to TanhNormal parameters (A_W) or logits (A_S)."""
+def make_weights_net(n_obs: int, n_experts: int, mode: str, train: DictConfig,
+                     init_weights: list[float] | None = None, constant: bool = False) -> nn.Module:
+    """The policy network: observations to TanhNormal parameters (A_W) or logits (A_S).
+
+    Every state starts at the same action: the weights ``init_weights`` (default ``train.init_weight`` for every
+    expert), or a uniform choice. ``constant=True`` zeroes the last layer's weights, so the deterministic policy is
+    exactly that weight vector everywhere (a single expert is the one-hot vector: a special case of the mixture).
+    """
     out = 2 * n_experts if mode == "weights" else n_experts
     net = MLP(in_features=n_obs, out_features=out, num_cells=list(train.hidden),
               activation_class=ACTIVATIONS[train.activation])
     last = net[-1]
-    with torch.no_grad():  # start every state at the same action: weights init_weight, or uniform choice
-        last.weight.mul_(0.01)
+    weights = [train.init_weight] * n_experts if init_weights is None else list(init_weights)
+    with torch.no_grad():
+        last.weight.mul_(0.0 if constant else 0.01)
         last.bias.zero_()
         if mode == "weights":
-            last.bias[:n_experts] = math.atanh(train.init_weight / train.bound)
+            last.bias[:n_experts] = torch.tensor([math.atanh(w / train.bound) for w in weights])
     return net
+
+
+def single_expert_policy(index: int, n_obs: int, n_experts: int, train: DictConfig) -> nn.Module:
+    """The weights net of "expert ``index`` alone": weight 1 on it, 0 on the others, in every state."""
+    return make_weights_net(n_obs, n_experts, "weights", train,
+                            [1.0 if i == index else 0.0 for i in range(n_experts)], constant=True)
 
 
 def make_actor(weights_net: nn.Module, env, mode: str, train: DictConfig) -> ProbabilisticActor:
@@ -95,20 +108,22 @@ def better(a: dict, b: dict | None) -> bool:
 def train_policy(
     plant: ControlSystem, experts: nn.ModuleDict, mode: str, train: DictConfig, out_dir: Path, select: Selector,
     seed: int = 0, logger: Logger | None = None, progress: bool = True, resume: bool = True,
+    init_weights: list[float] | None = None,
 ) -> tuple[MixedController, dict]:
     """Train the mixing (``mode="weights"``) or switching (``mode="switch"``) policy on ``plant`` (batched over the
     parallel environments); keep the iterate that ``select`` (metrics on validation states) ranks best.
 
+    ``init_weights`` warm-starts A_W at a fixed weight vector (e.g. the best single expert's one-hot vector).
     With ``resume``, a checkpoint left in ``out_dir`` by an interrupted run is continued; otherwise it is ignored.
     """
     with seeded(seed):
-        return _train_policy(plant, experts, mode, train, out_dir, select, logger, progress, resume)
+        return _train_policy(plant, experts, mode, train, out_dir, select, logger, progress, resume, init_weights)
 
 
-def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress, resume):
+def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress, resume, init_weights):
     tag = "mix" if mode == "weights" else "switch"
     env = TransformedEnv(plant, MixingTransform(experts, plant.u_low, plant.u_high, mode, train.bound))
-    weights_net = make_weights_net(plant.state_dim, len(experts), mode, train)
+    weights_net = make_weights_net(plant.state_dim, len(experts), mode, train, init_weights)
     actor = make_actor(weights_net, env, mode, train)
     critic = ValueOperator(
         MLP(in_features=plant.state_dim, out_features=1, num_cells=list(train.hidden),
@@ -153,6 +168,11 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
             for k, v in metrics.items():
                 if isinstance(v, float):
                     logger.log_scalar(f"{tag}/validation/{k}", v, step=frames)
+            if hasattr(select, "states"):  # the deterministic weights, as distillation and evaluation see them
+                with torch.no_grad():
+                    mean = controller.weights(select.states).mean(0)
+                for name, w in zip(experts, mean.tolist(), strict=True):
+                    logger.log_scalar(f"{tag}/validation/weight/{name}", w, step=frames)
         if better(metrics, best):
             best, best_state = metrics, {k: v.clone() for k, v in weights_net.state_dict().items()}
             save_policy(weights_net, mode, train, list(experts), out_dir / "best.pt", metrics)

@@ -26,13 +26,14 @@ from cocktail.evaluate import evaluate_methods, evaluation_set_record
 from cocktail.experts import build_experts
 from cocktail.experts.ddpg import expert_reward, save_expert, train_card, train_ddpg
 from cocktail.export import export_controller
-from cocktail.io import ArtefactError, load_json, save_json, save_torch
+from cocktail.io import ArtefactError, load_json, load_torch, save_json, save_torch
 from cocktail.lipschitz import controller_spectral_product
 from cocktail.machine import machine
 from cocktail.methods import artefact, load_methods
 from cocktail.metrics import Scorer, evaluation_states, validation_states
 from cocktail.nets import MLPController
-from cocktail.ppo import load_policy, train_policy
+from cocktail.mixing import MixedController
+from cocktail.ppo import POLICY_KIND, better, load_policy, save_policy, single_expert_policy, train_policy
 from cocktail.report import figure_attack_control, figure_phase_portrait, markdown, write_report
 from cocktail.systems import ControlSystem, make_plant
 from cocktail.verify.run import verify_controllers
@@ -119,21 +120,63 @@ def stage_experts(ctx: Context) -> dict:
     return results
 
 
-def _mixing(ctx: Context, mode: str) -> dict:
+def _mixing(ctx: Context, mode: str, init_weights: list[float] | None = None) -> dict:
     key = "mix" if mode == "weights" else "switch"
     train = ctx.cfg[key]
     plant = ctx.plant(train.num_envs)
     _, stats = train_policy(plant, ctx.experts, mode, train, ctx.run_dir / key, ctx.validation, seed=ctx.cfg.seed,
-                            logger=ctx.logger, resume=ctx.resume)
-    save_json({"method": "A_W" if mode == "weights" else "A_S", "experts": list(ctx.experts), **stats,
-               "machine": machine()}, ctx.run_dir / key / "card.json")
-    log.info("%s: best on validation %s (%.0f s)", key, _fmt(stats["best"]), stats["wall_time_s"])
-    return {**stats["best"], "wall_time_s": stats["wall_time_s"]}
+                            logger=ctx.logger, resume=ctx.resume, init_weights=init_weights)
+    log.info("%s: best PPO iterate on validation %s (%.0f s)", key, _fmt(stats["best"]), stats["wall_time_s"])
+    return stats
+
+
+def special_cases(ctx: Context) -> dict[str, tuple[nn.Module, Path | None]]:
+    """The policies A_W contains as special cases: each expert alone (one-hot weights) and A_S, if trained."""
+    train, plant, names = ctx.cfg.mix, ctx.plant(), list(ctx.experts)
+    cases = {}
+    for i, name in enumerate(names):
+        net = single_expert_policy(i, plant.state_dim, len(names), train)
+        cases[f"expert:{name}"] = (MixedController(net, ctx.experts, "weights", train.bound, plant.u_low,
+                                                   plant.u_high).eval(), None)
+    if artefact(ctx.run_dir, "A_S").is_file():
+        cases["A_S"] = (load_policy(artefact(ctx.run_dir, "A_S"), ctx.experts, plant), artefact(ctx.run_dir, "A_S"))
+    return cases
 
 
 def stage_mix(ctx: Context) -> dict:
-    """Learn A_W with PPO into ``run_dir/mix``."""
-    return _mixing(ctx, "weights")
+    """Learn A_W with PPO into ``run_dir/mix``; with ``mix.warm_start``, from the best single expert, and keep the
+    best on validation among the PPO iterates and the special cases (single experts, A_S)."""
+    train, out = ctx.cfg.mix, ctx.run_dir / "mix"
+    candidates, init_weights = {}, None
+    if train.warm_start:
+        cases = special_cases(ctx)
+        candidates = {name: ctx.validation(policy) for name, (policy, _) in cases.items()}
+        singles = [n for n in candidates if n.startswith("expert:")]
+        best_single = _best(candidates, singles)
+        init_weights = [1.0 if n == best_single else 0.0 for n in singles]
+        log.info("mix: warm start from %s (%s)", best_single, _fmt(candidates[best_single]))
+    stats = _mixing(ctx, "weights", init_weights)
+    candidates["ppo"] = stats["best"]
+    winner = _best(candidates, list(candidates))
+    if winner != "ppo":  # a special case is better on validation: it is A_W
+        policy, source = cases[winner]
+        if source is not None:
+            save_torch(load_torch(source, kind=POLICY_KIND), artefact(ctx.run_dir, "A_W"))
+        else:
+            save_policy(policy.weights_net, "weights", train, list(ctx.experts), artefact(ctx.run_dir, "A_W"),
+                        candidates[winner])
+    log.info("mix: A_W is %s on validation (%s)", winner, _fmt(candidates[winner]))
+    save_json({"method": "A_W", "experts": list(ctx.experts), "selected": winner, "candidates": candidates,
+               **stats, "machine": machine()}, out / "card.json")
+    return {**candidates[winner], "selected": winner, "wall_time_s": stats["wall_time_s"]}
+
+
+def _best(candidates: dict[str, dict], names: list[str]) -> str:
+    best = None
+    for name in names:  # ties keep the earlier name: PPO's iterate wins only if strictly better
+        if best is None or better(candidates[name], candidates[best]):
+            best = name
+    return best
 
 
 def stage_switch(ctx: Context) -> dict:
@@ -141,7 +184,10 @@ def stage_switch(ctx: Context) -> dict:
     if len(ctx.cfg.expert) < 2:
         log.info("switch: A_S needs at least two experts to choose from; skipped")
         return {"skipped": "fewer than two experts"}
-    return _mixing(ctx, "switch")
+    stats = _mixing(ctx, "switch")
+    save_json({"method": "A_S", "experts": list(ctx.experts), **stats, "machine": machine()},
+              ctx.run_dir / "switch" / "card.json")
+    return {**stats["best"], "wall_time_s": stats["wall_time_s"]}
 
 
 def stage_distill(ctx: Context) -> dict:
@@ -178,6 +224,12 @@ def stage_distill(ctx: Context) -> dict:
     return results
 
 
+def selections(run_dir: Path) -> dict[str, str]:
+    """Which candidate each selecting stage returned (e.g. A_W: "ppo", "expert:lqr" or "A_S")."""
+    cards = {"A_W": run_dir / "mix" / "card.json", "kappa_star": run_dir / "refine" / "card.json"}
+    return {m: load_json(p)["selected"] for m, p in cards.items() if p.is_file() and "selected" in load_json(p)}
+
+
 def stage_evaluate(ctx: Context) -> dict:
     """Every method, clean and under every attack, into ``results.json``; every controller exported."""
     cfg, scorer = ctx.cfg, ctx.evaluation
@@ -185,7 +237,8 @@ def stage_evaluate(ctx: Context) -> dict:
     methods = load_methods(ctx.experts, ctx.plant(), ctx.run_dir)
     out = evaluate_methods(methods, scorer, cfg.attack, seed=int(cfg.seed), logger=ctx.logger)
     results = {"system": cfg.system.name, "seed": int(cfg.seed),
-               "eval": {"num_initial_states": int(cfg.eval.num_initial_states), "seed": int(cfg.eval.seed)}, **out}
+               "eval": {"num_initial_states": int(cfg.eval.num_initial_states), "seed": int(cfg.eval.seed)},
+               "selected": selections(ctx.run_dir), **out}
     save_json(results, ctx.run_dir / "results.json")
     plant = ctx.plant()
     for name, controller in methods.items():
@@ -226,8 +279,8 @@ def stage_report(ctx: Context) -> dict:
 STAGES: dict[Stage, Callable[[Context], dict]] = {
     Stage.plant: stage_plant,
     Stage.experts: stage_experts,
-    Stage.mix: stage_mix,
     Stage.switch: stage_switch,
+    Stage.mix: stage_mix,
     Stage.distill: stage_distill,
     Stage.evaluate: stage_evaluate,
     Stage.verify: stage_verify,
@@ -237,7 +290,8 @@ STAGES: dict[Stage, Callable[[Context], dict]] = {
 
 def pipeline(cfg: DictConfig) -> list[Stage]:
     stages = [Stage.plant] + ([Stage.experts] if cfg.experts.retrain else [])
-    return stages + [Stage.mix, Stage.switch, Stage.distill, Stage.evaluate, Stage.verify, Stage.report]
+    # A_S first: it is one of the special cases A_W is selected against
+    return stages + [Stage.switch, Stage.mix, Stage.distill, Stage.evaluate, Stage.verify, Stage.report]
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:

@@ -100,3 +100,47 @@ def test_ppo_resumes_from_its_last_checkpoint(tmp_path):
     _, second = train_policy(plant(), experts, "weights", longer.mix, tmp_path, eval_scorer(longer), progress=False)
     assert second["resumed_from_iteration"] == 4
     assert [h["frames"] for h in second["history"]] == [0, 3200, 6400, 9600, 12800]
+
+
+def test_less_energy_at_equal_safety_means_a_higher_return():
+    """The reward's energy term and the reported energy agree: same safe trajectories, less sum |u|, more return."""
+    from cocktail.metrics import Scorer
+
+    cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]")
+    states = torch.rand(200, 2, generator=torch.Generator().manual_seed(0)) * 1.0 - 0.5
+    gentle = LinearController(torch.tensor([[1.0, 2.0]]))
+    forceful = LinearController(torch.tensor([[4.0, 6.0]]))
+    score = Scorer(cfg.system, cfg.reward, states)
+    a, b = score(gentle), score(forceful)
+    assert a["safe_rate"] == b["safe_rate"] == 1.0
+    assert abs(a["energy"] - b["energy"]) > 1.0
+    assert (a["energy"] < b["energy"]) == (a["return"] > b["return"])
+    # the gap in return is exactly the energy gap in units of the control bound, times the control weight
+    gap = cfg.reward.control_weight * (b["energy"] - a["energy"]) / 20.0
+    assert a["return"] - b["return"] == pytest.approx(gap, rel=1e-4)
+
+
+def test_a_w_is_never_below_its_special_cases_on_validation(tmp_path):
+    """Warm-started at the best single expert and selected among the PPO iterates and the special cases."""
+    import json
+
+    from cocktail.stages import run
+
+    overrides = ["system=oscillator", "expert=[ddpg_a,lqr]", "budget=smoke", "verifier=none"]
+    run(make_cfg(*overrides, "stage=switch"), tmp_path)
+    run(make_cfg(*overrides, "stage=mix"), tmp_path)
+    card = json.loads((tmp_path / "mix" / "card.json").read_text())
+    assert set(card["candidates"]) == {"expert:ddpg_a", "expert:lqr", "A_S", "ppo"}
+    chosen = card["candidates"][card["selected"]]
+    for name, metrics in card["candidates"].items():
+        assert chosen["safe_rate"] >= metrics["safe_rate"], name
+    # the saved A_W is the selected policy: re-scored on validation it reproduces the card
+    from cocktail.experts import build_experts
+    from cocktail.metrics import Scorer, validation_states
+    from cocktail.ppo import load_policy
+
+    cfg = make_cfg(*overrides)
+    plant = make_plant(cfg.system, cfg.reward)
+    a_w = load_policy(tmp_path / "mix" / "best.pt", build_experts(cfg.expert, plant), plant)
+    again = Scorer(cfg.system, cfg.reward, validation_states(plant, cfg.eval), seed=cfg.seed)(a_w)
+    assert again["safe_rate"] == chosen["safe_rate"] and again["energy"] == pytest.approx(chosen["energy"], rel=1e-5)

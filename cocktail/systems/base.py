@@ -105,6 +105,7 @@ class ControlSystem(EnvBase):
         # The optional state term of the reward measures the distance to the centre of X in units of X's
         # half-width, over the dimensions where X is bounded (inf elsewhere, so those terms vanish).
         self.register_buffer("state_scale", (self.safe_high - self.safe_low) / 2)
+        self.u_scale = max(self.u_high.abs().max().item(), 1e-12)
         self._make_specs()
         self.set_seed(seed)
 
@@ -164,7 +165,9 @@ class ControlSystem(EnvBase):
 
     def reward_fn(self, next_state: torch.Tensor, u: torch.Tensor, safe: torch.Tensor) -> torch.Tensor:
         r = self.reward_cfg
-        h = r.alive - r.control_weight * (u.abs() / self.u_high.abs().clamp_min(1e-12)).mean(-1, keepdim=True)
+        # |u|_1 / max|u_max|: the reported energy's own measure (sum_t |u(t)|_1) in units of the control bound, so
+        # that with equal safety, less energy always means a higher return
+        h = r.alive - r.control_weight * u.abs().sum(-1, keepdim=True) / self.u_scale
         if r.state_weight:
             centre = torch.where(self.state_scale.isfinite(), (self.safe_high + self.safe_low) / 2, 0.0)
             bounded = self.state_scale.isfinite().sum()

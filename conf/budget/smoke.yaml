@@ -2,6 +2,7 @@
 # A tiny budget that runs the whole pipeline in about a minute: for end-to-end tests, not for results.
 eval:
   num_initial_states: 100
+  num_validation_states: 100
 mix:
   total_frames: 6400
   num_envs: 32
