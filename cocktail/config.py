@@ -173,6 +173,42 @@ class DistillConfig:
     seed: int = 0
 
 
+@dataclass
+class ClosedLoopConfig:
+    """Gradient through the differentiable closed loop (``cocktail.closed_loop``): the ``refine`` stage (kappa*
+    fine-tuned from its distilled weights) and the ``direct`` baseline (a student trained from scratch)."""
+
+    enabled: bool = True
+    iterations: int = 300
+    batch_size: int = 1024  # initial states per iteration, fresh from X0 (neither validation nor evaluation states)
+    lr: float = 1e-3
+    energy_weight: float = 0.2  # lambda, on sum_t |u|_1 / u_max / T
+    energy_start: float = 0.3  # fraction of the iterations spent on safety alone before the energy term
+    margin: float = 0.1  # the safety penalty starts at (1 - margin) of X's half-width
+    sharpness: float = 20.0  # of the softplus penalty
+    adversarial: float = 0.0  # fraction of iterations on closed-loop FGSM observations
+    attack_frac: float = 0.1  # their budget, as a fraction of system.attack_scale
+    teacher_weight: float = 0.0  # weight of MSE(student, A_W) / u_max^2 on the distillation buffer's states
+    lipschitz_budget: Optional[float] = None  # refine: soft cap on L, as a multiple of the starting student's L
+    lipschitz_weight: float = 1.0
+    grad_clip: float = 1.0
+    eval_every: int = 25  # iterations between validations (the starting controller is candidate 0)
+    seed: int = 0
+
+
+@dataclass
+class RefineConfig(ClosedLoopConfig):
+    adversarial: float = 0.5
+    teacher_weight: float = 0.1
+    lipschitz_budget: Optional[float] = 1.0
+
+
+@dataclass
+class DirectConfig(ClosedLoopConfig):
+    iterations: int = 500
+    lr: float = 3e-3
+
+
 class Stage(str, Enum):
     all = "all"
     plant = "plant"
@@ -180,6 +216,8 @@ class Stage(str, Enum):
     switch = "switch"
     mix = "mix"
     distill = "distill"
+    refine = "refine"
+    direct = "direct"
     evaluate = "evaluate"
     verify = "verify"
     report = "report"
@@ -225,7 +263,8 @@ class VerifierConfig:
     invariant, all)."""
 
     kinds: list[str] = field(default_factory=list)  # names of cocktail.verify.run.VERIFIERS
-    controllers: list[str] = field(default_factory=lambda: ["kappa_D", "kappa_star"])  # methods of the run dir
+    # methods of the run dir (a method whose stage was skipped is skipped here too)
+    controllers: list[str] = field(default_factory=lambda: ["kappa_D", "kappa_star", "direct"])
     path: Optional[str] = None  # or one controller file (.onnx or .pt) to verify instead
     reach: ReachConfig = field(default_factory=ReachConfig)
     bernstein: BernsteinConfig = field(default_factory=BernsteinConfig)
@@ -262,6 +301,8 @@ class Config:
     mix: PPOConfig = field(default_factory=PPOConfig)
     switch: PPOConfig = field(default_factory=PPOConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    direct: DirectConfig = field(default_factory=DirectConfig)
     stage: Stage = Stage.all
     seed: int = 0
     num_threads: int = 1
@@ -357,6 +398,8 @@ def validate(cfg: DictConfig) -> None:
     for key in ("mix", "switch"):
         validate_ppo(cfg[key], key)
     validate_distill(cfg.distill, len(cfg.system.state_names))
+    for key in ("refine", "direct"):
+        validate_closed_loop(cfg[key], key)
     for kind in cfg.verifier.kinds:
         VERIFIERS.check(kind, "verifier.kinds", ConfigError)
     _require(cfg.verifier.reach.steps > 0, "verifier.reach.steps", "must be > 0")
@@ -387,6 +430,17 @@ def validate_distill(d, n: int) -> None:
     _require(d.delta_frac >= 0, "distill.delta_frac", "must be >= 0")
     for name in ("pgd_steps", "num_rollouts", "steps", "batch_size"):
         _require(d[name] > 0, f"distill.{name}", "must be > 0")
+
+
+def validate_closed_loop(c, key: str) -> None:
+    for name in ("iterations", "batch_size", "eval_every", "lr", "sharpness", "grad_clip"):
+        _require(c[name] > 0, f"{key}.{name}", "must be > 0")
+    for name in ("energy_weight", "teacher_weight", "lipschitz_weight", "attack_frac"):
+        _require(c[name] >= 0, f"{key}.{name}", "must be >= 0")
+    for name in ("energy_start", "adversarial", "margin"):
+        _require(0 <= c[name] <= 1, f"{key}.{name}", "is a fraction, in [0, 1]")
+    if c.lipschitz_budget is not None:
+        _require(c.lipschitz_budget > 0, f"{key}.lipschitz_budget", "must be > 0 (or null for none)")
 
 
 def validate_ppo(t, key: str) -> None:

@@ -31,7 +31,10 @@ METHODS.register("A_W", None, label="A_W", path="mix/best.pt", kind="mixture",
 METHODS.register("kappa_D", None, label="κ_D", path="distill/kappa_D.pt", kind="network",
                  doc="A_W distilled with plain MSE")
 METHODS.register("kappa_star", None, label="κ*", path="distill/kappa_star.pt", kind="network",
-                 doc="A_W distilled robustly (the paper's kappa*)")
+                 refined="refine/kappa_star.pt", doc="A_W distilled robustly (the paper's kappa*), then refined "
+                 "through the closed loop where that is better on validation")
+METHODS.register("direct", None, label="direct", path="direct/direct.pt", kind="network",
+                 doc="baseline without experts: the student trained from scratch through the closed loop")
 
 
 def label(name: str) -> str:
@@ -46,7 +49,10 @@ def order(names) -> list[str]:
 
 
 def artefact(run_dir: Path, name: str) -> Path:
-    return run_dir / METHODS[name].extra["path"]
+    """The method's controller file in ``run_dir`` (kappa*: the refined one, where refinement was accepted)."""
+    extra = METHODS[name].extra
+    refined = run_dir / extra["refined"] if "refined" in extra else None
+    return refined if refined is not None and refined.is_file() else run_dir / extra["path"]
 
 
 def load_methods(experts: nn.ModuleDict, plant: ControlSystem, run_dir: Path) -> dict[str, nn.Module]:

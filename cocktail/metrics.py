@@ -61,6 +61,16 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def better(a: dict, b: dict | None) -> bool:
+    """The one model-selection rule: higher safe rate, then lower energy (NaN energy, nothing safe, loses)."""
+    if b is None:
+        return True
+    if a["safe_rate"] != b["safe_rate"]:
+        return a["safe_rate"] > b["safe_rate"]
+    ea, eb = a["energy"], b["energy"]
+    return not math.isnan(ea) and (math.isnan(eb) or ea < eb)
+
+
 class Scorer:
     """S_r with its Wilson interval, e (mean over safe trajectories of sum_t |u(t)|_1) and the mean return of a
     controller from ``states``; the disturbance is drawn with ``seed`` afresh for every controller."""

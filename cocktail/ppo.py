@@ -21,7 +21,13 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.samplers import SamplerWithoutReplacement
 from torchrl.envs import TransformedEnv
-from torchrl.modules import MLP, OneHotCategorical, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import (
+    MLP,
+    OneHotCategorical,
+    ProbabilisticActor,
+    TanhNormal,
+    ValueOperator,
+)
 from torchrl.objectives import ClipPPOLoss, KLPENPPOLoss
 from torchrl.objectives.value import GAE
 from torchrl.record.loggers import Logger
@@ -30,6 +36,7 @@ from tqdm import tqdm
 from cocktail.checkpoint import Checkpoint, seeded
 from cocktail.io import load_torch, save_torch
 from cocktail.keys import KEYS
+from cocktail.metrics import better
 from cocktail.mixing import MixedController, MixingTransform
 from cocktail.nets import ACTIVATIONS
 from cocktail.registry import Registry
@@ -94,15 +101,6 @@ def make_actor(weights_net: nn.Module, env, mode: str, train: DictConfig) -> Pro
 def make_loss(actor, critic, train: DictConfig):
     return LOSSES[train.loss].entry(actor, critic, train, entropy_coeff=train.entropy_coeff,
                                     critic_coeff=train.critic_coeff, loss_critic_type="l2", normalize_advantage=True)
-
-
-def better(a: dict, b: dict | None) -> bool:
-    """Model selection: higher safe rate, then lower energy."""
-    if b is None:
-        return True
-    if a["safe_rate"] != b["safe_rate"]:
-        return a["safe_rate"] > b["safe_rate"]
-    return a["energy"] < b["energy"]
 
 
 def train_policy(

@@ -20,8 +20,20 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torchrl.record.loggers import TensorboardLogger
 
+from cocktail.checkpoint import seeded
+from cocktail.closed_loop import (
+    NotDifferentiable,
+    check_differentiable,
+    train_closed_loop,
+)
 from cocktail.config import Stage, validate
-from cocktail.distill import collect_teacher_data, load_buffer, save_buffer, train_student
+from cocktail.distill import (
+    collect_teacher_data,
+    load_buffer,
+    make_student,
+    save_buffer,
+    train_student,
+)
 from cocktail.evaluate import evaluate_methods, evaluation_set_record
 from cocktail.experts import build_experts
 from cocktail.experts.ddpg import expert_reward, save_expert, train_card, train_ddpg
@@ -29,12 +41,23 @@ from cocktail.export import export_controller
 from cocktail.io import ArtefactError, load_json, load_torch, save_json, save_torch
 from cocktail.lipschitz import controller_spectral_product
 from cocktail.machine import machine
-from cocktail.methods import artefact, load_methods
-from cocktail.metrics import Scorer, evaluation_states, validation_states
-from cocktail.nets import MLPController
+from cocktail.methods import METHODS, artefact, load_methods
+from cocktail.metrics import Scorer, better, evaluation_states, validation_states
 from cocktail.mixing import MixedController
-from cocktail.ppo import POLICY_KIND, better, load_policy, save_policy, single_expert_policy, train_policy
-from cocktail.report import figure_attack_control, figure_phase_portrait, markdown, write_report
+from cocktail.nets import MLPController
+from cocktail.ppo import (
+    POLICY_KIND,
+    load_policy,
+    save_policy,
+    single_expert_policy,
+    train_policy,
+)
+from cocktail.report import (
+    figure_attack_control,
+    figure_phase_portrait,
+    markdown,
+    write_report,
+)
 from cocktail.systems import ControlSystem, make_plant
 from cocktail.verify.run import verify_controllers
 
@@ -224,6 +247,71 @@ def stage_distill(ctx: Context) -> dict:
     return results
 
 
+def _differentiable_plant(ctx: Context, stage: str) -> ControlSystem | None:
+    plant = ctx.plant()
+    try:
+        check_differentiable(plant)
+    except NotDifferentiable as e:
+        log.warning("%s: skipped, %s", stage, e)
+        return None
+    return plant
+
+
+def stage_refine(ctx: Context) -> dict:
+    """Fine-tune kappa* through the differentiable closed loop; it replaces the distilled kappa* only if it is
+    better on validation (safe rate, then energy)."""
+    cfg, r, out = ctx.cfg, ctx.cfg.refine, ctx.run_dir / "refine"
+    if not r.enabled:
+        return {"skipped": "refine.enabled=false"}
+    if ctx.resume and (out / "card.json").is_file():
+        return load_json(out / "card.json")["summary"]
+    plant = _differentiable_plant(ctx, "refine")
+    if plant is None:
+        return {"skipped": "the plant is not differentiable"}
+    distilled_path = ctx.run_dir / METHODS["kappa_star"].extra["path"]
+    student = MLPController.load(distilled_path)
+    teacher = load_policy(artefact(ctx.run_dir, "A_W"), ctx.experts, plant)
+    states = load_buffer(ctx.run_dir / "distill" / "buffer", cfg.distill.batch_size)[:]["state"]
+    budget = r.lipschitz_budget * controller_spectral_product(student) if r.lipschitz_budget else None
+    refined, card = train_closed_loop(student, plant, r, ctx.validation, "refine", teacher=teacher,
+                                      teacher_states=states, attack_box=r.attack_frac * plant.attack_scale,
+                                      lipschitz_budget=budget, logger=ctx.logger, checkpoint=out / "checkpoint.pt")
+    target = ctx.run_dir / METHODS["kappa_star"].extra["refined"]
+    accepted = card["selected"] != "start"
+    card["selected"] = f"refined ({card['selected']})" if accepted else "distilled"
+    card["lipschitz"] = {"start": controller_spectral_product(student), "budget": budget,
+                         "end": controller_spectral_product(refined)}
+    if accepted:
+        refined.save(target, card={"method": "kappa_star", "refined_from": str(distilled_path), **card})
+    else:
+        target.unlink(missing_ok=True)  # a stale refinement from an earlier run must not stand in for kappa*
+        log.info("refine: no iterate beat the distilled kappa* on validation; it is kept")
+    summary = {**card["best"], "selected": card["selected"], "wall_time_s": card["wall_time_s"]}
+    save_json({**card, "summary": summary, "refine": OmegaConf.to_container(r, resolve=True), "machine": machine()},
+              out / "card.json")
+    log.info("refine: kappa* is %s (%s, %.0f s)", card["selected"], _fmt(card["best"]), card["wall_time_s"])
+    return summary
+
+
+def stage_direct(ctx: Context) -> dict:
+    """The frontier baseline: a student of kappa*'s architecture trained from scratch through the closed loop."""
+    cfg, d, out = ctx.cfg, ctx.cfg.direct, ctx.run_dir / "direct"
+    if not d.enabled:
+        return {"skipped": "direct.enabled=false"}
+    plant = _differentiable_plant(ctx, "direct")
+    if plant is None:
+        return {"skipped": "the plant is not differentiable"}
+    with seeded(d.seed):
+        student = make_student(cfg.distill, plant)
+    trained, card = train_closed_loop(student, plant, d, ctx.validation, "direct",
+                                      attack_box=d.attack_frac * plant.attack_scale, logger=ctx.logger,
+                                      checkpoint=out / "checkpoint.pt")
+    trained.save(artefact(ctx.run_dir, "direct"), card={"method": "direct", **card})
+    save_json({**card, "direct": OmegaConf.to_container(d, resolve=True), "machine": machine()}, out / "card.json")
+    log.info("direct: %s (%.0f s)", _fmt(card["best"]), card["wall_time_s"])
+    return {**card["best"], "wall_time_s": card["wall_time_s"]}
+
+
 def selections(run_dir: Path) -> dict[str, str]:
     """Which candidate each selecting stage returned (e.g. A_W: "ppo", "expert:lqr" or "A_S")."""
     cards = {"A_W": run_dir / "mix" / "card.json", "kappa_star": run_dir / "refine" / "card.json"}
@@ -282,6 +370,8 @@ STAGES: dict[Stage, Callable[[Context], dict]] = {
     Stage.switch: stage_switch,
     Stage.mix: stage_mix,
     Stage.distill: stage_distill,
+    Stage.refine: stage_refine,
+    Stage.direct: stage_direct,
     Stage.evaluate: stage_evaluate,
     Stage.verify: stage_verify,
     Stage.report: stage_report,
@@ -291,7 +381,8 @@ STAGES: dict[Stage, Callable[[Context], dict]] = {
 def pipeline(cfg: DictConfig) -> list[Stage]:
     stages = [Stage.plant] + ([Stage.experts] if cfg.experts.retrain else [])
     # A_S first: it is one of the special cases A_W is selected against
-    return stages + [Stage.switch, Stage.mix, Stage.distill, Stage.evaluate, Stage.verify, Stage.report]
+    return stages + [Stage.switch, Stage.mix, Stage.distill, Stage.refine, Stage.direct, Stage.evaluate, Stage.verify,
+                     Stage.report]
 
 
 def run(cfg: DictConfig, run_dir: Path) -> dict:

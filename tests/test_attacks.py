@@ -1,12 +1,12 @@
 
 import pytest
 import torch
+from conftest import make_cfg
 from torch import nn
 
 from cocktail.attacks import AttackedController, SafetyAttack, make_attack
 from cocktail.experts import LinearController
 from cocktail.systems import ControlSystem
-from conftest import make_cfg
 
 
 class NonDifferentiable(nn.Module):

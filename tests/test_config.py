@@ -1,10 +1,10 @@
 import pytest
+from conftest import SYSTEMS, make_cfg
 from hydra.errors import ConfigCompositionException, MissingConfigException
 from omegaconf.errors import ValidationError
 
 from cocktail.config import ConfigError, validate
 from cocktail.stages import run
-from conftest import SYSTEMS, make_cfg
 
 
 @pytest.mark.parametrize("system", SYSTEMS)

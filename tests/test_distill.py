@@ -2,21 +2,27 @@ import numpy as np
 import onnxruntime
 import pytest
 import torch
+from conftest import make_cfg
 from tensordict import TensorDict
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from cocktail.distill import fgsm_step, load_buffer, pgd_step, save_buffer, train_student
+from cocktail.distill import (
+    fgsm_step,
+    load_buffer,
+    pgd_step,
+    save_buffer,
+    train_student,
+)
 from cocktail.experts import LinearController, PolynomialController
 from cocktail.export import export_controller, load_exported_state
 from cocktail.io import ArtefactError
+from cocktail.lipschitz import controller_spectral_product
 from cocktail.mixing import MixedController
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.ppo import make_weights_net
-from cocktail.lipschitz import controller_spectral_product
 from cocktail.stages import Context, stage_distill
 from cocktail.systems import ControlSystem, make_plant
-from conftest import make_cfg
 
 TEACHER = LinearController(torch.tensor([[2.0, 3.0]]))
 

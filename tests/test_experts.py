@@ -1,18 +1,21 @@
 import numpy as np
 import pytest
 import torch
+from conftest import SYSTEMS, eval_scorer, make_cfg
 
 from cocktail.config import ConfigError, validate
-from cocktail.experts import OnnxController, PolynomialController, build_expert, lqr_gain
-from cocktail.experts.ddpg import train_ddpg
+from cocktail.experts import (
+    OnnxController,
+    PolynomialController,
+    build_expert,
+    lqr_gain,
+)
+from cocktail.experts.ddpg import expert_reward, train_ddpg
 from cocktail.export import export_onnx
 from cocktail.io import ArtefactError
-from cocktail.nets import MLPController, MLPSpec
-from cocktail.systems import ControlSystem
-from cocktail.experts.ddpg import expert_reward
 from cocktail.lipschitz import controller_spectral_product
-from cocktail.systems import make_plant
-from conftest import SYSTEMS, eval_scorer, make_cfg
+from cocktail.nets import MLPController, MLPSpec
+from cocktail.systems import ControlSystem, make_plant
 
 
 def ddpg_plant(cfg, name):

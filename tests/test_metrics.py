@@ -2,12 +2,12 @@ import math
 
 import numpy as np
 import torch
+from conftest import make_cfg
 
 from cocktail.experts import LinearController
 from cocktail.lipschitz import controller_spectral_product, sampled_lower_bound
 from cocktail.metrics import Scorer, wilson_interval
 from cocktail.nets import MLPController, MLPSpec
-from conftest import make_cfg
 
 
 def test_wilson_interval_known_values():

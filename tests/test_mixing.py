@@ -1,5 +1,6 @@
 import pytest
 import torch
+from conftest import eval_scorer, make_cfg
 from tensordict import TensorDict
 from torch import nn
 from torchrl.envs import TransformedEnv
@@ -9,7 +10,6 @@ from cocktail.experts import LinearController, PolynomialController
 from cocktail.mixing import MixedController, MixingTransform
 from cocktail.ppo import make_actor, make_weights_net, train_policy
 from cocktail.systems import ControlSystem, make_plant
-from conftest import eval_scorer, make_cfg
 
 
 def oscillator_experts():

@@ -6,7 +6,6 @@ import subprocess
 import sys
 
 import pytest
-
 from conftest import ROOT, SYSTEMS
 
 METHODS = {"A_S", "A_W", "kappa_D", "kappa_star"}

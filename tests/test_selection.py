@@ -1,14 +1,13 @@
 """Model selection never sees the reported evaluation states: only the evaluate and report stages read them."""
 
 import pytest
-import torch
+from conftest import make_cfg
 
 import cocktail.metrics
 import cocktail.stages
 from cocktail.metrics import evaluation_states, validation_states
 from cocktail.stages import run
 from cocktail.systems import make_plant
-from conftest import make_cfg
 
 TRAINING_STAGES = ["plant", "mix", "switch", "distill"]
 

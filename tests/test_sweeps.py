@@ -5,10 +5,10 @@ import subprocess
 import sys
 
 import pytest
+from conftest import ROOT, make_cfg
 
 from cocktail.io import ArtefactError, load_json
 from cocktail.stages import run
-from conftest import ROOT, make_cfg
 
 
 def cocktail(*args):

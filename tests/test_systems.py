@@ -4,11 +4,11 @@ import sys
 import numpy as np
 import pytest
 import torch
+from conftest import ROOT, SYSTEMS, make_cfg
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
 from cocktail.systems import ControlSystem
-from conftest import ROOT, SYSTEMS, make_cfg
 
 
 def plant(system: str, batch: int = 4, seed: int = 0, *overrides: str) -> ControlSystem:

@@ -2,20 +2,20 @@
 
 import pytest
 import torch
+from conftest import make_cfg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch import nn
 
 from cocktail.export import export_controller
+from cocktail.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.systems import ControlSystem
-from cocktail.verify.run import load_layers, verify_controllers
 from cocktail.verify.affine import Affine
 from cocktail.verify.bernstein import approximate, bernstein_eval
 from cocktail.verify.bounds import as_layers, crown, forward, ibp
-from cocktail.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
 from cocktail.verify.reach import invariant_set, reach
-from conftest import make_cfg
+from cocktail.verify.run import load_layers, verify_controllers
 
 ACTS = {"relu": nn.ReLU, "tanh": nn.Tanh, "sigmoid": nn.Sigmoid}
 

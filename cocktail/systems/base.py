@@ -17,9 +17,8 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from cocktail.keys import KEYS
-
 from cocktail.config import RewardConfig, SystemConfig, validate_system
+from cocktail.keys import KEYS
 
 # A state beyond this magnitude is treated as a numerical blow-up (unsafe).
 OVERFLOW = 1e6

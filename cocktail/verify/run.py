@@ -174,13 +174,19 @@ def verify_layers(name: str, layers: list[nn.Module], cfg: DictConfig, plant: Co
 
 def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
     """(The stage's implementation, shared with ``python -m cocktail.verify``: it reads the root config.) The ``verify`` stage: ``verifier.path``, or each of ``verifier.controllers`` from the run dir."""
-    from cocktail.methods import artefact  # (methods imports ppo; only this stage needs it)
+    from cocktail.methods import (
+        artefact,  # (methods imports ppo; only this stage needs it)
+    )
 
     plant = make_plant(cfg.system, cfg.reward)
     if cfg.verifier.path:
         targets = {Path(cfg.verifier.path).stem: Path(cfg.verifier.path)}
     else:
         targets = {m: artefact(run_dir, m) for m in cfg.verifier.controllers}
+        for m, path in list(targets.items()):
+            if not path.is_file():
+                log.info("verify: %s not found (%s); skipped", m, path)
+                del targets[m]
     results = {}
     for name, path in targets.items():
         results[name] = verify_layers(name, load_layers(path), cfg, plant, run_dir / "figures")

@@ -28,3 +28,11 @@ verifier:
   reach:
     samples: 1000
     max_splits: 2
+refine:
+  iterations: 20
+  batch_size: 128
+  eval_every: 10
+direct:
+  iterations: 20
+  batch_size: 128
+  eval_every: 10

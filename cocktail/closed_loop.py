@@ -1,0 +1,206 @@
+"""Training a controller by gradient through the differentiable closed loop (beyond the paper).
+
+The plants are torch functions, so a whole batch of trajectories (initial states x horizon, the disturbance
+sampled) is differentiable with respect to the controller's parameters. :func:`train_closed_loop` minimises
+
+    mean over trajectories of  sum_t [ safety(s_t) + lambda * |u_t|_1 / u_max / T ]  (+ teacher and Lipschitz terms)
+
+where ``safety`` is a softplus penalty on the normalised distance past ``(1 - margin)`` of X's half-width, summed
+over X's bounded dimensions; the energy weight ``lambda`` is switched on after a safety-first phase. A trajectory
+stops contributing (and is frozen, detached) after its first exit from X, exactly as the plant terminates it.
+With ``adversarial > 0`` a fraction of the iterations trains on a closed-loop FGSM perturbation of the observations:
+one sign-gradient step, through the plant, of the safety penalty with respect to every step's observation.
+
+The same trainer gives two methods: ``direct`` (a student trained from scratch, no experts: the frontier baseline)
+and the ``refine`` stage (kappa* fine-tuned from its distilled weights, kept near the teacher A_W and under a
+Lipschitz budget). Both keep the iterate that is best on the validation states (safe rate, then energy), and the
+starting controller is a candidate too, so refinement never returns something worse on validation than it got.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+from torch import nn
+from torchrl.record.loggers import Logger
+from tqdm import tqdm
+
+from cocktail.checkpoint import Checkpoint, seeded
+from cocktail.metrics import better
+from cocktail.systems import ControlSystem, sample_box
+
+log = logging.getLogger(__name__)
+CHECKPOINT_KIND = "cocktail.closed_loop_checkpoint"
+
+
+class NotDifferentiable(RuntimeError):
+    """The plant's dynamics give no usable gradient (a user plant written outside torch, say)."""
+
+
+def check_differentiable(plant: ControlSystem) -> None:
+    """Raise :class:`NotDifferentiable` with the reason if gradients do not flow through ``plant.next_state``."""
+    s = ((plant.init_low + plant.init_high) / 2).expand(4, -1).clone()
+    u = torch.zeros(4, plant.control_dim, requires_grad=True)
+    try:
+        nxt = plant.next_state(s, u)
+        (grad,) = torch.autograd.grad(nxt.square().sum(), u, allow_unused=True)
+    except Exception as e:  # anything the dynamics raise under autograd
+        raise NotDifferentiable(f"the dynamics of {plant.cfg.name} cannot be differentiated: {e}") from e
+    if grad is None or not torch.isfinite(grad).all():
+        raise NotDifferentiable(f"the dynamics of {plant.cfg.name} give no finite gradient with respect to u")
+
+
+def spectral_product_tensor(controller: nn.Module) -> torch.Tensor:
+    """The product of the Linear layers' spectral norms, differentiable (ReLU/Tanh have Lipschitz constant 1)."""
+    norms = [torch.linalg.matrix_norm(m.weight, ord=2) for m in controller.modules() if isinstance(m, nn.Linear)]
+    return torch.stack(norms).prod()
+
+
+class ClosedLoop:
+    """The differentiable closed loop of ``plant``: rollouts, the safety penalty, the energy."""
+
+    def __init__(self, plant: ControlSystem, margin: float, sharpness: float):
+        self.plant, self.margin, self.sharpness = plant, float(margin), float(sharpness)
+        half = (plant.safe_high - plant.safe_low) / 2
+        self.bounded = half.isfinite()
+        self.halfwidth = torch.where(self.bounded, half, 1.0)
+        self.centre = torch.where(self.bounded, (plant.safe_high + plant.safe_low) / 2, 0.0)
+
+    def penalty(self, s: torch.Tensor) -> torch.Tensor:
+        """Smooth penalty on how far each state goes past ``1 - margin`` of X's half-width, ``[B]``."""
+        d = (s - self.centre).abs() / self.halfwidth - (1 - self.margin)
+        return (nn.functional.softplus(self.sharpness * d) / self.sharpness * self.bounded).sum(-1)
+
+    def rollout(self, controller: nn.Module, s0: torch.Tensor, noise: torch.Tensor,
+                delta: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-trajectory summed penalty and energy ``[B]``; ``noise`` is the disturbance ``[T, B, n]``, ``delta``
+        an optional observation perturbation ``[T, B, n]``."""
+        plant, s = self.plant, s0
+        alive = torch.ones(len(s0), dtype=torch.bool)
+        penalty = torch.zeros(len(s0))
+        energy = torch.zeros(len(s0))
+        for t in range(noise.shape[0]):
+            obs = s if delta is None else s + delta[t]
+            u = plant.clip_control(controller(obs))
+            nxt = plant.next_state(s, u, noise[t])
+            live = alive.float()
+            penalty = penalty + live * torch.nan_to_num(self.penalty(nxt), nan=0.0, posinf=0.0)
+            energy = energy + live * u.abs().sum(-1) / plant.u_scale
+            inside = plant.in_safe_set(nxt)[..., 0] & torch.isfinite(nxt).all(-1)
+            alive = alive & inside
+            # a trajectory that left X is frozen (detached): it no longer contributes and cannot blow up
+            s = torch.where(alive.unsqueeze(-1), nxt, torch.nan_to_num(s.detach()))
+        return penalty, energy
+
+
+def train_closed_loop(
+    controller: nn.Module, plant: ControlSystem, train, select: Callable[[nn.Module], dict], tag: str,
+    teacher: nn.Module | None = None, teacher_states: torch.Tensor | None = None,
+    attack_box: torch.Tensor | None = None, lipschitz_budget: float | None = None,
+    logger: Logger | None = None, checkpoint: Path | None = None, progress: bool = True,
+) -> tuple[nn.Module, dict]:
+    """Fine-tune (or train from scratch) ``controller`` through the closed loop of ``plant``; see the module doc.
+
+    ``train`` is a :class:`~cocktail.config.ClosedLoopConfig`. ``teacher`` / ``teacher_states``: keep the controller's
+    output near the teacher's on those states (weight ``train.teacher_weight``). ``attack_box``: the per-dimension
+    bound of the closed-loop FGSM observation perturbation. ``lipschitz_budget``: a soft cap on the spectral
+    product. ``select``: metrics on the validation states; the starting controller is candidate 0.
+    Returns the selected controller and a card (``selected`` is ``"start"`` or ``"iteration N"``).
+    """
+    with seeded(train.seed):
+        return _train(controller, plant, train, select, tag, teacher, teacher_states, attack_box, lipschitz_budget,
+                      logger, checkpoint, progress)
+
+
+def _train(controller, plant, train, select, tag, teacher, teacher_states, attack_box, lipschitz_budget, logger,
+           checkpoint, progress):
+    loop = ClosedLoop(plant, train.margin, train.sharpness)
+    controller = copy.deepcopy(controller).train()
+    optim = torch.optim.Adam(controller.parameters(), lr=train.lr)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=train.iterations, eta_min=0.1 * train.lr)
+    g = torch.Generator().manual_seed(train.seed)
+    horizon, n = plant.horizon, plant.state_dim
+    best_state = copy.deepcopy(controller.state_dict())
+    best = select(controller.eval())
+    history = [{"iteration": 0, **best}]
+    selected, done, skipped = "start", 0, 0
+    ckpt = Checkpoint(checkpoint, CHECKPOINT_KIND) if checkpoint is not None else None
+    if ckpt is not None and ckpt.exists():  # an interrupted run continues where it was
+        state = ckpt.load(generators={"train": g})
+        controller.load_state_dict(state["controller"])
+        optim.load_state_dict(state["optim"])
+        scheduler.load_state_dict(state["scheduler"])
+        best, best_state, history, selected, done = (state[k] for k in
+                                                     ("best", "best_state", "history", "selected", "iteration"))
+        log.info("%s: resuming at iteration %d of %d", tag, done, train.iterations)
+    if teacher is not None and teacher_states is not None:
+        with torch.no_grad():
+            teacher_u = teacher(teacher_states)
+    start = time.perf_counter()
+    energy_from = int(train.energy_start * train.iterations)
+    for it in tqdm(range(done, train.iterations), desc=tag, disable=not progress, leave=False,
+                   initial=done, total=train.iterations):
+        controller.train()
+        s0 = sample_box(plant.init_low, plant.init_high, train.batch_size, g)
+        w = (2 * torch.rand((horizon, train.batch_size, n), generator=g) - 1) * plant.disturbance
+        delta = None
+        if attack_box is not None and torch.rand((), generator=g) < train.adversarial:
+            delta = closed_loop_fgsm(loop, controller, s0, w, attack_box)
+        penalty, energy = loop.rollout(controller, s0, w, delta)
+        lam = train.energy_weight if it >= energy_from else 0.0
+        loss = penalty.mean() + lam * energy.mean() / horizon
+        terms = {"safety": penalty.mean().item(), "energy": energy.mean().item()}
+        if teacher is not None and train.teacher_weight > 0:
+            idx = torch.randint(len(teacher_states), (train.batch_size,), generator=g)
+            fit = nn.functional.mse_loss(controller(teacher_states[idx]), teacher_u[idx]) / plant.u_scale**2
+            loss = loss + train.teacher_weight * fit
+            terms["teacher_mse"] = fit.item()
+        if lipschitz_budget is not None:
+            excess = nn.functional.relu(spectral_product_tensor(controller) / lipschitz_budget - 1)
+            loss = loss + train.lipschitz_weight * excess.square()
+            terms["lipschitz_excess"] = excess.item()
+        if not torch.isfinite(loss):  # a diverging step is dropped, never applied
+            skipped += 1
+            log.warning("%s: non-finite loss at iteration %d; step skipped", tag, it)
+            continue
+        optim.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(controller.parameters(), train.grad_clip)
+        optim.step()
+        scheduler.step()
+        if logger is not None and it % 10 == 0:
+            for k, v in {"loss": loss.item(), **terms}.items():
+                logger.log_scalar(f"{tag}/{k}", v, step=it)
+        if (it + 1) % train.eval_every == 0 or it + 1 == train.iterations:
+            metrics = select(controller.eval())
+            history.append({"iteration": it + 1, **metrics})
+            if logger is not None:
+                for k, v in metrics.items():
+                    if isinstance(v, float) and math.isfinite(v):
+                        logger.log_scalar(f"{tag}/validation/{k}", v, step=it + 1)
+            if better(metrics, best):
+                best, best_state, selected = metrics, copy.deepcopy(controller.state_dict()), f"iteration {it + 1}"
+            if ckpt is not None:
+                ckpt.save({"controller": controller.state_dict(), "optim": optim.state_dict(),
+                           "scheduler": scheduler.state_dict(), "best": best, "best_state": best_state,
+                           "history": history, "selected": selected, "iteration": it + 1}, generators={"train": g})
+    controller.load_state_dict(best_state)
+    card = {"selected": selected, "best": best, "history": history, "skipped_steps": skipped,
+            "wall_time_s": time.perf_counter() - start, "iterations": int(train.iterations)}
+    return controller.eval(), card
+
+
+def closed_loop_fgsm(loop: ClosedLoop, controller: nn.Module, s0: torch.Tensor, noise: torch.Tensor,
+                     box: torch.Tensor) -> torch.Tensor:
+    """One sign-gradient step on every step's observation perturbation that increases the safety penalty of the
+    whole closed-loop trajectory (through the plant): ``box * sign(d penalty / d delta)``, ``[T, B, n]``."""
+    delta = torch.zeros((*noise.shape[:2], s0.shape[-1]), requires_grad=True)
+    penalty, _ = loop.rollout(controller, s0, noise, delta)
+    (grad,) = torch.autograd.grad(penalty.sum(), delta)
+    return (box * grad.sign()).detach()
