@@ -81,3 +81,29 @@ def grid_image(cells: torch.Tensor, extent: list[float], names: list[str], title
     ax.set_ylabel(names[1])
     ax.set_title(title)
     return fig
+
+
+def slice_grid(low: torch.Tensor, high: torch.Tensor, cells: int = 60) -> tuple[torch.Tensor, list[float]]:
+    """States on a ``cells x cells`` grid over the first two dimensions of the box, the others at its centre:
+    ``[cells, cells, n]`` and the extent ``[x0, x1, y0, y1]``."""
+    xs = torch.linspace(low[0].item(), high[0].item(), cells)
+    ys = torch.linspace(low[1].item(), high[1].item(), cells)
+    grid = ((low + high) / 2).expand(cells, cells, -1).clone()
+    grid[..., 0], grid[..., 1] = xs[:, None], ys[None, :]
+    return grid, [xs[0].item(), xs[-1].item(), ys[0].item(), ys[-1].item()]
+
+
+def maps(values: dict[str, torch.Tensor], extent: list[float], names: list[str], title: str, cmap: str = "coolwarm",
+         vmin: float | None = None, vmax: float | None = None) -> Figure:
+    """One heat map per entry of ``values`` (each ``[cells, cells]`` over a 2-D slice), side by side."""
+    fig = Figure(figsize=(4.0 * len(values), 3.4), layout="constrained")
+    axes = fig.subplots(1, len(values), squeeze=False)[0]
+    for ax, (label, v) in zip(axes, values.items(), strict=True):
+        image = ax.imshow(v.T.numpy(), origin="lower", extent=extent, cmap=cmap, vmin=vmin, vmax=vmax,
+                          aspect="auto")
+        ax.set_title(label, fontsize=9)
+        ax.set_xlabel(names[0])
+        ax.set_ylabel(names[1])
+        fig.colorbar(image, ax=ax, fraction=0.046)
+    fig.suptitle(title, fontsize=10)
+    return fig

@@ -17,7 +17,7 @@ from cocktail.io import load_json, save_bytes
 from cocktail.methods import label as _label
 from cocktail.methods import order as _order
 from cocktail.metrics import as_policy
-from cocktail.plots import control_signals, phase_portrait, png_bytes
+from cocktail.plots import control_signals, maps, phase_portrait, png_bytes, slice_grid
 from cocktail.rollout import alive_mask, simulate, trajectory_metrics
 from cocktail.systems import ControlSystem
 
@@ -108,6 +108,24 @@ def figure_phase_portrait(plant: ControlSystem, states: torch.Tensor, controller
     paths = [traj["next", "state"][i][alive[i]] for i in shown]
     return phase_portrait(paths, [bool(safe[i]) for i in shown], states, safe, plant.safe_low, plant.safe_high,
                           state_names, f"{system_name}: {_label(name)}, S_r {100 * safe.float().mean():.1f}%")
+
+
+def figure_safe_regions(system, reward, methods: dict, names: list[str], state_names: list[str], seed: int,
+                        cells: int = 50):
+    """The paper's Fig. 4: which initial states on a 2-D slice of X0 each method keeps safe (green) or not (red)."""
+    from cocktail.metrics import Scorer
+    from cocktail.systems import make_plant
+
+    plant = make_plant(system)
+    grid, extent = slice_grid(plant.init_low, plant.init_high, cells)
+    scorer = Scorer(system, reward, grid.reshape(-1, plant.state_dim), seed=seed)
+    values = {}
+    for name in names:
+        safe = scorer.per_trajectory(methods[name])["safe"].reshape(cells, cells).float()
+        values[f"{_label(name)}: {100 * safe.mean():.1f}% of the slice"] = safe
+    rest = "" if plant.state_dim == 2 else " (other states at the centre of X0)"
+    return maps(values, extent, state_names, f"{system.name}: initial states kept safe{rest}", cmap="RdYlGn",
+                vmin=0, vmax=1)
 
 
 def write_report(results: dict, figures: dict, run_dir: Path, logger=None) -> Path:

@@ -38,7 +38,7 @@ from cocktail.evaluate import evaluate_methods, evaluation_set_record
 from cocktail.experts import build_experts
 from cocktail.experts.ddpg import expert_reward, save_expert, train_card, train_ddpg
 from cocktail.export import export_controller
-from cocktail.io import ArtefactError, load_json, load_torch, save_json, save_torch
+from cocktail.io import ArtefactError, load_json, load_torch, save_bytes, save_json, save_torch
 from cocktail.lipschitz import controller_spectral_product
 from cocktail.machine import machine
 from cocktail.methods import METHODS, artefact, load_methods
@@ -52,9 +52,11 @@ from cocktail.ppo import (
     single_expert_policy,
     train_policy,
 )
+from cocktail.plots import maps, png_bytes, slice_grid
 from cocktail.report import (
     figure_attack_control,
     figure_phase_portrait,
+    figure_safe_regions,
     markdown,
     write_report,
 )
@@ -189,9 +191,24 @@ def stage_mix(ctx: Context) -> dict:
             save_policy(policy.weights_net, "weights", train, list(ctx.experts), artefact(ctx.run_dir, "A_W"),
                         candidates[winner])
     log.info("mix: A_W is %s on validation (%s)", winner, _fmt(candidates[winner]))
+    _weight_figure(ctx, load_policy(artefact(ctx.run_dir, "A_W"), ctx.experts, ctx.plant()), winner)
     save_json({"method": "A_W", "experts": list(ctx.experts), "selected": winner, "candidates": candidates,
                **stats, "machine": machine()}, out / "card.json")
     return {**candidates[winner], "selected": winner, "wall_time_s": stats["wall_time_s"]}
+
+
+def _weight_figure(ctx: Context, a_w: MixedController, winner: str) -> None:
+    """The learned weights over a 2-D slice of X0 (the other dimensions at X0's centre), one map per expert."""
+    plant, names = ctx.plant(), list(ctx.cfg.system.state_names)
+    grid, extent = slice_grid(plant.init_low, plant.init_high)
+    with torch.no_grad():
+        w = a_w.weights(grid.reshape(-1, plant.state_dim)).reshape(*grid.shape[:2], -1)
+    bound = ctx.cfg.mix.bound
+    fig = maps({f"weight of {e}": w[..., i] for i, e in enumerate(ctx.experts)}, extent, names,
+               f"{ctx.cfg.system.name}: A_W weights over X0 (selected: {winner})", vmin=-bound, vmax=bound)
+    if ctx.logger is not None:
+        ctx.logger.experiment.add_figure("mix/weights_over_X0", fig, close=False)
+    save_bytes(png_bytes(fig), ctx.run_dir / "figures" / "mix_weights.png")
 
 
 def _best(candidates: dict[str, dict], names: list[str]) -> str:
@@ -355,6 +372,10 @@ def stage_report(ctx: Context) -> dict:
     if "fgsm" in cfg.attack:
         figures["attack_control"] = figure_attack_control(plant, states, methods, cfg.attack.fgsm, "fgsm", 0.1,
                                                           int(cfg.seed), cfg.system.name)
+    regions = [n for n in methods if n.startswith("expert:")][:2] + [n for n in ("A_S", "A_W", "kappa_star")
+                                                                      if n in methods]
+    figures["safe_regions"] = figure_safe_regions(cfg.system, cfg.reward, methods, regions,
+                                                  list(cfg.system.state_names), int(cfg.seed))
     for name in ("kappa_star", "A_W"):
         if name in methods:
             figures[f"phase_{name}"] = figure_phase_portrait(plant, states, methods[name], name,
