@@ -168,6 +168,10 @@ class DistillConfig:
     num_rollouts: int = 500  # initial states of the teacher's rollouts
     noisy_rollouts: bool = True  # as many again with observation noise in the Delta-box
     steps: int = 20_000
+    # On-policy distillation (DAgger): rounds of rolling the student out, labelling its visits with A_W,
+    # aggregating and refitting for dagger_steps; 0 is the paper's one-shot distillation
+    dagger_rounds: int = 2
+    dagger_steps: int = 5_000
     batch_size: int = 256
     lr: float = 3e-3
     seed: int = 0
@@ -428,8 +432,9 @@ def validate_distill(d, n: int) -> None:
     if d.delta is not None:
         _require(len(d.delta) == n and all(x >= 0 for x in d.delta), "distill.delta", f"needs {n} values >= 0")
     _require(d.delta_frac >= 0, "distill.delta_frac", "must be >= 0")
-    for name in ("pgd_steps", "num_rollouts", "steps", "batch_size"):
+    for name in ("pgd_steps", "num_rollouts", "steps", "batch_size", "dagger_steps"):
         _require(d[name] > 0, f"distill.{name}", "must be > 0")
+    _require(d.dagger_rounds >= 0, "distill.dagger_rounds", f"must be >= 0 (0: one-shot distillation), got {d.dagger_rounds}")
 
 
 def validate_closed_loop(c, key: str) -> None:

@@ -68,20 +68,56 @@ def collect_teacher_data(teacher: nn.Module, d: DictConfig, plant: ControlSystem
     control at the *true* visited state. Only states before a trajectory leaves X are kept. ``plant`` is batched
     over ``d.num_rollouts`` trajectories.
     """
-    g = torch.Generator().manual_seed(d.seed)
-    behaviours = [teacher]
-    if d.noisy_rollouts:
-        behaviours.append(ObservationNoise(teacher, perturbation_box(d, plant), g))
-    states = []
-    for behaviour in behaviours:
-        traj = simulate(plant, as_policy(behaviour), sample_box(plant.init_low, plant.init_high, d.num_rollouts, g))
-        states.append(traj[KEYS.state][alive_mask(traj)])
-    states = torch.cat(states)
-    with torch.no_grad():
-        data = TensorDict({KEYS.state: states, KEYS.u: teacher(states)}, batch_size=[len(states)])
+    data = labelled_visits(teacher, teacher, d, plant, torch.Generator().manual_seed(d.seed), dagger_round=0)
     buffer = ReplayBuffer(storage=LazyTensorStorage(len(data)), batch_size=d.batch_size)
     buffer.extend(data)
     return buffer
+
+
+def labelled_visits(behaviour: nn.Module, teacher: nn.Module, d: DictConfig, plant: ControlSystem,
+                    g: torch.Generator, dagger_round: int) -> TensorDict:
+    """The states ``behaviour`` visits (clean, and with observation noise if ``d.noisy_rollouts``) before leaving
+    X, each labelled with the teacher's control at that true state and with the DAgger round that collected it."""
+    behaviours = [behaviour]
+    if d.noisy_rollouts:
+        behaviours.append(ObservationNoise(behaviour, perturbation_box(d, plant), g))
+    states = []
+    for b in behaviours:
+        traj = simulate(plant, as_policy(b), sample_box(plant.init_low, plant.init_high, d.num_rollouts, g))
+        states.append(traj[KEYS.state][alive_mask(traj)])
+    states = torch.cat(states)
+    with torch.no_grad():
+        return TensorDict({KEYS.state: states, KEYS.u: teacher(states),
+                           "round": torch.full((len(states),), dagger_round, dtype=torch.int64)},
+                          batch_size=[len(states)])
+
+
+def dagger(student: MLPController, teacher: nn.Module, buffer: ReplayBuffer, d: DictConfig, loss: str,
+           rollout_plant: ControlSystem, tag: str, logger: Logger | None = None,
+           progress: bool = True) -> tuple[MLPController, ReplayBuffer, dict]:
+    """On-policy distillation: ``d.dagger_rounds`` times, roll the current student out, label every visited state
+    with the teacher, aggregate into the replay buffer and refit for ``d.dagger_steps`` more steps.
+
+    ``buffer`` (round 0, the teacher's own visits) is copied, not changed; the returned buffer holds every round's
+    samples with their ``round``. ``rollout_plant`` is batched over ``d.num_rollouts``.
+    """
+    if d.dagger_rounds == 0:
+        return student, buffer, {"rounds": []}
+    capacity = len(buffer) + d.dagger_rounds * (2 if d.noisy_rollouts else 1) * d.num_rollouts * rollout_plant.horizon
+    aggregated = ReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=d.batch_size)
+    base = buffer[:]
+    if "round" not in base.keys():  # a buffer saved before rounds were recorded: all of it is round 0
+        base["round"] = torch.zeros(len(base), dtype=torch.int64)
+    aggregated.extend(base)
+    g = torch.Generator().manual_seed(d.seed + 1)
+    rounds = []
+    for r in range(1, d.dagger_rounds + 1):
+        visits = labelled_visits(student, teacher, d, rollout_plant, g, dagger_round=r)
+        aggregated.extend(visits)
+        student, stats = train_student(aggregated, d, rollout_plant, loss, f"{tag} DAgger {r}", logger, progress,
+                                       start=student, steps=d.dagger_steps)
+        rounds.append({"round": r, "new_pairs": len(visits), "pairs": len(aggregated), **stats})
+    return student, aggregated, {"rounds": rounds}
 
 
 def save_buffer(buffer: ReplayBuffer, path: Path) -> None:
@@ -148,19 +184,22 @@ def l2_penalty(student: nn.Module) -> torch.Tensor:
 
 
 def train_student(buffer: ReplayBuffer, d: DictConfig, plant: ControlSystem, loss: str, tag: str,
-                  logger: Logger | None = None, progress: bool = True) -> tuple[MLPController, dict]:
+                  logger: Logger | None = None, progress: bool = True, start: MLPController | None = None,
+                  steps: int | None = None) -> tuple[MLPController, dict]:
     """Fit a student to the buffer's teacher labels with the registered loss ``loss`` (``mse``, ``fgsm_prob``,
-    ``pgd``); ``plant`` gives the dimensions and the attack scale."""
+    ``pgd``); ``plant`` gives the dimensions and the attack scale. ``start``: continue from this student (a DAgger
+    refit) for ``steps`` steps instead of ``d.steps`` from a fresh one."""
     inputs = LOSSES[loss]
+    steps = d.steps if steps is None else steps
     with seeded(d.seed):  # the student's initialisation and the buffer's sampler draw from the global RNG
-        student = make_student(d, plant)
+        student = make_student(d, plant) if start is None else start.train()
         delta = perturbation_box(d, plant)
         optim = torch.optim.Adam(student.parameters(), lr=d.lr)
-        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=d.steps, eta_min=0.05 * d.lr)
+        scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=steps, eta_min=0.05 * d.lr)
         g = torch.Generator().manual_seed(d.seed)
         lam = d.l2 if inputs.extra["l2"] else 0.0
-        start = time.perf_counter()
-        for step in tqdm(range(d.steps), desc=f"distill {tag}", disable=not progress, leave=False):
+        clock = time.perf_counter()
+        for step in tqdm(range(steps), desc=f"distill {tag}", disable=not progress, leave=False):
             batch = buffer.sample()
             s, u = batch[KEYS.state], batch[KEYS.u]
             s = inputs.entry(student, s, u, delta, d, g)
@@ -175,5 +214,5 @@ def train_student(buffer: ReplayBuffer, d: DictConfig, plant: ControlSystem, los
     with torch.no_grad():
         data = buffer[:]
         mse = nn.functional.mse_loss(student(data[KEYS.state]), data[KEYS.u]).item()
-    return student.eval(), {"wall_time_s": time.perf_counter() - start, "train_mse": mse, "loss": loss,
+    return student.eval(), {"wall_time_s": time.perf_counter() - clock, "train_mse": mse, "loss": loss,
                             "pairs": len(buffer)}

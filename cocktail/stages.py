@@ -29,6 +29,7 @@ from cocktail.closed_loop import (
 from cocktail.config import Stage, validate
 from cocktail.distill import (
     collect_teacher_data,
+    dagger,
     load_buffer,
     make_student,
     save_buffer,
@@ -253,6 +254,10 @@ def stage_distill(ctx: Context) -> dict:
             log.info("%s: reused from %s", method, out)
             continue
         student, stats = train_student(buffer, d, ctx.plant(), loss, method, ctx.logger)
+        student, aggregated, stats["dagger"] = dagger(student, teacher, buffer, d, loss,
+                                                      ctx.plant(d.num_rollouts, seed=d.seed), method, ctx.logger)
+        if d.dagger_rounds:
+            save_buffer(aggregated, out / f"buffer_{method}")
         metrics = ctx.validation(student)
         card = {"method": method, "system": cfg.system.name, "seed": int(cfg.seed),
                 "architecture": asdict(student.spec), "distill": OmegaConf.to_container(d, resolve=True),

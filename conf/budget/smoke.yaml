@@ -20,6 +20,7 @@ switch:
 distill:
   num_rollouts: 100
   steps: 300
+  dagger_steps: 100
 verifier:
   bernstein:
     max_partitions: 64
