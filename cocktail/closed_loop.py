@@ -103,7 +103,7 @@ def train_closed_loop(
     controller: nn.Module, plant: ControlSystem, train, select: Callable[[nn.Module], dict], tag: str,
     teacher: nn.Module | None = None, teacher_states: torch.Tensor | None = None,
     attack_box: torch.Tensor | None = None, lipschitz_budget: float | None = None,
-    logger: Logger | None = None, checkpoint: Path | None = None, progress: bool = True,
+    logger: Logger | None = None, checkpoint: Path | None = None, resume: bool = False, progress: bool = True,
 ) -> tuple[nn.Module, dict]:
     """Fine-tune (or train from scratch) ``controller`` through the closed loop of ``plant``; see the module doc.
 
@@ -111,8 +111,11 @@ def train_closed_loop(
     output near the teacher's on those states (weight ``train.teacher_weight``). ``attack_box``: the per-dimension
     bound of the closed-loop FGSM observation perturbation. ``lipschitz_budget``: a soft cap on the spectral
     product. ``select``: metrics on the validation states; the starting controller is candidate 0.
-    Returns the selected controller and a card (``selected`` is ``"start"`` or ``"iteration N"``).
+    Returns the selected controller and a card (``selected`` is ``"start"`` or ``"iteration N"``). The training
+    state is saved to ``checkpoint`` at every validation; with ``resume`` an interrupted run continues from it.
     """
+    if checkpoint is not None and not resume:
+        Checkpoint(checkpoint, CHECKPOINT_KIND).clear()
     with seeded(train.seed):
         return _train(controller, plant, train, select, tag, teacher, teacher_states, attack_box, lipschitz_budget,
                       logger, checkpoint, progress)

@@ -129,10 +129,10 @@ class PPOConfig:
     activation: str = "tanh"
     bound: float = 2.0  # A_B: each weight in [-A_B, A_B] (the authors' release uses 2)
     init_weight: float = 0.25  # the weight every expert starts with (without warm_start)
-    # A_W only: start PPO at the best single expert on validation (weight 1 on it, 0 on the others), and return the
-    # best on validation among the PPO iterates, every single expert and A_S: the mixture then cannot end below
-    # the special cases it contains (the paper's Proposition 1)
-    warm_start: bool = True
+    # A_W only: start PPO at the best single expert on validation (weight 1 on it, 0 on the others) instead of
+    # init_weight everywhere. Either way A_W is the best on validation among the PPO iterates, every single expert
+    # and A_S, so the mixture cannot end below the special cases it contains (the paper's Proposition 1)
+    warm_start: bool = False
     init_std: float = 0.5  # pre-tanh std of the initial Gaussian policy
     total_frames: int = 640_000
     num_envs: int = 64
@@ -185,8 +185,8 @@ class ClosedLoopConfig:
     enabled: bool = True
     iterations: int = 300
     batch_size: int = 1024  # initial states per iteration, fresh from X0 (neither validation nor evaluation states)
-    lr: float = 1e-3
-    energy_weight: float = 0.2  # lambda, on sum_t |u|_1 / u_max / T
+    lr: float = 3e-3
+    energy_weight: float = 1.0  # lambda, on sum_t |u|_1 / u_max / T
     energy_start: float = 0.3  # fraction of the iterations spent on safety alone before the energy term
     margin: float = 0.1  # the safety penalty starts at (1 - margin) of X's half-width
     sharpness: float = 20.0  # of the softplus penalty
@@ -210,7 +210,6 @@ class RefineConfig(ClosedLoopConfig):
 @dataclass
 class DirectConfig(ClosedLoopConfig):
     iterations: int = 500
-    lr: float = 3e-3
 
 
 class Stage(str, Enum):

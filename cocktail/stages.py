@@ -170,13 +170,13 @@ def special_cases(ctx: Context) -> dict[str, tuple[nn.Module, Path | None]]:
 
 
 def stage_mix(ctx: Context) -> dict:
-    """Learn A_W with PPO into ``run_dir/mix``; with ``mix.warm_start``, from the best single expert, and keep the
+    """Learn A_W with PPO into ``run_dir/mix`` (with ``mix.warm_start``, from the best single expert) and keep the
     best on validation among the PPO iterates and the special cases (single experts, A_S)."""
     train, out = ctx.cfg.mix, ctx.run_dir / "mix"
-    candidates, init_weights = {}, None
+    cases = special_cases(ctx)
+    candidates = {name: ctx.validation(policy) for name, (policy, _) in cases.items()}
+    init_weights = None
     if train.warm_start:
-        cases = special_cases(ctx)
-        candidates = {name: ctx.validation(policy) for name, (policy, _) in cases.items()}
         singles = [n for n in candidates if n.startswith("expert:")]
         best_single = _best(candidates, singles)
         init_weights = [1.0 if n == best_single else 0.0 for n in singles]
@@ -297,7 +297,8 @@ def stage_refine(ctx: Context) -> dict:
     budget = r.lipschitz_budget * controller_spectral_product(student) if r.lipschitz_budget else None
     refined, card = train_closed_loop(student, plant, r, ctx.validation, "refine", teacher=teacher,
                                       teacher_states=states, attack_box=r.attack_frac * plant.attack_scale,
-                                      lipschitz_budget=budget, logger=ctx.logger, checkpoint=out / "checkpoint.pt")
+                                      lipschitz_budget=budget, logger=ctx.logger, checkpoint=out / "checkpoint.pt",
+                                      resume=ctx.resume)
     target = ctx.run_dir / METHODS["kappa_star"].extra["refined"]
     accepted = card["selected"] != "start"
     card["selected"] = f"refined ({card['selected']})" if accepted else "distilled"
@@ -327,7 +328,7 @@ def stage_direct(ctx: Context) -> dict:
         student = make_student(cfg.distill, plant)
     trained, card = train_closed_loop(student, plant, d, ctx.validation, "direct",
                                       attack_box=d.attack_frac * plant.attack_scale, logger=ctx.logger,
-                                      checkpoint=out / "checkpoint.pt")
+                                      checkpoint=out / "checkpoint.pt", resume=ctx.resume)
     trained.save(artefact(ctx.run_dir, "direct"), card={"method": "direct", **card})
     save_json({**card, "direct": OmegaConf.to_container(d, resolve=True), "machine": machine()}, out / "card.json")
     log.info("direct: %s (%.0f s)", _fmt(card["best"]), card["wall_time_s"])

@@ -32,3 +32,14 @@ def eval_scorer(cfg) -> Scorer:
 @pytest.fixture(autouse=True)
 def _one_thread():
     torch.set_num_threads(1)
+
+
+def numpy_oscillator(s, u, tau):
+    """The oscillator's step computed outside torch: a user plant that gives no gradients."""
+    import numpy as np
+
+    x = s.detach().numpy()
+    a = u.detach().numpy()[..., 0]
+    out = np.stack([x[..., 0] + tau * x[..., 1], x[..., 1] + tau * ((1 - x[..., 0] ** 2) * x[..., 1] - x[..., 0] + a)],
+                   -1)
+    return torch.from_numpy(out).to(s.dtype)

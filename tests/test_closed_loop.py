@@ -1,0 +1,80 @@
+"""Training through the differentiable closed loop: the direct baseline and the refine stage."""
+
+import math
+
+import pytest
+import torch
+
+from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
+from cocktail.config import ConfigError, validate
+from cocktail.metrics import Scorer, validation_states
+from cocktail.nets import MLPController, MLPSpec
+from cocktail.stages import Context, stage_direct
+from cocktail.systems import make_plant
+from conftest import make_cfg
+
+QUICK = ["direct.iterations=60", "direct.batch_size=256", "direct.eval_every=20", "eval.num_validation_states=200"]
+
+
+def setup(*overrides):
+    cfg = make_cfg("system=oscillator", *QUICK, *overrides)
+    plant = make_plant(cfg.system, cfg.reward)
+    select = Scorer(cfg.system, cfg.reward, validation_states(plant, cfg.eval), seed=0)
+    torch.manual_seed(0)
+    return cfg, plant, select, MLPController(MLPSpec(2, 1, [25]))
+
+
+def test_direct_training_improves_on_validation_and_reports_what_it_returns():
+    cfg, plant, select, start = setup()
+    before = select(start)
+    trained, card = train_closed_loop(start, plant, cfg.direct, select, "direct", progress=False)
+    assert card["best"]["safe_rate"] > before["safe_rate"] + 0.2, (before, card["best"])
+    assert select(trained) == card["best"]  # the card's numbers are those of the returned controller
+    assert [h["iteration"] for h in card["history"]] == [0, 20, 40, 60]
+
+
+def test_refinement_never_returns_something_worse_than_its_start():
+    cfg, plant, select, start = setup("direct.lr=1e4")  # a step size that wrecks every iterate
+    trained, card = train_closed_loop(start, plant, cfg.direct, select, "direct", progress=False)
+    start_metrics = select(start)
+    assert not (card["best"]["safe_rate"] < start_metrics["safe_rate"])
+    assert all(torch.isfinite(p).all() for p in trained.parameters())
+    if card["selected"] == "start":
+        assert all(torch.equal(a, b) for a, b in zip(trained.state_dict().values(), start.state_dict().values(),
+                                                      strict=True))
+
+
+def test_the_energy_term_lowers_the_energy():
+    longer = ["direct.iterations=120", "direct.eval_every=40"]
+    cfg, plant, select, start = setup(*longer)
+    safety_only = make_cfg("system=oscillator", *QUICK, *longer, "direct.energy_weight=0").direct
+    _, without = train_closed_loop(start, plant, safety_only, select, "a", progress=False)
+    _, with_energy = train_closed_loop(start, plant, cfg.direct, select, "b", progress=False)
+    assert with_energy["best"]["energy"] < without["best"]["energy"]
+
+
+def test_a_plant_without_gradients_skips_the_closed_loop_stages(tmp_path):
+    cfg = make_cfg("system=oscillator", "system.dynamics=conftest.numpy_oscillator", *QUICK)
+    with pytest.raises(NotDifferentiable, match="oscillator"):
+        check_differentiable(make_plant(cfg.system))
+    out = stage_direct(Context(cfg, tmp_path))
+    assert "not differentiable" in out["skipped"] and not (tmp_path / "direct").exists()
+
+
+@pytest.mark.parametrize("override, key", [("distill.dagger_rounds=-1", "distill.dagger_rounds"),
+                                           ("distill.robust=fgsm", "distill.robust"),
+                                           ("refine.adversarial=2", "refine.adversarial"),
+                                           ("refine.lipschitz_budget=0", "refine.lipschitz_budget")])
+def test_bad_values_are_refused_naming_the_key(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        validate(make_cfg(override))
+
+
+def test_closed_loop_gradients_are_finite_on_every_plant():
+    from conftest import SYSTEMS
+
+    for system in SYSTEMS:
+        cfg = make_cfg(f"system={system}")
+        plant = make_plant(cfg.system)
+        check_differentiable(plant)
+        assert math.isfinite(plant.u_scale)
