@@ -239,7 +239,9 @@ class AttackConfig:
 
 @dataclass
 class ReachConfig:
-    init: Optional[Box] = None  # initial box; None: X0 shrunk to init_frac of its size around its centre
+    # initial box; empty (the default): X0 shrunk to init_frac of its size around its centre. (An empty Box, not
+    # None: OmegaConf cannot merge a command-line dict into a None-valued structured node.)
+    init: Box = field(default_factory=lambda: Box(low=[], high=[]))
     init_frac: float = 0.05
     steps: int = 20
     max_splits: int = 6  # rounds of bisecting the inconclusive initial sub-boxes
@@ -410,7 +412,7 @@ def validate(cfg: DictConfig) -> None:
     _require(cfg.verifier.bernstein.degree > 0, "verifier.bernstein.degree", "must be > 0")
     _require(cfg.verifier.bernstein.region in ("init", "safe"), "verifier.bernstein.region", "is 'init' or 'safe'")
     _require(cfg.verifier.invariant.cells > 1, "verifier.invariant.cells", "must be > 1")
-    if cfg.verifier.reach.init is not None:
+    if len(cfg.verifier.reach.init.low) or len(cfg.verifier.reach.init.high):
         _validate_box(cfg.verifier.reach.init, "verifier.reach.init", len(cfg.system.state_names))
     for name, attack in cfg.attack.items():
         key = f"attack.{name}"

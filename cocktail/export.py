@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import io
 import logging
+from dataclasses import asdict
 from pathlib import Path
 
 import torch
@@ -19,6 +20,7 @@ from torch.nn.utils import parametrize
 
 from cocktail.config import to_container
 from cocktail.io import load_torch, save_bytes, save_torch
+from cocktail.nets import MLPController
 from cocktail.systems import clip_box
 
 log = logging.getLogger(__name__)
@@ -84,8 +86,12 @@ def export_controller(method: str, controller: nn.Module, cfg: DictConfig, plant
     clipped = Clipped(controller, plant.u_low, plant.u_high).eval()
     out = run_dir / "controllers"
     export_onnx(clipped, plant.state_dim, out / f"{method}.onnx")
+    # a single network also carries its architecture, so that it can be rebuilt (and verified) from this file
+    network = {"spec": asdict(controller.spec), "network_state_dict": frozen(controller).state_dict()} if isinstance(
+        controller, MLPController) else {}
     return save_torch(
-        {"kind": EXPORT_KIND, "method": method, "config": to_container(cfg), "state_dict": clipped.state_dict()},
+        {"kind": EXPORT_KIND, "method": method, "config": to_container(cfg), "state_dict": clipped.state_dict(),
+         **network},
         out / f"{method}.pt",
     )
 

@@ -126,8 +126,23 @@ def test_wrong_output_shape_is_refused(tmp_path):
     net = MLPController(MLPSpec(2, 3, [4]))
     path = net.save(tmp_path / "three_outputs.pt")
     ecfg = make_cfg("expert=[ddpg_a]", f"expert.ddpg_a.path={path}").expert.ddpg_a
-    with pytest.raises(ValueError, match="ddpg_a"):
+    with pytest.raises(ArtefactError, match="ddpg_a"):
         build_expert("ddpg_a", ecfg, plant)
+
+
+def test_a_controller_of_the_wrong_input_size_is_refused_with_both_sizes(tmp_path):
+    _, plant = plant_of("threed")
+    path = MLPController(MLPSpec(4, 1, [4])).save(tmp_path / "four_inputs.pt")
+    ecfg = make_cfg("system=threed", "expert=[ddpg_a]", f"expert.ddpg_a.path={path}").expert.ddpg_a
+    with pytest.raises(ArtefactError, match="expects 4 inputs, but plant threed has 3 states"):
+        build_expert("ddpg_a", ecfg, plant)
+
+
+def test_a_zoo_expert_the_system_does_not_ship_names_what_it_has():
+    _, plant = plant_of("threed")
+    ecfg = make_cfg("system=threed", "expert=[ddpg_b]").expert.ddpg_b  # threed ships no ddpg_b
+    with pytest.raises(ArtefactError, match=r"system threed has no zoo expert 'ddpg_b'.*\['ddpg_a'\]"):
+        build_expert("ddpg_b", ecfg, plant)
 
 
 def test_tiny_ddpg_run_improves_the_return():

@@ -49,12 +49,24 @@ def test_smoke_pipeline_end_to_end(system, tmp_path):
         assert v["bernstein"]["epsilon"] > 0
         assert ("area_fraction_of_X" in v["invariant"]) == (system != "cartpole")
 
+    if system == "oscillator":  # every exported single network verifies; a mixture is refused with the reason
+        from cocktail.io import ArtefactError
+        from cocktail.verify.run import load_layers
+
+        for path in sorted((run_dir / "controllers").iterdir()):
+            if path.stem in ("A_W", "A_S"):
+                with pytest.raises(ArtefactError, match="mixture"):
+                    load_layers(path)
+            elif "polynomial" not in path.stem:
+                assert load_layers(path), path
+        assert json.loads((run_dir / "results.json").read_text())["selected"]["A_W"]
+
     if system == "oscillator":  # a re-run into the same run dir reuses every finished stage
         before = (run_dir / "results.json").stat().st_mtime_ns
         again = cocktail(f"system={system}", "budget=smoke", f"hydra.run.dir={run_dir}")
         assert again.returncode == 0, again.stderr[-3000:]
         reused = (again.stdout + again.stderr).count("finished in an earlier run, reused")
-        assert reused == 7  # plant, mix, switch, distill, evaluate, verify, report
+        assert reused == 9  # plant, switch, mix, distill, refine, direct, evaluate, verify, report
         assert (run_dir / "results.json").stat().st_mtime_ns == before
 
 
@@ -66,7 +78,15 @@ def test_print_config():
 
 def test_bad_value_fails_at_start_up_naming_the_key(tmp_path):
     proc = cocktail("system.tau=-1", f"hydra.run.dir={tmp_path}")
-    assert proc.returncode != 0 and "system.tau" in proc.stderr
+    assert proc.returncode == 1 and "system.tau" in proc.stderr
+    assert "Traceback" not in proc.stderr and "cocktail.main: error: system.tau" in proc.stderr
+
+
+def test_the_reach_box_can_be_given_on_the_command_line_for_any_plant(tmp_path):
+    proc = cocktail("--cfg", "job", "system=cartpole",
+                    "verifier.reach.init={low: [0, 0, 0, 0], high: [0.01, 0.01, 0.01, 0.01]}")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "0.01" in proc.stdout
 
 
 def test_user_plant_whole_pipeline(tmp_path):

@@ -14,7 +14,7 @@ import torch
 from omegaconf import DictConfig
 from torch import nn
 
-from cocktail.config import ExpertKind
+from cocktail.config import ZOO, ConfigError, ExpertKind
 from cocktail.io import ArtefactError
 from cocktail.nets import MLPController
 from cocktail.systems import ControlSystem
@@ -99,17 +99,28 @@ def build_expert(name: str, cfg: DictConfig, plant: ControlSystem, run_dir: Path
         retrained = run_dir / "experts" / f"{name}.pt" if run_dir is not None else None
         if retrained is not None and retrained.is_file():
             path = retrained
+        elif not path.is_file() and path.parent.parent == ZOO:  # a zoo expert this system does not ship
+            shipped = sorted(p.stem for p in path.parent.glob("*.pt"))
+            raise ArtefactError(f"system {plant.cfg.name} has no zoo expert {name!r} ({path}); its zoo holds "
+                                f"{shipped}, and lqr works on every plant; or train it: stage=experts expert=[{name}]")
         expert = MLPController.load(path) if kind is ExpertKind.mlp else OnnxController(path)
     _check_shapes(name, expert, plant)
     return expert.eval()
 
 
 def _check_shapes(name: str, expert: nn.Module, plant: ControlSystem) -> None:
+    expects = expert.spec.in_features if isinstance(expert, MLPController) else None
+    if isinstance(expert, OnnxController):
+        dims = expert.session.get_inputs()[0].shape
+        expects = dims[-1] if isinstance(dims[-1], int) else None
+    if expects is not None and expects != plant.state_dim:
+        raise ArtefactError(f"expert {name!r} expects {expects} inputs, but plant {plant.cfg.name} has "
+                            f"{plant.state_dim} states")
     probe = torch.zeros(2, plant.state_dim)
     with torch.no_grad():
         out = expert(probe)
     if out.shape != (2, plant.control_dim):
-        raise ValueError(
+        raise ArtefactError(
             f"expert {name!r} maps states [B, {plant.state_dim}] to {tuple(out.shape[1:])}, "
             f"but {plant.cfg.name} needs controls [B, {plant.control_dim}]"
         )
@@ -118,5 +129,5 @@ def _check_shapes(name: str, expert: nn.Module, plant: ControlSystem) -> None:
 def build_experts(experts: DictConfig, plant: ControlSystem, run_dir: Path | None = None) -> nn.ModuleDict:
     """All experts of ``cfg.expert``, in config order, for ``plant``."""
     if not experts:
-        raise ValueError("no experts selected: choose some, e.g. expert=[ddpg_a,ddpg_b]")
+        raise ConfigError("expert: no experts selected: choose some, e.g. expert=[ddpg_a,ddpg_b]")
     return nn.ModuleDict({name: build_expert(name, e, plant, run_dir) for name, e in experts.items()})

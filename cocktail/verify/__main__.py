@@ -10,7 +10,10 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
+import json
+
 from cocktail.config import register, validate
+from cocktail.main import plain_errors
 from cocktail.verify.run import verify_controllers
 
 register()
@@ -18,10 +21,13 @@ register()
 
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
-    validate(cfg)
-    out = verify_controllers(cfg, Path(HydraConfig.get().runtime.output_dir))
+    with plain_errors("cocktail.verify"):
+        validate(cfg)
+        run_dir = Path(HydraConfig.get().runtime.output_dir)
+        out = verify_controllers(cfg, run_dir)
     for name, result in out["controllers"].items():
-        print(name, result)
+        print(f"{name}:\n{json.dumps(result, indent=2)}")
+    print(f"written: {run_dir / 'verification.json'}")
 
 
 if __name__ == "__main__":

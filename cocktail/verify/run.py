@@ -14,7 +14,8 @@ import torch
 from omegaconf import DictConfig
 from torch import nn
 
-from cocktail.io import ArtefactError, save_bytes, save_json
+from cocktail.config import ConfigError
+from cocktail.io import ArtefactError, load_torch, save_bytes, save_json
 from cocktail.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
 from cocktail.machine import machine
 from cocktail.nets import MLPController
@@ -74,29 +75,54 @@ def layers_from_onnx(path: Path) -> list[nn.Module]:
         elif op == "Mul":
             scale = next(consts[i] for i in node.input if i in consts).reshape(-1)
             layers.append(linear(np.diag(scale), np.zeros(len(scale))))
-        elif op in ("Min", "Max", "Clip"):
+        elif op in ("Min", "Max", "Clip", "Identity"):  # the clip to U (the verifiers clip themselves), no-ops
             continue
         else:
             raise ArtefactError(f"{path}: ONNX operator {op} is not supported by the verifiers "
-                                "(feed-forward Gemm/MatMul/Add/Relu/Tanh/Sigmoid/Mul networks only)")
+                                "(feed-forward Gemm/MatMul/Add/Relu/Tanh/Sigmoid/Mul networks only; an exported A_W "
+                                "or A_S is a mixture of experts, not one network: verify kappa_star instead)")
     if pending is not None:
         layers.append(linear(pending, np.zeros(pending.shape[0])))
     return layers
 
 
 def load_layers(path: Path) -> list[nn.Module]:
-    """A controller file as layers: ONNX, or a project checkpoint (distill/*.pt, experts, zoo)."""
+    """A controller file as layers: ONNX, a project checkpoint (distill/*.pt, experts, zoo) or an exported
+    ``controllers/<method>.pt``. A mixture (A_W, A_S) is refused with the reason."""
+    from cocktail.export import EXPORT_KIND
+    from cocktail.nets import CHECKPOINT_KIND, MLPSpec
+
     path = Path(path)
     if path.suffix == ".onnx":
         if not path.is_file():
             raise ArtefactError(f"ONNX file not found: {path}")
         return layers_from_onnx(path)
-    return as_layers(MLPController.load(path))
+    ckpt = load_torch(path)
+    if ckpt.get("kind") == CHECKPOINT_KIND:
+        return as_layers(MLPController.load(path))
+    if ckpt.get("kind") == EXPORT_KIND:
+        if "spec" not in ckpt:
+            raise ArtefactError(f"{path} holds {ckpt['method']}, a mixture of experts (a state-dependent weighting "
+                                "of several controllers), not one feed-forward network: the verifiers need a single "
+                                "network, such as controllers/kappa_star.pt")
+        model = MLPController(MLPSpec(**ckpt["spec"]))
+        model.load_state_dict(ckpt["network_state_dict"])
+        return as_layers(model)
+    raise ArtefactError(f"{path} is not a controller file (kind {ckpt.get('kind')!r}; expected {CHECKPOINT_KIND!r} "
+                        f"or {EXPORT_KIND!r})")
+
+
+def check_input_size(layers: list[nn.Module], plant: ControlSystem, what: str) -> None:
+    """A network whose input size is not the plant's state dimension is refused with both numbers."""
+    first = next(layer for layer in layers if isinstance(layer, nn.Linear))
+    if first.in_features != plant.state_dim:
+        raise ArtefactError(f"{what} expects {first.in_features} inputs, but plant {plant.cfg.name} has "
+                            f"{plant.state_dim} states")
 
 
 def initial_box(cfg: DictConfig, plant: ControlSystem) -> tuple[torch.Tensor, torch.Tensor]:
     r = cfg.verifier.reach
-    if r.init is not None:
+    if len(r.init.low):
         return torch.tensor(list(r.init.low), dtype=torch.float64), torch.tensor(list(r.init.high), dtype=torch.float64)
     c = (plant.init_low + plant.init_high).double() / 2
     half = (plant.init_high - plant.init_low).double() / 2 * r.init_frac
@@ -126,7 +152,7 @@ def verify_bernstein(layers, cfg, plant, name, out_dir) -> dict:
     b = cfg.verifier.bernstein
     lo, hi = (plant.init_low, plant.init_high) if b.region == "init" else (plant.safe_low, plant.safe_high)
     if not (lo.isfinite().all() and hi.isfinite().all()):
-        raise ValueError("verifier.bernstein.region must be bounded; use region=init")
+        raise ConfigError("verifier.bernstein.region: X is unbounded on this plant; use region=init")
     r = approximate(layers, lo.double(), hi.double(), b.degree, b.target_frac * plant.u_high.abs().max().item(),
                     b.max_partitions)
     return {"epsilon": r.epsilon, "degree": r.degree, "partitions": r.partitions,
@@ -189,7 +215,9 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
                 del targets[m]
     results = {}
     for name, path in targets.items():
-        results[name] = verify_layers(name, load_layers(path), cfg, plant, run_dir / "figures")
+        layers = load_layers(path)
+        check_input_size(layers, plant, f"controller {path}")
+        results[name] = verify_layers(name, layers, cfg, plant, run_dir / "figures")
         log.info("verify %s: %s", name, {k: v.get("time_s") for k, v in results[name].items()})
     out = {"system": cfg.system.name, "seed": int(cfg.seed), "kinds": list(cfg.verifier.kinds), "controllers": results,
            "machine": machine()}
