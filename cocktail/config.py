@@ -202,6 +202,7 @@ class ClosedLoopConfig:
 
 @dataclass
 class RefineConfig(ClosedLoopConfig):
+    energy_start: float = 0.0  # the distilled student is already safe: no safety-only phase
     adversarial: float = 0.5
     teacher_weight: float = 0.1
     lipschitz_budget: Optional[float] = 1.0

@@ -7,3 +7,13 @@ distill:
 verifier:
   reach:
     steps: 20
+  bernstein:
+    max_partitions: 1024   # 4096 takes 40 s per controller and still misses the 5% target
+# Each closed-loop iteration costs 200 steps here (0.3 s at batch 1024, 2 cores): fewer iterations, a stronger
+# energy term (chosen on validation, seed 0: energy 1.90 vs 2.01 per 30 N at 100% safe).
+refine:
+  iterations: 150
+  energy_weight: 3.0
+direct:
+  iterations: 250
+  energy_weight: 3.0
