@@ -312,6 +312,7 @@ class Config:
     stage: Stage = Stage.all
     seed: int = 0
     num_threads: int = 1
+    fresh: bool = False  # stage=all into an existing run dir: discard its finished stages instead of resuming
 
 
 ZOO = Path(__file__).resolve().parent / "zoo"

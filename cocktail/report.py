@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import sys
 from pathlib import Path
 
 import torch
 
 from cocktail.attacks import AttackedController, make_attack
-from cocktail.io import load_json, save_bytes
+from cocktail.io import ArtefactError, load_json, save_bytes
 from cocktail.methods import label as _label
 from cocktail.methods import order as _order
 from cocktail.metrics import as_policy
@@ -139,11 +140,18 @@ def write_report(results: dict, figures: dict, run_dir: Path, logger=None) -> Pa
     return save_bytes(text.encode(), run_dir / "results.md")
 
 
-def aggregate(root: Path) -> dict:
-    """Every ``results.json`` under ``root`` grouped by system: per method and setting, the per-seed values."""
+def aggregate(root: Path) -> tuple[dict, list[str]]:
+    """Every ``results.json`` under ``root`` grouped by system: per method and setting, the per-seed values; and the
+    files that could not be read (skipped, with a warning)."""
     table: dict = {}
+    skipped: list[str] = []
     for path in sorted(root.rglob("results.json")):
-        r = load_json(path)
+        try:
+            r = load_json(path)
+        except ArtefactError as e:  # one broken run must not hide the others
+            log.warning("skipped: %s", e)
+            skipped.append(str(path))
+            continue
         sys_entry = table.setdefault(r["system"], {"seeds": [], "methods": {}, "attacks": r["attacks"]})
         sys_entry["seeds"].append(r["seed"])
         for name, entry in r["methods"].items():
@@ -153,7 +161,7 @@ def aggregate(root: Path) -> dict:
                                                                   if k in ("safe_rate", "energy", "energy_normalised")}
                 for k, v in values.items():
                     m.setdefault(setting, {}).setdefault(k, []).append(v)
-    return table
+    return table, skipped
 
 
 def _mean_std(values: list) -> tuple[float, float] | None:
@@ -247,9 +255,9 @@ def main() -> None:
         description="Aggregate every results.json under PATH (a run or multirun dir) into summary.md / summary.csv")
     parser.add_argument("path", type=Path)
     args = parser.parse_args()
-    table = aggregate(args.path)
+    table, skipped = aggregate(args.path)
     if not table:
-        raise SystemExit(f"no results.json under {args.path}")
+        raise SystemExit(f"no readable results.json under {args.path}" + (f" (skipped {skipped})" if skipped else ""))
     md, csv = aggregate_markdown_csv(table)
     verification = verification_markdown(args.path)
     if verification:
@@ -257,6 +265,9 @@ def main() -> None:
     save_bytes(md.encode(), args.path / "summary.md")
     save_bytes(csv.encode(), args.path / "summary.csv")
     print(md)
+    if skipped:
+        print(f"warning: skipped {len(skipped)} unreadable results.json: {', '.join(skipped)}", file=sys.stderr)
+        raise SystemExit(1)
 
 
 if __name__ == "__main__":

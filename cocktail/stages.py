@@ -26,7 +26,7 @@ from cocktail.closed_loop import (
     check_differentiable,
     train_closed_loop,
 )
-from cocktail.config import Stage, validate
+from cocktail.config import ConfigError, Stage, to_container, validate
 from cocktail.distill import (
     collect_teacher_data,
     dagger,
@@ -412,6 +412,36 @@ def pipeline(cfg: DictConfig) -> list[Stage]:
                      Stage.report]
 
 
+def _flat(tree, prefix: str = "") -> dict:
+    if not isinstance(tree, dict):
+        return {prefix: tree}
+    return {k: v for key, sub in tree.items() for k, v in _flat(sub, f"{prefix}{key}.").items()} if tree else {
+        prefix: tree}
+
+
+def fingerprint(cfg: DictConfig) -> dict:
+    """The settings a run dir's artefacts depend on: the whole config but the stage, threads and the restart flag."""
+    return {k.rstrip("."): v for k, v in _flat(to_container(cfg)).items()
+            if k.split(".")[0] not in ("stage", "num_threads", "fresh")}
+
+
+def check_resumable(cfg: DictConfig, run_dir: Path) -> None:
+    """Refuse to resume a run dir made under another config, naming the settings that differ."""
+    path = run_dir / "stages" / "config.json"
+    if cfg.fresh:
+        shutil.rmtree(run_dir / "stages", ignore_errors=True)  # markers only: artefacts are overwritten as stages rerun
+        return
+    if not path.is_file():
+        return
+    before, now = load_json(path), fingerprint(cfg)
+    keys = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
+    if keys:
+        shown = ", ".join(f"{k} ({before.get(k)!r} -> {now.get(k)!r})" for k in keys[:8])
+        more = f" and {len(keys) - 8} more" if len(keys) > 8 else ""
+        raise ConfigError(f"{run_dir} holds a run made with other settings: {shown}{more}; resume it with its own "
+                          "settings, choose another hydra.run.dir, or start it afresh with fresh=true")
+
+
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     """Run ``cfg.stage`` (or the whole pipeline) into ``run_dir``; returns each stage's summary."""
     validate(cfg)
@@ -419,6 +449,9 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     torch.manual_seed(cfg.seed)  # the one global seed of a run; library code seeds its own blocks (checkpoint.seeded)
     run_dir.mkdir(parents=True, exist_ok=True)
     requested = Stage(cfg.stage)
+    if requested is Stage.all:
+        check_resumable(cfg, run_dir)
+    save_json(fingerprint(cfg), run_dir / "stages" / "config.json")
     ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)),
                   resume=requested is Stage.all)
     stages = pipeline(cfg) if requested is Stage.all else [requested]

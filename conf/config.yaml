@@ -11,3 +11,4 @@ defaults:
 seed: 0
 stage: all
 num_threads: 1
+fresh: false   # stage=all into an existing run dir: start afresh instead of resuming

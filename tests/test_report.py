@@ -20,8 +20,8 @@ def fake_results(seed, rate, energy, lipschitz):
 def test_aggregate_mean_std_and_per_seed(tmp_path):
     save_json(fake_results(0, 0.8, 10.0, 3.0), tmp_path / "0" / "results.json")
     save_json(fake_results(1, 0.6, 20.0, 5.0), tmp_path / "1" / "results.json")
-    table = aggregate(tmp_path)
-    assert table["oscillator"]["seeds"] == [0, 1]
+    table, skipped = aggregate(tmp_path)
+    assert table["oscillator"]["seeds"] == [0, 1] and skipped == []
     assert table["oscillator"]["methods"]["expert:a"]["clean"]["safe_rate"] == [0.8, 0.6]
     md, csv = aggregate_markdown_csv(table)
     assert "70.0 ± 14.1" in md  # mean 0.7, sample std 0.1414 of [0.8, 0.6], in %
@@ -33,3 +33,17 @@ def test_single_run_markdown_has_the_paper_tables():
     text = markdown(fake_results(0, 0.8, 10.0, 3.0))
     assert "## Table I" in text and "| S_r (%) | 80.0 | 100.0 |" in text
     assert "| L (spectral product, u in physical units) | 3.0 | - |" in text
+
+
+def test_a_truncated_results_json_is_skipped_and_the_rest_aggregated(tmp_path):
+    import subprocess
+    import sys
+
+    save_json(fake_results(0, 0.8, 10.0, 3.0), tmp_path / "0" / "results.json")
+    (tmp_path / "1").mkdir()
+    (tmp_path / "1" / "results.json").write_text('{"system": "oscil')
+    table, skipped = aggregate(tmp_path)
+    assert table["oscillator"]["seeds"] == [0] and skipped == [str(tmp_path / "1" / "results.json")]
+    proc = subprocess.run([sys.executable, "-m", "cocktail.report", str(tmp_path)], capture_output=True, text=True)
+    assert proc.returncode == 1 and "1/results.json" in proc.stderr
+    assert (tmp_path / "summary.md").is_file()

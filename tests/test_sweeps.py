@@ -63,3 +63,18 @@ def test_corrupt_artefacts_are_reported_by_name(tmp_path):
     marker.write_text("{broken")
     with pytest.raises(ArtefactError, match="plant.json"):
         run(make_cfg("system=oscillator", "budget=smoke"), tmp_path)
+
+
+def test_resume_under_other_settings_is_refused_naming_them(tmp_path):
+    from cocktail.config import ConfigError
+    from cocktail.stages import check_resumable
+
+    run(make_cfg("system=oscillator", "stage=plant", "eval.num_validation_states=20"), tmp_path)
+    assert (tmp_path / "stages" / "plant.json").is_file()
+    check_resumable(make_cfg("system=oscillator", "eval.num_validation_states=20"), tmp_path)  # same: resumes
+    with pytest.raises(ConfigError, match=r"system\.name \('oscillator' -> 'threed'\)"):
+        check_resumable(make_cfg("system=threed", "eval.num_validation_states=20"), tmp_path)
+    with pytest.raises(ConfigError, match=r"seed \(0 -> 1\)"):
+        run(make_cfg("system=oscillator", "eval.num_validation_states=20", "seed=1"), tmp_path)
+    check_resumable(make_cfg("system=threed", "fresh=true"), tmp_path)  # explicit: start afresh
+    assert not (tmp_path / "stages").exists()
