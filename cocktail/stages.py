@@ -434,7 +434,9 @@ def check_resumable(cfg: DictConfig, run_dir: Path) -> None:
     if not path.is_file():
         return
     before, now = load_json(path), fingerprint(cfg)
-    keys = sorted(k for k in set(before) | set(now) if before.get(k) != now.get(k))
+    first = ("system.name", "seed")  # the differences a user most likely made by mistake, named first
+    keys = sorted((k for k in set(before) | set(now) if before.get(k) != now.get(k)),
+                  key=lambda k: (k not in first, first.index(k) if k in first else 0, k))
     if keys:
         shown = ", ".join(f"{k} ({before.get(k)!r} -> {now.get(k)!r})" for k in keys[:8])
         more = f" and {len(keys) - 8} more" if len(keys) > 8 else ""
