@@ -37,6 +37,12 @@ def threed_by_hand(s, u, tau=0.05):
     return [x + tau * (y + 0.5 * z**2), y + tau * z, z + tau * u]
 
 
+def threed_release_by_hand(s, u, t=0.05):
+    x, y, z = s  # the release's step has no x + t y in its first equation
+    return [0.5 * z * t**2 + u * t**3 / 6 + 0.5 * (z**2 * t + z * u * t**2 + u**2 * t**3 / 3), y + t * z + u * t**2 / 2,
+            z + t * u]
+
+
 def cartpole_by_hand(s, u, tau=0.02, m_p=0.1, m_t=1.1, g=9.8, l=1.0):
     x, xd, th, thd = s
     psi = (u + m_p * l * thd**2 * math.sin(th)) / m_t
@@ -48,6 +54,8 @@ def cartpole_by_hand(s, u, tau=0.02, m_p=0.1, m_t=1.1, g=9.8, l=1.0):
 CASES = {
     "oscillator": (oscillator_by_hand, [[0.5, -1.2], [1.9, 1.9], [-1.0, 0.3]], [3.0, -20.0, 0.0]),
     "threed": (threed_by_hand, [[0.1, -0.2, 0.3], [0.4, 0.4, -0.45], [0.0, 0.0, 0.0]], [2.5, -10.0, 0.0]),
+    "threed_release": (threed_release_by_hand, [[0.1, -0.2, 0.3], [0.4, 0.4, -0.45], [0.0, 0.0, 0.0]],
+                       [2.5, -10.0, 0.0]),
     "cartpole": (cartpole_by_hand, [[0.1, -0.1, 0.05, 0.2], [-0.2, 0.15, -0.19, -0.2], [0.0] * 4], [10.0, -30.0, 0.0]),
 }
 
