@@ -193,7 +193,7 @@ class ClosedLoopConfig:
     adversarial: float = 0.0  # fraction of iterations on closed-loop FGSM observations
     attack_frac: float = 0.1  # their budget, as a fraction of system.attack_scale
     teacher_weight: float = 0.0  # weight of MSE(student, A_W) / u_max^2 on the distillation buffer's states
-    lipschitz_budget: Optional[float] = None  # refine: soft cap on L, as a multiple of the starting student's L
+    lipschitz_budget: Optional[float] = None  # refine: soft cap on L, as a multiple of kappa_D's L
     lipschitz_weight: float = 1.0
     grad_clip: float = 1.0
     eval_every: int = 25  # iterations between validations (the starting controller is candidate 0)
@@ -205,7 +205,9 @@ class RefineConfig(ClosedLoopConfig):
     energy_start: float = 0.0  # the distilled student is already safe: no safety-only phase
     adversarial: float = 0.5
     teacher_weight: float = 0.1
-    lipschitz_budget: Optional[float] = 1.0
+    # below the plain student's L: kappa* stays the smoother, more verifiable of the two (the paper's claim), while
+    # the refinement may trade some of the robust student's smoothness for energy
+    lipschitz_budget: Optional[float] = 0.95
 
 
 @dataclass

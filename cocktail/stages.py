@@ -294,7 +294,8 @@ def stage_refine(ctx: Context) -> dict:
     student = MLPController.load(distilled_path)
     teacher = load_policy(artefact(ctx.run_dir, "A_W"), ctx.experts, plant)
     states = load_buffer(ctx.run_dir / "distill" / "buffer", cfg.distill.batch_size)[:]["state"]
-    budget = r.lipschitz_budget * controller_spectral_product(student) if r.lipschitz_budget else None
+    plain = MLPController.load(artefact(ctx.run_dir, "kappa_D"))
+    budget = r.lipschitz_budget * controller_spectral_product(plain) if r.lipschitz_budget else None
     refined, card = train_closed_loop(student, plant, r, ctx.validation, "refine", teacher=teacher,
                                       teacher_states=states, attack_box=r.attack_frac * plant.attack_scale,
                                       lipschitz_budget=budget, logger=ctx.logger, checkpoint=out / "checkpoint.pt",
@@ -302,7 +303,8 @@ def stage_refine(ctx: Context) -> dict:
     target = ctx.run_dir / METHODS["kappa_star"].extra["refined"]
     accepted = card["selected"] != "start"
     card["selected"] = f"refined ({card['selected']})" if accepted else "distilled"
-    card["lipschitz"] = {"start": controller_spectral_product(student), "budget": budget,
+    card["lipschitz"] = {"kappa_D": controller_spectral_product(plain), "start": controller_spectral_product(student),
+                         "budget": budget,
                          "end": controller_spectral_product(refined)}
     if accepted:
         refined.save(target, card={"method": "kappa_star", "refined_from": str(distilled_path), **card})
