@@ -43,3 +43,9 @@ def numpy_oscillator(s, u, tau):
     out = np.stack([x[..., 0] + tau * x[..., 1], x[..., 1] + tau * ((1 - x[..., 0] ** 2) * x[..., 1] - x[..., 0] + a)],
                    -1)
     return torch.from_numpy(out).to(s.dtype)
+
+
+def log1p_oscillator(s, u, tau):
+    """An oscillator-like step using torch.log1p, which affine arithmetic cannot enclose."""
+    s1, s2 = s.unbind(-1)
+    return torch.stack((s1 + tau * s2, s2 + tau * (torch.log1p(s1 * s1) - s1 + u[..., 0])), dim=-1)

@@ -167,3 +167,17 @@ def test_verify_command_line_on_an_onnx_file(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = (tmp_path / "run" / "verification.json").read_text()
     assert '"verdict"' in out and '"steps": 5' in out
+
+
+def test_an_op_the_verifier_cannot_enclose_is_reported_not_raised(tmp_path):
+    from cocktail.verify.run import verify_layers
+
+    cfg = make_cfg("system=oscillator", "system.dynamics=conftest.log1p_oscillator", "verifier=all",
+                   "verifier.invariant.cells=8", "verifier.reach.samples=100", "verifier.bernstein.max_partitions=4")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    torch.manual_seed(0)
+    layers = as_layers(MLPController(MLPSpec(2, 1, [8])))
+    out = verify_layers("k", layers, cfg, plant, tmp_path)
+    assert "log1p is not supported on affine forms" in out["reach"]["not_verifiable"]
+    assert "log1p" in out["invariant"]["not_verifiable"]
+    assert out["lipschitz"]["spectral_product"] > 0  # the verifiers that need no plant still run

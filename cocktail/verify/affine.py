@@ -17,6 +17,11 @@ import torch
 SUPPORTED = "+, -, *, /, ** (integer powers), torch.sin, torch.cos, unbind, torch.stack, x[..., i]"
 
 
+
+class NotEnclosable(TypeError):
+    """An operation of the plant's dynamics that affine arithmetic cannot enclose soundly."""
+
+
 class Affine:
     def __init__(self, c: torch.Tensor, G: torch.Tensor, r: torch.Tensor):
         self.c, self.G, self.r = c, G, r
@@ -66,7 +71,7 @@ class Affine:
         if isinstance(key, tuple) and len(key) == 2 and key[0] is Ellipsis and isinstance(key[1], int):
             i = key[1]
             return Affine(self.c[..., i], self.G[..., i, :], self.r[..., i])
-        raise TypeError(f"Affine supports x[..., i] indexing only, got {key!r}")
+        raise NotEnclosable(f"Affine supports x[..., i] indexing only, got {key!r}")
 
     @staticmethod
     def stack(forms, dim: int = -1) -> "Affine":
@@ -117,7 +122,7 @@ class Affine:
 
     def __pow__(self, k):
         if not (isinstance(k, int) or (isinstance(k, float) and k.is_integer())) or k < 0:
-            raise TypeError(f"Affine supports non-negative integer powers only, got {k!r}")
+            raise NotEnclosable(f"Affine supports non-negative integer powers only, got {k!r}")
         k = int(k)
         if k == 0:
             return Affine(torch.ones_like(self.c), torch.zeros_like(self.G), torch.zeros_like(self.r))
@@ -162,5 +167,5 @@ class Affine:
             return cls.stack(*args, **kwargs)
         if func is torch.square:
             return args[0].square()
-        raise TypeError(f"{getattr(func, '__name__', func)} is not supported on affine forms; the plant's dynamics "
-                        f"must use only {SUPPORTED}")
+        raise NotEnclosable(f"{getattr(func, '__name__', func)} is not supported on affine forms; the plant's "
+                            f"dynamics must use only {SUPPORTED}")

@@ -23,6 +23,7 @@ from cocktail.plots import grid_image, png_bytes, reach_sets
 from cocktail.registry import Registry
 from cocktail.systems import ControlSystem, make_plant
 from cocktail.verify.bernstein import approximate
+from cocktail.verify.affine import NotEnclosable
 from cocktail.verify.bounds import as_layers
 from cocktail.verify.reach import invariant_set, reach
 
@@ -193,9 +194,21 @@ def verify_invariant(layers, cfg, plant, name, out_dir) -> dict:
 
 
 def verify_layers(name: str, layers: list[nn.Module], cfg: DictConfig, plant: ControlSystem, out_dir: Path) -> dict:
-    """Run every verifier in ``cfg.verifier.kinds`` (in registry order) on one network."""
-    return {kind: VERIFIERS[kind].entry(layers, cfg, plant, name, out_dir)
-            for kind in VERIFIERS if kind in cfg.verifier.kinds}
+    """Run every verifier in ``cfg.verifier.kinds`` (in registry order) on one network.
+
+    A plant whose dynamics use an operation the affine arithmetic cannot enclose makes that verifier report
+    ``{"not_verifiable": reason}`` instead of failing the stage.
+    """
+    out = {}
+    for kind in VERIFIERS:
+        if kind not in cfg.verifier.kinds:
+            continue
+        try:
+            out[kind] = VERIFIERS[kind].entry(layers, cfg, plant, name, out_dir)
+        except NotEnclosable as e:
+            log.warning("verify %s: %s not verifiable: %s", name, kind, e)
+            out[kind] = {"not_verifiable": str(e)}
+    return out
 
 
 def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
