@@ -202,6 +202,7 @@ class ClosedLoopConfig:
 
 @dataclass
 class RefineConfig(ClosedLoopConfig):
+    lr: float = 1e-2  # seed 0, validation: oscillator e 86.7 -> 63.4, threed 88.0 -> 88.4%, cartpole 1.90 -> 1.74
     energy_start: float = 0.0  # the distilled student is already safe: no safety-only phase
     adversarial: float = 0.5
     teacher_weight: float = 0.1
@@ -266,6 +267,18 @@ class InvariantConfig:
 
 
 @dataclass
+class CertifiedConfig:
+    """The certified safe rate: X0 partitioned into cells, each proved safe for the whole horizon (or until it enters
+    the certified invariant set) by reachability with splitting."""
+
+    cells: int = 16  # grid cells per dimension of X0 before splitting
+    max_splits: int = 4  # rounds of halving the cells that are not yet proved
+    max_boxes: int = 20_000  # cap on the boxes propagated in one round
+    steps: Optional[int] = None  # None: the plant's horizon T
+    counterexamples: int = 16  # simulated trajectories per unproved box, looking for one that leaves X
+
+
+@dataclass
 class VerifierConfig:
     """Formal verification of single-network controllers (``conf/verifier/``: none, lipschitz, bernstein, reach,
     invariant, all)."""
@@ -277,6 +290,7 @@ class VerifierConfig:
     reach: ReachConfig = field(default_factory=ReachConfig)
     bernstein: BernsteinConfig = field(default_factory=BernsteinConfig)
     invariant: InvariantConfig = field(default_factory=InvariantConfig)
+    certified: CertifiedConfig = field(default_factory=CertifiedConfig)
 
 
 @dataclass

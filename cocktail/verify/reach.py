@@ -64,14 +64,21 @@ class ReachResult:
         return lo.min(0).values, hi.max(0).values
 
 
-def _propagate(layers, plant, lo, hi, steps, max_generators):
-    """Per-step boxes of every initial box; a box whose reachable set leaves X is frozen there (inconclusive)."""
+def _propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None):
+    """Per-step boxes of every initial box; a box whose reachable set leaves X is frozen there (inconclusive).
+
+    ``absorbed(lo, hi) -> [K] bool``: boxes for which it holds (inside a certified invariant set) are proved safe
+    from then on and are not propagated further.
+    """
     Z = Affine.from_box(lo.double(), hi.double())
     cur_lo, cur_hi = Z.box()
     boxes = [(cur_lo.clone(), cur_hi.clone())]
     ok = torch.ones(lo.shape[0], dtype=torch.bool)
     active = torch.arange(lo.shape[0])
     for _ in range(steps):
+        if absorbed is not None and active.numel():
+            keep = ~absorbed(*Z.box())
+            Z, active = Z.select(keep), active[keep]
         if active.numel():
             try:
                 Z = closed_loop_step(layers, plant, Z, max_generators)
@@ -147,6 +154,79 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
 
 
 @dataclass
+class CertifiedResult:
+    certified_fraction: float  # of X0's volume, proved safe for the whole horizon
+    falsified_fraction: float  # of X0's volume, in boxes from which a simulated trajectory leaves X
+    boxes_lo: torch.Tensor  # [K, n] the final partition
+    boxes_hi: torch.Tensor
+    certified: torch.Tensor  # [K] bool
+    falsified: torch.Tensor  # [K] bool
+    rounds: int
+    time_s: float
+
+    def contains(self, states: torch.Tensor) -> torch.Tensor:
+        """[N] whether each state lies in a certified box."""
+        s = states.double().unsqueeze(1)
+        inside = ((s >= self.boxes_lo) & (s <= self.boxes_hi)).all(-1)  # [N, K]
+        return (inside & self.certified).any(-1)
+
+
+def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_splits: int = 4,
+            max_boxes: int = 20_000, max_generators: int = 40, invariant: "InvariantResult | None" = None,
+            counterexamples: int = 16, seed: int = 0) -> CertifiedResult:
+    """The certified safe rate: the fraction of X0 (by volume) from which every trajectory provably stays in X.
+
+    X0 is cut into ``cells_per_dim^n`` boxes; all boxes are propagated together (one batched zonotope computation per
+    step) for ``steps`` steps, or until a box lies inside the certified ``invariant`` set. Boxes not proved are
+    halved along their widest dimension for up to ``max_splits`` rounds. The remaining boxes are simulated from
+    ``counterexamples`` random states each (disturbance sampled): a trajectory that leaves X falsifies its box.
+    """
+    start = time.perf_counter()
+    n = plant.state_dim
+    lo0, hi0 = plant.init_low.double(), plant.init_high.double()
+    size = (hi0 - lo0) / cells_per_dim
+    index = torch.stack(torch.meshgrid(*[torch.arange(cells_per_dim)] * n, indexing="ij"), -1).reshape(-1, n)
+    todo_lo = lo0 + index * size
+    todo_hi = torch.minimum(todo_lo + size, hi0)
+    absorbed = None if invariant is None else invariant.covers
+    proved_lo, proved_hi, rounds = [], [], 0
+    for depth in range(max_splits + 1):
+        rounds = depth + 1
+        _, ok = _propagate(layers, plant, todo_lo, todo_hi, steps, max_generators, absorbed)
+        proved_lo.append(todo_lo[ok])
+        proved_hi.append(todo_hi[ok])
+        todo_lo, todo_hi = todo_lo[~ok], todo_hi[~ok]
+        if not len(todo_lo) or depth == max_splits or 2 * len(todo_lo) > max_boxes:
+            break
+        todo_lo, todo_hi = _split(todo_lo, todo_hi)
+    falsified = _falsify(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed)
+    boxes_lo, boxes_hi = torch.cat(proved_lo + [todo_lo]), torch.cat(proved_hi + [todo_hi])
+    certified = torch.cat([torch.ones(sum(len(b) for b in proved_lo), dtype=torch.bool),
+                           torch.zeros(len(todo_lo), dtype=torch.bool)])
+    falsified = torch.cat([torch.zeros(len(boxes_lo) - len(todo_lo), dtype=torch.bool), falsified])
+    volume = (boxes_hi - boxes_lo).prod(-1) / (hi0 - lo0).prod()
+    return CertifiedResult(volume[certified].sum().item(), volume[falsified].sum().item(), boxes_lo, boxes_hi,
+                           certified, falsified, rounds, time.perf_counter() - start)
+
+
+def _falsify(layers, plant, lo, hi, steps, per_box, seed) -> torch.Tensor:
+    """[K] whether some simulated trajectory from the box leaves X (all boxes' samples in one batch)."""
+    if not len(lo) or per_box == 0:
+        return torch.zeros(len(lo), dtype=torch.bool)
+    g = torch.Generator().manual_seed(seed)
+    u01 = torch.rand((len(lo), per_box, lo.shape[-1]), generator=g, dtype=torch.float64)
+    s = (lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * u01).reshape(-1, lo.shape[-1])
+    left = torch.zeros(len(s), dtype=torch.bool)
+    with torch.no_grad():
+        for _ in range(steps):
+            u = plant.clip_control(forward(layers, s))
+            w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * plant.disturbance.double()
+            s = torch.nan_to_num(plant.dynamics(s, u, plant.tau, **plant.params) + w, nan=1e9)
+            left |= ~((s >= plant.safe_low.double()) & (s <= plant.safe_high.double())).all(-1)
+    return left.reshape(len(lo), per_box).any(-1)
+
+
+@dataclass
 class InvariantResult:
     cells: torch.Tensor  # [G1, G2, ...] bool: the certified invariant cells
     grid_lo: torch.Tensor
@@ -154,6 +234,17 @@ class InvariantResult:
     area_fraction: float
     iterations: int
     time_s: float
+
+    def covers(self, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        """[K] whether each box [lo, hi] lies inside the union of the invariant cells."""
+        G = self.cells.shape[0]
+        if not self.cells.any():
+            return torch.zeros(lo.shape[0], dtype=torch.bool)
+        rel_lo, rel_hi = (lo - self.grid_lo) / self.cell_size, (hi - self.grid_lo) / self.cell_size
+        inside = (rel_lo >= 0).all(-1) & (rel_hi <= G).all(-1)
+        first = torch.floor(rel_lo).long().clamp(0, G - 1)
+        last = (torch.ceil(rel_hi).long() - 1).clamp(0, G - 1)
+        return inside & _all_kept(self.cells.double(), first, last)
 
 
 def invariant_set(layers, plant: ControlSystem, cells_per_dim: int, max_generators: int = 40,

@@ -25,7 +25,7 @@ from cocktail.systems import ControlSystem, make_plant
 from cocktail.verify.bernstein import approximate
 from cocktail.verify.affine import NotEnclosable
 from cocktail.verify.bounds import as_layers
-from cocktail.verify.reach import invariant_set, reach
+from cocktail.verify.reach import certify, invariant_set, reach
 
 log = logging.getLogger(__name__)
 
@@ -191,6 +191,27 @@ def verify_invariant(layers, cfg, plant, name, out_dir) -> dict:
         save_bytes(png_bytes(fig), out_dir / f"invariant_{name}.png")
     return {"area_fraction_of_X": r.area_fraction, "cells_per_dim": v.invariant.cells,
             "iterations": r.iterations, "time_s": r.time_s, "certified": r.area_fraction > 0}
+
+
+@VERIFIERS.register("certified", label="certified safe rate")
+def verify_certified(layers, cfg, plant, name, out_dir) -> dict:
+    """The fraction of X0 proved safe for the whole horizon: cells of X0 by reachability with splitting, absorbed
+    once inside the certified invariant set (where X is bounded), unproved cells searched for a counterexample."""
+    from cocktail.metrics import evaluation_states
+
+    c, v = cfg.verifier.certified, cfg.verifier
+    steps = plant.horizon if c.steps is None else c.steps
+    start = time.perf_counter()
+    bounded = bool(plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all())
+    invariant = invariant_set(layers, plant, v.invariant.cells, v.reach.max_generators) if bounded else None
+    r = certify(layers, plant, c.cells, steps, c.max_splits, c.max_boxes, v.reach.max_generators, invariant,
+                c.counterexamples, seed=int(cfg.seed))
+    states = evaluation_states(plant, cfg.eval)
+    return {"certified_fraction_of_X0": r.certified_fraction, "falsified_fraction_of_X0": r.falsified_fraction,
+            "evaluation_states_certified": r.contains(states).double().mean().item(), "steps": steps,
+            "cells_per_dim": c.cells, "boxes": len(r.boxes_lo), "rounds": r.rounds,
+            "invariant_set": "used" if invariant is not None and invariant.area_fraction > 0 else "none",
+            "time_s": time.perf_counter() - start}
 
 
 def verify_layers(name: str, layers: list[nn.Module], cfg: DictConfig, plant: ControlSystem, out_dir: Path) -> dict:
