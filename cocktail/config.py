@@ -426,6 +426,12 @@ def validate(cfg: DictConfig) -> None:
     for kind in cfg.verifier.kinds:
         VERIFIERS.check(kind, "verifier.kinds", ConfigError)
     _require(cfg.verifier.reach.steps > 0, "verifier.reach.steps", "must be > 0")
+    n = len(cfg.system.state_names)
+    _require(cfg.verifier.reach.max_generators >= n, "verifier.reach.max_generators",
+             f"must be >= the state dimension ({n}): order reduction keeps at least one generator per state")
+    c = cfg.verifier.certified
+    _require(c.cells > 0 and c.max_boxes > 0 and c.max_splits >= 0 and c.counterexamples >= 0,
+             "verifier.certified", "cells and max_boxes must be > 0, max_splits and counterexamples >= 0")
     _require(0 < cfg.verifier.reach.init_frac <= 1, "verifier.reach.init_frac", "must be in (0, 1]")
     _require(cfg.verifier.bernstein.degree > 0, "verifier.bernstein.degree", "must be > 0")
     _require(cfg.verifier.bernstein.region in ("init", "safe"), "verifier.bernstein.region", "is 'init' or 'safe'")

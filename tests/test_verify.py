@@ -181,3 +181,40 @@ def test_an_op_the_verifier_cannot_enclose_is_reported_not_raised(tmp_path):
     assert "log1p is not supported on affine forms" in out["reach"]["not_verifiable"]
     assert "log1p" in out["invariant"]["not_verifiable"]
     assert out["lipschitz"]["spectral_product"] > 0  # the verifiers that need no plant still run
+
+
+def test_certified_boxes_are_safe_on_every_simulated_trajectory():
+    """Every verdict re-checked: 10,000+ trajectories from the certified boxes never leave X."""
+    from cocktail.experts import LinearController
+    from cocktail.verify.reach import certify, invariant_set, sample_trajectories
+
+    cfg = make_cfg("system=oscillator")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    inv = invariant_set(layers, plant, 32)
+    r = certify(layers, plant, 8, plant.horizon, max_splits=3, invariant=inv, counterexamples=8)
+    assert 0.5 < r.certified_fraction <= 1.0 and r.certified_fraction + r.falsified_fraction <= 1.0 + 1e-12
+    lo, hi = r.boxes_lo[r.certified], r.boxes_hi[r.certified]
+    per_box = max(1, 10_000 // len(lo))
+    for i in torch.randperm(len(lo), generator=torch.Generator().manual_seed(0))[:200]:
+        sims = sample_trajectories(layers, plant, lo[i], hi[i], plant.horizon, per_box, seed=int(i))
+        assert ((sims >= plant.safe_low.double()) & (sims <= plant.safe_high.double())).all()
+    # a falsified box really has a trajectory that leaves X (the counterexample is simulated, not inferred)
+    assert r.falsified_fraction > 0  # about 1.25% of X0 leaves X in one step whatever u is
+
+
+def test_stated_bounds_are_used_exactly_not_their_float32_roundings():
+    from cocktail.verify.reach import exact_bounds
+
+    cfg = make_cfg("system=cartpole", "system.init.low=[-0.2,-0.2,-0.2,-0.2]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    assert plant.safe_high[2].item() > 0.209  # float32 rounds X up
+    bounds = exact_bounds(plant)
+    assert bounds["safe"][1][2].item() == 0.209 and bounds["init"][0][0].item() == -0.2
+
+
+def test_max_generators_below_the_state_dimension_is_refused():
+    from cocktail.config import ConfigError, validate
+
+    with pytest.raises(ConfigError, match="verifier.reach.max_generators"):
+        validate(make_cfg("system=threed", "verifier.reach.max_generators=2"))

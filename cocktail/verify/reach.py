@@ -19,6 +19,15 @@ from cocktail.verify.affine import Affine
 from cocktail.verify.bounds import crown, forward
 
 
+def exact_bounds(plant: ControlSystem) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """X0 (``init``), X (``safe``) and U (``control``) as the config states them, in float64: the plant's float32
+    buffers round 0.8 up to 0.8000000119 and 0.209 up to 0.2090000063, which would enlarge X and shrink X0."""
+    cfg = plant.cfg
+    as64 = lambda box: (torch.tensor(list(box.low), dtype=torch.float64),  # noqa: E731
+                        torch.tensor(list(box.high), dtype=torch.float64))
+    return {"init": as64(cfg.init), "safe": as64(cfg.safe), "control": as64(cfg.control)}
+
+
 def controller_enclosure(layers: list[nn.Module], Z: Affine, u_low: torch.Tensor, u_high: torch.Tensor) -> Affine:
     """An affine form over Z's symbols containing ``clip(kappa(s), U)`` for every s in Z."""
     lo, hi = Z.box()
@@ -39,14 +48,15 @@ def controller_enclosure(layers: list[nn.Module], Z: Affine, u_low: torch.Tensor
 
 
 def closed_loop_step(layers, plant: ControlSystem, Z: Affine, max_generators: int) -> Affine:
-    u = controller_enclosure(layers, Z, plant.u_low.double(), plant.u_high.double())
+    u = controller_enclosure(layers, Z, *exact_bounds(plant)["control"])
     nxt = plant.dynamics(Z, u, plant.tau, **plant.params)
     nxt = Affine(nxt.c, nxt.G, nxt.r + plant.disturbance.double())
     return nxt.absorb_remainder().reduce(max_generators)
 
 
 def inside_X(plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-    return ((lo >= plant.safe_low.double()) & (hi <= plant.safe_high.double())).all(-1)
+    safe_lo, safe_hi = exact_bounds(plant)["safe"]
+    return ((lo >= safe_lo) & (hi <= safe_hi)).all(-1)
 
 
 @dataclass
@@ -64,6 +74,7 @@ class ReachResult:
         return lo.min(0).values, hi.max(0).values
 
 
+@torch.no_grad()  # set computations need no autograd graph (about 40% faster)
 def _propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None):
     """Per-step boxes of every initial box; a box whose reachable set leaves X is frozen there (inconclusive).
 
@@ -143,7 +154,8 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
     if safe:
         verdict = "Safe"
     else:
-        left = ~((sims >= plant.safe_low.double()) & (sims <= plant.safe_high.double())).all(-1)
+        safe_lo, safe_hi = exact_bounds(plant)["safe"]
+        left = ~((sims >= safe_lo) & (sims <= safe_hi)).all(-1)
         verdict = "Unsafe" if left.any() else "Unknown"
     result = ReachResult(verdict, steps, merged, sum(len(d[0][0]) for d in done_boxes), time.perf_counter() - start,
                          sims)
@@ -183,7 +195,7 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
     """
     start = time.perf_counter()
     n = plant.state_dim
-    lo0, hi0 = plant.init_low.double(), plant.init_high.double()
+    lo0, hi0 = exact_bounds(plant)["init"]
     size = (hi0 - lo0) / cells_per_dim
     index = torch.stack(torch.meshgrid(*[torch.arange(cells_per_dim)] * n, indexing="ij"), -1).reshape(-1, n)
     todo_lo = lo0 + index * size
@@ -217,12 +229,13 @@ def _falsify(layers, plant, lo, hi, steps, per_box, seed) -> torch.Tensor:
     u01 = torch.rand((len(lo), per_box, lo.shape[-1]), generator=g, dtype=torch.float64)
     s = (lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * u01).reshape(-1, lo.shape[-1])
     left = torch.zeros(len(s), dtype=torch.bool)
+    safe_lo, safe_hi = exact_bounds(plant)["safe"]
     with torch.no_grad():
         for _ in range(steps):
             u = plant.clip_control(forward(layers, s))
             w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * plant.disturbance.double()
             s = torch.nan_to_num(plant.dynamics(s, u, plant.tau, **plant.params) + w, nan=1e9)
-            left |= ~((s >= plant.safe_low.double()) & (s <= plant.safe_high.double())).all(-1)
+            left |= ~((s >= safe_lo) & (s <= safe_hi)).all(-1)
     return left.reshape(len(lo), per_box).any(-1)
 
 
@@ -247,6 +260,7 @@ class InvariantResult:
         return inside & _all_kept(self.cells.double(), first, last)
 
 
+@torch.no_grad()
 def invariant_set(layers, plant: ControlSystem, cells_per_dim: int, max_generators: int = 40,
                   max_iterations: int = 1000) -> InvariantResult:
     """The largest union of grid cells of X whose one-step successors (all disturbances) stay inside the union.
@@ -257,7 +271,7 @@ def invariant_set(layers, plant: ControlSystem, cells_per_dim: int, max_generato
     """
     start = time.perf_counter()
     n = plant.state_dim
-    lo_x, hi_x = plant.safe_low.double(), plant.safe_high.double()
+    lo_x, hi_x = exact_bounds(plant)["safe"]
     if not (lo_x.isfinite().all() and hi_x.isfinite().all()):
         raise ValueError("an invariant set needs a bounded safe set X")
     size = (hi_x - lo_x) / cells_per_dim

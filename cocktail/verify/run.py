@@ -25,7 +25,7 @@ from cocktail.systems import ControlSystem, make_plant
 from cocktail.verify.bernstein import approximate
 from cocktail.verify.affine import NotEnclosable
 from cocktail.verify.bounds import as_layers
-from cocktail.verify.reach import certify, invariant_set, reach
+from cocktail.verify.reach import certify, exact_bounds, invariant_set, reach
 
 log = logging.getLogger(__name__)
 
@@ -125,8 +125,8 @@ def initial_box(cfg: DictConfig, plant: ControlSystem) -> tuple[torch.Tensor, to
     r = cfg.verifier.reach
     if len(r.init.low):
         return torch.tensor(list(r.init.low), dtype=torch.float64), torch.tensor(list(r.init.high), dtype=torch.float64)
-    c = (plant.init_low + plant.init_high).double() / 2
-    half = (plant.init_high - plant.init_low).double() / 2 * r.init_frac
+    lo0, hi0 = exact_bounds(plant)["init"]
+    c, half = (lo0 + hi0) / 2, (hi0 - lo0) / 2 * r.init_frac
     return c - half, c + half
 
 
@@ -138,7 +138,7 @@ VERIFIERS = Registry("verifier")
 def verify_lipschitz(layers, cfg, plant, name, out_dir) -> dict:
     """Spectral product, certified local bound and sampled lower bound over X0."""
     start = time.perf_counter()
-    lo, hi = plant.init_low.double(), plant.init_high.double()
+    lo, hi = exact_bounds(plant)["init"]
     return {
         "spectral_product": spectral_product(layers),
         "certified_local_X0": local_lipschitz(layers, lo[None], hi[None]).item(),
@@ -151,7 +151,7 @@ def verify_lipschitz(layers, cfg, plant, name, out_dir) -> dict:
 def verify_bernstein(layers, cfg, plant, name, out_dir) -> dict:
     """ReachNN's Bernstein polynomial approximation with a sound error bound."""
     b = cfg.verifier.bernstein
-    lo, hi = (plant.init_low, plant.init_high) if b.region == "init" else (plant.safe_low, plant.safe_high)
+    lo, hi = exact_bounds(plant)[b.region]
     if not (lo.isfinite().all() and hi.isfinite().all()):
         raise ConfigError("verifier.bernstein.region: X is unbounded on this plant; use region=init")
     r = approximate(layers, lo.double(), hi.double(), b.degree, b.target_frac * plant.u_high.abs().max().item(),

@@ -5,6 +5,9 @@ distill:
   hidden: [64]
   l2: 3.0e-4
 verifier:
+  certified:   # 6^n cells of X0: the 16^n default is too many boxes in 4-D
+    cells: 6
+    max_splits: 1
   reach:
     steps: 20
   bernstein:
