@@ -1,0 +1,85 @@
+"""The open issues' quality targets, checked on every results.json under the given dirs, seed by seed.
+
+    python benchmarks/targets.py outputs/sweep_default outputs/sweep_lqr
+
+Prints one markdown table per target: per system and expert pair, the value on each seed and whether it holds
+(S_r in points of %, e in the results' energy unit; "A >= B - 0.2" means S_r(A) >= S_r(B) - 0.2 pt).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+
+def sr(entry, setting="clean"):
+    return 100 * entry[setting]["safe_rate"]
+
+
+def energy(results, entry, setting="clean"):
+    key = "energy_normalised" if "energy_normalised" in entry[setting] else "energy"
+    return entry[setting][key]
+
+
+def checks(r: dict) -> dict[str, tuple[str, bool]]:
+    """name -> (what was measured, whether the target holds) for one run."""
+    m = r["methods"]
+    experts = {k: v for k, v in m.items() if k.startswith("expert:")}
+    out = {}
+    if "kappa_star" in m:
+        k = m["kappa_star"]
+        best = max(experts, key=lambda n: sr(experts[n]))
+        out["12: S_r(κ*) >= best expert - 0.2, >= A_W - 0.2"] = (
+            f"{sr(k):.1f} vs {sr(experts[best]):.1f} / {sr(m['A_W']):.1f}",
+            sr(k) >= sr(experts[best]) - 0.2 and sr(k) >= sr(m["A_W"]) - 0.2)
+        close = [n for n in experts if abs(sr(experts[n]) - sr(k)) <= 1.0]
+        e_k = energy(r, k)
+        out["12: e(κ*) < e(experts within 1 pt)"] = (
+            f"{e_k:.2f} vs " + (", ".join(f"{energy(r, experts[n]):.2f}" for n in close) or "none"),
+            all(e_k < energy(r, experts[n]) for n in close))
+        for attack in ("fgsm@0.1", "safety@0.1"):
+            out[f"12: {attack}: S_r(κ*) >= S_r(κ_D)"] = (f"{sr(k, attack):.1f} vs {sr(m['kappa_D'], attack):.1f}",
+                                                          sr(k, attack) >= sr(m["kappa_D"], attack))
+        lk = k["lipschitz"].get("spectral_product_normalised")
+        ld = m["kappa_D"]["lipschitz"].get("spectral_product_normalised")
+        out["12: normalised L(κ*) < L(κ_D)"] = (f"{lk:.2f} vs {ld:.2f}", lk < ld)
+        attacks = r["attacks"]
+        worst = lambda e: min(sr(e, a) for a in attacks)  # noqa: E731
+        out["17: worst case over attacks κ* >= κ_D"] = (f"{worst(k):.1f} vs {worst(m['kappa_D']):.1f}",
+                                                       worst(k) >= worst(m["kappa_D"]))
+        if "direct" in m:
+            d = m["direct"]
+            out["17: κ* within 0.3 pt and 10% e of direct"] = (
+                f"{sr(k):.1f} / {e_k:.2f} vs {sr(d):.1f} / {energy(r, d):.2f}",
+                sr(k) >= sr(d) - 0.3 and e_k <= 1.1 * energy(r, d))
+    if "A_W" in m:
+        a = m["A_W"]
+        rivals = {**experts, **({"A_S": m["A_S"]} if "A_S" in m else {})}
+        top = max(sr(v) for v in rivals.values())
+        out["16: S_r(A_W) >= max(A_S, best expert) - 0.2"] = (f"{sr(a):.1f} vs {top:.1f}", sr(a) >= top - 0.2)
+        close = [n for n, v in rivals.items() if abs(sr(v) - sr(a)) <= 0.5]
+        out["16: e(A_W) <= e(those within 0.5 pt)"] = (
+            f"{energy(r, a):.2f} vs " + (", ".join(f"{energy(r, rivals[n]):.2f}" for n in close) or "none"),
+            all(energy(r, a) <= energy(r, rivals[n]) + 1e-9 for n in close))
+    return out
+
+
+def main(roots: list[Path]) -> None:
+    table = defaultdict(lambda: defaultdict(list))  # target -> (system, pair) -> [(seed, text, ok)]
+    for root in roots:
+        for path in sorted(root.rglob("results.json")):
+            r = json.loads(path.read_text())
+            pair = ",".join(n.removeprefix("expert:") for n in r["methods"] if n.startswith("expert:"))
+            for name, (text, ok) in checks(r).items():
+                table[name][(r["system"], pair)].append((r["seed"], text, ok))
+    for name, rows in table.items():
+        print(f"\n**{name}**\n\n| system | experts | per seed (value: held?) | held on |\n|---|---|---|---|")
+        for (system, pair), seeds in sorted(rows.items()):
+            cells = "; ".join(f"s{seed}: {text} {'✓' if ok else '✗'}" for seed, text, ok in sorted(seeds))
+            print(f"| {system} | {pair} | {cells} | {sum(ok for *_, ok in seeds)}/{len(seeds)} |")
+
+
+if __name__ == "__main__":
+    main([Path(p) for p in sys.argv[1:]])
