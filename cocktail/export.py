@@ -21,6 +21,8 @@ from torch.nn.utils import parametrize
 from cocktail.config import to_container
 from cocktail.io import load_torch, save_bytes, save_torch
 from cocktail.nets import MLPController
+from cocktail.verify.bounds import as_layers
+from cocktail.verify.polar import write_polar
 from cocktail.systems import clip_box
 
 log = logging.getLogger(__name__)
@@ -86,6 +88,8 @@ def export_controller(method: str, controller: nn.Module, cfg: DictConfig, plant
     clipped = Clipped(controller, plant.u_low, plant.u_high).eval()
     out = run_dir / "controllers"
     export_onnx(clipped, plant.state_dim, out / f"{method}.onnx")
+    if isinstance(controller, MLPController):  # for POLAR / ReachNN (the clip to U is the verifier's, as in POLAR)
+        write_polar(as_layers(frozen(controller)), out / f"{method}.polar")
     # a single network also carries its architecture, so that it can be rebuilt (and verified) from this file
     network = {"spec": asdict(controller.spec), "network_state_dict": frozen(controller).state_dict()} if isinstance(
         controller, MLPController) else {}

@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 from torch import nn
 
 from cocktail.export import export_controller
+from cocktail.io import ArtefactError
 from cocktail.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.systems import ControlSystem
@@ -218,3 +219,25 @@ def test_max_generators_below_the_state_dimension_is_refused():
 
     with pytest.raises(ConfigError, match="verifier.reach.max_generators"):
         validate(make_cfg("system=threed", "verifier.reach.max_generators=2"))
+
+
+@pytest.mark.parametrize("output", ["linear", "tanh"])
+def test_polar_round_trip_matches_the_controller(output, tmp_path):
+    from cocktail.verify.polar import read_polar, write_polar
+
+    torch.manual_seed(0)
+    spec = MLPSpec(3, 1, [16, 8], "tanh", output=output, out_scale=[10.0] if output == "tanh" else None)
+    net = MLPController(spec)
+    path = write_polar(as_layers(net), tmp_path / "k.polar")
+    lines = path.read_text().split("\n")
+    if output == "linear":
+        assert lines[:8] == ["3", "1", "2", "16", "8", "tanh", "tanh", "Affine"]
+    else:  # u_max * tanh(.): the scaling is one more (1-wide, affine) layer
+        assert lines[:10] == ["3", "1", "3", "16", "8", "1", "tanh", "tanh", "tanh", "Affine"]
+    layers = load_layers(path)  # any non-.onnx/.pt file is read as POLAR
+    s = torch.rand(200, 3) - 0.5
+    torch.testing.assert_close(forward(layers, s.double()).float(), net(s).detach(), atol=1e-5, rtol=0)
+    assert read_polar(path)[0].in_features == 3
+    (tmp_path / "bad.polar").write_text("3\n1\n")
+    with pytest.raises(ArtefactError, match="truncated"):
+        read_polar(tmp_path / "bad.polar")

@@ -25,6 +25,7 @@ from cocktail.systems import ControlSystem, make_plant
 from cocktail.verify.bernstein import approximate
 from cocktail.verify.affine import NotEnclosable
 from cocktail.verify.bounds import as_layers
+from cocktail.verify.polar import read_polar
 from cocktail.verify.reach import certify, exact_bounds, invariant_set, reach
 
 log = logging.getLogger(__name__)
@@ -98,6 +99,8 @@ def load_layers(path: Path) -> list[nn.Module]:
         if not path.is_file():
             raise ArtefactError(f"ONNX file not found: {path}")
         return layers_from_onnx(path)
+    if path.suffix != ".pt":  # the POLAR / ReachNN text format (controllers/<method>.polar, a ReachNN benchmark)
+        return read_polar(path)
     ckpt = load_torch(path)
     if ckpt.get("kind") == CHECKPOINT_KIND:
         return as_layers(MLPController.load(path))
