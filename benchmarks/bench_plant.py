@@ -18,9 +18,9 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
 from cocktail.config import register
-from cocktail.metrics import as_policy
 from cocktail.experts import LinearController
 from cocktail.machine import machine
+from cocktail.metrics import as_policy
 from cocktail.systems import ControlSystem, sample_box
 
 ROOT = Path(__file__).resolve().parents[1]

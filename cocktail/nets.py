@@ -12,20 +12,7 @@ from torchrl.modules import MLP
 from cocktail.io import ArtefactError, load_torch, save_torch
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "sigmoid": nn.Sigmoid}
-# Lipschitz constant of each activation (the paper's footnote: ReLU and Tanh 1, Sigmoid 1/4).
-ACTIVATION_LIPSCHITZ = {nn.ReLU: 1.0, nn.Tanh: 1.0, nn.Sigmoid: 0.25}
 CHECKPOINT_KIND = "cocktail.controller"
-
-
-def spectral_product(layers) -> float:
-    """prod_i ||W_i||_2 times each activation's Lipschitz constant: an upper bound on the l2 Lipschitz constant."""
-    bound = 1.0
-    for layer in layers:
-        if isinstance(layer, nn.Linear):
-            bound *= torch.linalg.matrix_norm(layer.weight.detach(), ord=2).item()
-        else:
-            bound *= ACTIVATION_LIPSCHITZ[type(layer)]
-    return bound
 
 
 @dataclass
@@ -76,13 +63,6 @@ class MLPController(nn.Module):
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         out = self.net(state)
         return self.out_scale * torch.tanh(out) if self.spec.output == "tanh" else out
-
-    def lipschitz_spectral_product(self) -> float:
-        """The paper's L: product of the layers' spectral norms (times the output scale)."""
-        bound = spectral_product(list(self.net))
-        if self.spec.output == "tanh" or self.out_scale.ne(1).any():
-            bound *= self.out_scale.abs().max().item()
-        return bound
 
     def save(self, path: str | Path, **extra) -> Path:
         return save_torch(

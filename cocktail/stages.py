@@ -39,13 +39,21 @@ from cocktail.evaluate import evaluate_methods, evaluation_set_record
 from cocktail.experts import build_experts
 from cocktail.experts.ddpg import expert_reward, save_expert, train_card, train_ddpg
 from cocktail.export import export_controller
-from cocktail.io import ArtefactError, load_json, load_torch, save_bytes, save_json, save_torch
+from cocktail.io import (
+    ArtefactError,
+    load_json,
+    load_torch,
+    save_bytes,
+    save_json,
+    save_torch,
+)
 from cocktail.lipschitz import controller_spectral_product
 from cocktail.machine import machine
 from cocktail.methods import METHODS, artefact, load_methods
 from cocktail.metrics import Scorer, better, evaluation_states, validation_states
 from cocktail.mixing import MixedController
 from cocktail.nets import MLPController
+from cocktail.plots import maps, png_bytes, slice_grid
 from cocktail.ppo import (
     POLICY_KIND,
     load_policy,
@@ -53,7 +61,6 @@ from cocktail.ppo import (
     single_expert_policy,
     train_policy,
 )
-from cocktail.plots import maps, png_bytes, slice_grid
 from cocktail.report import (
     figure_attack_control,
     figure_phase_portrait,

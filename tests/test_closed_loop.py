@@ -4,14 +4,18 @@ import math
 
 import pytest
 import torch
+from conftest import make_cfg
 
-from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
+from cocktail.closed_loop import (
+    NotDifferentiable,
+    check_differentiable,
+    train_closed_loop,
+)
 from cocktail.config import ConfigError, validate
 from cocktail.metrics import Scorer, validation_states
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.stages import Context, stage_direct
 from cocktail.systems import make_plant
-from conftest import make_cfg
 
 QUICK = ["direct.iterations=60", "direct.batch_size=256", "direct.eval_every=20", "eval.num_validation_states=200"]
 

@@ -4,13 +4,12 @@ The same Hydra config as ``cocktail.main`` (so a user plant and its YAML work he
 alone; results go to ``verification.json`` and ``figures/`` in the Hydra run dir.
 """
 
+import json
 from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
-
-import json
 
 from cocktail.config import register, validate
 from cocktail.main import plain_errors

@@ -22,8 +22,8 @@ from cocktail.nets import MLPController
 from cocktail.plots import grid_image, png_bytes, reach_sets
 from cocktail.registry import Registry
 from cocktail.systems import ControlSystem, make_plant
-from cocktail.verify.bernstein import approximate
 from cocktail.verify.affine import NotEnclosable
+from cocktail.verify.bernstein import approximate
 from cocktail.verify.bounds import as_layers
 from cocktail.verify.polar import read_polar
 from cocktail.verify.reach import certify, exact_bounds, invariant_set, reach
