@@ -429,9 +429,11 @@ def _flat(tree, prefix: str = "") -> dict:
 
 
 def fingerprint(cfg: DictConfig) -> dict:
-    """The settings a run dir's artefacts depend on: the whole config but the stage, threads and the restart flag."""
+    """The settings a run dir's artefacts depend on: the whole config but the stage, threads, the restart flag and
+    whether the experts stage is part of the pipeline."""
+    ignored = ("stage", "num_threads", "fresh", "experts.retrain", "experts.install_dir")
     return {k.rstrip("."): v for k, v in _flat(to_container(cfg)).items()
-            if k.split(".")[0] not in ("stage", "num_threads", "fresh")}
+            if not k.rstrip(".").startswith(ignored)}
 
 
 def check_resumable(cfg: DictConfig, run_dir: Path) -> None:
@@ -464,7 +466,7 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         check_resumable(cfg, run_dir)
     save_json(fingerprint(cfg), run_dir / "stages" / "config.json")
     ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)),
-                  resume=requested is Stage.all)
+                  resume=requested is Stage.all and not cfg.fresh)
     stages = pipeline(cfg) if requested is Stage.all else [requested]
     out = {}
     for stage in stages:

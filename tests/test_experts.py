@@ -184,7 +184,7 @@ def test_experts_stage_trains_into_the_run_dir_and_resumes(tmp_path):
     from cocktail.experts import build_experts
     from cocktail.stages import run
 
-    overrides = ["system=oscillator", "stage=experts", "expert=[ddpg_b,lqr]", "eval.num_initial_states=50",
+    overrides = ["system=oscillator", "stage=experts", "expert=[ddpg_b,lqr]", "budget=smoke", "eval.num_initial_states=20",
                  "expert.ddpg_b.train.total_frames=2048", "expert.ddpg_b.train.init_random_frames=1024",
                  "expert.ddpg_b.train.frames_per_batch=512", "expert.ddpg_b.train.updates_per_batch=4"]
     out = run(make_cfg(*overrides), tmp_path)["experts"]
@@ -195,8 +195,8 @@ def test_experts_stage_trains_into_the_run_dir_and_resumes(tmp_path):
     s = torch.rand(5, 2)
     assert not torch.equal(experts["ddpg_b"](s), zoo["ddpg_b"](s))
     # inside stage=all, a finished expert is reused rather than retrained
-    resumed = run(make_cfg(*[o for o in overrides if o != "stage=experts"], "stage=all", "experts.retrain=true",
-                           "budget=smoke", "eval.num_initial_states=20"), tmp_path)
+    resumed = run(make_cfg(*[o for o in overrides if o != "stage=experts"], "stage=all", "experts.retrain=true"),
+                  tmp_path)
     assert resumed["experts"]["ddpg_b"] == out["ddpg_b"]
 
 
