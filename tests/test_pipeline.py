@@ -99,5 +99,5 @@ def test_user_plant_whole_pipeline(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads((tmp_path / "results.json").read_text())
     assert results["system"] == "pendulum"
-    assert {"expert:lqr", "A_W", "kappa_D", "kappa_star"} == set(results["methods"])
+    assert {"expert:lqr", "A_W", "kappa_D", "kappa_star", "direct"} == set(results["methods"])
     assert json.loads((tmp_path / "stages" / "switch.json").read_text())["skipped"]

@@ -74,10 +74,13 @@ def layers_from_onnx(path: Path) -> list[nn.Module]:
             pending = None
         elif op in acts:
             layers.append(acts[op]())
-        elif op == "Mul":
+        elif op == "Mul" and any(i in consts for i in node.input):  # a constant scale
             scale = next(consts[i] for i in node.input if i in consts).reshape(-1)
             layers.append(linear(np.diag(scale), np.zeros(len(scale))))
-        elif op in ("Min", "Max", "Clip", "Identity"):  # the clip to U (the verifiers clip themselves), no-ops
+        elif op == "Identity":  # the exporter passes some constants (a buffer such as u_max) through Identity
+            if node.input[0] in consts:
+                consts[node.output[0]] = consts[node.input[0]]
+        elif op in ("Min", "Max", "Clip"):  # the clip to U: the closed-loop verifiers clip themselves
             continue
         else:
             raise ArtefactError(f"{path}: ONNX operator {op} is not supported by the verifiers "
