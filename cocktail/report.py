@@ -220,6 +220,10 @@ VERIFY_FIELDS = [
     ("reach", "partitions", "reach partitions", ".0f"),
     ("invariant", "area_fraction_of_X", "invariant area / X", ".3f"),
     ("invariant", "time_s", "invariant time (s)", ".2f"),
+    ("certified", "certified_fraction_of_X0", "certified fraction of X0", ".3f"),
+    ("certified", "evaluation_states_certified", "evaluation states certified", ".3f"),
+    ("certified", "falsified_fraction_of_X0", "falsified fraction of X0", ".3f"),
+    ("certified", "time_s", "certified time (s)", ".1f"),
 ]
 
 
@@ -230,7 +234,8 @@ def verification_markdown(root: Path) -> str:
         v = load_json(path)
         for name, res in v["controllers"].items():
             entry = table.setdefault(v["system"], {}).setdefault(name, {"seeds": [], "verdicts": [], "tight": []})
-            entry["seeds"].append(v["seed"])
+            if v["seed"] not in entry["seeds"]:  # a run's extra verification files (certified/) add no seed
+                entry["seeds"].append(v["seed"])
             if "reach" in res:
                 entry["verdicts"].append(res["reach"]["verdict"])
                 entry["tight"].append(max(res["reach"]["tightness_final_width_over_simulated"]))
