@@ -49,3 +49,9 @@ def log1p_oscillator(s, u, tau):
     """An oscillator-like step using torch.log1p, which affine arithmetic cannot enclose."""
     s1, s2 = s.unbind(-1)
     return torch.stack((s1 + tau * s2, s2 + tau * (torch.log1p(s1 * s1) - s1 + u[..., 0])), dim=-1)
+
+
+def singular_oscillator(s, u, tau):
+    """A step whose Jacobian at the origin is infinite (sqrt of |s1|): LQR cannot linearise it."""
+    s1, s2 = s.unbind(-1)
+    return torch.stack((s1 + tau * s2, s2 + tau * (s1.abs().sqrt() + u[..., 0])), dim=-1)

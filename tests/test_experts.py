@@ -213,3 +213,10 @@ def test_ddpg_resumes_from_its_last_checkpoint(tmp_path):
     _, second = train_ddpg("ddpg_b", ddpg_plant(longer, "ddpg_b"), longer.expert.ddpg_b.train, progress=False,
                            checkpoint=tmp_path)
     assert second["resumed_from_frame"] == 4096 and second["frames"] == 8192
+
+
+def test_lqr_on_a_plant_with_a_non_finite_jacobian_names_the_entries():
+    cfg = make_cfg("system=oscillator", "system.dynamics=conftest.singular_oscillator", "expert=[lqr]")
+    plant = make_plant(cfg.system)
+    with pytest.raises(ArtefactError, match=r"expert lqr: the Jacobian A of oscillator .* non-finite entries at \[\["):
+        build_expert("lqr", cfg.expert.lqr, plant)

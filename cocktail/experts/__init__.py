@@ -57,6 +57,11 @@ def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.n
 
 def lqr_controller(plant: ControlSystem, q, r) -> LinearController:
     A, B = plant.linearize()
+    for name, M in (("A", A), ("B", B)):
+        bad = (~torch.isfinite(M)).nonzero().tolist()
+        if bad:
+            raise ArtefactError(f"expert lqr: the Jacobian {name} of {plant.cfg.name} linearised at the origin (state 0, "
+                                f"u 0) has non-finite entries at {bad}: LQR needs a plant differentiable there")
     Q = np.diag(q) if len(q) else np.eye(plant.state_dim)
     R = np.diag(r) if len(r) else np.eye(plant.control_dim)
     K = lqr_gain(A.double().numpy(), B.double().numpy(), Q, R)
