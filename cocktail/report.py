@@ -193,7 +193,11 @@ def aggregate_markdown_csv(table: dict) -> tuple[str, str]:
         md.append("| S_r (%) | " + " | ".join(_cell(t["methods"][m]["clean"]["safe_rate"], 100) for m in methods) + " |\n")
         md.append(f"| e{' (/ unit)' if ek != 'energy' else ''} | "
                   + " | ".join(_cell(t["methods"][m]["clean"][ek]) for m in methods) + " |\n")
-        md.append("| L | " + " | ".join(_cell(t["methods"][m]["lipschitz"]["spectral_product"]) for m in methods) + " |\n")
+        md.append("| L (physical) | " + " | ".join(_cell(t["methods"][m]["lipschitz"]["spectral_product"])
+                                               for m in methods) + " |\n")
+        md.append("| L / u_max (the paper's unit) | " + " | ".join(
+            _cell(t["methods"][m]["lipschitz"].get("spectral_product_normalised", []), 1.0, ".2f")
+            for m in methods) + " |\n")
         md.append("\nS_r (%) under attack:\n\n| method | " + " | ".join(t["attacks"]) + " |\n|---|"
                   + "---|" * len(t["attacks"]) + "\n")
         for m in methods:
