@@ -12,7 +12,7 @@ Example:
     >>> from torch import nn
     >>> layer = nn.Linear(2, 1)
     >>> with torch.no_grad():
-    ...     layer.weight.copy_(torch.tensor([[3.0, 4.0]]))
+    ...     _ = layer.weight.copy_(torch.tensor([[3.0, 4.0]]))
     >>> round(spectral_product([layer]), 6)
     5.0
 """

@@ -43,14 +43,22 @@ class MixingTransform(Transform):
 
     Example:
         >>> import torch
+        >>> from omegaconf import OmegaConf
         >>> from torch import nn
         >>> from torchrl.envs import TransformedEnv
         >>> from cocktail.experts import LinearController
+        >>> from cocktail.systems import make_plant
+        >>> plant = make_plant(OmegaConf.create({"name": "vdp", "dynamics": "cocktail.systems.oscillator.dynamics",
+        ...     "state_names": ["s1", "s2"], "tau": 0.05, "horizon": 100, "disturbance": [0.0, 0.0],
+        ...     "safe": {"low": [-2, -2], "high": [2, 2]}, "init": {"low": [-2, -2], "high": [2, 2]},
+        ...     "control": {"low": [-20], "high": [20]}, "params": {}, "attack_scale": None}), batch_size=8)
         >>> experts = nn.ModuleDict({"a": LinearController(torch.tensor([[1.0, 1.0]])),
         ...                          "b": LinearController(torch.tensor([[0.0, 2.0]]))})
-        >>> env = TransformedEnv(plant, MixingTransform(experts, plant.u_low, plant.u_high))  # doctest: +SKIP
-        >>> env.action_spec.shape  # doctest: +SKIP
+        >>> env = TransformedEnv(plant, MixingTransform(experts, plant.u_low, plant.u_high))
+        >>> env.action_spec.shape  # one weight per expert
         torch.Size([8, 2])
+        >>> env.rollout(5, break_when_any_done=False)["next", "u"].shape
+        torch.Size([8, 5, 1])
     """
 
     def __init__(self, experts: nn.ModuleDict, u_low: torch.Tensor, u_high: torch.Tensor, mode: str = "weights",
