@@ -25,7 +25,7 @@ def test_smoke_pipeline_end_to_end(system, tmp_path):
     assert results["system"] == system and results["seed"] == 0
     experts = {m for m in results["methods"] if m.startswith("expert:")}
     assert len(experts) == 2 and METHODS <= set(results["methods"])
-    attacks = [f"{a}@0.1" for a in ("noise", "fgsm", "pgd", "safety")]  # the smoke budget's one budget each
+    attacks = [f"{a}@{e}" for a in ("noise", "fgsm", "pgd", "safety") for e in ("0.1", "0.15")]
     assert results["attacks"] == attacks
     for name, entry in results["methods"].items():
         for setting in ["clean", *attacks]:

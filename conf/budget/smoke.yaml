@@ -37,8 +37,3 @@ direct:
   iterations: 20
   batch_size: 128
   eval_every: 10
-attack:   # one budget per attack: the smoke test checks that every attack runs, not how strong it is
-  noise: {eps: [0.1]}
-  fgsm: {eps: [0.1]}
-  pgd: {eps: [0.1]}
-  safety: {eps: [0.1]}
