@@ -14,6 +14,9 @@ from collections import defaultdict
 from pathlib import Path
 
 
+TOL = 1e-9  # S_r in % comes from fractions of 500: 100 * 0.988 is 98.80000000000001
+
+
 def sr(entry, setting="clean"):
     return 100 * entry[setting]["safe_rate"]
 
@@ -33,33 +36,33 @@ def checks(r: dict) -> dict[str, tuple[str, bool]]:
         best = max(experts, key=lambda n: sr(experts[n]))
         out["12: S_r(κ*) >= best expert - 0.2, >= A_W - 0.2"] = (
             f"{sr(k):.1f} vs {sr(experts[best]):.1f} / {sr(m['A_W']):.1f}",
-            sr(k) >= sr(experts[best]) - 0.2 and sr(k) >= sr(m["A_W"]) - 0.2)
-        close = [n for n in experts if abs(sr(experts[n]) - sr(k)) <= 1.0]
+            sr(k) >= sr(experts[best]) - 0.2 - TOL and sr(k) >= sr(m["A_W"]) - 0.2 - TOL)
+        close = [n for n in experts if abs(sr(experts[n]) - sr(k)) <= 1.0 + TOL]
         e_k = energy(r, k)
         out["12: e(κ*) < e(experts within 1 pt)"] = (
             f"{e_k:.2f} vs " + (", ".join(f"{energy(r, experts[n]):.2f}" for n in close) or "none"),
             all(e_k < energy(r, experts[n]) for n in close))
         for attack in ("fgsm@0.1", "safety@0.1"):
             out[f"12: {attack}: S_r(κ*) >= S_r(κ_D)"] = (f"{sr(k, attack):.1f} vs {sr(m['kappa_D'], attack):.1f}",
-                                                          sr(k, attack) >= sr(m["kappa_D"], attack))
+                                                          sr(k, attack) >= sr(m["kappa_D"], attack) - TOL)
         lk = k["lipschitz"].get("spectral_product_normalised")
         ld = m["kappa_D"]["lipschitz"].get("spectral_product_normalised")
         out["12: normalised L(κ*) < L(κ_D)"] = (f"{lk:.2f} vs {ld:.2f}", lk < ld)
         attacks = r["attacks"]
         worst = lambda e: min(sr(e, a) for a in attacks)  # noqa: E731
         out["17: worst case over attacks κ* >= κ_D"] = (f"{worst(k):.1f} vs {worst(m['kappa_D']):.1f}",
-                                                       worst(k) >= worst(m["kappa_D"]))
+                                                       worst(k) >= worst(m["kappa_D"]) - TOL)
         if "direct" in m:
             d = m["direct"]
             out["17: κ* within 0.3 pt and 10% e of direct"] = (
                 f"{sr(k):.1f} / {e_k:.2f} vs {sr(d):.1f} / {energy(r, d):.2f}",
-                sr(k) >= sr(d) - 0.3 and e_k <= 1.1 * energy(r, d))
+                sr(k) >= sr(d) - 0.3 - TOL and e_k <= 1.1 * energy(r, d))
     if "A_W" in m:
         a = m["A_W"]
         rivals = {**experts, **({"A_S": m["A_S"]} if "A_S" in m else {})}
         top = max(sr(v) for v in rivals.values())
-        out["16: S_r(A_W) >= max(A_S, best expert) - 0.2"] = (f"{sr(a):.1f} vs {top:.1f}", sr(a) >= top - 0.2)
-        close = [n for n, v in rivals.items() if abs(sr(v) - sr(a)) <= 0.5]
+        out["16: S_r(A_W) >= max(A_S, best expert) - 0.2"] = (f"{sr(a):.1f} vs {top:.1f}", sr(a) >= top - 0.2 - TOL)
+        close = [n for n, v in rivals.items() if abs(sr(v) - sr(a)) <= 0.5 + TOL]
         out["16: e(A_W) <= e(those within 0.5 pt)"] = (
             f"{energy(r, a):.2f} vs " + (", ".join(f"{energy(r, rivals[n]):.2f}" for n in close) or "none"),
             all(energy(r, a) <= energy(r, rivals[n]) + 1e-9 for n in close))
