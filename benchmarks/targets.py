@@ -14,7 +14,7 @@ from collections import defaultdict
 from pathlib import Path
 
 
-TOL = 1e-9  # S_r in % comes from fractions of 500: 100 * 0.988 is 98.80000000000001
+TOL = 1e-4  # in points: safe rates are float32 means (0.988 is stored as 0.98799998), one state is 0.2 points
 
 
 def sr(entry, setting="clean"):
