@@ -13,7 +13,6 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-
 TOL = 1e-4  # in points: safe rates are float32 means (0.988 is stored as 0.98799998), one state is 0.2 points
 
 

@@ -32,6 +32,7 @@ from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
 from cocktail.checkpoint import Checkpoint, seeded
+from cocktail.lipschitz import differentiable_spectral_product
 from cocktail.metrics import better
 from cocktail.systems import ControlSystem, sample_box
 
@@ -54,12 +55,6 @@ def check_differentiable(plant: ControlSystem) -> None:
         raise NotDifferentiable(f"the dynamics of {plant.cfg.name} cannot be differentiated: {e}") from e
     if grad is None or not torch.isfinite(grad).all():
         raise NotDifferentiable(f"the dynamics of {plant.cfg.name} give no finite gradient with respect to u")
-
-
-def spectral_product_tensor(controller: nn.Module) -> torch.Tensor:
-    """The product of the Linear layers' spectral norms, differentiable (ReLU/Tanh have Lipschitz constant 1)."""
-    norms = [torch.linalg.matrix_norm(m.weight, ord=2) for m in controller.modules() if isinstance(m, nn.Linear)]
-    return torch.stack(norms).prod()
 
 
 class ClosedLoop:
@@ -165,7 +160,7 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
             loss = loss + train.teacher_weight * fit
             terms["teacher_mse"] = fit.item()
         if lipschitz_budget is not None:
-            excess = nn.functional.relu(spectral_product_tensor(controller) / lipschitz_budget - 1)
+            excess = nn.functional.relu(differentiable_spectral_product(controller) / lipschitz_budget - 1)
             loss = loss + train.lipschitz_weight * excess.square()
             terms["lipschitz_excess"] = excess.item()
         if not torch.isfinite(loss):  # a diverging step is dropped, never applied

@@ -42,6 +42,17 @@ def spectral_product(layers) -> float:
     return bound
 
 
+def differentiable_spectral_product(controller: nn.Module) -> torch.Tensor:
+    """:func:`spectral_product` of a controller's modules as a tensor with gradients (for a Lipschitz penalty)."""
+    bound = torch.ones(())
+    for m in controller.modules():
+        if isinstance(m, nn.Linear):
+            bound = bound * torch.linalg.matrix_norm(m.weight, ord=2)
+        elif type(m) in ACTIVATION_LIPSCHITZ:
+            bound = bound * ACTIVATION_LIPSCHITZ[type(m)]
+    return bound
+
+
 def controller_spectral_product(controller: nn.Module) -> float | None:
     """The paper's L of a single network in physical units; ``None`` for mixtures and polynomials."""
     try:

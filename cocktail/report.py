@@ -17,10 +17,10 @@ from cocktail.attacks import AttackedController, make_attack
 from cocktail.io import ArtefactError, load_json, save_bytes
 from cocktail.methods import label as _label
 from cocktail.methods import order as _order
-from cocktail.metrics import as_policy
+from cocktail.metrics import Scorer, as_policy
 from cocktail.plots import control_signals, maps, phase_portrait, png_bytes, slice_grid
 from cocktail.rollout import alive_mask, simulate, trajectory_metrics
-from cocktail.systems import ControlSystem
+from cocktail.systems import ControlSystem, make_plant
 
 log = logging.getLogger(__name__)
 
@@ -114,9 +114,6 @@ def figure_phase_portrait(plant: ControlSystem, states: torch.Tensor, controller
 def figure_safe_regions(system, reward, methods: dict, names: list[str], state_names: list[str], seed: int,
                         cells: int = 50):
     """The paper's Fig. 4: which initial states on a 2-D slice of X0 each method keeps safe (green) or not (red)."""
-    from cocktail.metrics import Scorer
-    from cocktail.systems import make_plant
-
     plant = make_plant(system)
     grid, extent = slice_grid(plant.init_low, plant.init_high, cells)
     scorer = Scorer(system, reward, grid.reshape(-1, plant.state_dim), seed=seed)

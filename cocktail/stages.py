@@ -257,7 +257,7 @@ def stage_distill(ctx: Context) -> dict:
     for method, loss in (("kappa_D", "mse"), ("kappa_star", d.robust)):
         if ctx.resume and (out / f"{method}.json").is_file():  # finished before the run was interrupted
             MLPController.load(out / f"{method}.pt")  # refuses a corrupt checkpoint, naming it
-            results[method] = load_json(out / f"{method}.json")["evaluation"]
+            results[method] = load_json(out / f"{method}.json")["validation"]
             log.info("%s: reused from %s", method, out)
             continue
         student, stats = train_student(buffer, d, ctx.plant(), loss, method, ctx.logger)
@@ -268,7 +268,7 @@ def stage_distill(ctx: Context) -> dict:
         metrics = ctx.validation(student)
         card = {"method": method, "system": cfg.system.name, "seed": int(cfg.seed),
                 "architecture": asdict(student.spec), "distill": OmegaConf.to_container(d, resolve=True),
-                "training": stats, "evaluation": metrics, "machine": machine()}
+                "training": stats, "validation": metrics, "machine": machine()}
         student.save(out / f"{method}.pt", card=card)
         save_json(card, out / f"{method}.json")
         log.info("%s: %s (%.0f s)", method, _fmt(metrics), stats["wall_time_s"])

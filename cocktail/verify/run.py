@@ -239,10 +239,10 @@ def verify_layers(name: str, layers: list[nn.Module], cfg: DictConfig, plant: Co
 
 
 def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
-    """(The stage's implementation, shared with ``python -m cocktail.verify``: it reads the root config.) The ``verify`` stage: ``verifier.path``, or each of ``verifier.controllers`` from the run dir."""
-    from cocktail.methods import (
-        artefact,  # (methods imports ppo; only this stage needs it)
-    )
+    """The ``verify`` stage (also ``python -m cocktail.verify``): ``verifier.path``, or each of
+    ``verifier.controllers`` from the run dir; reads the root config."""
+    # imported here: methods imports ppo, which only this stage needs
+    from cocktail.methods import artefact
 
     plant = make_plant(cfg.system, cfg.reward)
     if cfg.verifier.path:
