@@ -70,6 +70,9 @@ class SystemConfig:
     attack_scale: Optional[list[float]] = None
     # Energy is also reported divided by this unit (the paper's cartpole table uses 30 N).
     energy_unit: Optional[float] = None
+    # The validation S_r the paper_a / paper_b experts are trained to (conf/expert/paper_*.yaml): the paper's Table I
+    # expert safe rates where this plant can reach them.
+    paper_experts: Optional[list[float]] = None
 
 
 class ExpertKind(str, Enum):
@@ -77,6 +80,17 @@ class ExpertKind(str, Enum):
     onnx = "onnx"
     polynomial = "polynomial"
     lqr = "lqr"
+
+
+@dataclass
+class SnapshotConfig:
+    """Which DDPG training snapshot becomes the expert: by default the last one; with ``safe_rate``, the one whose
+    validation S_r is nearest it (the paper's mediocre experts), less the share of validation states it fails on
+    together with ``complement`` (another expert's name: complementary experts, as the paper assumes)."""
+
+    safe_rate: Optional[float] = None
+    complement: Optional[str] = None
+    every: int = 2  # batches between scored snapshots
 
 
 @dataclass
@@ -102,6 +116,7 @@ class DDPGConfig:
     noise_sigma: float = 0.1  # exploration noise std, as a fraction of the control bound, annealed to 0.1x
     # Overrides of the top-level ``reward`` for this expert (experts differ by reward weights).
     reward: dict[str, float] = field(default_factory=dict)
+    snapshot: SnapshotConfig = field(default_factory=SnapshotConfig)
 
 
 @dataclass

@@ -26,7 +26,7 @@ from cocktail.closed_loop import (
     check_differentiable,
     train_closed_loop,
 )
-from cocktail.config import ConfigError, Stage, to_container, validate
+from cocktail.config import ZOO, ConfigError, Stage, to_container, validate
 from cocktail.distill import (
     collect_teacher_data,
     dagger,
@@ -37,7 +37,7 @@ from cocktail.distill import (
 )
 from cocktail.evaluate import evaluate_methods, evaluation_set_record
 from cocktail.experts import build_experts
-from cocktail.experts.ddpg import expert_reward, save_expert, train_card, train_ddpg
+from cocktail.experts.ddpg import expert_reward, save_expert, snapshot_score, train_card, train_ddpg
 from cocktail.export import export_controller
 from cocktail.io import (
     ArtefactError,
@@ -141,7 +141,11 @@ def stage_experts(ctx: Context) -> dict:
             shutil.rmtree(checkpoint, ignore_errors=True)
         train = expert.train
         plant = ctx.plant(train.num_envs, seed=train.seed, reward=expert_reward(cfg.reward, train))
-        actor, stats = train_ddpg(name, plant, train, ctx.logger, checkpoint=checkpoint)
+        score = None
+        if train.snapshot.safe_rate is not None:
+            partner = train.snapshot.complement
+            score = snapshot_score(train.snapshot, ctx.validation, partner and trained_expert(ctx, partner))
+        actor, stats = train_ddpg(name, plant, train, ctx.logger, checkpoint=checkpoint, score=score)
         metrics = {**ctx.validation(actor), "lipschitz": controller_spectral_product(actor)}
         card = train_card(name, cfg, train, metrics, stats, actor)
         save_expert(actor, card, out)
@@ -151,6 +155,15 @@ def stage_experts(ctx: Context) -> dict:
         log.info("expert %s: %s (%.0f s)", name, _fmt(metrics), stats["wall_time_s"])
         results[name] = metrics
     return results
+
+
+def trained_expert(ctx: Context, name: str) -> MLPController:
+    """A DDPG expert by name: this run's retrained one if there is one, else the zoo's."""
+    for directory in (ctx.run_dir / "experts", ZOO / ctx.cfg.system.name):
+        if (directory / f"{name}.pt").is_file():
+            return MLPController.load(directory / f"{name}.pt").eval()
+    raise ArtefactError(f"expert {name!r} (named as a complement) is neither trained in {ctx.run_dir / 'experts'} "
+                        f"nor in the zoo of {ctx.cfg.system.name}: train it first, e.g. stage=experts expert=[{name}]")
 
 
 def _mixing(ctx: Context, mode: str, init_weights: list[float] | None = None) -> dict:

@@ -6,6 +6,7 @@ defaults:
   - attack: [noise, fgsm, pgd, safety]   # every method is also evaluated clean
   - verifier: all      # lipschitz, bernstein, reach, invariant on kappa_D and kappa*; verifier=none skips
   - budget: default
+  - override hydra/help: cocktail
   - _self_
 
 seed: 0

@@ -101,3 +101,27 @@ def test_user_plant_whole_pipeline(tmp_path):
     assert results["system"] == "pendulum"
     assert {"expert:lqr", "A_W", "kappa_D", "kappa_star", "direct"} == set(results["methods"])
     assert json.loads((tmp_path / "stages" / "switch.json").read_text())["skipped"]
+
+
+def test_unknown_option_lists_the_existing_ones():
+    proc = cocktail("expert=[doesnotexist,lqr]", "--cfg", "job")
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert "there is no expert 'doesnotexist'" in proc.stderr and "paper_a, paper_b" in proc.stderr
+
+
+def test_group_options_are_looked_up_in_every_config_dir():
+    from cocktail.config import ConfigError
+    from cocktail.main import check_group_options
+
+    user_conf = str(ROOT / "docs" / "examples" / "user_plant" / "conf")
+    check_group_options(["--config-dir", user_conf, "system=pendulum", "expert=[lqr]"])
+    check_group_options([f"hydra.searchpath=[file://{user_conf}]", "-m", "system=pendulum,oscillator"])
+    with pytest.raises(ConfigError, match="pendulum.*cartpole, oscillator"):
+        check_group_options(["-m", "system=oscillator,pendulum"])
+
+
+def test_help_is_the_projects_own():
+    proc = cocktail("--help")
+    assert proc.returncode == 0
+    assert "python -m cocktail.verify" in proc.stdout and "S_r = share of initial states" in proc.stdout
+    assert "expert: ddpg_a" in proc.stdout and "powered by Hydra" not in proc.stdout

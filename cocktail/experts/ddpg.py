@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.modules import MLP, AdditiveGaussianModule, ValueOperator
@@ -18,10 +20,11 @@ from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
 from cocktail.checkpoint import Checkpoint, atomic_dir, seeded
-from cocktail.config import DDPGConfig, RewardConfig
+from cocktail.config import DDPGConfig, RewardConfig, SnapshotConfig
 from cocktail.io import save_json
 from cocktail.keys import KEYS
 from cocktail.machine import machine
+from cocktail.metrics import Scorer
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.systems import ControlSystem
 
@@ -35,21 +38,39 @@ def expert_reward(reward: DictConfig, train: DDPGConfig) -> RewardConfig:
     return RewardConfig(**{**base, **train.reward})
 
 
+def snapshot_score(snapshot: SnapshotConfig, validation: Scorer, partner: nn.Module | None = None
+                   ) -> Callable[[nn.Module], dict]:
+    """The score ``train_ddpg`` minimises over training snapshots: ``|S_r - snapshot.safe_rate|`` on the validation
+    states, plus the share of them that both the snapshot and ``partner`` fail on (zero without a partner)."""
+    partner_unsafe = None if partner is None else ~validation.per_trajectory(partner)["safe"]
+
+    def score(actor: nn.Module) -> dict:
+        unsafe = ~validation.per_trajectory(actor)["safe"]
+        safe_rate = 1.0 - unsafe.float().mean().item()
+        shared = 0.0 if partner_unsafe is None else (unsafe & partner_unsafe).float().mean().item()
+        return {"score": abs(safe_rate - snapshot.safe_rate) + shared, "safe_rate": safe_rate,
+                "shared_failures": shared}
+
+    return score
+
+
 def train_ddpg(
     name: str, plant: ControlSystem, train: DDPGConfig, logger: Logger | None = None, progress: bool = True,
-    checkpoint: Path | None = None,
+    checkpoint: Path | None = None, score: Callable[[nn.Module], dict] | None = None,
 ) -> tuple[MLPController, dict]:
     """Train one DDPG actor on ``plant`` (batched over ``train.num_envs``, with the expert's reward); returns the
     actor and training statistics.
 
-    With ``checkpoint`` (a directory), the training state and the replay buffer are saved there every
-    ``train.checkpoint_every`` batches, and a training interrupted after a save continues from it.
+    With ``score`` (see :func:`snapshot_score`), the actor is scored every ``train.snapshot.every`` batches and the
+    snapshot with the lowest score is returned instead of the last one. With ``checkpoint`` (a directory), the
+    training state and the replay buffer are saved there every ``train.checkpoint_every`` batches, and a training
+    interrupted after a save continues from it.
     """
     with seeded(train.seed):
-        return _train_ddpg(name, plant, train, logger, progress, checkpoint)
+        return _train_ddpg(name, plant, train, logger, progress, checkpoint, score)
 
 
-def _train_ddpg(name, plant, train, logger, progress, checkpoint):
+def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
     n, m = plant.state_dim, plant.control_dim
     actor_net = MLPController(
         MLPSpec(n, m, list(train.hidden), train.activation, output="tanh", out_scale=plant.u_high.tolist())
@@ -77,6 +98,7 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint):
 
     buffer = ReplayBuffer(storage=LazyTensorStorage(train.buffer_size), batch_size=train.batch_size)
     frames, resumed_from = 0, 0
+    best = None  # with a score: {"frames", "score", ..., "actor": state_dict} of the best snapshot so far
     # the buffer is a directory of its own; the state file, written last, marks the pair complete
     state_file = Checkpoint(checkpoint / "state.pt", CHECKPOINT_KIND) if checkpoint is not None else None
     if state_file is not None and state_file.exists():
@@ -86,13 +108,14 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint):
         opt_critic.load_state_dict(state["opt_critic"])
         noise.sigma.copy_(state["sigma"])
         buffer.loads(checkpoint / "buffer")
+        best = state["best"]
         frames = resumed_from = state["frames"]
         log.info("DDPG %s: resuming at frame %d of %d (%s)", name, frames, train.total_frames, checkpoint)
 
     def save_checkpoint() -> None:
         atomic_dir(checkpoint / "buffer", buffer.dumps)
         state_file.save({"frames": frames, "loss": loss.state_dict(), "opt_actor": opt_actor.state_dict(),
-                         "opt_critic": opt_critic.state_dict(), "sigma": noise.sigma.clone()},
+                         "opt_critic": opt_critic.state_dict(), "sigma": noise.sigma.clone(), "best": best},
                         generators={"plant": plant.rng})
 
     collector = Collector(
@@ -131,6 +154,13 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint):
             logger.log_scalar(f"experts/{name}/loss_value", losses["loss_value"].item(), step=frames)
         collector.update_policy_weights_()
         batches += 1
+        if score is not None and batches % train.snapshot.every == 0:
+            scored = {"frames": frames, **score(actor_net)}
+            if logger is not None:
+                for key in ("score", "safe_rate", "shared_failures"):
+                    logger.log_scalar(f"experts/{name}/snapshot_{key}", scored[key], step=frames)
+            if best is None or scored["score"] < best["score"]:
+                best = {**scored, "actor": {k: v.clone() for k, v in actor_net.state_dict().items()}}
         if state_file is not None and batches % train.checkpoint_every == 0:
             save_checkpoint()
     bar.close()
@@ -138,12 +168,15 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint):
     if state_file is not None:
         save_checkpoint()
     stats = {"frames": frames, "wall_time_s": time.perf_counter() - start, "resumed_from_frame": resumed_from}
+    if best is not None:
+        actor_net.load_state_dict(best.pop("actor"))
+        stats["snapshot"] = best  # which snapshot was kept, at what validation S_r
     return actor_net.eval(), stats
 
 
 def train_card(name: str, cfg: DictConfig, train: DDPGConfig, metrics: dict, stats: dict, actor: MLPController) -> dict:
-    """(``cfg`` is the run's root config: a card records the system, the reward and the evaluation set.)"""
-    """The JSON card stored next to a trained expert's checkpoint."""
+    """The JSON card stored next to a trained expert's checkpoint (``cfg`` is the run's root config: a card records
+    the system, the reward and the validation set)."""
     return {
         "name": name,
         "system": cfg.system.name,

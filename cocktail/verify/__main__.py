@@ -12,7 +12,9 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from cocktail.config import register, validate
-from cocktail.main import plain_errors
+import sys
+
+from cocktail.main import check_group_options, plain_errors
 from cocktail.verify.run import verify_controllers
 
 register()
@@ -30,4 +32,6 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    with plain_errors("cocktail.verify"):
+        check_group_options(sys.argv[1:])
     main()

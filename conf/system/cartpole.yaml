@@ -16,3 +16,5 @@ params: {m_p: 0.1, m_t: 1.1, g: 9.8, l: 1.0}
 # Attacks perturb x and theta only (as in the authors' release), by a fraction of X's half-width.
 attack_scale: [2.4, 0.0, 0.209, 0.0]
 energy_unit: 30.0   # the paper's cartpole table reports energy / 30
+# The paper's Table I expert S_r: the targets of expert=[paper_a,paper_b]
+paper_experts: [0.816, 0.84]

@@ -14,3 +14,5 @@ safe: {low: [-0.5, -0.5, -0.5], high: [0.5, 0.5, 0.5]}
 init: {low: [-0.5, -0.5, -0.5], high: [0.5, 0.5, 0.5]}
 control: {low: [-10.0], high: [10.0]}
 disturbance: [0.0, 0.0, 0.0]
+# The paper's Table I expert S_r: the targets of expert=[paper_a,paper_b]
+paper_experts: [0.91, 0.886]
