@@ -4,6 +4,8 @@
   function never leaves the global RNG changed behind the caller's back.
 * :class:`Checkpoint`: an atomic ``.pt`` of a training state plus the RNG states it needs to continue exactly.
 * :func:`atomic_dir`: write a directory (a TorchRL buffer dump) so that it appears complete or not at all.
+* :class:`HeldLog`: scalars held back until the training state they describe is checkpointed, so that a resumed
+  training logs every step once (TensorBoard shows no repeated, out-of-order steps).
 
 Example:
     >>> import torch, tempfile, pathlib
@@ -72,3 +74,29 @@ def atomic_dir(path: Path, write) -> Path:
         shutil.rmtree(path)
     tmp.rename(path)
     return path
+
+
+class HeldLog:
+    """A TorchRL logger's ``log_scalar``, held until :meth:`flush` (call it right after each checkpoint and at the
+    end): whatever a killed run logged after its last checkpoint is redone, and so logged, by the resumed run alone.
+
+    Example:
+        >>> class Print:
+        ...     def log_scalar(self, name, value, step): print(name, value, step)
+        >>> held = HeldLog(Print())
+        >>> held.log_scalar("loss", 0.5, step=1)
+        >>> held.flush()
+        loss 0.5 1
+    """
+
+    def __init__(self, logger):
+        self.logger, self.pending = logger, []
+
+    def log_scalar(self, name: str, value: float, step: int) -> None:
+        if self.logger is not None:
+            self.pending.append((name, value, step))
+
+    def flush(self) -> None:
+        for name, value, step in self.pending:
+            self.logger.log_scalar(name, value, step=step)
+        self.pending.clear()

@@ -31,7 +31,7 @@ from torch import nn
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
-from cocktail.checkpoint import Checkpoint, seeded
+from cocktail.checkpoint import Checkpoint, HeldLog, seeded
 from cocktail.lipschitz import differentiable_spectral_product
 from cocktail.metrics import better
 from cocktail.systems import ControlSystem, sample_box
@@ -118,6 +118,7 @@ def train_closed_loop(
 
 def _train(controller, plant, train, select, tag, teacher, teacher_states, attack_box, lipschitz_budget, logger,
            checkpoint, progress):
+    held = HeldLog(logger)  # logged once the checkpoint covers it
     loop = ClosedLoop(plant, train.margin, train.sharpness)
     controller = copy.deepcopy(controller).train()
     optim = torch.optim.Adam(controller.parameters(), lr=train.lr)
@@ -174,20 +175,22 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
         scheduler.step()
         if logger is not None and it % 10 == 0:
             for k, v in {"loss": loss.item(), **terms}.items():
-                logger.log_scalar(f"{tag}/{k}", v, step=it)
+                held.log_scalar(f"{tag}/{k}", v, step=it)
         if (it + 1) % train.eval_every == 0 or it + 1 == train.iterations:
             metrics = select(controller.eval())
             history.append({"iteration": it + 1, **metrics})
             if logger is not None:
                 for k, v in metrics.items():
                     if isinstance(v, float) and math.isfinite(v):
-                        logger.log_scalar(f"{tag}/validation/{k}", v, step=it + 1)
+                        held.log_scalar(f"{tag}/validation/{k}", v, step=it + 1)
             if better(metrics, best):
                 best, best_state, selected = metrics, copy.deepcopy(controller.state_dict()), f"iteration {it + 1}"
             if ckpt is not None:
                 ckpt.save({"controller": controller.state_dict(), "optim": optim.state_dict(),
                            "scheduler": scheduler.state_dict(), "best": best, "best_state": best_state,
                            "history": history, "selected": selected, "iteration": it + 1}, generators={"train": g})
+                held.flush()
+    held.flush()
     controller.load_state_dict(best_state)
     card = {"selected": selected, "best": best, "history": history, "skipped_steps": skipped,
             "wall_time_s": time.perf_counter() - start, "iterations": int(train.iterations)}

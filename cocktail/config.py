@@ -84,11 +84,13 @@ class ExpertKind(str, Enum):
 
 @dataclass
 class SnapshotConfig:
-    """Which DDPG training snapshot becomes the expert: by default the last one; with ``safe_rate``, the one whose
-    validation S_r is nearest it (the paper's mediocre experts), less the share of validation states it fails on
-    together with ``complement`` (another expert's name: complementary experts, as the paper assumes)."""
+    """Which DDPG training snapshot becomes the expert: by default the last one; with ``safe_rate``, among the
+    snapshots whose validation S_r is within ``tolerance`` of it (the paper's mediocre experts), the one that fails on
+    the fewest validation states ``complement`` (another expert, by name) fails on too, then the nearest; if none is
+    within ``tolerance``, the nearest."""
 
     safe_rate: Optional[float] = None
+    tolerance: float = 0.02
     complement: Optional[str] = None
     every: int = 2  # batches between scored snapshots
 

@@ -55,13 +55,18 @@ def artefact(run_dir: Path, name: str) -> Path:
     return refined if refined is not None and refined.is_file() else run_dir / extra["path"]
 
 
+_reported_missing: set[Path] = set()
+
+
 def load_methods(experts: nn.ModuleDict, plant: ControlSystem, run_dir: Path) -> dict[str, nn.Module]:
     """Each expert alone, then every learned method whose artefact exists in ``run_dir``."""
     methods: dict[str, nn.Module] = {f"{EXPERT_PREFIX}{name}": e for name, e in experts.items()}
     for name in METHODS:
         path = artefact(run_dir, name)
         if not path.is_file():
-            log.warning("%s not found (%s); skipped", name, path)
+            if path not in _reported_missing:  # once per run, not once per stage that loads the methods
+                _reported_missing.add(path)
+                log.warning("%s not found (%s); skipped", name, path)
             continue
         mixture = METHODS[name].extra["kind"] == "mixture"
         methods[name] = load_policy(path, experts, plant) if mixture else MLPController.load(path)

@@ -33,7 +33,7 @@ from torchrl.objectives.value import GAE
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
-from cocktail.checkpoint import Checkpoint, seeded
+from cocktail.checkpoint import Checkpoint, HeldLog, seeded
 from cocktail.io import load_torch, save_torch
 from cocktail.keys import KEYS
 from cocktail.metrics import better
@@ -120,6 +120,7 @@ def train_policy(
 
 def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress, resume, init_weights):
     tag = "mix" if mode == "weights" else "switch"
+    held = HeldLog(logger)  # logged once the checkpoint covers it
     env = TransformedEnv(plant, MixingTransform(experts, plant.u_low, plant.u_high, mode, train.bound))
     weights_net = make_weights_net(plant.state_dim, len(experts), mode, train, init_weights)
     actor = make_actor(weights_net, env, mode, train)
@@ -157,6 +158,7 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
         checkpoint.save({"iteration": iteration, "loss": loss.state_dict(), "optim": optim.state_dict(),
                          "scheduler": scheduler.state_dict(), "best": best, "best_state": best_state,
                          "history": history}, generators={"plant": plant.rng})
+        held.flush()
 
     def evaluate(frames: int) -> None:
         nonlocal best, best_state
@@ -165,12 +167,12 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
         if logger is not None:
             for k, v in metrics.items():
                 if isinstance(v, float):
-                    logger.log_scalar(f"{tag}/validation/{k}", v, step=frames)
+                    held.log_scalar(f"{tag}/validation/{k}", v, step=frames)
             if hasattr(select, "states"):  # the deterministic weights, as distillation and evaluation see them
                 with torch.no_grad():
                     mean = controller.weights(select.states).mean(0)
                 for name, w in zip(experts, mean.tolist(), strict=True):
-                    logger.log_scalar(f"{tag}/validation/weight/{name}", w, step=frames)
+                    held.log_scalar(f"{tag}/validation/weight/{name}", w, step=frames)
         if better(metrics, best):
             best, best_state = metrics, {k: v.clone() for k, v in weights_net.state_dict().items()}
             save_policy(weights_net, mode, train, list(experts), out_dir / "best.pt", metrics)
@@ -198,18 +200,19 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
         bar.update()
         frames = (it + 1) * train.frames_per_batch
         if logger is not None:
-            logger.log_scalar(f"{tag}/reward", data["next", "reward"].mean().item(), step=frames)
+            held.log_scalar(f"{tag}/reward", data["next", "reward"].mean().item(), step=frames)
             for k, v in losses.items():
                 if v.numel() == 1:
-                    logger.log_scalar(f"{tag}/{k}", v.item(), step=frames)
+                    held.log_scalar(f"{tag}/{k}", v.item(), step=frames)
             for i, name in enumerate(experts):
-                logger.log_scalar(f"{tag}/weight/{name}", data[KEYS.action][..., i].float().mean().item(), step=frames)
-            logger.log_scalar(f"{tag}/lr", scheduler.get_last_lr()[0], step=frames)
+                held.log_scalar(f"{tag}/weight/{name}", data[KEYS.action][..., i].float().mean().item(), step=frames)
+            held.log_scalar(f"{tag}/lr", scheduler.get_last_lr()[0], step=frames)
         if (it + 1) % train.eval_every == 0 or it + 1 == iterations:
             evaluate(frames)
             save_checkpoint(it + 1)
     bar.close()
     collector.shutdown()
+    held.flush()
     weights_net.load_state_dict(best_state)
     stats = {"wall_time_s": time.perf_counter() - start, "frames": iterations * train.frames_per_batch,
              "best": best, "history": history, "resumed_from_iteration": done_iterations}

@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -220,3 +222,55 @@ def test_lqr_on_a_plant_with_a_non_finite_jacobian_names_the_entries():
     plant = make_plant(cfg.system)
     with pytest.raises(ArtefactError, match=r"expert lqr: the Jacobian A of oscillator .* non-finite entries at \[\["):
         build_expert("lqr", cfg.expert.lqr, plant)
+
+
+TINY_DDPG = ["expert.{0}.train.total_frames=3072", "expert.{0}.train.init_random_frames=1024",
+             "expert.{0}.train.frames_per_batch=256", "expert.{0}.train.updates_per_batch=2"]
+
+
+def test_ddpg_keeps_the_snapshot_with_the_lowest_score():
+    cfg = make_cfg("system=oscillator", "expert=[paper_b]", "expert.paper_b.train.snapshot.every=1",
+                   *[o.format("paper_b") for o in TINY_DDPG])
+    probe, seen = torch.rand(4, 2), []
+
+    def score(actor):  # the third snapshot scores best
+        seen.append(actor(probe).detach().clone())
+        return {"score": [0.0, abs(len(seen) - 3)], "safe_rate": 0.5, "shared_failures": 0.0}
+
+    actor, stats = train_ddpg("paper_b", ddpg_plant(cfg, "paper_b"), cfg.expert.paper_b.train, progress=False,
+                              score=score)
+    assert len(seen) == len(stats["scored_snapshots"]) >= 5
+    assert torch.equal(actor(probe), seen[2]) and not torch.equal(seen[2], seen[-1])
+    assert stats["snapshot"]["frames"] == stats["scored_snapshots"][2]["frames"]
+
+
+def test_snapshot_score_counts_the_failures_shared_with_the_partner():
+    from cocktail.experts.ddpg import snapshot_score
+
+    cfg = make_cfg("system=oscillator", "expert=[paper_a,paper_b]", "eval.num_initial_states=200")
+    _, plant = plant_of("oscillator")
+    a = build_expert("paper_a", cfg.expert.paper_a, plant)
+    b = build_expert("paper_b", cfg.expert.paper_b, plant)
+    scorer = eval_scorer(cfg)
+    snapshot = cfg.expert.paper_b.train.snapshot
+    itself = snapshot_score(snapshot, scorer, a)(a)
+    assert itself["shared_failures"] == pytest.approx(1 - itself["safe_rate"])
+    other = snapshot_score(snapshot, scorer, a)(b)
+    unsafe_a, unsafe_b = (~scorer.per_trajectory(e)["safe"] for e in (a, b))
+    assert other["shared_failures"] == pytest.approx((unsafe_a & unsafe_b).float().mean().item())
+    distance = abs(other["safe_rate"] - snapshot.safe_rate)
+    assert other["score"] == pytest.approx([max(0, distance - snapshot.tolerance), other["shared_failures"], distance])
+    assert snapshot_score(snapshot, scorer)(b)["shared_failures"] == 0.0
+
+
+def test_paper_b_is_trained_against_the_zoo_paper_a_and_a_missing_complement_is_named(tmp_path):
+    from cocktail.stages import run
+
+    overrides = ["system=oscillator", "stage=experts", "expert=[paper_b]", "budget=smoke",
+                 *[o.format("paper_b") for o in TINY_DDPG]]
+    card = run(make_cfg(*overrides), tmp_path / "ok")["experts"]["paper_b"]
+    assert 0.0 <= card["safe_rate"] <= 1.0
+    trained = json.loads((tmp_path / "ok" / "experts" / "paper_b.json").read_text())["training"]
+    assert trained["snapshot"]["frames"] in [s["frames"] for s in trained["scored_snapshots"]]
+    with pytest.raises(ArtefactError, match="expert 'nope' .*complement.* oscillator"):
+        run(make_cfg(*overrides, "expert.paper_b.train.snapshot.complement=nope"), tmp_path / "bad")

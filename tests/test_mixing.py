@@ -144,3 +144,39 @@ def test_a_w_is_never_below_its_special_cases_on_validation(tmp_path):
     a_w = load_policy(tmp_path / "mix" / "best.pt", build_experts(cfg.expert, plant), plant)
     again = Scorer(cfg.system, cfg.reward, validation_states(plant, cfg.eval), seed=cfg.seed)(a_w)
     assert again["safe_rate"] == chosen["safe_rate"] and again["energy"] == pytest.approx(chosen["energy"], rel=1e-5)
+
+
+class Interrupt(Exception):
+    pass
+
+
+class RecordingLogger:
+    def __init__(self):
+        self.logged = []
+
+    def log_scalar(self, name, value, step):
+        self.logged.append((name, step))
+
+
+def test_a_resumed_ppo_run_logs_every_step_once(tmp_path):
+    cfg = make_cfg("system=oscillator", "eval.num_initial_states=50", "mix.frames_per_batch=1600",
+                   "mix.minibatch_size=800", "mix.num_envs=32", "mix.eval_every=2", "mix.epochs=1",
+                   "mix.total_frames=9600")
+    experts, scorer, logger = oscillator_experts(), eval_scorer(cfg), RecordingLogger()
+    calls = []
+
+    def killed_at_the_third_validation(controller):  # after iteration 4's logging, before its checkpoint
+        calls.append(1)
+        if len(calls) == 3:
+            raise Interrupt
+        return scorer(controller)
+
+    plant = lambda: make_plant(cfg.system, cfg.reward, cfg.mix.num_envs)  # noqa: E731
+    with pytest.raises(Interrupt):
+        train_policy(plant(), experts, "weights", cfg.mix, tmp_path, killed_at_the_third_validation, logger=logger,
+                     progress=False)
+    _, stats = train_policy(plant(), experts, "weights", cfg.mix, tmp_path, scorer, logger=logger, progress=False)
+    assert stats["resumed_from_iteration"] == 2
+    assert len(logger.logged) == len(set(logger.logged))  # no step logged twice
+    steps = sorted({step for name, step in logger.logged if name == "mix/reward"})
+    assert steps == [1600 * i for i in range(1, 7)]

@@ -19,7 +19,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
-from cocktail.checkpoint import Checkpoint, atomic_dir, seeded
+from cocktail.checkpoint import Checkpoint, HeldLog, atomic_dir, seeded
 from cocktail.config import DDPGConfig, RewardConfig, SnapshotConfig
 from cocktail.io import save_json
 from cocktail.keys import KEYS
@@ -40,15 +40,17 @@ def expert_reward(reward: DictConfig, train: DDPGConfig) -> RewardConfig:
 
 def snapshot_score(snapshot: SnapshotConfig, validation: Scorer, partner: nn.Module | None = None
                    ) -> Callable[[nn.Module], dict]:
-    """The score ``train_ddpg`` minimises over training snapshots: ``|S_r - snapshot.safe_rate|`` on the validation
-    states, plus the share of them that both the snapshot and ``partner`` fail on (zero without a partner)."""
+    """The score ``train_ddpg`` minimises over training snapshots (lexicographically): the distance of the validation
+    S_r to ``snapshot.safe_rate`` beyond ``snapshot.tolerance``, the share of validation states both the snapshot
+    and ``partner`` fail on (zero without a partner), the distance itself."""
     partner_unsafe = None if partner is None else ~validation.per_trajectory(partner)["safe"]
 
     def score(actor: nn.Module) -> dict:
         unsafe = ~validation.per_trajectory(actor)["safe"]
         safe_rate = 1.0 - unsafe.float().mean().item()
         shared = 0.0 if partner_unsafe is None else (unsafe & partner_unsafe).float().mean().item()
-        return {"score": abs(safe_rate - snapshot.safe_rate) + shared, "safe_rate": safe_rate,
+        distance = abs(safe_rate - snapshot.safe_rate)
+        return {"score": [max(0.0, distance - snapshot.tolerance), shared, distance], "safe_rate": safe_rate,
                 "shared_failures": shared}
 
     return score
@@ -71,6 +73,7 @@ def train_ddpg(
 
 
 def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
+    held = HeldLog(logger)  # logged once the checkpoint covers it
     n, m = plant.state_dim, plant.control_dim
     actor_net = MLPController(
         MLPSpec(n, m, list(train.hidden), train.activation, output="tanh", out_scale=plant.u_high.tolist())
@@ -97,8 +100,8 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
     opt_critic = torch.optim.Adam(loss.value_network_params.values(True, True), lr=train.lr_critic)
 
     buffer = ReplayBuffer(storage=LazyTensorStorage(train.buffer_size), batch_size=train.batch_size)
-    frames, resumed_from = 0, 0
-    best = None  # with a score: {"frames", "score", ..., "actor": state_dict} of the best snapshot so far
+    frames, resumed_from, batches = 0, 0, 0
+    best, scored_snapshots = None, []  # with a score: the best snapshot so far (with its weights), and every score
     # the buffer is a directory of its own; the state file, written last, marks the pair complete
     state_file = Checkpoint(checkpoint / "state.pt", CHECKPOINT_KIND) if checkpoint is not None else None
     if state_file is not None and state_file.exists():
@@ -108,15 +111,17 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
         opt_critic.load_state_dict(state["opt_critic"])
         noise.sigma.copy_(state["sigma"])
         buffer.loads(checkpoint / "buffer")
-        best = state["best"]
+        best, scored_snapshots, batches = state["best"], state["scored_snapshots"], state["batches"]
         frames = resumed_from = state["frames"]
         log.info("DDPG %s: resuming at frame %d of %d (%s)", name, frames, train.total_frames, checkpoint)
 
     def save_checkpoint() -> None:
         atomic_dir(checkpoint / "buffer", buffer.dumps)
         state_file.save({"frames": frames, "loss": loss.state_dict(), "opt_actor": opt_actor.state_dict(),
-                         "opt_critic": opt_critic.state_dict(), "sigma": noise.sigma.clone(), "best": best},
+                         "opt_critic": opt_critic.state_dict(), "sigma": noise.sigma.clone(), "best": best,
+                         "scored_snapshots": scored_snapshots, "batches": batches},
                         generators={"plant": plant.rng})
+        held.flush()
 
     collector = Collector(
         plant,
@@ -126,7 +131,7 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
         init_random_frames=max(0, train.init_random_frames - frames),
         auto_register_policy_transforms=False,  # the policy is state-feedback: it needs no InitTracker
     )
-    start, batches = time.perf_counter(), 0
+    start = time.perf_counter()
     bar = tqdm(total=train.total_frames, initial=frames, desc=f"DDPG {name}", disable=not progress, leave=False)
     for data in collector:
         if frames >= train.total_frames:
@@ -149,16 +154,17 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
         noise.step()
         if logger is not None:
             step_reward = data["next", "reward"].mean().item()
-            logger.log_scalar(f"experts/{name}/reward", step_reward, step=frames)
-            logger.log_scalar(f"experts/{name}/loss_actor", losses["loss_actor"].item(), step=frames)
-            logger.log_scalar(f"experts/{name}/loss_value", losses["loss_value"].item(), step=frames)
+            held.log_scalar(f"experts/{name}/reward", step_reward, step=frames)
+            held.log_scalar(f"experts/{name}/loss_actor", losses["loss_actor"].item(), step=frames)
+            held.log_scalar(f"experts/{name}/loss_value", losses["loss_value"].item(), step=frames)
         collector.update_policy_weights_()
         batches += 1
         if score is not None and batches % train.snapshot.every == 0:
             scored = {"frames": frames, **score(actor_net)}
+            scored_snapshots.append(scored)
             if logger is not None:
-                for key in ("score", "safe_rate", "shared_failures"):
-                    logger.log_scalar(f"experts/{name}/snapshot_{key}", scored[key], step=frames)
+                for key in ("safe_rate", "shared_failures"):
+                    held.log_scalar(f"experts/{name}/snapshot_{key}", scored[key], step=frames)
             if best is None or scored["score"] < best["score"]:
                 best = {**scored, "actor": {k: v.clone() for k, v in actor_net.state_dict().items()}}
         if state_file is not None and batches % train.checkpoint_every == 0:
@@ -167,10 +173,12 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
     collector.shutdown()
     if state_file is not None:
         save_checkpoint()
+    held.flush()
     stats = {"frames": frames, "wall_time_s": time.perf_counter() - start, "resumed_from_frame": resumed_from}
     if best is not None:
         actor_net.load_state_dict(best.pop("actor"))
         stats["snapshot"] = best  # which snapshot was kept, at what validation S_r
+        stats["scored_snapshots"] = scored_snapshots
     return actor_net.eval(), stats
 
 
