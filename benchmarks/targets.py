@@ -13,6 +13,9 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
+# The paper's Table I, A_W and kappa* S_r (issue 13's targets; the 3-D row holds for the released step, threed_release,
+# and is also the target on the printed threed).
+PAPER = {"oscillator": (98.0, 98.8), "threed": (98.2, 99.0), "threed_release": (98.2, 99.0), "cartpole": (99.0, 98.6)}
 TOL = 1e-4  # in points: safe rates are float32 means (0.988 is stored as 0.98799998), one state is 0.2 points
 
 
@@ -56,6 +59,8 @@ def checks(r: dict) -> dict[str, tuple[str, bool]]:
             out["17: κ* within 0.3 pt and 10% e of direct"] = (
                 f"{sr(k):.1f} / {e_k:.2f} vs {sr(d):.1f} / {energy(r, d):.2f}",
                 sr(k) >= sr(d) - 0.3 - TOL and e_k <= 1.1 * energy(r, d))
+    if any(n.startswith("expert:paper_") for n in m) and {"A_W", "A_S", "kappa_star"} <= set(m):
+        out.update(paper_checks(r))
     if "A_W" in m:
         a = m["A_W"]
         rivals = {**experts, **({"A_S": m["A_S"]} if "A_S" in m else {})}
@@ -66,6 +71,28 @@ def checks(r: dict) -> dict[str, tuple[str, bool]]:
             f"{energy(r, a):.2f} vs " + (", ".join(f"{energy(r, rivals[n]):.2f}" for n in close) or "none"),
             all(energy(r, a) <= energy(r, rivals[n]) + 1e-9 for n in close))
     return out
+
+
+def paper_checks(r: dict) -> dict[str, tuple[str, bool]]:
+    """Issue 13's targets, for runs with the paper's expert pairs."""
+    m = r["methods"]
+    experts = {k: v for k, v in m.items() if k.startswith("expert:")}
+    a, s, k = m["A_W"], m["A_S"], m["kappa_star"]
+    best_expert = max(sr(v) for v in experts.values())
+    best_any = max(sr(v) for v in m.values())
+    paper_aw, paper_k = PAPER[r["system"]]
+    e_k = energy(r, k)
+    return {
+        "13: S_r(A_W) >= best expert + 8": (f"{sr(a):.1f} vs {best_expert:.1f}", sr(a) >= best_expert + 8 - TOL),
+        "13: S_r(A_W) >= paper's A_W or best S_r - 0.3": (
+            f"{sr(a):.1f} vs {paper_aw} / {best_any:.1f}", sr(a) >= min(paper_aw, best_any - 0.3) - TOL),
+        "13: S_r(κ*) >= paper's κ* or best S_r - 0.3": (
+            f"{sr(k):.1f} vs {paper_k} / {best_any:.1f}", sr(k) >= min(paper_k, best_any - 0.3) - TOL),
+        "13: S_r(A_S) < S_r(A_W)": (f"{sr(s):.1f} vs {sr(a):.1f}", sr(s) < sr(a) - TOL),
+        "13: e(κ*) < e(each expert)": (
+            f"{e_k:.2f} vs " + ", ".join(f"{energy(r, v):.2f}" for v in experts.values()),
+            all(e_k < energy(r, v) for v in experts.values())),
+    }
 
 
 def main(roots: list[Path]) -> None:

@@ -90,9 +90,9 @@ class SnapshotConfig:
     within ``tolerance``, the nearest."""
 
     safe_rate: Optional[float] = None
-    tolerance: float = 0.02
+    tolerance: float = 0.04  # one point of the paper's 5 left for validation-to-evaluation sampling error
     complement: Optional[str] = None
-    every: int = 2  # batches between scored snapshots
+    every: int = 1  # batches between scored snapshots
 
 
 @dataclass
@@ -268,6 +268,10 @@ class ReachConfig:
     max_splits: int = 6  # rounds of bisecting the inconclusive initial sub-boxes
     max_generators: int = 40  # zonotope order reduction
     samples: int = 10_000  # simulated trajectories (falsification and tightness)
+    # reach-avoid: besides staying in X for all steps, reach this box (empty: no target) at the last step
+    # (target_when: final) or at some step (any)
+    target: Box = field(default_factory=lambda: Box(low=[], high=[]))
+    target_when: str = "final"
 
 
 @dataclass
@@ -453,8 +457,11 @@ def validate(cfg: DictConfig) -> None:
     _require(cfg.verifier.bernstein.degree > 0, "verifier.bernstein.degree", "must be > 0")
     _require(cfg.verifier.bernstein.region in ("init", "safe"), "verifier.bernstein.region", "is 'init' or 'safe'")
     _require(cfg.verifier.invariant.cells > 1, "verifier.invariant.cells", "must be > 1")
-    if len(cfg.verifier.reach.init.low) or len(cfg.verifier.reach.init.high):
-        _validate_box(cfg.verifier.reach.init, "verifier.reach.init", len(cfg.system.state_names))
+    for key in ("init", "target"):
+        box = cfg.verifier.reach[key]
+        if len(box.low) or len(box.high):
+            _validate_box(box, f"verifier.reach.{key}", len(cfg.system.state_names))
+    _require(cfg.verifier.reach.target_when in ("final", "any"), "verifier.reach.target_when", "is 'final' or 'any'")
     for name, attack in cfg.attack.items():
         key = f"attack.{name}"
         ATTACKS.check(attack.kind, f"{key}.kind", ConfigError)

@@ -5,7 +5,7 @@ import pytest
 import torch
 from conftest import SYSTEMS, eval_scorer, make_cfg
 
-from cocktail.config import ConfigError, validate
+from cocktail.config import ZOO, ConfigError, validate
 from cocktail.experts import (
     OnnxController,
     PolynomialController,
@@ -159,20 +159,15 @@ def test_tiny_ddpg_run_improves_the_return():
     assert after["return"] > before["return"] + 10, (before, after)
 
 
-ZOO_ENTRIES = [("oscillator", "ddpg_a"), ("oscillator", "ddpg_b"), ("threed", "ddpg_a"), ("cartpole", "ddpg_a"),
-               ("cartpole", "ddpg_b")]
+ZOO_ENTRIES = sorted((card.parent.name, card.stem) for card in ZOO.glob("*/*.json"))
 
 
 @pytest.mark.parametrize("system, name", ZOO_ENTRIES)
 def test_zoo_cards_are_reproduced_by_the_evaluation_code(system, name):
-    import json
-
-    from cocktail.config import ZOO
-
     card = json.loads((ZOO / system / f"{name}.json").read_text())
     assert card["system"] == system and card["name"] == name and card["seed"] == card["train"]["seed"]
     evaluated_on = card["evaluation"]  # the states the card was measured on
-    cfg = make_cfg(f"system={system}", f"eval.seed={evaluated_on['seed']}",
+    cfg = make_cfg(f"system={system}", f"expert=[{name}]", f"eval.seed={evaluated_on['seed']}",
                    f"eval.num_initial_states={evaluated_on['num_initial_states']}")
     _, plant = plant_of(system)
     expert = build_expert(name, cfg.expert[name], plant)

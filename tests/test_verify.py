@@ -241,3 +241,62 @@ def test_polar_round_trip_matches_the_controller(output, tmp_path):
     (tmp_path / "bad.polar").write_text("3\n1\n")
     with pytest.raises(ArtefactError, match="truncated"):
         read_polar(tmp_path / "bad.polar")
+
+
+REACH_AVOID = [  # (target low, high, when, expected verdict) for a stabilising linear feedback from [0.5, 0.6]^2
+    ([-0.1, -0.1], [0.1, 0.1], "final", "Safe"),
+    ([-0.2, -0.2], [0.2, 0.2], "any", "Safe"),
+    ([1.5, 1.5], [2.0, 2.0], "any", "Unsafe"),   # never gets there
+    ([-0.01, -0.01], [0.01, 0.01], "final", "Unsafe"),  # not yet there after 60 steps
+]
+
+
+@pytest.mark.parametrize("low, high, when, expected", REACH_AVOID)
+def test_reach_avoid_verdicts_hold_on_10000_simulated_trajectories(low, high, when, expected):
+    from cocktail.experts import LinearController
+    from cocktail.verify.reach import Target, exact_bounds, sample_trajectories
+
+    cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    lo, hi = torch.tensor([0.5, 0.5], dtype=torch.float64), torch.tensor([0.6, 0.6], dtype=torch.float64)
+    target = Target(torch.tensor(low, dtype=torch.float64), torch.tensor(high, dtype=torch.float64), when)
+    r = reach(layers, plant, lo, hi, 60, max_splits=2, samples=10_000, target=target)
+    assert r.verdict == expected
+    safe_lo, safe_hi = exact_bounds(plant)["safe"]
+    sims = sample_trajectories(layers, plant, lo, hi, 60, 10_000, seed=1)  # independent of the verifier's own
+    holds = target.met(sims) & ((sims >= safe_lo) & (sims <= safe_hi)).all(-1).all(-1)
+    if expected == "Safe":
+        assert holds.all() and r.counterexample is None
+    else:  # the counterexample is a real trajectory of the closed loop that violates the property
+        assert not holds.all() and r.violation == "misses the target"
+        assert not target.met(r.counterexample[None]).item()
+        replay = sample_trajectories(layers, plant, r.counterexample[0], r.counterexample[0], 60, 1)[0]
+        torch.testing.assert_close(replay, r.counterexample)
+
+
+def test_reach_avoid_from_the_config_writes_the_counterexample(tmp_path):
+    import json
+
+    from cocktail.verify.run import verify_layers
+
+    cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]", "verifier=reach", "verifier.reach.steps=30",
+                   "verifier.reach.init={low: [0.5, 0.5], high: [0.6, 0.6]}", "verifier.reach.samples=2000",
+                   "verifier.reach.target={low: [1.5, 1.5], high: [2.0, 2.0]}", "verifier.reach.target_when=any",
+                   "verifier.reach.max_splits=1")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    from cocktail.experts import LinearController
+
+    out = verify_layers("k", as_layers(LinearController(torch.tensor([[2.0, 3.0]]))), cfg, plant, tmp_path)["reach"]
+    assert out["verdict"] == "Unsafe" and "reach" in out["property"]
+    saved = json.loads((tmp_path / "counterexample_k.json").read_text())
+    assert saved["violation"] == "misses the target" and len(saved["trajectory"]) == 31
+
+
+def test_a_target_of_the_wrong_size_is_refused():
+    from cocktail.config import ConfigError, validate
+
+    with pytest.raises(ConfigError, match="verifier.reach.target"):
+        validate(make_cfg("system=threed", "verifier.reach.target={low: [0, 0], high: [1, 1]}"))
+    with pytest.raises(ConfigError, match="verifier.reach.target_when"):
+        validate(make_cfg("system=threed", "verifier.reach.target_when=sometimes"))

@@ -60,14 +60,37 @@ def inside_X(plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor) -> torch.
 
 
 @dataclass
+class Target:
+    """The reach part of a reach-avoid property: be inside [lo, hi] at the last step (``when="final"``) or at some
+    step (``when="any"``); the avoid part is always leaving X."""
+
+    lo: torch.Tensor
+    hi: torch.Tensor
+    when: str = "final"
+
+    def proved(self, boxes: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+        """[K]: whether each initial box's reachable boxes (per step, [K, n]) are inside the target as required."""
+        lo, hi = torch.stack([b[0] for b in boxes]), torch.stack([b[1] for b in boxes])  # [T + 1, K, n]
+        inside = ((lo >= self.lo) & (hi <= self.hi)).all(-1)
+        return inside[-1] if self.when == "final" else inside[1:].any(0)
+
+    def met(self, paths: torch.Tensor) -> torch.Tensor:
+        """[N]: whether each simulated path ([N, T + 1, n]) meets the target as required."""
+        inside = ((paths >= self.lo) & (paths <= self.hi)).all(-1)
+        return inside[:, -1] if self.when == "final" else inside[:, 1:].any(1)
+
+
+@dataclass
 class ReachResult:
-    verdict: str  # "Safe", "Unsafe" or "Unknown"
-    steps: int
+    verdict: str  # "Safe" (every trajectory stays in X and meets the target), "Unsafe" (a simulated one does not)
+    steps: int    # or "Unknown"
     boxes: list[tuple[torch.Tensor, torch.Tensor]]  # per step: (lo, hi) [K, n] of every initial sub-box
     partitions: int
     time_s: float
     simulated: torch.Tensor | None = None  # [N_sim, steps + 1, n]
     tightness: list[float] = field(default_factory=list)  # final width / width of the simulated hull, per dim
+    counterexample: torch.Tensor | None = None  # [steps + 1, n], a simulated path that violates the property
+    violation: str | None = None  # what it violates: "leaves X" or "misses the target"
 
     def hull(self, t: int) -> tuple[torch.Tensor, torch.Tensor]:
         lo, hi = self.boxes[t]
@@ -132,14 +155,18 @@ def sample_trajectories(layers, plant: ControlSystem, lo, hi, steps: int, sample
 
 
 def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6, max_generators: int = 40,
-          samples: int = 10_000, seed: int = 0) -> ReachResult:
-    """Reachable sets for ``steps`` steps from the box [lo, hi] ([n]); split the initial box where inconclusive."""
+          samples: int = 10_000, seed: int = 0, target: Target | None = None) -> ReachResult:
+    """Reachable sets for ``steps`` steps from the box [lo, hi] ([n]): does every trajectory stay in X (and, with a
+    ``target``, meet it)? Initial sub-boxes for which either part is unproved are split, up to ``max_splits`` times.
+    """
     start = time.perf_counter()
     todo_lo, todo_hi = lo.double().unsqueeze(0), hi.double().unsqueeze(0)
     done_boxes: list[list[tuple]] = []
     safe = True
     for depth in range(max_splits + 1):
         boxes, ok = _propagate(layers, plant, todo_lo, todo_hi, steps, max_generators)
+        if target is not None:
+            ok &= target.proved(boxes)
         done_boxes.append([(b_lo[ok], b_hi[ok]) for b_lo, b_hi in boxes])
         if ok.all():
             break
@@ -151,14 +178,17 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
     merged = [(torch.cat([d[t][0] for d in done_boxes]), torch.cat([d[t][1] for d in done_boxes]))
               for t in range(steps + 1)]
     sims = sample_trajectories(layers, plant, lo, hi, steps, samples, seed)
-    if safe:
-        verdict = "Safe"
-    else:
+    verdict, counterexample, violation = "Safe", None, None
+    if not safe:
         safe_lo, safe_hi = exact_bounds(plant)["safe"]
-        left = ~((sims >= safe_lo) & (sims <= safe_hi)).all(-1)
-        verdict = "Unsafe" if left.any() else "Unknown"
+        left = ~((sims >= safe_lo) & (sims <= safe_hi)).all(-1).all(-1)  # [N]
+        missed = ~target.met(sims) & ~left if target is not None else torch.zeros_like(left)
+        verdict = "Unsafe" if (left | missed).any() else "Unknown"
+        if verdict == "Unsafe":
+            i = int((left | missed).nonzero()[0])
+            counterexample, violation = sims[i], "leaves X" if left[i] else "misses the target"
     result = ReachResult(verdict, steps, merged, sum(len(d[0][0]) for d in done_boxes), time.perf_counter() - start,
-                         sims)
+                         sims, counterexample=counterexample, violation=violation)
     f_lo, f_hi = result.hull(steps)
     sim_width = sims[:, -1].amax(0) - sims[:, -1].amin(0)
     result.tightness = ((f_hi - f_lo) / sim_width.clamp_min(1e-12)).tolist()

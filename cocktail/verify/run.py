@@ -26,7 +26,7 @@ from cocktail.verify.affine import NotEnclosable
 from cocktail.verify.bernstein import approximate
 from cocktail.verify.bounds import as_layers
 from cocktail.verify.polar import read_polar
-from cocktail.verify.reach import certify, exact_bounds, invariant_set, reach
+from cocktail.verify.reach import Target, certify, exact_bounds, invariant_set, reach
 
 log = logging.getLogger(__name__)
 
@@ -171,15 +171,26 @@ def verify_reach(layers, cfg, plant, name, out_dir) -> dict:
     """Zonotope reachability of the closed loop from an initial box, with splitting."""
     v, names = cfg.verifier, list(cfg.system.state_names)
     lo, hi = initial_box(cfg, plant)
+    target = None
+    if len(v.reach.target.low):
+        target = Target(torch.tensor(list(v.reach.target.low), dtype=torch.float64),
+                        torch.tensor(list(v.reach.target.high), dtype=torch.float64), v.reach.target_when)
     r = reach(layers, plant, lo, hi, v.reach.steps, v.reach.max_splits, v.reach.max_generators, v.reach.samples,
-              seed=int(cfg.seed))
+              seed=int(cfg.seed), target=target)
     final_lo, final_hi = r.hull(r.steps)
     fig = reach_sets(r.simulated, [r.hull(t) for t in range(len(r.boxes))], names,
                      f"{cfg.system.name}: {name}, {r.steps} steps, {r.verdict}")
     save_bytes(png_bytes(fig), out_dir / f"reach_{name}.png")
-    return {"verdict": r.verdict, "steps": r.steps, "initial_box": [lo.tolist(), hi.tolist()],
-            "partitions": r.partitions, "time_s": r.time_s, "final_box": [final_lo.tolist(), final_hi.tolist()],
-            "tightness_final_width_over_simulated": r.tightness}
+    out = {"verdict": r.verdict, "steps": r.steps, "initial_box": [lo.tolist(), hi.tolist()],
+           "property": "stay in X" if target is None else
+           f"stay in X and reach {[target.lo.tolist(), target.hi.tolist()]} at {v.reach.target_when} step",
+           "partitions": r.partitions, "time_s": r.time_s, "final_box": [final_lo.tolist(), final_hi.tolist()],
+           "tightness_final_width_over_simulated": r.tightness}
+    if r.counterexample is not None:  # a simulated trajectory that violates the property, to replay
+        path = save_json({"controller": name, "violation": r.violation, "initial_state": r.counterexample[0].tolist(),
+                          "trajectory": r.counterexample.tolist()}, out_dir / f"counterexample_{name}.json")
+        out["counterexample"] = {"violation": r.violation, "file": str(path)}
+    return out
 
 
 @VERIFIERS.register("invariant", label="invariant sets")
