@@ -330,6 +330,8 @@ class ExpertsStageConfig:
     # stage=experts: also write the trained experts (checkpoint + card) here, e.g. cocktail/zoo/<system> of a source
     # checkout to update the shipped zoo; None writes them to the run dir only
     install_dir: Optional[str] = None
+    # a cap on every DDPG expert's train.total_frames (budget=smoke sets it; None: each expert's own budget)
+    max_frames: Optional[int] = None
 
 
 @dataclass

@@ -140,6 +140,11 @@ def stage_experts(ctx: Context) -> dict:
         if not ctx.resume:
             shutil.rmtree(checkpoint, ignore_errors=True)
         train = expert.train
+        if cfg.experts.max_frames is not None and train.total_frames > cfg.experts.max_frames:
+            train = OmegaConf.merge(train, {"total_frames": cfg.experts.max_frames,
+                                            "init_random_frames": min(train.init_random_frames,
+                                                                      cfg.experts.max_frames // 2)})
+            log.info("expert %s: trained for %d frames (experts.max_frames)", name, train.total_frames)
         plant = ctx.plant(train.num_envs, seed=train.seed, reward=expert_reward(cfg.reward, train))
         score = None
         if train.snapshot.safe_rate is not None:

@@ -269,3 +269,14 @@ def test_paper_b_is_trained_against_the_zoo_paper_a_and_a_missing_complement_is_
     assert trained["snapshot"]["frames"] in [s["frames"] for s in trained["scored_snapshots"]]
     with pytest.raises(ArtefactError, match="expert 'nope' .*complement.* oscillator"):
         run(make_cfg(*overrides, "expert.paper_b.train.snapshot.complement=nope"), tmp_path / "bad")
+
+
+def test_the_smoke_budget_caps_ddpg_training(tmp_path):
+    from cocktail.stages import run
+
+    cfg = make_cfg("system=oscillator", "stage=experts", "expert=[paper_a]", "budget=smoke",
+                   "expert.paper_a.train.updates_per_batch=2")
+    assert cfg.experts.max_frames == 4096 and cfg.expert.paper_a.train.total_frames > 4096
+    run(cfg, tmp_path)
+    card = json.loads((tmp_path / "experts" / "paper_a.json").read_text())
+    assert card["training"]["frames"] == 4096 and card["train"]["total_frames"] == 4096

@@ -1,5 +1,7 @@
 # @package _global_
 # A tiny budget that runs the whole pipeline in about a minute: for end-to-end tests, not for results.
+experts:
+  max_frames: 4096   # experts.retrain=true / stage=experts: DDPG experts train for seconds
 eval:
   num_initial_states: 100
   num_validation_states: 100
