@@ -44,18 +44,35 @@ def input_gradient(fn: Callable[..., torch.Tensor], x: torch.Tensor, context: tu
 
 
 class Attack(nn.Module):
-    """Base: the perturbation box and a seeded generator; subclasses implement :meth:`perturb`."""
+    """Base: the perturbation box and seeded generators; subclasses implement :meth:`perturb`.
+
+    ``box`` is ``[n]``, or ``[k, n]`` for k budgets at once: the batch is then k equal blocks of rows, block j
+    perturbed within ``box[j]`` with its own generator (seeded alike), so one call gives exactly what k separate
+    attacks would (the evaluator runs every budget of an attack in one batch this way).
+    """
 
     def __init__(self, box: torch.Tensor, seed: int = 0):
         super().__init__()
-        self.register_buffer("box", box.to(torch.float32))
-        self.generator = torch.Generator().manual_seed(seed)
+        box = box.to(torch.float32)
+        self.register_buffer("box", box if box.dim() == 2 else box.unsqueeze(0))
+        self.generators = [torch.Generator().manual_seed(seed) for _ in range(len(self.box))]
+
+    def row_box(self, state: torch.Tensor) -> torch.Tensor:
+        """The box of every row of ``state``: ``[B, n]``."""
+        k = len(self.box)
+        if state.shape[0] % k:
+            raise ValueError(f"a batch of {state.shape[0]} rows cannot be cut into {k} blocks, one per budget")
+        return self.box.repeat_interleave(state.shape[0] // k, dim=0)
 
     def uniform(self, shape, radius: torch.Tensor) -> torch.Tensor:
-        return (torch.rand(shape, generator=self.generator) * 2 - 1) * radius
+        """Uniform in ``[-radius, radius]`` (per row), each block drawn from its own generator."""
+        rows = shape[0] // len(self.generators)
+        draws = [torch.rand((rows, *shape[1:]), generator=g) for g in self.generators]
+        return (torch.cat(draws) * 2 - 1) * radius
 
-    def project(self, delta: torch.Tensor) -> torch.Tensor:
-        return torch.maximum(torch.minimum(delta, self.box), -self.box)
+    @staticmethod
+    def project(delta: torch.Tensor, box: torch.Tensor) -> torch.Tensor:
+        return torch.maximum(torch.minimum(delta, box), -box)
 
     def perturb(self, controller: nn.Module, state: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError
@@ -70,7 +87,7 @@ class UniformNoise(Attack):
     """Measurement noise, uniform in the box and fresh at every step (the paper's)."""
 
     def perturb(self, controller, state):
-        return self.uniform(state.shape, self.box)
+        return self.uniform(state.shape, self.row_box(state))
 
 
 class OutputDeviation(Attack):
@@ -86,12 +103,12 @@ class OutputDeviation(Attack):
         with torch.no_grad():
             clean = controller(state)
         objective = lambda x, reference: (controller(x) - reference).square().sum(-1)  # noqa: E731
-        fgsm = self.steps == 1
-        delta = self.uniform(state.shape, self.box * (self.start if fgsm else 1.0))
-        alpha = self.box if fgsm else 2.5 * self.box / self.steps
+        fgsm, box = self.steps == 1, self.row_box(state)
+        delta = self.uniform(state.shape, box * (self.start if fgsm else 1.0))
+        alpha = box if fgsm else 2.5 * box / self.steps
         for _ in range(self.steps):
             grad = input_gradient(objective, state + delta, (clean,), differentiable)
-            delta = self.project(delta + alpha * grad.sign())
+            delta = self.project(delta + alpha * grad.sign(), box)
         return delta.detach()
 
 
@@ -127,11 +144,12 @@ class SafetyAttack(Attack):
                 worst = torch.maximum(worst, self.boundary_distance(s))
             return worst
 
-        delta = self.uniform(state.shape, self.box * self.start)
-        alpha = 2.5 * self.box / self.steps
+        box = self.row_box(state)
+        delta = self.uniform(state.shape, box * self.start)
+        alpha = 2.5 * box / self.steps
         for _ in range(self.steps):
             grad = input_gradient(objective, state + delta, (state,), differentiable)
-            delta = self.project(delta + alpha * grad.sign())
+            delta = self.project(delta + alpha * grad.sign(), box)
         return delta.detach()
 
 
@@ -160,6 +178,8 @@ ATTACKS.register("safety", lambda box, plant, seed, cfg: SafetyAttack(
     doc="sign-gradient ascent through the plant on the distance to X's boundary")
 
 
-def make_attack(cfg, eps: float, plant, seed: int = 0) -> Attack:
-    """An attack from its config (``conf/attack/*.yaml``) at budget ``eps`` (a fraction of the attack scale)."""
-    return ATTACKS[cfg.kind].entry(eps * plant.attack_scale, plant, seed, cfg)
+def make_attack(cfg, eps: float | list[float], plant, seed: int = 0) -> Attack:
+    """An attack from its config (``conf/attack/*.yaml``) at budget ``eps`` (a fraction of the attack scale), or at
+    several budgets at once, one per block of the batch (see :class:`Attack`)."""
+    box = torch.as_tensor(eps, dtype=torch.float32).reshape(-1, 1) * plant.attack_scale
+    return ATTACKS[cfg.kind].entry(box if isinstance(eps, (list, tuple)) else box[0], plant, seed, cfg)

@@ -8,7 +8,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from cocktail.attacks import AttackedController, make_attack
+from cocktail.attacks import make_attack
 from cocktail.lipschitz import lipschitz_entry
 from cocktail.machine import machine
 from cocktail.metrics import Scorer
@@ -19,31 +19,46 @@ def attack_settings(attacks) -> list[tuple[str, object, float]]:
     return [(f"{name}@{eps:g}", a, float(eps)) for name, a in attacks.items() for eps in a.eps]
 
 
+class EverySetting(nn.Module):
+    """A controller on a batch of ``1 + len(settings)`` blocks of rows: the first clean, then each attack setting
+    of ``attacks`` (in :func:`attack_settings` order). An attack perturbs all of its budgets' blocks in one call."""
+
+    def __init__(self, controller: nn.Module, attacks, plant, seed: int):
+        super().__init__()
+        self.controller = controller
+        self.attacks = [make_attack(a, [float(e) for e in a.eps], plant, seed=seed) for a in attacks.values()]
+        self.sizes = [1] + [len(a.eps) for a in attacks.values()]
+
+    def forward(self, state: torch.Tensor) -> torch.Tensor:
+        rows = state.shape[0] // sum(self.sizes)
+        clean, *attacked = state.split([k * rows for k in self.sizes])
+        delta = [torch.zeros_like(clean)] + [a.perturb(self.controller, s) for a, s in zip(self.attacks, attacked)]
+        with torch.no_grad():
+            return self.controller(state + torch.cat(delta))
+
+
 def evaluate_methods(methods: dict[str, nn.Module], scorer: Scorer, attacks, seed: int, logger=None,
                      progress: bool = True) -> dict:
-    """Per method: S_r (with 95% interval) and e, clean and per attack setting, and L (both units)."""
+    """Per method: S_r (with 95% interval) and e, clean and per attack setting, and L (both units).
+
+    Each method's settings run as one batched closed-loop simulation (:class:`EverySetting`): the same numbers as
+    one simulation per setting (``tests/test_attacks.py``), at a fraction of the per-step overhead.
+    """
     start = time.perf_counter()
     plant = scorer.plant
-    settings = attack_settings(attacks)
+    labels = ["clean"] + [label for label, _, _ in attack_settings(attacks)]
     results = {}
-    bar = tqdm(total=len(methods) * (1 + len(settings)), desc="evaluate", disable=not progress, leave=False)
-    for name, controller in methods.items():
-        entry = {"clean": scorer(controller)}
-        bar.update()
-        for label, attack_cfg, eps in settings:
-            attack = make_attack(attack_cfg, eps, plant, seed=seed)
-            entry[label] = scorer(AttackedController(controller, attack))
-            bar.update()
+    for name, controller in tqdm(methods.items(), desc="evaluate", disable=not progress, leave=False):
+        entry = dict(zip(labels, scorer.blocks(EverySetting(controller, attacks, plant, seed), len(labels)),
+                         strict=True))
         entry["lipschitz"] = lipschitz_entry(controller, plant.init_low, plant.init_high,
                                              plant.u_high.abs().max().item())
         results[name] = entry
         if logger is not None:
-            for label, m in entry.items():
-                if label != "lipschitz":
-                    logger.log_scalar(f"evaluate/{name}/{label}/safe_rate", m["safe_rate"], step=0)
-    bar.close()
-    return {"attacks": [label for label, _, _ in settings], "methods": results,
-            "wall_time_s": time.perf_counter() - start, "machine": machine()}
+            for label in labels:
+                logger.log_scalar(f"evaluate/{name}/{label}/safe_rate", entry[label]["safe_rate"], step=0)
+    return {"attacks": labels[1:], "methods": results, "wall_time_s": time.perf_counter() - start,
+            "machine": machine()}
 
 
 def evaluation_set_record(states: torch.Tensor, eval_cfg) -> dict:

@@ -77,17 +77,37 @@ class Scorer:
 
     def __init__(self, system, reward, states: torch.Tensor, seed: int = 0):
         self.states, self.seed = states, int(seed)
-        self.plant = make_plant(system, reward, batch_size=len(states), seed=seed)
+        self.system, self.reward = system, reward
         self.energy_unit = system.energy_unit
+        self._block_plants: dict[int, ControlSystem] = {}
+        self.plant = self._plant(1)
 
-    def per_trajectory(self, controller: nn.Module) -> dict[str, torch.Tensor]:
-        self.plant.set_seed(self.seed)
-        return trajectory_metrics(simulate(self.plant, as_policy(controller), self.states))
+    def per_trajectory(self, controller: nn.Module, blocks: int = 1) -> dict[str, torch.Tensor]:
+        """Per-trajectory metrics from ``states``; with ``blocks=k``, of ``controller`` on the states repeated k
+        times (``[k * B]``, block-major), every block seeing the same disturbance."""
+        plant = self._plant(blocks)
+        plant.set_seed(self.seed)
+        plant.reset_rng.manual_seed(self.seed)
+        return trajectory_metrics(simulate(plant, as_policy(controller), self.states.repeat(blocks, 1)))
 
-    def __call__(self, controller: nn.Module) -> dict:
-        per_traj = self.per_trajectory(controller)
+    def _plant(self, blocks: int) -> ControlSystem:
+        if blocks not in self._block_plants:
+            plant = make_plant(self.system, self.reward, batch_size=blocks * len(self.states), seed=self.seed)
+            plant.noise_blocks, plant.reset_rng = blocks, torch.Generator()
+            self._block_plants[blocks] = plant
+        return self._block_plants[blocks]
+
+    def summary(self, per_traj: dict[str, torch.Tensor]) -> dict:
         out = summarize(per_traj)
-        out["safe_rate_ci95"] = list(wilson_interval(int(per_traj["safe"].sum()), len(self.states)))
+        out["safe_rate_ci95"] = list(wilson_interval(int(per_traj["safe"].sum()), len(per_traj["safe"])))
         if self.energy_unit:
             out["energy_normalised"] = out["energy"] / self.energy_unit
         return out
+
+    def __call__(self, controller: nn.Module) -> dict:
+        return self.summary(self.per_trajectory(controller))
+
+    def blocks(self, controller: nn.Module, k: int) -> list[dict]:
+        """The summary of each of k blocks (see :meth:`per_trajectory`): k settings in one batched simulation."""
+        per_traj = self.per_trajectory(controller, blocks=k)
+        return [self.summary({key: v.reshape(k, -1)[j] for key, v in per_traj.items()}) for j in range(k)]

@@ -97,3 +97,40 @@ def test_unknown_attack_kind_is_refused():
 
     with pytest.raises(ConfigError, match=r"attack\.noise\.kind"):
         validate(make_cfg("attack.noise.kind=laser"))
+
+
+@pytest.mark.parametrize("system", ["oscillator", "threed"])
+def test_one_batched_evaluation_gives_the_numbers_of_one_simulation_per_setting(system):
+    """evaluate_methods runs clean + every attack setting as one batch (one block of rows per setting, the same
+    disturbance in every block): it must reproduce the per-setting simulations exactly."""
+    from conftest import eval_scorer
+
+    from cocktail.evaluate import attack_settings, evaluate_methods
+
+    cfg = make_cfg(f"system={system}", "eval.num_initial_states=60", "system.horizon=30")
+    _, plant, controller, _ = setup(system)
+    methods = {"steep": controller, "black box": NonDifferentiable(controller)}
+    scorer = eval_scorer(cfg)
+    batched = evaluate_methods(methods, scorer, cfg.attack, seed=3, progress=False)["methods"]
+    for name, c in methods.items():
+        one_by_one = {"clean": scorer(c)} | {
+            label: scorer(AttackedController(c, make_attack(a, eps, scorer.plant, seed=3)))
+            for label, a, eps in attack_settings(cfg.attack)}
+        for label, expected in one_by_one.items():
+            got = batched[name][label]
+            assert got["safe_rate"] == expected["safe_rate"], (name, label)
+            assert got["energy"] == pytest.approx(expected["energy"], rel=1e-6, nan_ok=True), (name, label)
+            assert got["safe_rate_ci95"] == expected["safe_rate_ci95"]
+    # the settings really differ (the comparison is not between identical blocks)
+    assert len({batched["steep"][label]["energy"] for label in batched["steep"] if label != "lipschitz"}) > 5
+
+
+def test_block_budgets_perturb_each_block_as_a_separate_attack_would():
+    cfg, plant, controller, states = setup()
+    for kind in ("noise", "fgsm", "pgd", "safety"):
+        both = make_attack(cfg.attack[kind], [0.1, 0.15], plant, seed=5).perturb(controller, states.repeat(2, 1))
+        for j, eps in enumerate((0.1, 0.15)):
+            alone = make_attack(cfg.attack[kind], eps, plant, seed=5).perturb(controller, states)
+            torch.testing.assert_close(both[j * len(states):(j + 1) * len(states)], alone, rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="cannot be cut into 2 blocks"):
+        make_attack(cfg.attack.noise, [0.1, 0.15], plant).perturb(controller, states[:3])

@@ -143,7 +143,7 @@ def test_a_controller_of_the_wrong_input_size_is_refused_with_both_sizes(tmp_pat
 def test_a_zoo_expert_the_system_does_not_ship_names_what_it_has():
     _, plant = plant_of("threed")
     ecfg = make_cfg("system=threed", "expert=[ddpg_b]").expert.ddpg_b  # threed ships no ddpg_b
-    with pytest.raises(ArtefactError, match=r"system threed has no zoo expert 'ddpg_b'.*\['ddpg_a'\]"):
+    with pytest.raises(ArtefactError, match=r"system threed has no zoo expert 'ddpg_b'.*\['ddpg_a', 'paper_a', 'paper_b'\]"):
         build_expert("ddpg_b", ecfg, plant)
 
 

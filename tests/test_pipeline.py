@@ -2,8 +2,11 @@
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 from conftest import ROOT, SYSTEMS
@@ -16,11 +19,22 @@ def cocktail(*args, cwd=ROOT):
                           timeout=600)
 
 
+_smoke_runs: dict[str, Path] = {}
+
+
+def smoke_run(system: str, tmp_path_factory) -> Path:
+    """One uninterrupted smoke run per system, shared by the tests of this module."""
+    if system not in _smoke_runs:
+        run_dir = tmp_path_factory.mktemp(f"smoke_{system}") / "run"
+        proc = cocktail(f"system={system}", "budget=smoke", f"hydra.run.dir={run_dir}")
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        _smoke_runs[system] = run_dir
+    return _smoke_runs[system]
+
+
 @pytest.mark.parametrize("system", SYSTEMS)
-def test_smoke_pipeline_end_to_end(system, tmp_path):
-    run_dir = tmp_path / "run"
-    proc = cocktail(f"system={system}", "budget=smoke", f"hydra.run.dir={run_dir}")
-    assert proc.returncode == 0, proc.stderr[-3000:]
+def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
+    run_dir = smoke_run(system, tmp_path_factory)
     results = json.loads((run_dir / "results.json").read_text())
     assert results["system"] == system and results["seed"] == 0
     experts = {m for m in results["methods"] if m.startswith("expert:")}
@@ -68,6 +82,37 @@ def test_smoke_pipeline_end_to_end(system, tmp_path):
         reused = (again.stdout + again.stderr).count("finished in an earlier run, reused")
         assert reused == 9  # plant, switch, mix, distill, refine, direct, evaluate, verify, report
         assert (run_dir / "results.json").stat().st_mtime_ns == before
+
+
+def results_without_timings(path: Path) -> dict:
+    results = json.loads(path.read_text())
+    results.pop("wall_time_s", None)
+    results.pop("machine", None)
+    return results
+
+
+def test_sigkill_in_every_stage_then_resume_gives_the_uninterrupted_results(tmp_path, tmp_path_factory):
+    """Fault injection: SIGKILL (no cleanup, no atexit) shortly after each stage's marker appears, i.e. inside the
+    next stage (PPO, DAgger, refinement and evaluation are all cut mid-way), restarting the same command each time."""
+    reference = smoke_run("oscillator", tmp_path_factory)
+    run_dir = tmp_path / "run"
+    command = [sys.executable, "-m", "cocktail.main", "system=oscillator", "budget=smoke", f"hydra.run.dir={run_dir}"]
+    killed_in = []
+    for after in ("switch", "mix", "distill", "refine", "direct"):
+        proc = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        marker = run_dir / "stages" / f"{after}.json"
+        deadline = time.monotonic() + 300
+        while not marker.is_file() and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(0.3)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+            killed_in.append(after)
+        proc.wait()
+    assert len(killed_in) >= 4, killed_in  # the kills landed before the run could finish
+    final = cocktail("system=oscillator", "budget=smoke", f"hydra.run.dir={run_dir}")
+    assert final.returncode == 0, final.stderr[-3000:]
+    assert results_without_timings(run_dir / "results.json") == results_without_timings(reference / "results.json")
 
 
 def test_print_config():

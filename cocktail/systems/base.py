@@ -81,6 +81,12 @@ class ControlSystem(EnvBase):
         validate_system(cfg)
         super().__init__(batch_size=torch.Size([batch_size]), device=device)
         self.cfg = cfg
+        # k > 1: the batch is k equal blocks of rows that see the same disturbance (common random numbers: the
+        # evaluator simulates every attack setting of a controller in one batch, one block per setting)
+        self.noise_blocks = 1
+        # a generator of its own for the states of (partial) resets, so that how often a batch resets does not
+        # shift its disturbance sequence (the evaluation plants set it; None: the plant's generator)
+        self.reset_rng: torch.Generator | None = None
         # a plain dataclass: reading an OmegaConf node at every step costs more than the step itself
         self.reward_cfg = RewardConfig(**OmegaConf.to_container(reward)) if isinstance(reward, DictConfig) else (
             reward if reward is not None else RewardConfig())
@@ -148,8 +154,9 @@ class ControlSystem(EnvBase):
         return clip_box(u, self.u_low, self.u_high)
 
     def sample_disturbance(self, shape: torch.Size) -> torch.Tensor:
-        w = torch.rand((*shape, self.state_dim), generator=self.rng, device=self.device)
-        return (2 * w - 1) * self.disturbance
+        k = self.noise_blocks
+        w = torch.rand((shape[0] // k, *shape[1:], self.state_dim), generator=self.rng, device=self.device)
+        return (2 * w - 1).repeat(k, *[1] * (w.dim() - 1)) * self.disturbance
 
     def next_state(self, state: torch.Tensor, u: torch.Tensor, disturbance: torch.Tensor | None = None) -> torch.Tensor:
         """One step of the plant from true states and applied controls; differentiable."""
@@ -207,7 +214,7 @@ class ControlSystem(EnvBase):
                     f"initial states must have shape {(*self.batch_size, self.state_dim)}, got {tuple(state.shape)}"
                 )
         else:
-            state = sample_box(self.init_low, self.init_high, self.batch_size.numel(), self.rng)
+            state = sample_box(self.init_low, self.init_high, self.batch_size.numel(), self.reset_rng or self.rng)
         return TensorDict(
             {
                 KEYS.state: state,
