@@ -37,7 +37,13 @@ from cocktail.distill import (
 )
 from cocktail.evaluate import evaluate_methods, evaluation_set_record
 from cocktail.experts import build_experts
-from cocktail.experts.ddpg import expert_reward, save_expert, snapshot_score, train_card, train_ddpg
+from cocktail.experts.ddpg import (
+    expert_reward,
+    save_expert,
+    snapshot_score,
+    train_card,
+    train_ddpg,
+)
 from cocktail.export import export_controller
 from cocktail.io import (
     ArtefactError,

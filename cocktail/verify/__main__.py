@@ -5,6 +5,7 @@ alone; results go to ``verification.json`` and ``figures/`` in the Hydra run dir
 """
 
 import json
+import sys
 from pathlib import Path
 
 import hydra
@@ -12,8 +13,6 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
 from cocktail.config import register, validate
-import sys
-
 from cocktail.main import check_group_options, plain_errors
 from cocktail.verify.run import verify_controllers
 
