@@ -49,14 +49,20 @@ class RewardConfig:
 
 @dataclass
 class SystemConfig:
-    """A plant: ``s' = dynamics(s, clip(u, control), tau, **params) + w``.
+    """A plant: ``s' = dynamics(s, clip(u, control), tau, **params) + w``, or, for a continuous-time plant,
+    ``s' = flow of ds/dt = ode(s, u, **params) over tau + w`` (u held over the period; RK4 with ``substeps`` steps
+    in simulation, a sound enclosure of the exact flow in verification: ``cocktail/systems/ode.py``).
 
     ``w`` is uniform in ``[-disturbance, disturbance]`` (per state dimension),
     sampled fresh at every step.
     """
 
     name: str = MISSING
-    dynamics: str = MISSING  # dotted path to a function f(state, u, tau, **params)
+    # exactly one of: a discrete step f(state, u, tau, **params) -> next state, or an ODE right-hand side
+    # f(state, u, **params) -> ds/dt (dotted paths)
+    dynamics: Optional[str] = None
+    ode: Optional[str] = None
+    substeps: int = 10  # ode: integration substeps per control period
     state_names: list[str] = MISSING
     tau: float = MISSING
     horizon: int = MISSING  # T: trajectories are truncated after T steps
@@ -382,6 +388,9 @@ def validate_system(system: SystemConfig | DictConfig) -> None:
     """Refuse impossible plant settings, naming the key."""
     n = len(system.state_names)
     _require(n > 0, "system.state_names", "a plant needs at least one state")
+    _require((system.dynamics is None) != (system.ode is None), "system.dynamics",
+             "give exactly one of system.dynamics (a discrete step) and system.ode (a continuous-time right-hand side)")
+    _require(system.substeps > 0, "system.substeps", f"must be > 0, got {system.substeps}")
     _require(system.tau > 0, "system.tau", f"must be > 0, got {system.tau}")
     _require(system.horizon > 0, "system.horizon", f"must be > 0, got {system.horizon}")
     _validate_box(system.safe, "system.safe", n)

@@ -55,3 +55,9 @@ def singular_oscillator(s, u, tau):
     """A step whose Jacobian at the origin is infinite (sqrt of |s1|): LQR cannot linearise it."""
     s1, s2 = s.unbind(-1)
     return torch.stack((s1 + tau * s2, s2 + tau * (s1.abs().sqrt() + u[..., 0])), dim=-1)
+
+
+def vdp_rhs(s, u):
+    """The Van der Pol oscillator in continuous time (the shipped oscillator is its Euler step)."""
+    s1, s2 = s.unbind(-1)
+    return torch.stack((s2, (1 - s1**2) * s2 - s1 + u[..., 0]), dim=-1)

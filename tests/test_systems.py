@@ -159,3 +159,21 @@ def test_user_plant_from_own_config_dir(monkeypatch):
     assert abs(nxt["state"][0, 0].item() - (0.1 + 0.05 * 0.2)) < 1e-6
     assert abs(nxt["state"][:, 1] - (0.2 + 0.05 * alpha)).max() <= 0.01 + 1e-6
     sys.modules.pop("my_plants", None)
+
+
+def test_user_ode_plant_from_own_config_dir_simulates_and_verifies(monkeypatch, tmp_path):
+    from cocktail.experts import lqr_controller
+    from cocktail.verify.bounds import as_layers
+    from cocktail.verify.reach import reach
+
+    example = ROOT / "docs" / "examples" / "user_plant"
+    monkeypatch.syspath_prepend(str(example))
+    cfg = make_cfg("system=pendulum_ode", f"hydra.searchpath=[file://{example / 'conf'}]")
+    env = ControlSystem(cfg.system, batch_size=5, reward=cfg.reward, seed=0)
+    check_env_specs(env)
+    assert env.rhs is not None
+    lqr = lqr_controller(env, [], [])  # linearised through the RK4 step
+    lo, hi = torch.tensor([0.1, 0.1], dtype=torch.float64), torch.tensor([0.12, 0.12], dtype=torch.float64)
+    r = reach(as_layers(lqr), env, lo, hi, steps=20, max_splits=0, samples=1000)
+    assert r.verdict == "Safe"
+    sys.modules.pop("my_plants", None)

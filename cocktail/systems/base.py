@@ -8,6 +8,7 @@ perturbs ``"observation"`` only, so the plant always evolves from the true state
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Callable
 
 import torch
@@ -19,6 +20,7 @@ from torchrl.envs import EnvBase
 
 from cocktail.config import RewardConfig, SystemConfig, validate_system
 from cocktail.keys import KEYS
+from cocktail.systems.ode import flow_enclosure, rk4_step
 
 # A state beyond this magnitude is treated as a numerical blow-up (unsafe).
 OVERFLOW = 1e6
@@ -90,7 +92,11 @@ class ControlSystem(EnvBase):
         # a plain dataclass: reading an OmegaConf node at every step costs more than the step itself
         self.reward_cfg = RewardConfig(**OmegaConf.to_container(reward)) if isinstance(reward, DictConfig) else (
             reward if reward is not None else RewardConfig())
-        self.dynamics: Callable[..., torch.Tensor] = get_method(cfg.dynamics)
+        if cfg.ode is not None:  # continuous time: RK4 substeps simulate it, verification encloses the exact flow
+            self.rhs: Callable[..., torch.Tensor] | None = get_method(cfg.ode)
+            self.dynamics: Callable[..., torch.Tensor] = partial(rk4_step, self.rhs, substeps=int(cfg.substeps))
+        else:
+            self.rhs, self.dynamics = None, get_method(cfg.dynamics)
         self.params = {k: float(v) for k, v in cfg.params.items()}
         self.tau = float(cfg.tau)
         self.horizon = int(cfg.horizon)
@@ -162,6 +168,13 @@ class ControlSystem(EnvBase):
         """One step of the plant from true states and applied controls; differentiable."""
         nxt = self.dynamics(state, u, self.tau, **self.params)
         return nxt if disturbance is None else nxt + disturbance
+
+    def enclose_step(self, Z, u):
+        """An affine form containing every disturbance-free successor of the states of ``Z`` under the controls of
+        ``u`` (:mod:`cocktail.verify.affine`): the dynamics on affine forms, or, for an ODE, its flow enclosure."""
+        if self.rhs is None:
+            return self.dynamics(Z, u, self.tau, **self.params)
+        return flow_enclosure(self.rhs, Z, u, self.tau, int(self.cfg.substeps), **self.params)
 
     def linearize(self, state: torch.Tensor | None = None, u: torch.Tensor | None = None):
         """Jacobians ``(A, B)`` of the disturbance-free step at ``(state, u)`` (default: the origin)."""

@@ -49,7 +49,7 @@ def controller_enclosure(layers: list[nn.Module], Z: Affine, u_low: torch.Tensor
 
 def closed_loop_step(layers, plant: ControlSystem, Z: Affine, max_generators: int) -> Affine:
     u = controller_enclosure(layers, Z, *exact_bounds(plant)["control"])
-    nxt = plant.dynamics(Z, u, plant.tau, **plant.params)
+    nxt = plant.enclose_step(Z, u)
     nxt = Affine(nxt.c, nxt.G, nxt.r + plant.disturbance.double())
     return nxt.absorb_remainder().reduce(max_generators)
 
