@@ -199,15 +199,15 @@ class ControlSystem(EnvBase):
         state = tensordict[KEYS.state]
         u = self.clip_control(tensordict[KEYS.action])
         nxt = self.next_state(state, u, self.sample_disturbance(state.shape[:-1]))
-        finite = (nxt.isfinite() & (nxt.abs() < OVERFLOW)).all(-1, keepdim=True)
-        fallback = torch.nan_to_num(state, nan=0.0, posinf=OVERFLOW, neginf=-OVERFLOW)
-        nxt = torch.where(finite, nxt, fallback)
+        finite = (nxt.abs() < OVERFLOW).all(-1, keepdim=True)  # False for NaN and inf too
+        if not finite.all():  # rare: a diverged trajectory keeps its (finite) last state; it is unsafe from here
+            nxt = torch.where(finite, nxt, torch.nan_to_num(state, nan=0.0, posinf=OVERFLOW, neginf=-OVERFLOW))
         safe = finite & self.in_safe_set(nxt)
         step_count = tensordict[KEYS.step_count] + 1
         return TensorDict(
             {
                 KEYS.state: nxt,
-                KEYS.observation: nxt.clone(),
+                KEYS.observation: nxt,  # the true state; attacks perturb a copy (never in place)
                 KEYS.u: u,
                 KEYS.safe: safe,
                 KEYS.step_count: step_count,
