@@ -168,6 +168,7 @@ def test_verify_command_line_on_an_onnx_file(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     out = (tmp_path / "run" / "verification.json").read_text()
     assert '"verdict"' in out and '"steps": 5' in out
+    assert "  reach: verdict " in proc.stdout and f"written: {tmp_path / 'run' / 'verification.json'}" in proc.stdout
 
 
 def test_an_op_the_verifier_cannot_enclose_is_reported_not_raised(tmp_path):

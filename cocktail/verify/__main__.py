@@ -4,7 +4,6 @@ The same Hydra config as ``cocktail.main`` (so a user plant and its YAML work he
 alone; results go to ``verification.json`` and ``figures/`` in the Hydra run dir.
 """
 
-import json
 import sys
 from pathlib import Path
 
@@ -26,8 +25,17 @@ def main(cfg: DictConfig) -> None:
         run_dir = Path(HydraConfig.get().runtime.output_dir)
         out = verify_controllers(cfg, run_dir)
     for name, result in out["controllers"].items():
-        print(f"{name}:\n{json.dumps(result, indent=2)}")
-    print(f"written: {run_dir / 'verification.json'}")
+        print(f"{name}:")
+        for verifier, figures in result.items():
+            print(f"  {verifier}: {summary(figures)}")
+    print(f"written: {run_dir / 'verification.json'} (every figure; the sets and counterexamples beside it)")
+
+
+def summary(figures: dict) -> str:
+    """The scalar figures of one verifier's result, on one line."""
+    def fmt(v):
+        return f"{v:.4g}" if isinstance(v, float) else str(v)
+    return ", ".join(f"{k} {fmt(v)}" for k, v in figures.items() if isinstance(v, (str, int, float, bool)))
 
 
 if __name__ == "__main__":
