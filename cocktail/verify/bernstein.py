@@ -93,14 +93,15 @@ def approximate(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor, deg
     start = time.perf_counter()
     points = grid_points or 2 * degree + 1
     boxes_lo, boxes_hi = lo.double().unsqueeze(0), hi.double().unsqueeze(0)
+    eps = error_bounds(layers, boxes_lo, boxes_hi, degree, points)
     n = lo.numel()
     while True:
-        eps = error_bounds(layers, boxes_lo, boxes_hi, degree, points)
         bad = eps > target
         if not bad.any() or len(boxes_lo) + int(bad.sum()) * (2**n - 1) > max_partitions:
             break
-        # bisect the failing boxes along every dimension at once (2^n children each)
+        # bisect the failing boxes along every dimension at once (2^n children each); only the children are bounded
         split_lo, split_hi = _bisect_all(boxes_lo[bad], boxes_hi[bad])
+        eps = torch.cat([eps[~bad], error_bounds(layers, split_lo, split_hi, degree, points)])
         boxes_lo, boxes_hi = torch.cat([boxes_lo[~bad], split_lo]), torch.cat([boxes_hi[~bad], split_hi])
     worst = eps.max().item()
     return BernsteinResult(worst, degree, len(boxes_lo), time.perf_counter() - start, target, worst <= target)
