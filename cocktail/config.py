@@ -388,9 +388,11 @@ def validate_system(system: SystemConfig | DictConfig) -> None:
     """Refuse impossible plant settings, naming the key."""
     n = len(system.state_names)
     _require(n > 0, "system.state_names", "a plant needs at least one state")
-    _require((system.dynamics is None) != (system.ode is None), "system.dynamics",
+    # getattr: a plain dict config (no schema) may leave the optional keys out
+    ode, substeps = getattr(system, "ode", None), getattr(system, "substeps", 10)
+    _require((getattr(system, "dynamics", None) is None) != (ode is None), "system.dynamics",
              "give exactly one of system.dynamics (a discrete step) and system.ode (a continuous-time right-hand side)")
-    _require(system.substeps > 0, "system.substeps", f"must be > 0, got {system.substeps}")
+    _require(substeps > 0, "system.substeps", f"must be > 0, got {substeps}")
     _require(system.tau > 0, "system.tau", f"must be > 0, got {system.tau}")
     _require(system.horizon > 0, "system.horizon", f"must be > 0, got {system.horizon}")
     _validate_box(system.safe, "system.safe", n)

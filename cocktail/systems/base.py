@@ -92,9 +92,10 @@ class ControlSystem(EnvBase):
         # a plain dataclass: reading an OmegaConf node at every step costs more than the step itself
         self.reward_cfg = RewardConfig(**OmegaConf.to_container(reward)) if isinstance(reward, DictConfig) else (
             reward if reward is not None else RewardConfig())
-        if cfg.ode is not None:  # continuous time: RK4 substeps simulate it, verification encloses the exact flow
+        self.substeps = int(getattr(cfg, "substeps", 10))
+        if getattr(cfg, "ode", None) is not None:  # continuous time: RK4 simulates it, verification encloses the flow
             self.rhs: Callable[..., torch.Tensor] | None = get_method(cfg.ode)
-            self.dynamics: Callable[..., torch.Tensor] = partial(rk4_step, self.rhs, substeps=int(cfg.substeps))
+            self.dynamics: Callable[..., torch.Tensor] = partial(rk4_step, self.rhs, substeps=self.substeps)
         else:
             self.rhs, self.dynamics = None, get_method(cfg.dynamics)
         self.params = {k: float(v) for k, v in cfg.params.items()}
@@ -174,7 +175,7 @@ class ControlSystem(EnvBase):
         ``u`` (:mod:`cocktail.verify.affine`): the dynamics on affine forms, or, for an ODE, its flow enclosure."""
         if self.rhs is None:
             return self.dynamics(Z, u, self.tau, **self.params)
-        return flow_enclosure(self.rhs, Z, u, self.tau, int(self.cfg.substeps), **self.params)
+        return flow_enclosure(self.rhs, Z, u, self.tau, self.substeps, **self.params)
 
     def linearize(self, state: torch.Tensor | None = None, u: torch.Tensor | None = None):
         """Jacobians ``(A, B)`` of the disturbance-free step at ``(state, u)`` (default: the origin)."""
