@@ -35,6 +35,7 @@ def test_slurm_launcher_config_composes():
 def tiny(run_dir, *extra):
     cfg = make_cfg("system=oscillator", "budget=smoke", "eval.num_initial_states=40", "attack=[fgsm]",
                    "attack.fgsm.eps=[0.1]", "distill.steps=100", "mix.total_frames=3200", "switch.total_frames=3200",
+                   "verifier=none",  # results.json does not depend on verification
                    *extra)
     run(cfg, run_dir)
     return json.loads((run_dir / "results.json").read_text())
