@@ -162,8 +162,8 @@ class ControlSystem(EnvBase):
 
     def sample_disturbance(self, shape: torch.Size) -> torch.Tensor:
         k = self.noise_blocks
-        w = torch.rand((shape[0] // k, *shape[1:], self.state_dim), generator=self.rng, device=self.device)
-        return (2 * w - 1).repeat(k, *[1] * (w.dim() - 1)) * self.disturbance
+        w = 2 * torch.rand((shape[0] // k, *shape[1:], self.state_dim), generator=self.rng, device=self.device) - 1
+        return (w if k == 1 else w.repeat(k, *[1] * (w.dim() - 1))) * self.disturbance
 
     def next_state(self, state: torch.Tensor, u: torch.Tensor, disturbance: torch.Tensor | None = None) -> torch.Tensor:
         """One step of the plant from true states and applied controls; differentiable."""
