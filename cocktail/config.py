@@ -389,7 +389,7 @@ def validate_system(system: SystemConfig | DictConfig) -> None:
     n = len(system.state_names)
     _require(n > 0, "system.state_names", "a plant needs at least one state")
     # getattr: a plain dict config (no schema) may leave the optional keys out
-    ode, substeps = getattr(system, "ode", None), getattr(system, "substeps", 10)
+    ode, substeps = getattr(system, "ode", None), getattr(system, "substeps", SystemConfig.substeps)
     _require((getattr(system, "dynamics", None) is None) != (ode is None), "system.dynamics",
              "give exactly one of system.dynamics (a discrete step) and system.ode (a continuous-time right-hand side)")
     _require(substeps > 0, "system.substeps", f"must be > 0, got {substeps}")

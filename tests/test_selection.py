@@ -1,5 +1,7 @@
 """Model selection never sees the reported evaluation states: only the evaluate and report stages read them."""
 
+import json
+
 import pytest
 from conftest import make_cfg
 
@@ -47,3 +49,12 @@ def test_the_same_seed_for_both_sets_is_refused(tmp_path):
 
     with pytest.raises(ConfigError, match="eval.validation_seed"):
         run(make_cfg("stage=plant", "eval.validation_seed=12345"), tmp_path)
+
+
+def test_expert_snapshot_selection_never_touches_the_evaluation_states(tmp_path, monkeypatch):
+    forbid_evaluation_states(monkeypatch)
+    tiny = [f"expert.paper_b.train.{k}={v}" for k, v in
+            (("total_frames", 2048), ("init_random_frames", 1024), ("frames_per_batch", 256), ("updates_per_batch", 2))]
+    run(make_cfg("system=oscillator", "budget=smoke", "stage=experts", "expert=[paper_b]", *tiny), tmp_path)
+    card = json.loads((tmp_path / "experts" / "paper_b.json").read_text())
+    assert card["training"]["scored_snapshots"]  # the snapshots were scored (on the validation states)

@@ -92,7 +92,7 @@ class ControlSystem(EnvBase):
         # a plain dataclass: reading an OmegaConf node at every step costs more than the step itself
         self.reward_cfg = RewardConfig(**OmegaConf.to_container(reward)) if isinstance(reward, DictConfig) else (
             reward if reward is not None else RewardConfig())
-        self.substeps = int(getattr(cfg, "substeps", 10))
+        self.substeps = int(getattr(cfg, "substeps", SystemConfig.substeps))
         if getattr(cfg, "ode", None) is not None:  # continuous time: RK4 simulates it, verification encloses the flow
             self.rhs: Callable[..., torch.Tensor] | None = get_method(cfg.ode)
             self.dynamics: Callable[..., torch.Tensor] = partial(rk4_step, self.rhs, substeps=self.substeps)
