@@ -372,3 +372,23 @@ def test_a_plant_needs_exactly_one_of_dynamics_and_ode():
         validate(make_cfg("system=oscillator", "system.ode=conftest.vdp_rhs"))
     with pytest.raises(ConfigError, match="exactly one of system.dynamics"):
         validate(make_cfg("system=oscillator", "system.dynamics=null"))
+
+
+@pytest.mark.parametrize("number", [1, 2, 3, 4, 5, 6])
+def test_the_reachnn_benchmark_plants_enclose_their_exact_flow(number):
+    """The ReachNN benchmarks' plants (benchmarks/reachnn_benchmarks.py), on their own initial boxes and a control interval: the exact
+    successors of 10,000 sampled (state, control) pairs lie in the flow enclosure."""
+    from cocktail.systems.reachnn import BENCHMARKS
+
+    b = BENCHMARKS[number - 1]
+    plant = b.plant()
+    lo, hi = (torch.tensor(v, dtype=torch.float64)[None] for v in (b.init_low, b.init_high))
+    n = lo.shape[-1]
+    u = Affine(torch.tensor([[0.2]], dtype=torch.float64), torch.zeros(1, 1, n, dtype=torch.float64),
+               torch.tensor([[0.5]], dtype=torch.float64))  # u in [-0.3, 0.7]
+    out_lo, out_hi = plant.enclose_step(Affine.from_box(lo, hi), u).box()
+    g = torch.Generator().manual_seed(number)
+    s = lo + (hi - lo) * torch.rand(10_000, n, generator=g, dtype=torch.float64)
+    us = -0.3 + torch.rand(10_000, 1, generator=g, dtype=torch.float64)
+    nxt = exact_flow(plant, s, us, plant.tau)
+    assert (nxt >= out_lo).all() and (nxt <= out_hi).all()

@@ -160,6 +160,13 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
     ``target``, meet it)? Initial sub-boxes for which either part is unproved are split, up to ``max_splits`` times.
     """
     start = time.perf_counter()
+    # falsify first: a simulated trajectory that leaves X or misses the target settles the verdict (Unsafe), and the
+    # sets are then computed once, for the record, without splitting
+    sims = sample_trajectories(layers, plant, lo, hi, steps, samples, seed)
+    safe_lo, safe_hi = exact_bounds(plant)["safe"]
+    left = ~((sims >= safe_lo) & (sims <= safe_hi)).all(-1).all(-1)  # [N]
+    missed = ~target.met(sims) & ~left if target is not None else torch.zeros_like(left)
+    falsified = bool((left | missed).any())
     todo_lo, todo_hi = lo.double().unsqueeze(0), hi.double().unsqueeze(0)
     done_boxes: list[list[tuple]] = []
     safe = True
@@ -170,21 +177,19 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
         done_boxes.append([(b_lo[ok], b_hi[ok]) for b_lo, b_hi in boxes])
         if ok.all():
             break
-        if depth == max_splits:
+        if depth == max_splits or falsified:
             done_boxes.append([(b_lo[~ok], b_hi[~ok]) for b_lo, b_hi in boxes])
             safe = False
             break
         todo_lo, todo_hi = _split(todo_lo[~ok], todo_hi[~ok])
     merged = [(torch.cat([d[t][0] for d in done_boxes]), torch.cat([d[t][1] for d in done_boxes]))
               for t in range(steps + 1)]
-    sims = sample_trajectories(layers, plant, lo, hi, steps, samples, seed)
+    if safe and falsified:  # a sound enclosure cannot be proved and falsified at once
+        raise RuntimeError("reach: a set proved safe contains a simulated trajectory that violates the property")
     verdict, counterexample, violation = "Safe", None, None
     if not safe:
-        safe_lo, safe_hi = exact_bounds(plant)["safe"]
-        left = ~((sims >= safe_lo) & (sims <= safe_hi)).all(-1).all(-1)  # [N]
-        missed = ~target.met(sims) & ~left if target is not None else torch.zeros_like(left)
-        verdict = "Unsafe" if (left | missed).any() else "Unknown"
-        if verdict == "Unsafe":
+        verdict = "Unsafe" if falsified else "Unknown"
+        if falsified:
             i = int((left | missed).nonzero()[0])
             counterexample, violation = sims[i], "leaves X" if left[i] else "misses the target"
     result = ReachResult(verdict, steps, merged, sum(len(d[0][0]) for d in done_boxes), time.perf_counter() - start,
