@@ -3,7 +3,9 @@
     python benchmarks/bench_plant.py            # writes benchmarks/results/plant.json and prints a table
 
 Both loops apply the same controller (a fixed linear feedback), clip to U, step the same dynamics function and
-draw the same disturbance; the env path adds TorchRL's tensordict plumbing (specs, done handling, step_mdp).
+draw the same disturbance; the env path adds TorchRL's tensordict plumbing (specs, done handling, step_mdp). The
+controller fails most trajectories, so the training plant (leaving X terminates) resets at almost every step; the
+evaluation plant (``terminate=False``) never resets, like the plain loop.
 """
 
 from __future__ import annotations
@@ -26,11 +28,11 @@ from cocktail.systems import ControlSystem, sample_box
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def plant(system: str, batch: int) -> ControlSystem:
+def plant(system: str, batch: int, terminate: bool = True) -> ControlSystem:
     register()
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose(config_name="config", overrides=[f"system={system}"])
-    return ControlSystem(cfg.system, batch_size=batch, reward=cfg.reward, seed=0)
+    return ControlSystem(cfg.system, batch_size=batch, reward=cfg.reward, seed=0, terminate=terminate)
 
 
 def torchrl_rollout(env: ControlSystem, controller, s0: torch.Tensor, steps: int) -> float:
@@ -58,17 +60,23 @@ def main(repeats: int = 5) -> None:
     rows = []
     for system in ("oscillator", "threed", "cartpole"):
         for batch in (500, 4096):
-            env = plant(system, batch)
+            env, evaluation = plant(system, batch), plant(system, batch, terminate=False)
             s0 = sample_box(env.init_low, env.init_high * 0.1, batch, torch.Generator().manual_seed(0))
             controller = LinearController(torch.ones(1, env.state_dim))
             steps = env.horizon
-            t_env = min(torchrl_rollout(env, controller, s0, steps) for _ in range(repeats))
-            t_plain = min(plain_loop(env, controller, s0, steps) for _ in range(repeats))
+            # interleaved, best of `repeats`: the machine's speed drifts between runs a minute apart
+            t_env, t_eval, t_plain = (min(ts) for ts in zip(*[
+                (torchrl_rollout(env, controller, s0, steps), torchrl_rollout(evaluation, controller, s0, steps),
+                 plain_loop(env, controller, s0, steps)) for _ in range(repeats)]))
             rows.append({"system": system, "batch": batch, "steps": steps,
                          "torchrl_transitions_per_s": batch * steps / t_env,
-                         "plain_transitions_per_s": batch * steps / t_plain, "ratio_time": t_env / t_plain})
+                         "evaluation_transitions_per_s": batch * steps / t_eval,
+                         "plain_transitions_per_s": batch * steps / t_plain, "ratio_time": t_env / t_plain,
+                         "ratio_time_evaluation": t_eval / t_plain})
             print(f"{system:10s} B={batch:5d}  torchrl {rows[-1]['torchrl_transitions_per_s']:>12,.0f}/s  "
-                  f"plain {rows[-1]['plain_transitions_per_s']:>12,.0f}/s  time ratio {rows[-1]['ratio_time']:.2f}")
+                  f"(evaluation plant {rows[-1]['evaluation_transitions_per_s']:>12,.0f}/s)  "
+                  f"plain {rows[-1]['plain_transitions_per_s']:>12,.0f}/s  time ratio {rows[-1]['ratio_time']:.2f} "
+                  f"(evaluation {rows[-1]['ratio_time_evaluation']:.2f})")
     out = ROOT / "benchmarks" / "results" / "plant.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"rows": rows, "machine": machine(), "command": " ".join(sys.argv)}, indent=2) + "\n")

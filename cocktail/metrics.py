@@ -87,14 +87,12 @@ class Scorer:
         times (``[k * B]``, block-major), every block seeing the same disturbance."""
         plant = self._plant(blocks)
         plant.set_seed(self.seed)
-        plant.reset_rng.manual_seed(self.seed)
         return trajectory_metrics(simulate(plant, as_policy(controller), self.states.repeat(blocks, 1)))
 
     def _plant(self, blocks: int) -> ControlSystem:
         if blocks not in self._block_plants:
-            plant = make_plant(self.system, self.reward, batch_size=blocks * len(self.states), seed=self.seed)
-            plant.noise_blocks, plant.reset_rng = blocks, torch.Generator()
-            self._block_plants[blocks] = plant
+            self._block_plants[blocks] = make_plant(self.system, self.reward, batch_size=blocks * len(self.states),
+                                                    seed=self.seed, noise_blocks=blocks, terminate=False)
         return self._block_plants[blocks]
 
     def summary(self, per_traj: dict[str, torch.Tensor]) -> dict:

@@ -13,8 +13,8 @@ from cocktail.keys import KEYS
 def simulate(env: EnvBase, policy, initial_states: torch.Tensor, steps: int | None = None) -> TensorDictBase:
     """Roll ``policy`` out for the plant's horizon from ``initial_states``; returns ``[B, T]`` data.
 
-    Trajectories that leave X are reset by the rollout and run on; :func:`trajectory_metrics`
-    masks everything after a trajectory's first ``done``.
+    Trajectories that leave X run on (an evaluation plant, ``terminate=False``) or are reset by the rollout;
+    either way :func:`trajectory_metrics` masks everything after a trajectory's first unsafe or ``done`` step.
     """
     base = env.base_env if hasattr(env, "base_env") else env
     steps = base.horizon if steps is None else steps
@@ -24,9 +24,10 @@ def simulate(env: EnvBase, policy, initial_states: torch.Tensor, steps: int | No
 
 
 def alive_mask(traj: TensorDictBase) -> torch.Tensor:
-    """``[B, T]``: True up to and including each trajectory's first ``done`` (later steps belong to a reset)."""
-    done = traj["next", "done"][..., 0]
-    return torch.cumprod(torch.cat([torch.ones_like(done[:, :1]), ~done[:, :-1]], dim=1), dim=1).bool()
+    """``[B, T]``: True up to and including each trajectory's first unsafe or ``done`` step (later steps run on
+    outside X, or belong to a reset)."""
+    ended = traj["next", "done"][..., 0] | ~traj["next", KEYS.safe][..., 0]
+    return torch.cumprod(torch.cat([torch.ones_like(ended[:, :1]), ~ended[:, :-1]], dim=1), dim=1).bool()
 
 
 def trajectory_metrics(traj: TensorDictBase) -> dict[str, torch.Tensor]:

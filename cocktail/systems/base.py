@@ -49,7 +49,8 @@ class ControlSystem(EnvBase):
     Keys: ``action`` (the control u, any real value; the plant clips it to U),
     ``state`` (true state), ``observation`` (the state as a controller sees it),
     ``u`` (the applied, clipped control), ``safe`` (the state is inside X),
-    ``step_count``. Leaving X terminates a trajectory; reaching ``horizon``
+    ``step_count``. Leaving X terminates a trajectory (unless ``terminate=False``,
+    as in evaluation: it then runs on, flagged unsafe); reaching ``horizon``
     truncates it. A non-finite or overflowing state counts as unsafe and is
     replaced by the previous state, so one blow-up never poisons a batch.
 
@@ -79,16 +80,20 @@ class ControlSystem(EnvBase):
         reward: RewardConfig | None = None,
         seed: int | None = 0,
         device: str | torch.device = "cpu",
+        noise_blocks: int = 1,
+        terminate: bool = True,
     ):
         validate_system(cfg)
         super().__init__(batch_size=torch.Size([batch_size]), device=device)
         self.cfg = cfg
         # k > 1: the batch is k equal blocks of rows that see the same disturbance (common random numbers: the
         # evaluator simulates every attack setting of a controller in one batch, one block per setting)
-        self.noise_blocks = 1
-        # a generator of its own for the states of (partial) resets, so that how often a batch resets does not
-        # shift its disturbance sequence (the evaluation plants set it; None: the plant's generator)
-        self.reset_rng: torch.Generator | None = None
+        if noise_blocks < 1 or batch_size % noise_blocks:
+            raise ValueError(f"noise_blocks={noise_blocks} must be >= 1 and divide the batch size {batch_size}")
+        self.noise_blocks = int(noise_blocks)
+        # False (evaluation plants): leaving X does not end the episode, so a rollout never resets mid-way (resets
+        # were half of its cost); ``safe`` still records every step and the metrics stop at the first unsafe one
+        self.terminate = bool(terminate)
         # a plain dataclass: reading an OmegaConf node at every step costs more than the step itself
         self.reward_cfg = RewardConfig(**OmegaConf.to_container(reward)) if isinstance(reward, DictConfig) else (
             reward if reward is not None else RewardConfig())
@@ -205,6 +210,8 @@ class ControlSystem(EnvBase):
             nxt = torch.where(finite, nxt, torch.nan_to_num(state, nan=0.0, posinf=OVERFLOW, neginf=-OVERFLOW))
         safe = finite & self.in_safe_set(nxt)
         step_count = tensordict[KEYS.step_count] + 1
+        terminated = ~safe if self.terminate else torch.zeros_like(safe)
+        truncated = ~terminated & (step_count >= self.horizon)
         return TensorDict(
             {
                 KEYS.state: nxt,
@@ -213,9 +220,9 @@ class ControlSystem(EnvBase):
                 KEYS.safe: safe,
                 KEYS.step_count: step_count,
                 "reward": self.reward_fn(nxt, u, safe),
-                "terminated": ~safe,
-                "truncated": safe & (step_count >= self.horizon),
-                "done": ~safe | (step_count >= self.horizon),
+                "terminated": terminated,
+                "truncated": truncated,
+                "done": terminated | truncated,
             },
             batch_size=tensordict.batch_size,
         )
@@ -228,7 +235,7 @@ class ControlSystem(EnvBase):
                     f"initial states must have shape {(*self.batch_size, self.state_dim)}, got {tuple(state.shape)}"
                 )
         else:
-            state = sample_box(self.init_low, self.init_high, self.batch_size.numel(), self.reset_rng or self.rng)
+            state = sample_box(self.init_low, self.init_high, self.batch_size.numel(), self.rng)
         return TensorDict(
             {
                 KEYS.state: state,
@@ -249,6 +256,8 @@ class ControlSystem(EnvBase):
 
 
 def make_plant(system: SystemConfig, reward: RewardConfig | None = None, batch_size: int = 1,
-               seed: int | None = 0) -> ControlSystem:
-    """The one way to build a plant: ``system`` (``cfg.system``), ``reward`` (``cfg.reward``), a batch, a seed."""
-    return ControlSystem(system, batch_size=batch_size, reward=reward, seed=seed)
+               seed: int | None = 0, noise_blocks: int = 1, terminate: bool = True) -> ControlSystem:
+    """The one way to build a plant: ``system`` (``cfg.system``), ``reward`` (``cfg.reward``), a batch, a seed;
+    evaluation plants add ``noise_blocks`` and ``terminate=False`` (see :class:`ControlSystem`)."""
+    return ControlSystem(system, batch_size=batch_size, reward=reward, seed=seed, noise_blocks=noise_blocks,
+                         terminate=terminate)
