@@ -357,6 +357,9 @@ class Config:
     stage: Stage = Stage.all
     seed: int = 0
     num_threads: int = 1
+    # stage=all: A_S and the direct baseline in a second process, alongside mix -> distill -> refine (Linux, 2+ cores;
+    # the same results: cocktail/lanes.py). Sweeps that already run one job per core can set it false
+    parallel: bool = True
     fresh: bool = False  # stage=all into an existing run dir: discard its finished stages instead of resuming
 
 

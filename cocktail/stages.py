@@ -26,7 +26,7 @@ from cocktail.closed_loop import (
     check_differentiable,
     train_closed_loop,
 )
-from cocktail.config import ZOO, ConfigError, Stage, to_container, validate
+from cocktail.config import ZOO, ConfigError, Stage, register, to_container, validate
 from cocktail.distill import (
     collect_teacher_data,
     dagger,
@@ -53,6 +53,8 @@ from cocktail.io import (
     save_json,
     save_torch,
 )
+from cocktail.lanes import SideLane
+from cocktail.lanes import available as lanes_available
 from cocktail.lipschitz import controller_spectral_product
 from cocktail.machine import machine
 from cocktail.methods import METHODS, artefact, load_methods
@@ -88,7 +90,15 @@ class Context:
     run_dir: Path
     logger: TensorboardLogger | None = None
     resume: bool = False
+    lane: SideLane | None = None  # the stages running in a second process (parallel=true), if any
     _scorers: dict = field(default_factory=dict)
+
+    def wait_for(self, *stages: Stage) -> None:
+        """Block until the artefacts of ``stages`` are there, for those the side lane makes (the others already are:
+        they ran before, in this process)."""
+        for stage in stages:
+            if self.lane is not None and stage in self.lane:
+                self.lane.wait_for(stage)
 
     def plant(self, batch_size: int = 1, seed: int | None = None, reward=None) -> ControlSystem:
         cfg = self.cfg
@@ -187,32 +197,32 @@ def _mixing(ctx: Context, mode: str, init_weights: list[float] | None = None) ->
     return stats
 
 
-def special_cases(ctx: Context) -> dict[str, tuple[nn.Module, Path | None]]:
-    """The policies A_W contains as special cases: each expert alone (one-hot weights) and A_S, if trained."""
-    train, plant, names = ctx.cfg.mix, ctx.plant(), list(ctx.experts)
-    cases = {}
-    for i, name in enumerate(names):
-        net = single_expert_policy(i, plant.state_dim, len(names), train)
-        cases[f"expert:{name}"] = (MixedController(net, ctx.experts, "weights", train.bound, plant.u_low,
-                                                   plant.u_high).eval(), None)
-    if artefact(ctx.run_dir, "A_S").is_file():
-        cases["A_S"] = (load_policy(artefact(ctx.run_dir, "A_S"), ctx.experts, plant), artefact(ctx.run_dir, "A_S"))
-    return cases
+def _single_expert(ctx: Context, i: int) -> MixedController:
+    """Expert i alone as a mixing policy (one-hot weights): a special case of A_W."""
+    train, plant = ctx.cfg.mix, ctx.plant()
+    net = single_expert_policy(i, plant.state_dim, len(ctx.experts), train)
+    return MixedController(net, ctx.experts, "weights", train.bound, plant.u_low, plant.u_high).eval()
 
 
 def stage_mix(ctx: Context) -> dict:
     """Learn A_W with PPO into ``run_dir/mix`` (with ``mix.warm_start``, from the best single expert) and keep the
-    best on validation among the PPO iterates and the special cases (single experts, A_S)."""
+    best on validation among the PPO iterates and the special cases: each expert alone and A_S (which the side lane
+    may still be training while PPO runs: it is waited for only here, at the selection)."""
     train, out = ctx.cfg.mix, ctx.run_dir / "mix"
-    cases = special_cases(ctx)
+    cases: dict[str, tuple[nn.Module, Path | None]] = {  # name -> (policy, the file it comes from)
+        f"expert:{name}": (_single_expert(ctx, i), None) for i, name in enumerate(ctx.experts)}
     candidates = {name: ctx.validation(policy) for name, (policy, _) in cases.items()}
     init_weights = None
     if train.warm_start:
-        singles = [n for n in candidates if n.startswith("expert:")]
-        best_single = _best(candidates, singles)
-        init_weights = [1.0 if n == best_single else 0.0 for n in singles]
+        best_single = _best(candidates, list(candidates))
+        init_weights = [1.0 if n == best_single else 0.0 for n in candidates]
         log.info("mix: warm start from %s (%s)", best_single, _fmt(candidates[best_single]))
     stats = _mixing(ctx, "weights", init_weights)
+    ctx.wait_for(Stage.switch)
+    if artefact(ctx.run_dir, "A_S").is_file():
+        path = artefact(ctx.run_dir, "A_S")
+        cases["A_S"] = (load_policy(path, ctx.experts, ctx.plant()), path)
+        candidates["A_S"] = ctx.validation(cases["A_S"][0])
     candidates["ppo"] = stats["best"]
     winner = _best(candidates, list(candidates))
     if winner != "ppo":  # a special case is better on validation: it is A_W
@@ -376,6 +386,7 @@ def selections(run_dir: Path) -> dict[str, str]:
 
 def stage_evaluate(ctx: Context) -> dict:
     """Every method, clean and under every attack, into ``results.json``; every controller exported."""
+    ctx.wait_for(*SIDE_LANE)
     cfg, scorer = ctx.cfg, ctx.evaluation
     save_torch(evaluation_set_record(scorer.states, cfg.eval), ctx.run_dir / "evaluation_states.pt")
     methods = load_methods(ctx.experts, ctx.plant(), ctx.run_dir)
@@ -438,6 +449,11 @@ STAGES: dict[Stage, Callable[[Context], dict]] = {
 }
 
 
+# the stages that need nothing the chain mix -> distill -> refine makes: with parallel=true they run in a second
+# process (cocktail/lanes.py); mix waits for A_S at its selection, evaluate for both
+SIDE_LANE = (Stage.switch, Stage.direct)
+
+
 def pipeline(cfg: DictConfig) -> list[Stage]:
     stages = [Stage.plant] + ([Stage.experts] if cfg.experts.retrain else [])
     # A_S first: it is one of the special cases A_W is selected against
@@ -453,9 +469,9 @@ def _flat(tree, prefix: str = "") -> dict:
 
 
 def fingerprint(cfg: DictConfig) -> dict:
-    """The settings a run dir's artefacts depend on: the whole config but the stage, threads, the restart flag and
-    whether the experts stage is part of the pipeline."""
-    ignored = ("stage", "num_threads", "fresh", "experts.retrain", "experts.install_dir")
+    """The settings a run dir's artefacts depend on: the whole config but the stage, threads, the second process,
+    the restart flag and whether the experts stage is part of the pipeline."""
+    ignored = ("stage", "num_threads", "parallel", "fresh", "experts.retrain", "experts.install_dir")
     return {k.rstrip("."): v for k, v in _flat(to_container(cfg)).items()
             if not k.rstrip(".").startswith(ignored)}
 
@@ -492,16 +508,50 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)),
                   resume=requested is Stage.all and not cfg.fresh)
     stages = pipeline(cfg) if requested is Stage.all else [requested]
+    side = [s for s in stages if s in SIDE_LANE and not _marker(run_dir, s).is_file()]
+    if not (requested is Stage.all and cfg.parallel and lanes_available() and side):
+        side = []
+    try:
+        out = run_stages(ctx, stages, reuse=requested is Stage.all, side=side)
+    finally:
+        if ctx.lane is not None:
+            ctx.lane.close()
+    if (run_dir / "results.json").is_file() and Stage.evaluate.value in out:
+        print(markdown(load_json(run_dir / "results.json"), tables=("I", "II")))
+    return out
+
+
+def _marker(run_dir: Path, stage: Stage) -> Path:
+    return run_dir / "stages" / f"{stage.value}.json"
+
+
+def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage] = ()) -> dict:
+    """Run ``stages`` in order, each leaving its marker; ``reuse``: a stage whose marker is there is skipped. The
+    ``side`` stages go to a second process, started where the first of them would run (after the experts)."""
     out = {}
     for stage in stages:
-        marker = run_dir / "stages" / f"{stage.value}.json"
-        if requested is Stage.all and marker.is_file():
+        if stage in side:
+            if ctx.lane is None:
+                ctx.lane = SideLane(side_lane, ctx.cfg, ctx.run_dir, list(side))
+            continue
+        marker = _marker(ctx.run_dir, stage)
+        if reuse and marker.is_file():
             out[stage.value] = load_json(marker)
             log.info("%s: finished in an earlier run, reused (%s)", stage.value, marker)
             continue
         # inside stage=all a stage resumes its own partial work (checkpoints); a stage named explicitly starts afresh
         out[stage.value] = STAGES[stage](ctx)
         save_json(out[stage.value], marker)
-    if (run_dir / "results.json").is_file() and Stage.evaluate.value in out:
-        print(markdown(load_json(run_dir / "results.json"), tables=("I", "II")))
+    for stage in side:
+        ctx.wait_for(stage)
+        out[stage.value] = load_json(_marker(ctx.run_dir, stage))
     return out
+
+
+def side_lane(cfg: DictConfig, run_dir: Path, stages: list[Stage]) -> None:
+    """The side lane's process (:mod:`cocktail.lanes`): its own context, the same stages and markers."""
+    register()  # the config's resolvers (``${cocktail.zoo:}``), which a new process has not registered yet
+    torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)
+    ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)), resume=not cfg.fresh)
+    run_stages(ctx, stages, reuse=True)

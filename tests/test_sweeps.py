@@ -42,7 +42,10 @@ def tiny(run_dir, *extra):
 
 
 def test_same_config_and_seed_give_the_same_results(tmp_path):
-    a, b = tiny(tmp_path / "a"), tiny(tmp_path / "b")
+    """Also with A_S and direct in a second process (parallel=true, the default) against one process."""
+    a, b = tiny(tmp_path / "a"), tiny(tmp_path / "b", "parallel=false")
+    lane_log = (tmp_path / "a" / "main.log").read_text()  # the side lane's own lines
+    assert "(side lane) switch:" in lane_log and "(side lane) direct:" in lane_log
     for r in (a, b):
         r.pop("wall_time_s")
         r.pop("machine")
