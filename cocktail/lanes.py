@@ -1,11 +1,12 @@
-"""A second process for the pipeline's independent stages (``parallel=true``): the run uses both cores.
+"""A second process for independent work (``parallel=true``), so that one run uses both cores.
 
-A_S (``switch``) and the ``direct`` baseline need nothing the chain ``mix -> distill -> refine`` makes, so they run
-in a side lane while the main process runs the chain; the main process waits for them only where it needs them
-(A_S when A_W is selected, ``direct`` before ``evaluate``). Every stage seeds its own randomness, so the results are
-those of the one-process pipeline (``tests/test_sweeps.py`` compares them).
+The pipeline (:func:`cocktail.stages.run`) gives it two jobs. A_S (``switch``) and the ``direct`` baseline need
+nothing the chain ``mix -> distill -> refine`` makes, so they run beside the chain; the main process waits for them
+only where it needs them (A_S when A_W is selected, ``direct`` before ``evaluate``). Then ``evaluate`` splits the
+methods between the two processes. Every stage and every method's evaluation seeds its own randomness, so the results
+are those of one process (``tests/test_sweeps.py`` compares them).
 
-The lane writes its stages' markers and artefacts into the run dir like the main process, and logs to the run's
+The lane writes its markers and artefacts into the run dir like the main process, and logs to the run's
 ``main.log``. It dies with the main process (Linux ``PR_SET_PDEATHSIG``), so a killed run leaves no orphan behind,
 and a restart resumes both lanes from their markers and checkpoints. Elsewhere the pipeline runs in one process.
 """
@@ -22,9 +23,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
-from omegaconf import DictConfig
-
-from cocktail.io import ArtefactError, load_json
+from cocktail.io import ArtefactError
 
 log = logging.getLogger("cocktail")
 
@@ -42,46 +41,38 @@ def _die_with(parent: int) -> None:
         os._exit(1)
 
 
-def _lane_main(run_stages: Callable, cfg: DictConfig, run_dir: Path, stages: list, log_file: Path,
-               parent: int) -> None:
+def _lane_main(target: Callable, args: tuple, label: str, log_file: Path, parent: int) -> None:
     _die_with(parent)
     handler = logging.FileHandler(log_file)
     handler.setFormatter(logging.Formatter("[%(asctime)s][%(name)s][%(levelname)s] - (side lane) %(message)s"))
     logging.basicConfig(level=logging.INFO, handlers=[handler])
     try:
-        run_stages(cfg, run_dir, stages)
+        target(*args)
     except BaseException:
-        log.exception("side lane: %s failed", ", ".join(s.value for s in stages))
+        log.exception("side lane: %s failed", label)
         sys.exit(1)
 
 
 class SideLane:
-    """``stages`` run in order in a second process by ``run_stages(cfg, run_dir, stages)``, which writes each one's
-    marker ``run_dir/stages/<stage>.json``; :meth:`wait_for` returns a stage's summary once its marker is there."""
+    """``target(*args)`` in a second process, which logs to ``log_file``; :meth:`wait_for` blocks until a file the
+    target writes is there (a stage's marker, a partial result)."""
 
-    def __init__(self, run_stages: Callable, cfg: DictConfig, run_dir: Path, stages: list):
-        self.run_dir, self.stages = run_dir, stages
-        self.log_file = run_dir / "main.log"
+    def __init__(self, target: Callable, args: tuple, label: str, log_file: Path):
+        self.label, self.log_file = label, log_file
         self.process = multiprocessing.get_context("spawn").Process(
-            target=_lane_main, args=(run_stages, cfg, run_dir, stages, self.log_file, os.getpid()), daemon=True)
+            target=_lane_main, args=(target, args, label, log_file, os.getpid()), daemon=True)
         self.process.start()
-        log.info("side lane: %s run in a second process (pid %d)", ", ".join(s.value for s in stages),
-                 self.process.pid)
+        log.info("side lane: %s in a second process (pid %d)", label, self.process.pid)
 
-    def __contains__(self, stage) -> bool:
-        return stage in self.stages
-
-    def wait_for(self, stage) -> dict:
-        marker = self.run_dir / "stages" / f"{stage.value}.json"
+    def wait_for(self, path: Path, what: str) -> None:
         waited = time.perf_counter()
-        while not marker.is_file():
-            if not self.process.is_alive() and not marker.is_file():
-                raise ArtefactError(f"the side lane stopped (exit code {self.process.exitcode}) before {stage.value} "
-                                    f"finished; its error is in {self.log_file}")
+        while not path.is_file():
+            if not self.process.is_alive() and not path.is_file():
+                raise ArtefactError(f"the side lane ({self.label}) stopped (exit code {self.process.exitcode}) "
+                                    f"before {what} was done; its error is in {self.log_file}")
             time.sleep(0.2)
         if time.perf_counter() - waited > 1:
-            log.info("%s: waited %.0f s for the side lane", stage.value, time.perf_counter() - waited)
-        return load_json(marker)
+            log.info("%s: waited %.0f s for the side lane", what, time.perf_counter() - waited)
 
     def close(self) -> None:
         """Stop the lane if it still runs (the main process failed or was interrupted), else reap it."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import shutil
+import time
 from dataclasses import asdict, dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -90,15 +91,16 @@ class Context:
     run_dir: Path
     logger: TensorboardLogger | None = None
     resume: bool = False
-    lane: SideLane | None = None  # the stages running in a second process (parallel=true), if any
+    lane: SideLane | None = None  # the process running ``lane_stages`` (parallel=true), if any
+    lane_stages: tuple[Stage, ...] = ()
     _scorers: dict = field(default_factory=dict)
 
     def wait_for(self, *stages: Stage) -> None:
         """Block until the artefacts of ``stages`` are there, for those the side lane makes (the others already are:
         they ran before, in this process)."""
         for stage in stages:
-            if self.lane is not None and stage in self.lane:
-                self.lane.wait_for(stage)
+            if self.lane is not None and stage in self.lane_stages:
+                self.lane.wait_for(_marker(self.run_dir, stage), stage.value)
 
     def plant(self, batch_size: int = 1, seed: int | None = None, reward=None) -> ControlSystem:
         cfg = self.cfg
@@ -385,12 +387,30 @@ def selections(run_dir: Path) -> dict[str, str]:
 
 
 def stage_evaluate(ctx: Context) -> dict:
-    """Every method, clean and under every attack, into ``results.json``; every controller exported."""
+    """Every method, clean and under every attack, into ``results.json``; every controller exported. With
+    ``parallel=true`` every other method is evaluated in a second process (each method's evaluation is seeded on its
+    own, so the split changes no number)."""
     ctx.wait_for(*SIDE_LANE)
-    cfg, scorer = ctx.cfg, ctx.evaluation
+    cfg, scorer, start = ctx.cfg, ctx.evaluation, time.perf_counter()
     save_torch(evaluation_set_record(scorer.states, cfg.eval), ctx.run_dir / "evaluation_states.pt")
     methods = load_methods(ctx.experts, ctx.plant(), ctx.run_dir)
-    out = evaluate_methods(methods, scorer, cfg.attack, seed=int(cfg.seed), logger=ctx.logger)
+    names = list(methods)
+    side = names[1::2] if cfg.parallel and lanes_available() else []
+    part = ctx.run_dir / "evaluate" / "side_lane.json"
+    part.unlink(missing_ok=True)  # a partial result of an interrupted run must not be read as this one's
+    lane = SideLane(evaluate_some, (cfg, ctx.run_dir, side, part), f"evaluate {', '.join(side)}",
+                    ctx.run_dir / "main.log") if side else None
+    try:
+        out = evaluate_methods({n: m for n, m in methods.items() if n not in side}, scorer, cfg.attack,
+                               seed=int(cfg.seed), logger=ctx.logger)
+        if lane is not None:
+            lane.wait_for(part, "evaluate")
+            out["methods"] |= load_json(part)
+    finally:
+        if lane is not None:
+            lane.close()
+    out["methods"] = {name: out["methods"][name] for name in names}
+    out["wall_time_s"] = time.perf_counter() - start
     results = {"system": cfg.system.name, "seed": int(cfg.seed),
                "eval": {"num_initial_states": int(cfg.eval.num_initial_states), "seed": int(cfg.eval.seed)},
                "selected": selections(ctx.run_dir), **out}
@@ -401,6 +421,16 @@ def stage_evaluate(ctx: Context) -> dict:
     log.info("evaluate: %d methods x %d settings in %.0f s", len(out["methods"]), 1 + len(out["attacks"]),
              out["wall_time_s"])
     return {"wall_time_s": out["wall_time_s"]}
+
+
+def evaluate_some(cfg: DictConfig, run_dir: Path, names: list[str], out: Path) -> None:
+    """The side lane's share of ``evaluate``: the methods ``names``, their entries of results.json into ``out``."""
+    register()
+    torch.set_num_threads(cfg.num_threads)
+    ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)))
+    methods = {n: m for n, m in load_methods(ctx.experts, ctx.plant(), run_dir).items() if n in names}
+    save_json(evaluate_methods(methods, ctx.evaluation, cfg.attack, seed=int(cfg.seed), logger=ctx.logger,
+                               progress=False)["methods"], out)
 
 
 def stage_verify(ctx: Context) -> dict:
@@ -532,7 +562,9 @@ def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage]
     for stage in stages:
         if stage in side:
             if ctx.lane is None:
-                ctx.lane = SideLane(side_lane, ctx.cfg, ctx.run_dir, list(side))
+                ctx.lane = SideLane(side_lane, (ctx.cfg, ctx.run_dir, list(side)),
+                                    ", ".join(s.value for s in side), ctx.run_dir / "main.log")
+                ctx.lane_stages = tuple(side)
             continue
         marker = _marker(ctx.run_dir, stage)
         if reuse and marker.is_file():

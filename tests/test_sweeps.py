@@ -46,6 +46,8 @@ def test_same_config_and_seed_give_the_same_results(tmp_path):
     a, b = tiny(tmp_path / "a"), tiny(tmp_path / "b", "parallel=false")
     lane_log = (tmp_path / "a" / "main.log").read_text()  # the side lane's own lines
     assert "(side lane) switch:" in lane_log and "(side lane) direct:" in lane_log
+    assert (tmp_path / "a" / "evaluate" / "side_lane.json").is_file()  # and half the methods were evaluated there
+    assert not (tmp_path / "b" / "evaluate").exists()
     for r in (a, b):
         r.pop("wall_time_s")
         r.pop("machine")
