@@ -5,7 +5,7 @@
 #   bash benchmarks/paper_sweep.sh && python -m cocktail.report outputs/sweep_paper
 set -euo pipefail
 root=${1:-outputs/sweep_paper}
-common=(seed=0,1,2 hydra/launcher=joblib hydra.launcher.n_jobs=2)
+common=(seed=0,1,2 hydra/launcher=joblib hydra.launcher.n_jobs=2 parallel=false)  # one job per core already
 python -m cocktail.main -m system=oscillator,cartpole,threed "expert=[paper_a,paper_b]" "${common[@]}" \
   "hydra.sweep.dir=$root/pairs"
 python -m cocktail.main -m system=threed_release "expert=[paper_a,polynomial_threed]" "${common[@]}" \

@@ -278,6 +278,9 @@ class ReachConfig:
     # (target_when: final) or at some step (any)
     target: Box = field(default_factory=lambda: Box(low=[], high=[]))
     target_when: str = "final"
+    # also split the initial box where the last reachable set grows past this multiple of the simulated hull's width
+    # (None: split only where the property is undecided)
+    tightness: Optional[float] = None
 
 
 @dataclass
@@ -478,6 +481,8 @@ def validate(cfg: DictConfig) -> None:
         if len(box.low) or len(box.high):
             _validate_box(box, f"verifier.reach.{key}", len(cfg.system.state_names))
     _require(cfg.verifier.reach.target_when in ("final", "any"), "verifier.reach.target_when", "is 'final' or 'any'")
+    _require(cfg.verifier.reach.tightness is None or cfg.verifier.reach.tightness > 1, "verifier.reach.tightness",
+             "must be > 1 (a multiple of the simulated hull's width) or null")
     for name, attack in cfg.attack.items():
         key = f"attack.{name}"
         ATTACKS.check(attack.kind, f"{key}.kind", ConfigError)

@@ -93,6 +93,7 @@ class Context:
     resume: bool = False
     lane: SideLane | None = None  # the process running ``lane_stages`` (parallel=true), if any
     lane_stages: tuple[Stage, ...] = ()
+    lane_evaluates: bool = False  # the side lane also evaluates every method refine cannot change (EARLY_EVALUATION)
     _scorers: dict = field(default_factory=dict)
 
     def wait_for(self, *stages: Stage) -> None:
@@ -388,28 +389,34 @@ def selections(run_dir: Path) -> dict[str, str]:
 
 def stage_evaluate(ctx: Context) -> dict:
     """Every method, clean and under every attack, into ``results.json``; every controller exported. With
-    ``parallel=true`` every other method is evaluated in a second process (each method's evaluation is seeded on its
-    own, so the split changes no number)."""
+    ``parallel=true`` the side lane has evaluated every method but kappa* while ``refine`` ran, or, in a resumed run,
+    takes every other method now (each method's evaluation is seeded on its own: the split changes no number)."""
     ctx.wait_for(*SIDE_LANE)
-    cfg, scorer, start = ctx.cfg, ctx.evaluation, time.perf_counter()
-    save_torch(evaluation_set_record(scorer.states, cfg.eval), ctx.run_dir / "evaluation_states.pt")
+    cfg, start = ctx.cfg, time.perf_counter()
+    save_torch(evaluation_set_record(ctx.evaluation.states, cfg.eval), ctx.run_dir / "evaluation_states.pt")
     methods = load_methods(ctx.experts, ctx.plant(), ctx.run_dir)
-    names = list(methods)
-    side = names[1::2] if cfg.parallel and lanes_available() else []
-    part = ctx.run_dir / "evaluate" / "side_lane.json"
-    part.unlink(missing_ok=True)  # a partial result of an interrupted run must not be read as this one's
-    lane = SideLane(evaluate_some, (cfg, ctx.run_dir, side, part), f"evaluate {', '.join(side)}",
-                    ctx.run_dir / "main.log") if side else None
+    names, part, lane = list(methods), _side_evaluation(ctx.run_dir), None
+    if ctx.lane is not None and ctx.lane_evaluates:
+        ctx.lane.wait_for(part, "evaluate")
+        side = list(load_json(part))
+    else:
+        part.unlink(missing_ok=True)  # a partial result of an interrupted run must not be read as this one's
+        side = names[1::2] if cfg.parallel and lanes_available() else []
+        if side:
+            lane = SideLane(evaluate_some, (cfg, ctx.run_dir, side), f"evaluate {', '.join(side)}",
+                            ctx.run_dir / "main.log")
+    if not set(side) <= set(names):
+        raise ArtefactError(f"{part} evaluates {sorted(set(side) - set(names))}, which this run does not have")
     try:
-        out = evaluate_methods({n: m for n, m in methods.items() if n not in side}, scorer, cfg.attack,
+        out = evaluate_methods({n: m for n, m in methods.items() if n not in side}, ctx.evaluation, cfg.attack,
                                seed=int(cfg.seed), logger=ctx.logger)
         if lane is not None:
             lane.wait_for(part, "evaluate")
-            out["methods"] |= load_json(part)
     finally:
         if lane is not None:
             lane.close()
-    out["methods"] = {name: out["methods"][name] for name in names}
+    theirs = load_json(part) if side else {}
+    out["methods"] = {name: {**out["methods"], **theirs}[name] for name in names}
     out["wall_time_s"] = time.perf_counter() - start
     results = {"system": cfg.system.name, "seed": int(cfg.seed),
                "eval": {"num_initial_states": int(cfg.eval.num_initial_states), "seed": int(cfg.eval.seed)},
@@ -423,14 +430,21 @@ def stage_evaluate(ctx: Context) -> dict:
     return {"wall_time_s": out["wall_time_s"]}
 
 
-def evaluate_some(cfg: DictConfig, run_dir: Path, names: list[str], out: Path) -> None:
-    """The side lane's share of ``evaluate``: the methods ``names``, their entries of results.json into ``out``."""
-    register()
-    torch.set_num_threads(cfg.num_threads)
-    ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)))
-    methods = {n: m for n, m in load_methods(ctx.experts, ctx.plant(), run_dir).items() if n in names}
-    save_json(evaluate_methods(methods, ctx.evaluation, cfg.attack, seed=int(cfg.seed), logger=ctx.logger,
-                               progress=False)["methods"], out)
+def _side_evaluation(run_dir: Path) -> Path:
+    return run_dir / "evaluate" / "side_lane.json"
+
+
+def evaluate_some(cfg: DictConfig, run_dir: Path, names: list[str] | None = None, ctx: Context | None = None) -> None:
+    """The side lane's share of ``evaluate``: the methods ``names`` (None: every method but kappa*), their entries of
+    results.json into ``evaluate/side_lane.json``."""
+    if ctx is None:
+        register()  # the config's resolvers (``${cocktail.zoo:}``), which a new process has not registered yet
+        torch.set_num_threads(cfg.num_threads)
+        ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)))
+    methods = load_methods(ctx.experts, ctx.plant(), run_dir)
+    names = [n for n in methods if n not in EARLY_EVALUATION["changed_later"]] if names is None else names
+    save_json(evaluate_methods({n: methods[n] for n in names}, ctx.evaluation, cfg.attack, seed=int(cfg.seed),
+                               logger=ctx.logger, progress=False)["methods"], _side_evaluation(run_dir))
 
 
 def stage_verify(ctx: Context) -> dict:
@@ -482,6 +496,9 @@ STAGES: dict[Stage, Callable[[Context], dict]] = {
 # the stages that need nothing the chain mix -> distill -> refine makes: with parallel=true they run in a second
 # process (cocktail/lanes.py); mix waits for A_S at its selection, evaluate for both
 SIDE_LANE = (Stage.switch, Stage.direct)
+# then the side lane evaluates every method but those "changed_later" (by refine), once the main process has finished
+# the stages "after" (A_W, kappa_D), while refine runs; evaluate itself is left with kappa*
+EARLY_EVALUATION = {"after": (Stage.mix, Stage.distill), "changed_later": ("kappa_star",)}
 
 
 def pipeline(cfg: DictConfig) -> list[Stage]:
@@ -562,9 +579,13 @@ def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage]
     for stage in stages:
         if stage in side:
             if ctx.lane is None:
-                ctx.lane = SideLane(side_lane, (ctx.cfg, ctx.run_dir, list(side)),
-                                    ", ".join(s.value for s in side), ctx.run_dir / "main.log")
-                ctx.lane_stages = tuple(side)
+                evaluates = Stage.evaluate in stages and not (reuse and _marker(ctx.run_dir, Stage.evaluate).is_file())
+                if evaluates:
+                    _side_evaluation(ctx.run_dir).unlink(missing_ok=True)  # an interrupted run's partial result
+                label = ", ".join(s.value for s in side) + (", then evaluate (all but kappa*)" if evaluates else "")
+                ctx.lane = SideLane(side_lane, (ctx.cfg, ctx.run_dir, list(side), evaluates), label,
+                                    ctx.run_dir / "main.log")
+                ctx.lane_stages, ctx.lane_evaluates = tuple(side), evaluates
             continue
         marker = _marker(ctx.run_dir, stage)
         if reuse and marker.is_file():
@@ -580,10 +601,16 @@ def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage]
     return out
 
 
-def side_lane(cfg: DictConfig, run_dir: Path, stages: list[Stage]) -> None:
-    """The side lane's process (:mod:`cocktail.lanes`): its own context, the same stages and markers."""
+def side_lane(cfg: DictConfig, run_dir: Path, stages: list[Stage], evaluates: bool) -> None:
+    """The side lane's process (:mod:`cocktail.lanes`): its own context, the same stages and markers; then, with
+    ``evaluates``, once the main process has finished mix and distill, the evaluation of every method but kappa*."""
     register()  # the config's resolvers (``${cocktail.zoo:}``), which a new process has not registered yet
     torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
     ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)), resume=not cfg.fresh)
     run_stages(ctx, stages, reuse=True)
+    if evaluates:
+        for stage in EARLY_EVALUATION["after"]:
+            while not _marker(run_dir, stage).is_file():  # the main process makes them (and stops this lane if it fails)
+                time.sleep(0.5)
+        evaluate_some(cfg, run_dir, ctx=ctx)

@@ -194,7 +194,7 @@ def test_certified_boxes_are_safe_on_every_simulated_trajectory():
     plant = ControlSystem(cfg.system, batch_size=1)
     layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
     inv = invariant_set(layers, plant, 32)
-    r = certify(layers, plant, 8, plant.horizon, max_splits=3, invariant=inv, counterexamples=8)
+    r = certify(layers, plant, 8, plant.horizon, max_splits=3, absorbers=(inv,), counterexamples=8)
     assert 0.5 < r.certified_fraction <= 1.0 and r.certified_fraction + r.falsified_fraction <= 1.0 + 1e-12
     lo, hi = r.boxes_lo[r.certified], r.boxes_hi[r.certified]
     per_box = max(1, 10_000 // len(lo))
@@ -392,3 +392,63 @@ def test_the_reachnn_benchmark_plants_enclose_their_exact_flow(number):
     us = -0.3 + torch.rand(10_000, 1, generator=g, dtype=torch.float64)
     nxt = exact_flow(plant, s, us, plant.tau)
     assert (nxt >= out_lo).all() and (nxt <= out_hi).all()
+
+
+@pytest.mark.parametrize("system", ["oscillator", "threed", "cartpole"])
+def test_a_return_box_is_returned_to_by_10000_simulated_trajectories(system):
+    """The return box's claim, re-checked: from 10,000 states of B (disturbance sampled), every trajectory stays in X
+    and is inside B again after each of three periods. Cartpole's X is unbounded: no grid invariant set exists."""
+    from cocktail.experts import LinearController, build_experts
+    from cocktail.verify.reach import return_box, sample_trajectories
+
+    cfg = make_cfg(f"system={system}", "expert=[lqr]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    if system == "oscillator":  # the disturbance needs a faster loop than the LQR of Q = I, R = I
+        layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    else:
+        layers = as_layers(build_experts(cfg.expert, plant)["lqr"])
+    box = return_box(layers, plant)
+    assert box is not None
+    sims = sample_trajectories(layers, plant, box.lo, box.hi, 3 * box.period, 10_000, seed=3)
+    assert ((sims >= plant.safe_low.double()) & (sims <= plant.safe_high.double())).all()
+    for k in (1, 2, 3):
+        at = sims[:, k * box.period]
+        assert ((at >= box.lo) & (at <= box.hi)).all(), k
+
+
+def test_splitting_where_the_set_grows_meets_the_tightness_target_and_stays_sound():
+    """verifier.reach.tightness: the initial box is split where the last set reaches past the simulated hull; the
+    hull of the last sets ends within 1.5x the simulated hull's width, and every simulated state stays inside.
+    Disturbance-free: with one, random disturbances never reach the worst case a sound set must contain."""
+    from cocktail.experts import LinearController
+
+    cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    lo, hi = torch.tensor([0.5, 0.5], dtype=torch.float64), torch.tensor([1.5, 1.5], dtype=torch.float64)
+    loose = reach(layers, plant, lo, hi, 30, max_splits=0)
+    tight = reach(layers, plant, lo, hi, 30, max_splits=10, tightness=1.5)
+    assert max(loose.tightness) > 1.5 >= max(tight.tightness)
+    for t in range(31):
+        h_lo, h_hi = tight.hull(t)
+        assert (tight.simulated[:, t] >= h_lo - 1e-12).all() and (tight.simulated[:, t] <= h_hi + 1e-12).all()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-3, 3), st.floats(0.01, 3), st.floats(-2, 0), st.floats(0, 2), st.integers(0, 2**31 - 1))
+def test_the_clip_enclosure_contains_the_clipped_values(centre, radius, low, high, seed):
+    """clip(x, U) for 2,000 points of random affine forms (two symbols and a remainder) lies in the enclosure."""
+    from cocktail.verify.reach import clip_enclosure
+
+    g = torch.Generator().manual_seed(seed)
+    G = (torch.rand(1, 1, 2, generator=g, dtype=torch.float64) * 2 - 1) * radius
+    u = Affine(torch.tensor([[centre]], dtype=torch.float64), G, torch.tensor([[radius / 4]], dtype=torch.float64))
+    lo_u, hi_u = torch.tensor([low], dtype=torch.float64), torch.tensor([high], dtype=torch.float64)
+    out = clip_enclosure(u, lo_u, hi_u)
+    eps = torch.rand(2000, 2, generator=g, dtype=torch.float64) * 2 - 1
+    e = (torch.rand(2000, generator=g, dtype=torch.float64) * 2 - 1) * radius / 4
+    x = centre + eps @ G[0, 0] + e
+    y = x.clamp(low, high)
+    # the enclosure as a function of the same symbols: c + G eps, within the remainder
+    form = out.c[0, 0] + eps @ out.G[0, 0]
+    assert ((y - form).abs() <= out.r[0, 0] + 1e-12).all()

@@ -87,7 +87,14 @@ class LinearBounds:
     A_u: torch.Tensor
     b_u: torch.Tensor
 
-    def concretize(self, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def concretize(self, lo: torch.Tensor, hi: torch.Tensor, over=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The bounds' extremes over the boxes, or over ``over`` (a zonotope, :class:`~cocktail.verify.affine.Affine`
+        [K, n], inside the boxes): ``A c + b +- (|A G| 1 + |A| r)``, tighter when the set is thin and tilted."""
+        if over is not None:
+            def extremes(A, b, sign):
+                spread = (A @ over.G).abs().sum(-1) + (A.abs() @ over.r.unsqueeze(-1)).squeeze(-1)
+                return (A @ over.c.unsqueeze(-1)).squeeze(-1) + b + sign * spread
+            return extremes(self.A_l, self.b_l, -1), extremes(self.A_u, self.b_u, 1)
         c, r = ((lo + hi) / 2).unsqueeze(-1), ((hi - lo) / 2).unsqueeze(-1)
         lower = (self.A_l @ c - self.A_l.abs() @ r).squeeze(-1) + self.b_l
         upper = (self.A_u @ c + self.A_u.abs() @ r).squeeze(-1) + self.b_u
@@ -153,19 +160,23 @@ def _backward(layers, pre_bounds, out_dim: int, batch: int, dtype) -> LinearBoun
     return LinearBounds(A_l, b_l, A_u, b_u)
 
 
-def hidden_bounds(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """Pre-activation bounds of every activation layer, each computed by CROWN on the prefix network."""
+def hidden_bounds(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor,
+                  over=None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Pre-activation bounds of every activation layer, each computed by CROWN on the prefix network (over the
+    boxes, or over the zonotope ``over``)."""
     pre_bounds = []
     for i, layer in enumerate(layers):
         if isinstance(layer, ACTIVATIONS):
             prefix = layers[:i]
             pre_bounds.append(_backward(prefix, pre_bounds, prefix[-1].out_features, lo.shape[0], lo.dtype)
-                              .concretize(lo, hi))
+                              .concretize(lo, hi, over))
     return pre_bounds
 
 
-def crown(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor) -> LinearBounds:
-    """CROWN: linear lower and upper bounds of the network over each box ``[lo, hi]`` ([K, n], float64)."""
+def crown(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor, over=None) -> LinearBounds:
+    """CROWN: linear lower and upper bounds of the network over each box ``[lo, hi]`` ([K, n], float64). With
+    ``over`` (a zonotope inside the boxes), the neurons are relaxed on the pre-activation ranges the zonotope
+    allows, and the bounds hold on the zonotope only: a thin, tilted closed-loop set then has fewer unstable ReLUs."""
     lo, hi = lo.double(), hi.double()
     out_dim = next(x.out_features for x in reversed(layers) if isinstance(x, nn.Linear))
-    return _backward(layers, hidden_bounds(layers, lo, hi), out_dim, lo.shape[0], lo.dtype)
+    return _backward(layers, hidden_bounds(layers, lo, hi, over), out_dim, lo.shape[0], lo.dtype)

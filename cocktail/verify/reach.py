@@ -31,20 +31,40 @@ def exact_bounds(plant: ControlSystem) -> dict[str, tuple[torch.Tensor, torch.Te
 def controller_enclosure(layers: list[nn.Module], Z: Affine, u_low: torch.Tensor, u_high: torch.Tensor) -> Affine:
     """An affine form over Z's symbols containing ``clip(kappa(s), U)`` for every s in Z."""
     lo, hi = Z.box()
-    b = crown(layers, lo, hi)
+    b = crown(layers, lo, hi, over=Z)  # relaxed on the ranges Z itself allows, not its bounding box
     A, bias = (b.A_l + b.A_u) / 2, (b.b_l + b.b_u) / 2
-    # kappa(s) lies within (A s + bias) +- gap(s), gap(s) = (A_u - A_l)/2 s + (b_u - b_l)/2 >= 0 on the box
+    # kappa(s) lies within (A s + bias) +- gap(s), gap(s) = (A_u - A_l)/2 s + (b_u - b_l)/2 >= 0 on Z
     half_A, half_b = (b.A_u - b.A_l) / 2, (b.b_u - b.b_l) / 2
-    c, rad = ((lo + hi) / 2).unsqueeze(-1), ((hi - lo) / 2).unsqueeze(-1)
-    gap = (half_A @ c + half_A.abs() @ rad).squeeze(-1) + half_b
+    gap = ((half_A @ Z.c.unsqueeze(-1)).squeeze(-1) + (half_A @ Z.G).abs().sum(-1)
+           + (half_A.abs() @ Z.r.unsqueeze(-1)).squeeze(-1) + half_b)
     u = Affine((A @ Z.c.unsqueeze(-1)).squeeze(-1) + bias, A @ Z.G, (A.abs() @ Z.r.unsqueeze(-1)).squeeze(-1) + gap)
-    # where the enclosure reaches past U, fall back to the (sound) interval of the clipped control
-    ulo, uhi = u.box()
-    inside = (ulo >= u_low) & (uhi <= u_high)
-    clo, chi = ulo.clamp(u_low, u_high), uhi.clamp(u_low, u_high)
-    return Affine(torch.where(inside, u.c, (clo + chi) / 2),
-                  torch.where(inside.unsqueeze(-1), u.G, torch.zeros_like(u.G)),
-                  torch.where(inside, u.r, (chi - clo) / 2))
+    return clip_enclosure(u, u_low, u_high)
+
+
+def _scaled(u: Affine, slope: torch.Tensor, offset: torch.Tensor, half_gap: torch.Tensor) -> Affine:
+    """slope * u + offset +- half_gap, component-wise."""
+    return Affine(slope * u.c + offset, slope.unsqueeze(-1) * u.G, slope * u.r + half_gap)
+
+
+def clip_enclosure(u: Affine, u_low: torch.Tensor, u_high: torch.Tensor) -> Affine:
+    """An affine form containing ``clip(x, u_low, u_high)`` for every value x of ``u``. Where u's range crosses a
+    bound, the clip is enclosed between its chord and the parallel line through the kink (the ReLU triangle
+    relaxation), which keeps the slope, and so the correlation with the state, that an interval would lose:
+    a saturating controller's set then does not jump to all of U."""
+    a_lo, a_hi = u.box()
+    # min(x, high): identity below, constant above, concave across: slope (high - a_lo) / (a_hi - a_lo)
+    span = (a_hi - a_lo).clamp_min(1e-300)
+    lam = torch.where(a_hi <= u_high, 1.0, torch.where(a_lo >= u_high, 0.0, (u_high - a_lo) / span))
+    cross = (a_lo < u_high) & (a_hi > u_high)
+    offset = torch.where(a_lo >= u_high, u_high, torch.where(cross, (1 - lam) * (a_lo + u_high) / 2, 0.0))
+    u = _scaled(u, lam, offset, torch.where(cross, (1 - lam) * (u_high - a_lo) / 2, 0.0))
+    # max(x, low): constant below, identity above, convex across: slope (b_hi - low) / (b_hi - b_lo)
+    b_lo, b_hi = u.box()
+    span = (b_hi - b_lo).clamp_min(1e-300)
+    lam = torch.where(b_lo >= u_low, 1.0, torch.where(b_hi <= u_low, 0.0, (b_hi - u_low) / span))
+    cross = (b_lo < u_low) & (b_hi > u_low)
+    offset = torch.where(b_hi <= u_low, u_low, torch.where(cross, u_low - lam * (b_lo + u_low) / 2, 0.0))
+    return _scaled(u, lam, offset, torch.where(cross, lam * (u_low - b_lo) / 2, 0.0))
 
 
 def closed_loop_step(layers, plant: ControlSystem, Z: Affine, max_generators: int) -> Affine:
@@ -155,35 +175,45 @@ def sample_trajectories(layers, plant: ControlSystem, lo, hi, steps: int, sample
 
 
 def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6, max_generators: int = 40,
-          samples: int = 10_000, seed: int = 0, target: Target | None = None) -> ReachResult:
+          samples: int = 10_000, seed: int = 0, target: Target | None = None, tightness: float | None = None,
+          max_boxes: int = 4096) -> ReachResult:
     """Reachable sets for ``steps`` steps from the box [lo, hi] ([n]): does every trajectory stay in X (and, with a
-    ``target``, meet it)? Initial sub-boxes for which either part is unproved are split, up to ``max_splits`` times.
+    ``target``, meet it)? Initial sub-boxes for which either part is unproved are split, up to ``max_splits`` rounds.
+
+    ``tightness``: also split the sub-boxes whose last set reaches further than ``(tightness - 1) / 2`` x the
+    simulated hull's width beyond that hull, until the last set's hull is at most ``tightness`` x the simulated
+    hull's width in every dimension (or the rounds or ``max_boxes`` run out): the state set is split where it grows.
     """
     start = time.perf_counter()
     # falsify first: a simulated trajectory that leaves X or misses the target settles the verdict (Unsafe), and the
-    # sets are then computed once, for the record, without splitting
+    # property no longer drives splitting
     sims = sample_trajectories(layers, plant, lo, hi, steps, samples, seed)
     safe_lo, safe_hi = exact_bounds(plant)["safe"]
     left = ~((sims >= safe_lo) & (sims <= safe_hi)).all(-1).all(-1)  # [N]
     missed = ~target.met(sims) & ~left if target is not None else torch.zeros_like(left)
     falsified = bool((left | missed).any())
-    todo_lo, todo_hi = lo.double().unsqueeze(0), hi.double().unsqueeze(0)
-    done_boxes: list[list[tuple]] = []
-    safe = True
-    for depth in range(max_splits + 1):
-        boxes, ok = _propagate(layers, plant, todo_lo, todo_hi, steps, max_generators)
-        if target is not None:
-            ok &= target.proved(boxes)
-        done_boxes.append([(b_lo[ok], b_hi[ok]) for b_lo, b_hi in boxes])
-        if ok.all():
+    sim_lo, sim_hi = sims[:, -1].amin(0), sims[:, -1].amax(0)
+    slack = None if tightness is None else (tightness - 1) / 2 * (sim_hi - sim_lo)
+
+    def propagate(b_lo, b_hi):
+        boxes, ok = _propagate(layers, plant, b_lo, b_hi, steps, max_generators)
+        return boxes, ok & target.proved(boxes) if target is not None else ok
+
+    leaf_lo, leaf_hi = lo.double().unsqueeze(0), hi.double().unsqueeze(0)  # the initial sub-boxes
+    boxes, ok = propagate(leaf_lo, leaf_hi)
+    for _ in range(max_splits):
+        split = ~ok if not falsified else torch.zeros_like(ok)
+        if slack is not None:
+            f_lo, f_hi = boxes[-1]
+            split |= ((f_lo < sim_lo - slack) | (f_hi > sim_hi + slack)).any(-1)
+        if not split.any() or len(leaf_lo) + split.sum() > max_boxes:
             break
-        if depth == max_splits or falsified:
-            done_boxes.append([(b_lo[~ok], b_hi[~ok]) for b_lo, b_hi in boxes])
-            safe = False
-            break
-        todo_lo, todo_hi = _split(todo_lo[~ok], todo_hi[~ok])
-    merged = [(torch.cat([d[t][0] for d in done_boxes]), torch.cat([d[t][1] for d in done_boxes]))
-              for t in range(steps + 1)]
+        child_lo, child_hi = _split(leaf_lo[split], leaf_hi[split])
+        child_boxes, child_ok = propagate(child_lo, child_hi)
+        leaf_lo, leaf_hi = torch.cat([leaf_lo[~split], child_lo]), torch.cat([leaf_hi[~split], child_hi])
+        boxes = [(torch.cat([b[0][~split], c[0]]), torch.cat([b[1][~split], c[1]])) for b, c in zip(boxes, child_boxes)]
+        ok = torch.cat([ok[~split], child_ok])
+    safe = bool(ok.all())
     if safe and falsified:  # a sound enclosure cannot be proved and falsified at once
         raise RuntimeError("reach: a set proved safe contains a simulated trajectory that violates the property")
     verdict, counterexample, violation = "Safe", None, None
@@ -192,11 +222,10 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
         if falsified:
             i = int((left | missed).nonzero()[0])
             counterexample, violation = sims[i], "leaves X" if left[i] else "misses the target"
-    result = ReachResult(verdict, steps, merged, sum(len(d[0][0]) for d in done_boxes), time.perf_counter() - start,
-                         sims, counterexample=counterexample, violation=violation)
+    result = ReachResult(verdict, steps, boxes, len(leaf_lo), time.perf_counter() - start, sims,
+                         counterexample=counterexample, violation=violation)
     f_lo, f_hi = result.hull(steps)
-    sim_width = sims[:, -1].amax(0) - sims[:, -1].amin(0)
-    result.tightness = ((f_hi - f_lo) / sim_width.clamp_min(1e-12)).tolist()
+    result.tightness = ((f_hi - f_lo) / (sim_hi - sim_lo).clamp_min(1e-12)).tolist()
     return result
 
 
@@ -219,12 +248,13 @@ class CertifiedResult:
 
 
 def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_splits: int = 4,
-            max_boxes: int = 20_000, max_generators: int = 40, invariant: "InvariantResult | None" = None,
+            max_boxes: int = 20_000, max_generators: int = 40, absorbers: tuple = (),
             counterexamples: int = 16, seed: int = 0) -> CertifiedResult:
     """The certified safe rate: the fraction of X0 (by volume) from which every trajectory provably stays in X.
 
     X0 is cut into ``cells_per_dim^n`` boxes; all boxes are propagated together (one batched zonotope computation per
-    step) for ``steps`` steps, or until a box lies inside the certified ``invariant`` set. Boxes not proved are
+    step) for ``steps`` steps, or until a box's set lies inside one of the ``absorbers`` (certified sets a trajectory
+    never leaves X from: an :class:`InvariantResult`, a :class:`ReturnBox`). Boxes not proved are
     halved along their widest dimension for up to ``max_splits`` rounds. The remaining boxes are simulated from
     ``counterexamples`` random states each (disturbance sampled): a trajectory that leaves X falsifies its box.
     """
@@ -235,11 +265,13 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
     index = torch.stack(torch.meshgrid(*[torch.arange(cells_per_dim)] * n, indexing="ij"), -1).reshape(-1, n)
     todo_lo = lo0 + index * size
     todo_hi = torch.minimum(todo_lo + size, hi0)
-    absorbed = None if invariant is None else invariant.covers
+
+    def absorbed(lo, hi):
+        return torch.stack([a.covers(lo, hi) for a in absorbers]).any(0)
     proved_lo, proved_hi, rounds = [], [], 0
     for depth in range(max_splits + 1):
         rounds = depth + 1
-        _, ok = _propagate(layers, plant, todo_lo, todo_hi, steps, max_generators, absorbed)
+        _, ok = _propagate(layers, plant, todo_lo, todo_hi, steps, max_generators, absorbed if absorbers else None)
         proved_lo.append(todo_lo[ok])
         proved_hi.append(todo_hi[ok])
         todo_lo, todo_hi = todo_lo[~ok], todo_hi[~ok]
@@ -293,6 +325,54 @@ class InvariantResult:
         first = torch.floor(rel_lo).long().clamp(0, G - 1)
         last = (torch.ceil(rel_hi).long() - 1).clamp(0, G - 1)
         return inside & _all_kept(self.cells.double(), first, last)
+
+
+@dataclass
+class ReturnBox:
+    """A box B around where the closed loop comes to rest, proved to be a *return box*: from every state of B (every
+    disturbance), all trajectories stay in X for ``period`` steps and are back inside B at step ``period``. By
+    induction they then stay in X forever, so a reachable set that enters B is safe from then on. It needs no
+    bounded X, unlike the grid :func:`invariant_set` (cartpole's X is unbounded in both velocities), and a period
+    of several steps lets an oscillating, contracting loop qualify where no one-step invariant box exists."""
+
+    lo: torch.Tensor
+    hi: torch.Tensor
+    period: int
+    time_s: float
+
+    def covers(self, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        """[K] whether each box [lo, hi] lies inside B."""
+        return ((lo >= self.lo) & (hi <= self.hi)).all(-1)
+
+
+def return_box(layers, plant: ControlSystem, fractions=(0.5, 0.25, 0.125, 0.0625, 0.03125, 0.015625),
+               max_period: int = 400, cells: int = 3, max_generators: int = 40, samples: int = 1000,
+               seed: int = 0) -> ReturnBox | None:
+    """The largest return box found: centred where simulated trajectories from X0 end up (the median of their last
+    states), with half-widths ``fraction`` x X0's half-widths, tried largest first; the period is the first step
+    (up to ``max_period``) at which every sub-box's set is back inside B, all earlier sets inside X. B is cut into
+    ``cells^n`` boxes for the proof (less wrapping). None if no candidate is proved."""
+    start = time.perf_counter()
+    lo0, hi0 = exact_bounds(plant)["init"]
+    sims = sample_trajectories(layers, plant, lo0, hi0, plant.horizon, samples, seed)
+    centre = sims[:, -1].median(0).values
+    n = plant.state_dim
+    index = torch.stack(torch.meshgrid(*[torch.arange(cells)] * n, indexing="ij"), -1).reshape(-1, n)
+    for fraction in fractions:
+        half = fraction * (hi0 - lo0) / 2
+        b_lo, b_hi = centre - half, centre + half
+        if not inside_X(plant, b_lo[None], b_hi[None]).item():
+            continue
+        size = (b_hi - b_lo) / cells
+        c_lo = b_lo + index * size
+        boxes, _ = _propagate(layers, plant, c_lo, torch.minimum(c_lo + size, b_hi), max_period, max_generators)
+        in_x = torch.stack([inside_X(plant, lo, hi).all() for lo, hi in boxes[1:]])  # [T] every sub-box, step t
+        back = torch.stack([((lo >= b_lo) & (hi <= b_hi)).all() for lo, hi in boxes[1:]])
+        # a frozen box (it left X) stays outside X, so in_x's running product is "in X up to step t"
+        returned = (torch.cumprod(in_x.long(), 0).bool() & back).nonzero()
+        if len(returned):
+            return ReturnBox(b_lo, b_hi, int(returned[0]) + 1, time.perf_counter() - start)
+    return None
 
 
 @torch.no_grad()

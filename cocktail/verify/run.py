@@ -26,7 +26,14 @@ from cocktail.verify.affine import NotEnclosable
 from cocktail.verify.bernstein import approximate
 from cocktail.verify.bounds import as_layers
 from cocktail.verify.polar import read_polar
-from cocktail.verify.reach import Target, certify, exact_bounds, invariant_set, reach
+from cocktail.verify.reach import (
+    Target,
+    certify,
+    exact_bounds,
+    invariant_set,
+    reach,
+    return_box,
+)
 
 log = logging.getLogger(__name__)
 
@@ -176,7 +183,7 @@ def verify_reach(layers, cfg, plant, name, out_dir) -> dict:
         target = Target(torch.tensor(list(v.reach.target.low), dtype=torch.float64),
                         torch.tensor(list(v.reach.target.high), dtype=torch.float64), v.reach.target_when)
     r = reach(layers, plant, lo, hi, v.reach.steps, v.reach.max_splits, v.reach.max_generators, v.reach.samples,
-              seed=int(cfg.seed), target=target)
+              seed=int(cfg.seed), target=target, tightness=v.reach.tightness)
     final_lo, final_hi = r.hull(r.steps)
     fig = reach_sets(r.simulated, [r.hull(t) for t in range(len(r.boxes))], names,
                      f"{cfg.system.name}: {name}, {r.steps} steps, {r.verdict}")
@@ -220,14 +227,18 @@ def verify_certified(layers, cfg, plant, name, out_dir) -> dict:
     steps = plant.horizon if c.steps is None else c.steps
     start = time.perf_counter()
     bounded = bool(plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all())
-    invariant = invariant_set(layers, plant, v.invariant.cells, v.reach.max_generators) if bounded else None
-    r = certify(layers, plant, c.cells, steps, c.max_splits, c.max_boxes, v.reach.max_generators, invariant,
+    grid = invariant_set(layers, plant, v.invariant.cells, v.reach.max_generators) if bounded else None
+    box = return_box(layers, plant, max_generators=v.reach.max_generators, seed=int(cfg.seed))
+    absorbers = tuple(a for a in (grid, box) if a is not None and (not hasattr(a, "area_fraction") or a.area_fraction))
+    r = certify(layers, plant, c.cells, steps, c.max_splits, c.max_boxes, v.reach.max_generators, absorbers,
                 c.counterexamples, seed=int(cfg.seed))
     states = evaluation_states(plant, cfg.eval)
     return {"certified_fraction_of_X0": r.certified_fraction, "falsified_fraction_of_X0": r.falsified_fraction,
             "evaluation_states_certified": r.contains(states).double().mean().item(), "steps": steps,
             "cells_per_dim": c.cells, "boxes": len(r.boxes_lo), "rounds": r.rounds,
-            "invariant_set": "used" if invariant is not None and invariant.area_fraction > 0 else "none",
+            "invariant_set": "grid" if grid is not None and grid.area_fraction > 0 else "none",
+            "return_box": None if box is None else {"low": box.lo.tolist(), "high": box.hi.tolist(),
+                                                    "period": box.period},
             "time_s": time.perf_counter() - start}
 
 
