@@ -58,13 +58,15 @@ def artefact(run_dir: Path, name: str) -> Path:
 _reported_missing: set[Path] = set()
 
 
-def load_methods(experts: nn.ModuleDict, plant: ControlSystem, run_dir: Path) -> dict[str, nn.Module]:
-    """Each expert alone, then every learned method whose artefact exists in ``run_dir``."""
+def load_methods(experts: nn.ModuleDict, plant: ControlSystem, run_dir: Path,
+                 report_missing: bool = True) -> dict[str, nn.Module]:
+    """Each expert alone, then every learned method whose artefact exists in ``run_dir`` (a missing one is reported
+    once per process; the side lane, which loads them too, passes ``report_missing=False``)."""
     methods: dict[str, nn.Module] = {f"{EXPERT_PREFIX}{name}": e for name, e in experts.items()}
     for name in METHODS:
         path = artefact(run_dir, name)
         if not path.is_file():
-            if path not in _reported_missing:  # once per run, not once per stage that loads the methods
+            if report_missing and path not in _reported_missing:  # once per run, not once per stage
                 _reported_missing.add(path)
                 log.warning("%s not found (%s); skipped", name, path)
             continue

@@ -441,7 +441,7 @@ def evaluate_some(cfg: DictConfig, run_dir: Path, names: list[str] | None = None
         register()  # the config's resolvers (``${cocktail.zoo:}``), which a new process has not registered yet
         torch.set_num_threads(cfg.num_threads)
         ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)))
-    methods = load_methods(ctx.experts, ctx.plant(), run_dir)
+    methods = load_methods(ctx.experts, ctx.plant(), run_dir, report_missing=False)  # the main process reports them
     names = [n for n in methods if n not in EARLY_EVALUATION["changed_later"]] if names is None else names
     save_json(evaluate_methods({n: methods[n] for n in names}, ctx.evaluation, cfg.attack, seed=int(cfg.seed),
                                logger=ctx.logger, progress=False)["methods"], _side_evaluation(run_dir))
