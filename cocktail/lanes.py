@@ -2,9 +2,10 @@
 
 The pipeline (:func:`cocktail.stages.run`) gives it two jobs. A_S (``switch``) and the ``direct`` baseline need
 nothing the chain ``mix -> distill -> refine`` makes, so they run beside the chain; the main process waits for them
-only where it needs them (A_S when A_W is selected, ``direct`` before ``evaluate``); after them it evaluates every method but kappa* while
-``refine`` runs (or ``evaluate`` splits the methods between two processes, in a resumed run). Every stage and every method's evaluation seeds its own randomness, so the results
-are those of one process (``tests/test_sweeps.py`` compares them).
+only where it needs them (A_S when A_W is selected, ``direct`` before ``evaluate``). After them the lane evaluates
+every method but kappa* while ``refine`` runs (in a resumed run, ``evaluate`` splits the methods between two
+processes instead). Every stage and every method's evaluation seeds its own randomness, so the results are those of
+one process (``tests/test_sweeps.py`` compares them).
 
 The lane writes its markers and artefacts into the run dir like the main process, and logs to the run's
 ``main.log``. It dies with the main process (Linux ``PR_SET_PDEATHSIG``), so a killed run leaves no orphan behind,

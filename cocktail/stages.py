@@ -415,8 +415,8 @@ def stage_evaluate(ctx: Context) -> dict:
     finally:
         if lane is not None:
             lane.close()
-    theirs = load_json(part) if side else {}
-    out["methods"] = {name: {**out["methods"], **theirs}[name] for name in names}
+    every = {**out["methods"], **(load_json(part) if side else {})}
+    out["methods"] = {name: every[name] for name in names}
     out["wall_time_s"] = time.perf_counter() - start
     results = {"system": cfg.system.name, "seed": int(cfg.seed),
                "eval": {"num_initial_states": int(cfg.eval.num_initial_states), "seed": int(cfg.eval.seed)},

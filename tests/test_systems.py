@@ -177,3 +177,34 @@ def test_user_ode_plant_from_own_config_dir_simulates_and_verifies(monkeypatch, 
     r = reach(as_layers(lqr), env, lo, hi, steps=20, max_splits=0, samples=1000)
     assert r.verdict == "Safe"
     sys.modules.pop("my_plants", None)
+
+
+def test_an_evaluation_plant_runs_on_after_leaving_x_and_the_metrics_stop_there():
+    """terminate=False: no reset mid-rollout (done only at the horizon), every step flagged, and the per-trajectory
+    metrics the same as with the terminating plant, which resets the trajectory instead (disturbance-free: a
+    terminating plant's partial resets draw from the generator the disturbance comes from)."""
+    from cocktail.experts import LinearController
+    from cocktail.metrics import as_policy
+    from cocktail.rollout import simulate, trajectory_metrics
+
+    cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]")
+    states = torch.tensor([[0.1, 0.1], [1.9, 1.9], [-1.9, 1.9]])  # the last two leave X within a few steps
+    controller = LinearController(torch.tensor([[0.0, -5.0]]))  # pushes s2 outward: fails from the edge
+    runs = {}
+    for terminate in (True, False):
+        env = ControlSystem(cfg.system, batch_size=3, reward=cfg.reward, seed=0, terminate=terminate)
+        runs[terminate] = simulate(env, as_policy(controller), states)
+    flat = runs[False]
+    assert not flat["next", "done"][:, :-1].any() and flat["next", "done"][:, -1].all()
+    assert not flat["next", "terminated"].any()
+    assert (~flat["next", "safe"][1:, :, 0]).any(-1).all()  # both edge states leave X and run on
+    a, b = trajectory_metrics(runs[True]), trajectory_metrics(runs[False])
+    assert torch.equal(a["safe"], b["safe"]) and not a["safe"][1:].any()
+    torch.testing.assert_close(a["energy"], b["energy"])
+    torch.testing.assert_close(a["return"], b["return"])
+
+
+def test_noise_blocks_must_divide_the_batch():
+    cfg = make_cfg("system=oscillator")
+    with pytest.raises(ValueError, match="noise_blocks=3 must be >= 1 and divide the batch size 4"):
+        ControlSystem(cfg.system, batch_size=4, noise_blocks=3)

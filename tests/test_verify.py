@@ -301,6 +301,8 @@ def test_a_target_of_the_wrong_size_is_refused():
         validate(make_cfg("system=threed", "verifier.reach.target={low: [0, 0], high: [1, 1]}"))
     with pytest.raises(ConfigError, match="verifier.reach.target_when"):
         validate(make_cfg("system=threed", "verifier.reach.target_when=sometimes"))
+    with pytest.raises(ConfigError, match="verifier.reach.tightness"):
+        validate(make_cfg("system=threed", "verifier.reach.tightness=0.9"))
 
 
 def ode_oscillator(*extra):

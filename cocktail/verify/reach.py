@@ -366,8 +366,9 @@ def return_box(layers, plant: ControlSystem, fractions=(0.5, 0.25, 0.125, 0.0625
         size = (b_hi - b_lo) / cells
         c_lo = b_lo + index * size
         boxes, _ = _propagate(layers, plant, c_lo, torch.minimum(c_lo + size, b_hi), max_period, max_generators)
-        in_x = torch.stack([inside_X(plant, lo, hi).all() for lo, hi in boxes[1:]])  # [T] every sub-box, step t
-        back = torch.stack([((lo >= b_lo) & (hi <= b_hi)).all() for lo, hi in boxes[1:]])
+        lo, hi = torch.stack([b[0] for b in boxes[1:]]), torch.stack([b[1] for b in boxes[1:]])  # [T, K, n]
+        in_x = inside_X(plant, lo, hi).all(-1)  # [T]: every sub-box's set inside X at step t
+        back = ((lo >= b_lo) & (hi <= b_hi)).all(-1).all(-1)
         # a frozen box (it left X) stays outside X, so in_x's running product is "in X up to step t"
         returned = (torch.cumprod(in_x.long(), 0).bool() & back).nonzero()
         if len(returned):

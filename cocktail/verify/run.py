@@ -229,7 +229,7 @@ def verify_certified(layers, cfg, plant, name, out_dir) -> dict:
     bounded = bool(plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all())
     grid = invariant_set(layers, plant, v.invariant.cells, v.reach.max_generators) if bounded else None
     box = return_box(layers, plant, max_generators=v.reach.max_generators, seed=int(cfg.seed))
-    absorbers = tuple(a for a in (grid, box) if a is not None and (not hasattr(a, "area_fraction") or a.area_fraction))
+    absorbers = tuple(a for a in (grid, box) if a is not None)  # an empty grid covers nothing
     r = certify(layers, plant, c.cells, steps, c.max_splits, c.max_boxes, v.reach.max_generators, absorbers,
                 c.counterexamples, seed=int(cfg.seed))
     states = evaluation_states(plant, cfg.eval)
