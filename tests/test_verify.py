@@ -33,15 +33,15 @@ def random_net(seed, n_in, width, depth, act, n_out=1):
 
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 10_000), n_in=st.integers(1, 4), width=st.integers(1, 24), depth=st.integers(1, 3),
-       act=st.sampled_from(sorted(ACTS)), scale=st.floats(0.01, 3.0))
-def test_crown_and_ibp_contain_the_network(seed, n_in, width, depth, act, scale):
+       act=st.sampled_from(sorted(ACTS)), scale=st.floats(0.01, 3.0), parallel=st.booleans())
+def test_crown_and_ibp_contain_the_network(seed, n_in, width, depth, act, scale, parallel):
     layers = random_net(seed, n_in, width, depth, act, n_out=2)
     g = torch.Generator().manual_seed(seed)
     lo = torch.randn(8, n_in, generator=g, dtype=torch.float64) * 2
     hi = lo + scale * torch.rand(8, n_in, generator=g, dtype=torch.float64)
     x = lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * torch.rand(8, 500, n_in, generator=g, dtype=torch.float64)
     y = forward(layers, x)
-    b = crown(layers, lo, hi)
+    b = crown(layers, lo, hi, parallel=parallel)  # CROWN's adaptive lower ReLU lines, or DeepZ's parallel ones
     lower = (b.A_l.unsqueeze(1) @ x.unsqueeze(-1)).squeeze(-1) + b.b_l.unsqueeze(1)
     upper = (b.A_u.unsqueeze(1) @ x.unsqueeze(-1)).squeeze(-1) + b.b_u.unsqueeze(1)
     assert (lower <= y + 1e-9).all() and (y <= upper + 1e-9).all()
@@ -201,8 +201,18 @@ def test_certified_boxes_are_safe_on_every_simulated_trajectory():
     for i in torch.randperm(len(lo), generator=torch.Generator().manual_seed(0))[:200]:
         sims = sample_trajectories(layers, plant, lo[i], hi[i], plant.horizon, per_box, seed=int(i))
         assert ((sims >= plant.safe_low.double()) & (sims <= plant.safe_high.double())).all()
-    # a falsified box really has a trajectory that leaves X (the counterexample is simulated, not inferred)
+    # a falsified box really holds trajectories that leave X: re-simulated independently (fresh seed) from each
     assert r.falsified_fraction > 0  # about 1.25% of X0 leaves X in one step whatever u is
+    lo, hi = r.boxes_lo[r.falsified], r.boxes_hi[r.falsified]
+    found = [not ((sims >= plant.safe_low.double()) & (sims <= plant.safe_high.double())).all()
+             for sims in (sample_trajectories(layers, plant, lo[i], hi[i], plant.horizon, 200, seed=1000 + i)
+                          for i in range(len(lo)))]
+    assert sum(found) >= 0.9 * len(found)
+    # boundary refinement: boxes holding both outcomes were split, so the partition is finer than the 8 x 8 cells
+    # on both sides of the boundary
+    cell = (r.boxes_hi - r.boxes_lo).prod(-1).max()
+    smaller = (r.boxes_hi - r.boxes_lo).prod(-1) < cell / 2
+    assert (smaller & r.falsified).any() and (smaller & r.certified).any()
 
 
 def test_stated_bounds_are_used_exactly_not_their_float32_roundings():

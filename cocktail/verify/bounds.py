@@ -114,13 +114,19 @@ def _s_shaped_relaxation(f, df, inverse_df, l, u):
     return k, g.min(0).values - eps, k, g.max(0).values + eps
 
 
-def relaxation(layer: nn.Module, l: torch.Tensor, u: torch.Tensor):
-    """Per-neuron ``(a_l, c_l, a_u, c_u)`` with ``a_l x + c_l <= act(x) <= a_u x + c_u`` on ``[l, u]``."""
+def relaxation(layer: nn.Module, l: torch.Tensor, u: torch.Tensor, parallel: bool = False):
+    """Per-neuron ``(a_l, c_l, a_u, c_u)`` with ``a_l x + c_l <= act(x) <= a_u x + c_u`` on ``[l, u]``.
+
+    ``parallel``: an unstable ReLU's lower line gets the upper line's slope (DeepZ's relaxation) instead of CROWN's
+    adaptive 0 or 1, so the gap between the lines is a constant, ``-slope * l``, between 1/2 and 1 times the
+    widest gap of CROWN's lines."""
     if isinstance(layer, nn.ReLU):
         active, inactive = l >= 0, u <= 0
         unstable = ~(active | inactive)
         slope = torch.where(unstable, u / (u - l).clamp_min(1e-12), active.to(l.dtype))
         c_u = torch.where(unstable, -slope * l, torch.zeros_like(l))
+        if parallel:
+            return slope, torch.zeros_like(l), slope, c_u
         a_l = torch.where(unstable, (u >= -l).to(l.dtype), active.to(l.dtype))  # CROWN's adaptive lower slope
         return a_l, torch.zeros_like(l), slope, c_u
     if isinstance(layer, nn.Tanh):
@@ -136,7 +142,7 @@ def relaxation(layer: nn.Module, l: torch.Tensor, u: torch.Tensor):
     raise TypeError(f"no relaxation for {layer!r}")
 
 
-def _backward(layers, pre_bounds, out_dim: int, batch: int, dtype) -> LinearBounds:
+def _backward(layers, pre_bounds, out_dim: int, batch: int, dtype, parallel: bool = False) -> LinearBounds:
     eye = torch.eye(out_dim, dtype=dtype).expand(batch, out_dim, out_dim)
     A_u, A_l = eye.clone(), eye.clone()
     b_u = torch.zeros(batch, out_dim, dtype=dtype)
@@ -150,7 +156,7 @@ def _backward(layers, pre_bounds, out_dim: int, batch: int, dtype) -> LinearBoun
         else:
             act_index -= 1
             l, u = pre_bounds[act_index]
-            a_l, c_l, a_u, c_u = relaxation(layer, l, u)  # [K, h]
+            a_l, c_l, a_u, c_u = relaxation(layer, l, u, parallel)  # [K, h]
             pos_u, neg_u = A_u.clamp_min(0), A_u.clamp_max(0)
             pos_l, neg_l = A_l.clamp_min(0), A_l.clamp_max(0)
             b_u = b_u + (pos_u @ c_u.unsqueeze(-1) + neg_u @ c_l.unsqueeze(-1)).squeeze(-1)
@@ -173,10 +179,10 @@ def hidden_bounds(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor,
     return pre_bounds
 
 
-def crown(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor, over=None) -> LinearBounds:
+def crown(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor, over=None, parallel: bool = False) -> LinearBounds:
     """CROWN: linear lower and upper bounds of the network over each box ``[lo, hi]`` ([K, n], float64). With
     ``over`` (a zonotope inside the boxes), the neurons are relaxed on the pre-activation ranges the zonotope
     allows, and the bounds hold on the zonotope only: a thin, tilted closed-loop set then has fewer unstable ReLUs."""
     lo, hi = lo.double(), hi.double()
     out_dim = next(x.out_features for x in reversed(layers) if isinstance(x, nn.Linear))
-    return _backward(layers, hidden_bounds(layers, lo, hi, over), out_dim, lo.shape[0], lo.dtype)
+    return _backward(layers, hidden_bounds(layers, lo, hi, over), out_dim, lo.shape[0], lo.dtype, parallel)

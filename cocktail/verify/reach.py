@@ -31,7 +31,8 @@ def exact_bounds(plant: ControlSystem) -> dict[str, tuple[torch.Tensor, torch.Te
 def controller_enclosure(layers: list[nn.Module], Z: Affine, u_low: torch.Tensor, u_high: torch.Tensor) -> Affine:
     """An affine form over Z's symbols containing ``clip(kappa(s), U)`` for every s in Z."""
     lo, hi = Z.box()
-    b = crown(layers, lo, hi, over=Z)  # relaxed on the ranges Z itself allows, not its bounding box
+    # relaxed on the ranges Z itself allows, not its bounding box; parallel lines, so the gap is a constant per neuron
+    b = crown(layers, lo, hi, over=Z, parallel=True)
     A, bias = (b.A_l + b.A_u) / 2, (b.b_l + b.b_u) / 2
     # kappa(s) lies within (A s + bias) +- gap(s), gap(s) = (A_u - A_l)/2 s + (b_u - b_l)/2 >= 0 on Z
     half_A, half_b = (b.A_u - b.A_l) / 2, (b.b_u - b.b_l) / 2
@@ -254,9 +255,11 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
 
     X0 is cut into ``cells_per_dim^n`` boxes; all boxes are propagated together (one batched zonotope computation per
     step) for ``steps`` steps, or until a box's set lies inside one of the ``absorbers`` (certified sets a trajectory
-    never leaves X from: an :class:`InvariantResult`, a :class:`ReturnBox`). Boxes not proved are
-    halved along their widest dimension for up to ``max_splits`` rounds. The remaining boxes are simulated from
-    ``counterexamples`` random states each (disturbance sampled): a trajectory that leaves X falsifies its box.
+    never leaves X from: an :class:`InvariantResult`, a :class:`ReturnBox`). Every box not proved is simulated from
+    ``counterexamples`` random states (disturbance sampled): a trajectory that leaves X falsifies it. Boxes not
+    proved are halved along their widest dimension for up to ``max_splits`` rounds, except those from which every
+    sampled trajectory leaves X: so the splitting goes to the undecided boxes and to the *mixed* ones, which hold
+    the boundary of the safe region (certified and falsified boxes alike would otherwise hide safe states there).
     """
     start = time.perf_counter()
     n = plant.state_dim
@@ -268,42 +271,46 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
 
     def absorbed(lo, hi):
         return torch.stack([a.covers(lo, hi) for a in absorbers]).any(0)
-    proved_lo, proved_hi, rounds = [], [], 0
+    # the final partition, in three parts: proved, falsified and not split further, and the last round's rest
+    parts = {"proved": [], "hopeless": []}
+    rounds = 0
     for depth in range(max_splits + 1):
         rounds = depth + 1
         _, ok = _propagate(layers, plant, todo_lo, todo_hi, steps, max_generators, absorbed if absorbers else None)
-        proved_lo.append(todo_lo[ok])
-        proved_hi.append(todo_hi[ok])
+        parts["proved"].append((todo_lo[ok], todo_hi[ok]))
         todo_lo, todo_hi = todo_lo[~ok], todo_hi[~ok]
+        left = _leaves_X(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth)  # [K, samples]
+        hopeless = left.all(-1) & (left.shape[-1] > 0)  # every sample leaves X: splitting would find little
+        parts["hopeless"].append((todo_lo[hopeless], todo_hi[hopeless]))
+        todo_lo, todo_hi, falsified_rest = todo_lo[~hopeless], todo_hi[~hopeless], left[~hopeless].any(-1)
         if not len(todo_lo) or depth == max_splits or 2 * len(todo_lo) > max_boxes:
             break
         todo_lo, todo_hi = _split(todo_lo, todo_hi)
-    falsified = _falsify(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed)
-    boxes_lo, boxes_hi = torch.cat(proved_lo + [todo_lo]), torch.cat(proved_hi + [todo_hi])
-    certified = torch.cat([torch.ones(sum(len(b) for b in proved_lo), dtype=torch.bool),
-                           torch.zeros(len(todo_lo), dtype=torch.bool)])
-    falsified = torch.cat([torch.zeros(len(boxes_lo) - len(todo_lo), dtype=torch.bool), falsified])
+    proved_lo, proved_hi = (torch.cat(t) for t in zip(*parts["proved"]))
+    hopeless_lo, hopeless_hi = (torch.cat(t) for t in zip(*parts["hopeless"]))
+    boxes_lo, boxes_hi = torch.cat([proved_lo, hopeless_lo, todo_lo]), torch.cat([proved_hi, hopeless_hi, todo_hi])
+    false = torch.zeros(len(proved_lo), dtype=torch.bool)
+    certified = torch.cat([~false, torch.zeros(len(hopeless_lo) + len(todo_lo), dtype=torch.bool)])
+    falsified = torch.cat([false, torch.ones(len(hopeless_lo), dtype=torch.bool), falsified_rest])
     volume = (boxes_hi - boxes_lo).prod(-1) / (hi0 - lo0).prod()
     return CertifiedResult(volume[certified].sum().item(), volume[falsified].sum().item(), boxes_lo, boxes_hi,
                            certified, falsified, rounds, time.perf_counter() - start)
 
 
-def _falsify(layers, plant, lo, hi, steps, per_box, seed) -> torch.Tensor:
-    """[K] whether some simulated trajectory from the box leaves X (all boxes' samples in one batch)."""
-    if not len(lo) or per_box == 0:
-        return torch.zeros(len(lo), dtype=torch.bool)
+def _leaves_X(layers, plant, lo, hi, steps, per_box, seed) -> torch.Tensor:
+    """[K, per_box]: whether each of ``per_box`` simulated trajectories from each box leaves X (one batch)."""
     g = torch.Generator().manual_seed(seed)
     u01 = torch.rand((len(lo), per_box, lo.shape[-1]), generator=g, dtype=torch.float64)
     s = (lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * u01).reshape(-1, lo.shape[-1])
     left = torch.zeros(len(s), dtype=torch.bool)
     safe_lo, safe_hi = exact_bounds(plant)["safe"]
     with torch.no_grad():
-        for _ in range(steps):
+        for _ in range(steps if len(s) else 0):
             u = plant.clip_control(forward(layers, s))
             w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * plant.disturbance.double()
             s = torch.nan_to_num(plant.dynamics(s, u, plant.tau, **plant.params) + w, nan=1e9)
             left |= ~((s >= safe_lo) & (s <= safe_hi)).all(-1)
-    return left.reshape(len(lo), per_box).any(-1)
+    return left.reshape(len(lo), per_box)
 
 
 @dataclass

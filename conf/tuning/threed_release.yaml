@@ -3,7 +3,6 @@
 verifier:
   certified:   # 8^n cells of X0: the 16^n default is too many boxes in 3-D
     cells: 8
-    max_splits: 2
   reach:
     init: {low: [-0.11, 0.205, 0.1], high: [-0.105, 0.21, 0.11]}
     steps: 15
