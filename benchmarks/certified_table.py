@@ -3,18 +3,22 @@
     python benchmarks/certified_table.py outputs/sweep_paper/pairs/0 outputs/sweep_paper/pairs/3 ...
 
 Reads ``<run>/certified/<controller>/verification.json`` and the run's ``results.json`` (clean S_r on the evaluation
-states) and prints docs/verification.md's table.
+states) and prints docs/verification.md's tables: one row per run and controller, then mean +- std (sample) over the seeds.
 """
 
 import json
 import sys
+from collections import defaultdict
 from pathlib import Path
+
+import numpy as np
 
 
 def main(runs: list[Path]) -> None:
     print("| system | seed | controller | S_r empirical | evaluation states in certified cells | certified % of X0 "
           "| falsified % of X0 | time (s) | absorbing sets |")
     print("|---|---|---|---|---|---|---|---|---|")
+    per_seed = defaultdict(list)  # (system, controller) -> [(empirical, certified states, time)]
     for run in runs:
         results = json.loads((run / "results.json").read_text())
         for name in ("kappa_D", "kappa_star", "direct"):
@@ -29,6 +33,15 @@ def main(runs: list[Path]) -> None:
                   f"{100 * results['methods'][name]['clean']['safe_rate']:.1f} | "
                   f"{100 * c['evaluation_states_certified']:.1f} | {100 * c['certified_fraction_of_X0']:.1f} | "
                   f"{100 * c['falsified_fraction_of_X0']:.1f} | {c['time_s']:.1f} | {', '.join(absorbing) or 'none'} |")
+            per_seed[results["system"], name].append((100 * results["methods"][name]["clean"]["safe_rate"],
+                                                      100 * c["evaluation_states_certified"], c["time_s"]))
+    print("\n| system | controller | seeds | S_r empirical | evaluation states in certified cells | gap (points) "
+          "| time (s) |")
+    print("|---|---|---|---|---|---|---|")
+    for (system, name), rows in per_seed.items():
+        emp, cert, secs = np.array(rows).T
+        stat = lambda x: f"{x.mean():.1f} ± {x.std(ddof=1) if len(x) > 1 else 0:.1f}"  # noqa: E731  sample std, as the report
+        print(f"| {system} | {name} | {len(rows)} | {stat(emp)} | {stat(cert)} | {stat(emp - cert)} | {stat(secs)} |")
 
 
 if __name__ == "__main__":

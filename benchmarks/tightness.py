@@ -1,9 +1,10 @@
 """Tightness of the reachable sets: the last set's width over the simulated hull's width, per state dimension.
 
-    python benchmarks/tightness.py OSCILLATOR_RUN CARTPOLE_RUN
+    python benchmarks/tightness.py OSCILLATOR_RUN CARTPOLE_RUN [--max-boxes 4096]
 
 On each run's kappa* (``controllers/kappa_star.onnx``), from the pipeline's default reach box and from a box 10x
-wider, without splitting and with ``tightness=1.5`` (splitting where the set grows, up to 14 rounds). The oscillator
+wider, without splitting and with ``tightness=1.5`` (splitting where the set grows, up to 24 rounds and
+``--max-boxes`` sub-boxes). The oscillator
 is measured disturbance-free: with its disturbance, 10,000 random disturbance sequences never come near the worst case
 a sound set must contain, so the ratio would measure the sampling, not the set. Writes
 ``benchmarks/results/tightness.json``.
@@ -11,6 +12,7 @@ a sound set must contain, so the ratio would measure the sampling, not the set. 
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from pathlib import Path
@@ -39,7 +41,7 @@ def widened(lo: torch.Tensor, hi: torch.Tensor, factor: float) -> tuple[torch.Te
     return lo, lo + (hi - lo) * factor
 
 
-def main(runs: list[Path]) -> None:
+def main(runs: list[Path], max_boxes: int) -> None:
     register()
     torch.set_num_threads(1)
     rows = []
@@ -53,8 +55,9 @@ def main(runs: list[Path]) -> None:
         lo, hi = torch.tensor(lo, dtype=torch.float64), torch.tensor(hi, dtype=torch.float64)
         for factor in (1, 10):
             b_lo, b_hi = widened(lo, hi, factor)
-            for splits, tightness in ((0, None), (14, 1.5)):
-                r = reach(layers, plant, b_lo, b_hi, steps, max_splits=splits, tightness=tightness)
+            for splits, tightness in ((0, None), (24, 1.5)):
+                r = reach(layers, plant, b_lo, b_hi, steps, max_splits=splits, tightness=tightness,
+                          max_boxes=max_boxes)
                 rows.append({"system": system, "run": str(run), "box": [b_lo.tolist(), b_hi.tolist()],
                              "steps": steps, "tightness_target": tightness, "verdict": r.verdict,
                              "sub_boxes": r.partitions, "ratio": r.tightness, "time_s": r.time_s})
@@ -65,4 +68,8 @@ def main(runs: list[Path]) -> None:
 
 
 if __name__ == "__main__":
-    main([Path(p) for p in sys.argv[1:]])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("runs", type=Path, nargs="+")
+    parser.add_argument("--max-boxes", type=int, default=4096, help="cap on the initial sub-boxes (reach's max_boxes)")
+    args = parser.parse_args()
+    main(args.runs, args.max_boxes)

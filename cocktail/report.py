@@ -137,9 +137,22 @@ def write_report(results: dict, figures: dict, run_dir: Path, logger=None) -> Pa
     return save_bytes(text.encode(), run_dir / "results.md")
 
 
+def certified_rates(run_dir: Path) -> dict[str, float]:
+    """Method -> the share of the evaluation states in certified cells (the certified S_r), from the run's own
+    ``verification.json`` or ``certified/<method>/verification.json`` (``benchmarks/certify_runs.sh``)."""
+    out = {}
+    for path in [run_dir / "verification.json", *sorted(run_dir.glob("certified/*/verification.json"))]:
+        if path.is_file():
+            for name, res in load_json(path)["controllers"].items():
+                if "evaluation_states_certified" in res.get("certified", {}):
+                    out[name] = res["certified"]["evaluation_states_certified"]
+    return out
+
+
 def aggregate(root: Path) -> tuple[dict, list[str]]:
-    """Every ``results.json`` under ``root`` grouped by system: per method and setting, the per-seed values; and the
-    files that could not be read (skipped, with a warning)."""
+    """Every ``results.json`` under ``root`` grouped by system: per method and setting, the per-seed values (with
+    the certified S_r as the setting ``certified``, None where a run has none); and the files that could not be
+    read (skipped, with a warning)."""
     table: dict = {}
     skipped: list[str] = []
     for path in sorted(root.rglob("results.json")):
@@ -151,8 +164,10 @@ def aggregate(root: Path) -> tuple[dict, list[str]]:
             continue
         sys_entry = table.setdefault(r["system"], {"seeds": [], "methods": {}, "attacks": r["attacks"]})
         sys_entry["seeds"].append(r["seed"])
+        certified = certified_rates(path.parent)
         for name, entry in r["methods"].items():
             m = sys_entry["methods"].setdefault(name, {})
+            m.setdefault("certified", {}).setdefault("safe_rate", []).append(certified.get(name))
             for setting, metrics in entry.items():
                 values = metrics if setting == "lipschitz" else {k: v for k, v in metrics.items()
                                                                   if k in ("safe_rate", "energy", "energy_normalised")}
@@ -188,6 +203,9 @@ def aggregate_markdown_csv(table: dict) -> tuple[str, str]:
         md.append(f"\n### {system} (seeds {sorted(t['seeds'])}, mean ± std)\n\n")
         md.append("| | " + " | ".join(_label(m) for m in methods) + " |\n|---|" + "---|" * len(methods) + "\n")
         md.append("| S_r (%) | " + " | ".join(_cell(t["methods"][m]["clean"]["safe_rate"], 100) for m in methods) + " |\n")
+        if any(v is not None for m in methods for v in t["methods"][m]["certified"]["safe_rate"]):
+            md.append("| S_r certified (%): evaluation states in certified cells | " + " | ".join(
+                _cell(t["methods"][m]["certified"]["safe_rate"], 100) for m in methods) + " |\n")
         md.append(f"| e{' (/ unit)' if ek != 'energy' else ''} | "
                   + " | ".join(_cell(t["methods"][m]["clean"][ek]) for m in methods) + " |\n")
         md.append("| L (physical) | " + " | ".join(_cell(t["methods"][m]["lipschitz"]["spectral_product"])
@@ -203,6 +221,8 @@ def aggregate_markdown_csv(table: dict) -> tuple[str, str]:
         for m in methods:
             for setting, metrics in t["methods"][m].items():
                 for k, v in metrics.items():
+                    if all(x is None for x in v):  # a setting no run has (the certified S_r, unless computed)
+                        continue
                     ms = _mean_std(v)
                     per_seed = ";".join("" if x is None else f"{x:.6g}" for x in v)
                     rows.append(f"{system},{m},{setting},{k},{'' if ms is None else f'{ms[0]:.6g}'},"

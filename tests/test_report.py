@@ -47,3 +47,20 @@ def test_a_truncated_results_json_is_skipped_and_the_rest_aggregated(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "cocktail.report", str(tmp_path)], capture_output=True, text=True)
     assert proc.returncode == 1 and "1/results.json" in proc.stderr
     assert (tmp_path / "summary.md").is_file()
+
+
+def test_the_certified_safe_rate_joins_table_one_where_a_run_has_it(tmp_path):
+    save_json(fake_results(0, 0.8, 10.0, 3.0), tmp_path / "0" / "results.json")
+    save_json(fake_results(1, 0.6, 20.0, 5.0), tmp_path / "1" / "results.json")
+    # benchmarks/certify_runs.sh writes one verification file per controller under the run's certified/
+    save_json({"system": "oscillator", "seed": 0, "controllers": {"A_W": {"certified": {
+        "evaluation_states_certified": 0.9}}}}, tmp_path / "0" / "certified" / "A_W" / "verification.json")
+    table, _ = aggregate(tmp_path)
+    assert table["oscillator"]["methods"]["A_W"]["certified"]["safe_rate"] == [0.9, None]
+    md, csv = aggregate_markdown_csv(table)
+    assert "| S_r certified (%): evaluation states in certified cells | - | 90.0 |" in md
+    assert "oscillator,A_W,certified,safe_rate,0.9,0,0.9;\n" in csv
+    assert "expert:a,certified" not in csv  # no run certified it: no row
+    save_json(fake_results(0, 0.8, 10.0, 3.0), tmp_path / "plain" / "results.json")
+    md, _ = aggregate_markdown_csv(aggregate(tmp_path / "plain")[0])
+    assert "S_r certified" not in md
