@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import hydra
+import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
@@ -22,6 +23,7 @@ register()
 def main(cfg: DictConfig) -> None:
     with plain_errors("cocktail.verify"):
         validate(cfg)
+        torch.set_num_threads(cfg.num_threads)  # as the pipeline: small batched ops gain nothing from more threads
         run_dir = Path(HydraConfig.get().runtime.output_dir)
         out = verify_controllers(cfg, run_dir)
     for name, result in out["controllers"].items():
