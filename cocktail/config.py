@@ -303,7 +303,7 @@ class CertifiedConfig:
 
     cells: int = 16  # grid cells per dimension of X0 before splitting
     # rounds of halving the cells not yet proved (the undecided ones and those holding the safe region's boundary)
-    max_splits: int = 8
+    max_splits: int = 10
     max_boxes: int = 20_000  # cap on the boxes propagated in one round
     steps: Optional[int] = None  # None: the plant's horizon T
     counterexamples: int = 16  # simulated trajectories per unproved box, looking for one that leaves X

@@ -71,6 +71,23 @@ def reach_sets(simulated: torch.Tensor | None, hulls: list[tuple[torch.Tensor, t
     return fig
 
 
+def partition(lo: torch.Tensor, hi: torch.Tensor, certified: torch.Tensor, falsified: torch.Tensor,
+              states: torch.Tensor, names: list[str], title: str) -> Figure:
+    """A 2-D partition of X0 into boxes: certified (green), falsified (red), undecided (grey); states as dots."""
+    fig = Figure(figsize=(5, 5))
+    ax = fig.subplots()
+    for colour, mask in (("tab:green", certified), ("tab:red", falsified), ("tab:gray", ~(certified | falsified))):
+        for a, b in zip(lo[mask].tolist(), hi[mask].tolist()):
+            ax.add_patch(Rectangle(a[:2], b[0] - a[0], b[1] - a[1], facecolor=colour, edgecolor="white", lw=0.2,
+                                   alpha=0.6))
+    ax.scatter(states[:, 0], states[:, 1], s=3, c="k")
+    ax.set_xlabel(names[0])
+    ax.set_ylabel(names[1])
+    ax.set_title(title)
+    ax.autoscale()
+    return fig
+
+
 def grid_image(cells: torch.Tensor, extent: list[float], names: list[str], title: str, cmap: str = "Greens",
                vmax: float = 1.5) -> Figure:
     """A 2-D grid of cell values (an invariant set, a safe-region map) over ``extent = [x0, x1, y0, y1]``."""

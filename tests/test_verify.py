@@ -188,7 +188,12 @@ def test_an_op_the_verifier_cannot_enclose_is_reported_not_raised(tmp_path):
 def test_certified_boxes_are_safe_on_every_simulated_trajectory():
     """Every verdict re-checked: 10,000+ trajectories from the certified boxes never leave X."""
     from cocktail.experts import LinearController
-    from cocktail.verify.reach import certify, invariant_set, sample_trajectories
+    from cocktail.verify.reach import (
+        certify,
+        exact_bounds,
+        invariant_set,
+        sample_trajectories,
+    )
 
     cfg = make_cfg("system=oscillator")
     plant = ControlSystem(cfg.system, batch_size=1)
@@ -201,18 +206,42 @@ def test_certified_boxes_are_safe_on_every_simulated_trajectory():
     for i in torch.randperm(len(lo), generator=torch.Generator().manual_seed(0))[:200]:
         sims = sample_trajectories(layers, plant, lo[i], hi[i], plant.horizon, per_box, seed=int(i))
         assert ((sims >= plant.safe_low.double()) & (sims <= plant.safe_high.double())).all()
-    # a falsified box really holds trajectories that leave X: re-simulated independently (fresh seed) from each
+    # every falsified box comes with a counterexample that replays exactly: it starts in the box, follows the
+    # closed loop with a disturbance inside the plant's bound, and leaves X
     assert r.falsified_fraction > 0  # about 1.25% of X0 leaves X in one step whatever u is
+    paths, w = r.counterexample_paths, r.counterexample_disturbances
     lo, hi = r.boxes_lo[r.falsified], r.boxes_hi[r.falsified]
-    found = [not ((sims >= plant.safe_low.double()) & (sims <= plant.safe_high.double())).all()
-             for sims in (sample_trajectories(layers, plant, lo[i], hi[i], plant.horizon, 200, seed=1000 + i)
-                          for i in range(len(lo)))]
-    assert sum(found) >= 0.9 * len(found)
+    assert len(paths) == len(lo) and ((paths[:, 0] >= lo) & (paths[:, 0] <= hi)).all()
+    assert (w.abs() <= plant.disturbance.double()).all()
+    s = paths[:, 0]
+    for t in range(plant.horizon):
+        s = plant.dynamics(s, plant.clip_control(forward(layers, s)), plant.tau, **plant.params) + w[:, t]
+        torch.testing.assert_close(s, paths[:, t + 1], rtol=0, atol=1e-12)
+    safe_lo, safe_hi = exact_bounds(plant)["safe"]
+    assert (~((paths >= safe_lo) & (paths <= safe_hi)).all(-1)).any(-1).all()
     # boundary refinement: boxes holding both outcomes were split, so the partition is finer than the 8 x 8 cells
     # on both sides of the boundary
     cell = (r.boxes_hi - r.boxes_lo).prod(-1).max()
     smaller = (r.boxes_hi - r.boxes_lo).prod(-1) < cell / 2
     assert (smaller & r.falsified).any() and (smaller & r.certified).any()
+
+
+def test_the_certified_verifier_writes_its_partition_and_counterexamples(tmp_path):
+    from cocktail.experts import LinearController
+    from cocktail.io import load_torch
+    from cocktail.verify.run import verify_layers
+
+    cfg = make_cfg("system=oscillator", "verifier=certified", "verifier.certified.cells=6",
+                   "verifier.certified.max_splits=2", "verifier.invariant.cells=16")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    out = verify_layers("k", layers, cfg, plant, tmp_path)["certified"]
+    saved = load_torch(out["partition_file"])
+    assert len(saved["boxes_low"]) == out["boxes"] and saved["certified"].dtype == torch.bool
+    assert len(saved["counterexample_paths"]) == int(saved["falsified"].sum()) > 0  # one per falsified box
+    assert saved["counterexample_paths"].shape[1:] == (plant.horizon + 1, 2)
+    assert (tmp_path / "certified_k.png").stat().st_size > 0  # a 2-D plant's partition is drawn
+    assert 0 < out["evaluation_states_certified"] <= 1 and out["certified_fraction_of_X0"] > 0.5
 
 
 def test_stated_bounds_are_used_exactly_not_their_float32_roundings():

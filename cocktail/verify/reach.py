@@ -240,6 +240,10 @@ class CertifiedResult:
     falsified: torch.Tensor  # [K] bool
     rounds: int
     time_s: float
+    # one simulated counterexample per falsified box, in the order of ``falsified.nonzero()``: its path [F, T + 1, n]
+    # and the disturbance it met [F, T, n] (so it replays exactly), leaving X at some step
+    counterexample_paths: torch.Tensor | None = None
+    counterexample_disturbances: torch.Tensor | None = None
 
     def contains(self, states: torch.Tensor) -> torch.Tensor:
         """[N] whether each state lies in a certified box."""
@@ -256,9 +260,9 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
     X0 is cut into ``cells_per_dim^n`` boxes; all boxes are propagated together (one batched zonotope computation per
     step) for ``steps`` steps, or until a box's set lies inside one of the ``absorbers`` (certified sets a trajectory
     never leaves X from: an :class:`InvariantResult`, a :class:`ReturnBox`). Every box not proved is simulated from
-    ``counterexamples`` random states (disturbance sampled): a trajectory that leaves X falsifies it. Boxes not
-    proved are halved along their widest dimension for up to ``max_splits`` rounds, except those from which every
-    sampled trajectory leaves X: so the splitting goes to the undecided boxes and to the *mixed* ones, which hold
+    ``counterexamples`` random states (disturbance sampled): a trajectory that leaves X falsifies it, and is kept.
+    Boxes not proved are halved along their widest dimension for up to ``max_splits`` rounds, except those from which
+    every sampled trajectory leaves X: so the splitting goes to the undecided boxes and to the *mixed* ones, which hold
     the boundary of the safe region (certified and falsified boxes alike would otherwise hide safe states there).
     """
     start = time.perf_counter()
@@ -271,46 +275,82 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
 
     def absorbed(lo, hi):
         return torch.stack([a.covers(lo, hi) for a in absorbers]).any(0)
-    # the final partition, in three parts: proved, falsified and not split further, and the last round's rest
-    parts = {"proved": [], "hopeless": []}
+    # the final partition: (lo, hi, certified, falsified) per round, and the falsified boxes' counterexamples
+    parts, paths, disturbances = [], [], []
     rounds = 0
     for depth in range(max_splits + 1):
         rounds = depth + 1
         _, ok = _propagate(layers, plant, todo_lo, todo_hi, steps, max_generators, absorbed if absorbers else None)
-        parts["proved"].append((todo_lo[ok], todo_hi[ok]))
+        parts.append((todo_lo[ok], todo_hi[ok], True, False))
         todo_lo, todo_hi = todo_lo[~ok], todo_hi[~ok]
-        left = _leaves_X(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth)  # [K, samples]
-        hopeless = left.all(-1) & (left.shape[-1] > 0)  # every sample leaves X: splitting would find little
-        parts["hopeless"].append((todo_lo[hopeless], todo_hi[hopeless]))
-        todo_lo, todo_hi, falsified_rest = todo_lo[~hopeless], todo_hi[~hopeless], left[~hopeless].any(-1)
-        if not len(todo_lo) or depth == max_splits or 2 * len(todo_lo) > max_boxes:
+        sims = BoxSimulations(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth)
+        hopeless = sims.left.all(-1) & (counterexamples > 0)  # every sample leaves X: splitting would find little
+        rest = ~hopeless
+        last = not rest.any() or depth == max_splits or 2 * int(rest.sum()) > max_boxes
+        falsified = hopeless | (sims.left.any(-1) & last)  # boxes that leave the loop with their counterexample
+        order = torch.cat([hopeless.nonzero()[:, 0], (falsified & rest).nonzero()[:, 0]])
+        p, w = sims.counterexamples(order)
+        paths.append(p)
+        disturbances.append(w)
+        parts.append((todo_lo[hopeless], todo_hi[hopeless], False, True))
+        todo_lo, todo_hi = todo_lo[rest], todo_hi[rest]
+        if last:
+            parts.append((todo_lo, todo_hi, False, falsified[rest]))
             break
         todo_lo, todo_hi = _split(todo_lo, todo_hi)
-    proved_lo, proved_hi = (torch.cat(t) for t in zip(*parts["proved"]))
-    hopeless_lo, hopeless_hi = (torch.cat(t) for t in zip(*parts["hopeless"]))
-    boxes_lo, boxes_hi = torch.cat([proved_lo, hopeless_lo, todo_lo]), torch.cat([proved_hi, hopeless_hi, todo_hi])
-    false = torch.zeros(len(proved_lo), dtype=torch.bool)
-    certified = torch.cat([~false, torch.zeros(len(hopeless_lo) + len(todo_lo), dtype=torch.bool)])
-    falsified = torch.cat([false, torch.ones(len(hopeless_lo), dtype=torch.bool), falsified_rest])
+    boxes_lo, boxes_hi = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+    flag = lambda v, k: v if isinstance(v, torch.Tensor) else torch.full((k,), v, dtype=torch.bool)  # noqa: E731
+    certified = torch.cat([flag(p[2], len(p[0])) for p in parts])
+    falsified = torch.cat([flag(p[3], len(p[0])) for p in parts])
     volume = (boxes_hi - boxes_lo).prod(-1) / (hi0 - lo0).prod()
     return CertifiedResult(volume[certified].sum().item(), volume[falsified].sum().item(), boxes_lo, boxes_hi,
-                           certified, falsified, rounds, time.perf_counter() - start)
+                           certified, falsified, rounds, time.perf_counter() - start,
+                           # per round: [hopeless..., last round's falsified rest...], the order of ``parts``
+                           torch.cat(paths), torch.cat(disturbances))
 
 
-def _leaves_X(layers, plant, lo, hi, steps, per_box, seed) -> torch.Tensor:
-    """[K, per_box]: whether each of ``per_box`` simulated trajectories from each box leaves X (one batch)."""
-    g = torch.Generator().manual_seed(seed)
-    u01 = torch.rand((len(lo), per_box, lo.shape[-1]), generator=g, dtype=torch.float64)
-    s = (lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * u01).reshape(-1, lo.shape[-1])
-    left = torch.zeros(len(s), dtype=torch.bool)
-    safe_lo, safe_hi = exact_bounds(plant)["safe"]
-    with torch.no_grad():
-        for _ in range(steps if len(s) else 0):
-            u = plant.clip_control(forward(layers, s))
-            w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * plant.disturbance.double()
-            s = torch.nan_to_num(plant.dynamics(s, u, plant.tau, **plant.params) + w, nan=1e9)
-            left |= ~((s >= safe_lo) & (s <= safe_hi)).all(-1)
-    return left.reshape(len(lo), per_box)
+class BoxSimulations:
+    """``per_box`` simulated trajectories from uniform random states of each box (disturbance sampled), all boxes in
+    one batch: ``left`` [K, per_box] says which leave X within ``steps``; :meth:`counterexamples` replays the batch and
+    returns, for the boxes asked for, the path and the disturbance of their first sample that leaves X."""
+
+    def __init__(self, layers, plant, lo, hi, steps, per_box, seed):
+        self.layers, self.plant, self.steps, self.per_box, self.seed = layers, plant, steps, per_box, seed
+        self.lo, self.hi = lo, hi
+        self.left = self._run()[0].reshape(len(lo), per_box)
+
+    def _run(self, record: torch.Tensor | None = None):
+        g = torch.Generator().manual_seed(self.seed)
+        lo, hi, n = self.lo, self.hi, self.lo.shape[-1]
+        u01 = torch.rand((len(lo), self.per_box, n), generator=g, dtype=torch.float64)
+        s = (lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * u01).reshape(-1, n)
+        left = torch.zeros(len(s), dtype=torch.bool)
+        safe_lo, safe_hi = exact_bounds(self.plant)["safe"]
+        path, disturbance = [s] if record is None else [s[record]], []
+        with torch.no_grad():
+            for _ in range(self.steps if len(s) else 0):
+                u = self.plant.clip_control(forward(self.layers, s))
+                w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * self.plant.disturbance.double()
+                s = torch.nan_to_num(self.plant.dynamics(s, u, self.plant.tau, **self.plant.params) + w, nan=1e9)
+                left |= ~((s >= safe_lo) & (s <= safe_hi)).all(-1)
+                if record is not None:
+                    path.append(s[record])
+                    disturbance.append(w[record])
+        if record is None:
+            return left, None, None
+        disturbance = torch.stack(disturbance, 1) if disturbance else torch.zeros(len(record), 0, n, dtype=s.dtype)
+        return left, torch.stack(path, 1), disturbance
+
+    def counterexamples(self, boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """[B, steps + 1, n] paths and [B, steps, n] disturbances of the first leaving sample of each box in
+        ``boxes`` (indices; each box must have one)."""
+        n = self.lo.shape[-1]
+        if not len(boxes):
+            return torch.zeros(0, self.steps + 1, n, dtype=torch.float64), torch.zeros(0, self.steps, n,
+                                                                                      dtype=torch.float64)
+        first = self.left[boxes].long().argmax(-1)
+        _, paths, disturbances = self._run(boxes * self.per_box + first)
+        return paths, disturbances
 
 
 @dataclass

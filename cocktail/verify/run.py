@@ -15,11 +15,11 @@ from omegaconf import DictConfig
 from torch import nn
 
 from cocktail.config import ConfigError
-from cocktail.io import ArtefactError, load_torch, save_bytes, save_json
+from cocktail.io import ArtefactError, load_torch, save_bytes, save_json, save_torch
 from cocktail.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
 from cocktail.machine import machine
 from cocktail.nets import MLPController
-from cocktail.plots import grid_image, png_bytes, reach_sets
+from cocktail.plots import grid_image, partition, png_bytes, reach_sets
 from cocktail.registry import Registry
 from cocktail.systems import ControlSystem, make_plant
 from cocktail.verify.affine import NotEnclosable
@@ -233,13 +233,25 @@ def verify_certified(layers, cfg, plant, name, out_dir) -> dict:
     r = certify(layers, plant, c.cells, steps, c.max_splits, c.max_boxes, v.reach.max_generators, absorbers,
                 c.counterexamples, seed=int(cfg.seed))
     states = evaluation_states(plant, cfg.eval)
+    certified_states = r.contains(states).double().mean().item()
+    elapsed = time.perf_counter() - start  # the figure and the file below are not part of the verification
+    # the partition and one replayable counterexample per falsified box (path and disturbance), for the user to load
+    partition_file = save_torch({"boxes_low": r.boxes_lo, "boxes_high": r.boxes_hi, "certified": r.certified,
+                                 "falsified": r.falsified, "counterexample_paths": r.counterexample_paths,
+                                 "counterexample_disturbances": r.counterexample_disturbances,
+                                 "state_names": list(cfg.system.state_names), "steps": steps},
+                                out_dir / f"certified_{name}.pt")
+    if plant.state_dim == 2:
+        fig = partition(r.boxes_lo, r.boxes_hi, r.certified, r.falsified, states, list(cfg.system.state_names),
+                        f"{cfg.system.name}: {name}, evaluation states certified {100 * certified_states:.1f}%")
+        save_bytes(png_bytes(fig), out_dir / f"certified_{name}.png")
     return {"certified_fraction_of_X0": r.certified_fraction, "falsified_fraction_of_X0": r.falsified_fraction,
-            "evaluation_states_certified": r.contains(states).double().mean().item(), "steps": steps,
+            "evaluation_states_certified": certified_states, "steps": steps,
             "cells_per_dim": c.cells, "boxes": len(r.boxes_lo), "rounds": r.rounds,
             "invariant_set": "grid" if grid is not None and grid.area_fraction > 0 else "none",
             "return_box": None if box is None else {"low": box.lo.tolist(), "high": box.hi.tolist(),
                                                     "period": box.period},
-            "time_s": time.perf_counter() - start}
+            "partition_file": str(partition_file), "time_s": elapsed}
 
 
 def verify_layers(name: str, layers: list[nn.Module], cfg: DictConfig, plant: ControlSystem, out_dir: Path) -> dict:
