@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from cocktail.systems import ControlSystem, sample_box
+from cocktail.systems import ControlSystem
 from cocktail.verify.affine import Affine
 from cocktail.verify.bounds import crown, forward
 
@@ -162,17 +162,9 @@ def _split(lo, hi):
 
 
 def sample_trajectories(layers, plant: ControlSystem, lo, hi, steps: int, samples: int, seed: int = 0) -> torch.Tensor:
-    """Closed-loop trajectories from uniform samples of the box, disturbance sampled: [samples, steps + 1, n]."""
-    g = torch.Generator().manual_seed(seed)
-    s = sample_box(lo.double(), hi.double(), samples, g)
-    path = [s]
-    with torch.no_grad():
-        for _ in range(steps):
-            u = plant.clip_control(forward(layers, s))
-            w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * plant.disturbance.double()
-            s = plant.dynamics(s, u, plant.tau, **plant.params) + w
-            path.append(s)
-    return torch.stack(path, 1)
+    """Closed-loop trajectories from uniform samples of the box [lo, hi] ([n]), disturbance sampled:
+    [samples, steps + 1, n]."""
+    return simulate_boxes(layers, plant, lo[None], hi[None], steps, samples, seed, record=torch.arange(samples))[1]
 
 
 def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6, max_generators: int = 40,
@@ -283,15 +275,18 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
         _, ok = _propagate(layers, plant, todo_lo, todo_hi, steps, max_generators, absorbed if absorbers else None)
         parts.append((todo_lo[ok], todo_hi[ok], True, False))
         todo_lo, todo_hi = todo_lo[~ok], todo_hi[~ok]
-        sims = BoxSimulations(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth)
-        hopeless = sims.left.all(-1) & (counterexamples > 0)  # every sample leaves X: splitting would find little
+        left, _, _ = simulate_boxes(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth)
+        hopeless = left.all(-1) & (counterexamples > 0)  # every sample leaves X: splitting would find little
         rest = ~hopeless
         last = not rest.any() or depth == max_splits or 2 * int(rest.sum()) > max_boxes
-        falsified = hopeless | (sims.left.any(-1) & last)  # boxes that leave the loop with their counterexample
-        order = torch.cat([hopeless.nonzero()[:, 0], (falsified & rest).nonzero()[:, 0]])
-        p, w = sims.counterexamples(order)
-        paths.append(p)
-        disturbances.append(w)
+        falsified = hopeless | (left.any(-1) & last)  # boxes that leave the loop with their counterexample
+        boxes = torch.cat([hopeless.nonzero()[:, 0], (falsified & rest).nonzero()[:, 0]])
+        if len(boxes):  # each one's first sample that leaves X, replayed and recorded
+            first = left[boxes].long().argmax(-1)
+            _, p, w = simulate_boxes(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth,
+                                     record=boxes * counterexamples + first)
+            paths.append(p)
+            disturbances.append(w)
         parts.append((todo_lo[hopeless], todo_hi[hopeless], False, True))
         todo_lo, todo_hi = todo_lo[rest], todo_hi[rest]
         if last:
@@ -306,51 +301,34 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
     return CertifiedResult(volume[certified].sum().item(), volume[falsified].sum().item(), boxes_lo, boxes_hi,
                            certified, falsified, rounds, time.perf_counter() - start,
                            # per round: [hopeless..., last round's falsified rest...], the order of ``parts``
-                           torch.cat(paths), torch.cat(disturbances))
+                           torch.cat(paths) if paths else torch.zeros(0, steps + 1, n, dtype=torch.float64),
+                           torch.cat(disturbances) if paths else torch.zeros(0, steps, n, dtype=torch.float64))
 
 
-class BoxSimulations:
-    """``per_box`` simulated trajectories from uniform random states of each box (disturbance sampled), all boxes in
-    one batch: ``left`` [K, per_box] says which leave X within ``steps``; :meth:`counterexamples` replays the batch and
-    returns, for the boxes asked for, the path and the disturbance of their first sample that leaves X."""
-
-    def __init__(self, layers, plant, lo, hi, steps, per_box, seed):
-        self.layers, self.plant, self.steps, self.per_box, self.seed = layers, plant, steps, per_box, seed
-        self.lo, self.hi = lo, hi
-        self.left = self._run()[0].reshape(len(lo), per_box)
-
-    def _run(self, record: torch.Tensor | None = None):
-        g = torch.Generator().manual_seed(self.seed)
-        lo, hi, n = self.lo, self.hi, self.lo.shape[-1]
-        u01 = torch.rand((len(lo), self.per_box, n), generator=g, dtype=torch.float64)
-        s = (lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * u01).reshape(-1, n)
-        left = torch.zeros(len(s), dtype=torch.bool)
-        safe_lo, safe_hi = exact_bounds(self.plant)["safe"]
-        path, disturbance = [s] if record is None else [s[record]], []
-        with torch.no_grad():
-            for _ in range(self.steps if len(s) else 0):
-                u = self.plant.clip_control(forward(self.layers, s))
-                w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * self.plant.disturbance.double()
-                s = torch.nan_to_num(self.plant.dynamics(s, u, self.plant.tau, **self.plant.params) + w, nan=1e9)
-                left |= ~((s >= safe_lo) & (s <= safe_hi)).all(-1)
-                if record is not None:
-                    path.append(s[record])
-                    disturbance.append(w[record])
-        if record is None:
-            return left, None, None
-        disturbance = torch.stack(disturbance, 1) if disturbance else torch.zeros(len(record), 0, n, dtype=s.dtype)
-        return left, torch.stack(path, 1), disturbance
-
-    def counterexamples(self, boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """[B, steps + 1, n] paths and [B, steps, n] disturbances of the first leaving sample of each box in
-        ``boxes`` (indices; each box must have one)."""
-        n = self.lo.shape[-1]
-        if not len(boxes):
-            return torch.zeros(0, self.steps + 1, n, dtype=torch.float64), torch.zeros(0, self.steps, n,
-                                                                                      dtype=torch.float64)
-        first = self.left[boxes].long().argmax(-1)
-        _, paths, disturbances = self._run(boxes * self.per_box + first)
-        return paths, disturbances
+def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: int, seed: int = 0,
+                   record: torch.Tensor | None = None):
+    """``per_box`` closed-loop trajectories from uniform random states of each box ([K, n]), disturbance sampled, all
+    in one batch. Returns ``left`` [K, per_box] (whether each leaves X within ``steps``) and, for the samples
+    ``record`` (flat indices ``box * per_box + sample``), their paths [R, steps + 1, n] and disturbances [R, steps, n]:
+    the same seed replays the same trajectories, so a counterexample found once is recorded by a second call."""
+    g = torch.Generator().manual_seed(seed)
+    n = lo.shape[-1]
+    u01 = torch.rand((len(lo), per_box, n), generator=g, dtype=torch.float64)
+    s = (lo.double().unsqueeze(1) + (hi - lo).double().unsqueeze(1) * u01).reshape(-1, n)
+    left = torch.zeros(len(s), dtype=torch.bool)
+    safe_lo, safe_hi = exact_bounds(plant)["safe"]
+    record = torch.zeros(0, dtype=torch.long) if record is None else record
+    path, disturbance = [s[record]], []
+    with torch.no_grad():
+        for _ in range(steps if len(s) else 0):
+            u = plant.clip_control(forward(layers, s))
+            w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * plant.disturbance.double()
+            s = torch.nan_to_num(plant.dynamics(s, u, plant.tau, **plant.params) + w, nan=1e9)
+            left |= ~((s >= safe_lo) & (s <= safe_hi)).all(-1)
+            path.append(s[record])
+            disturbance.append(w[record])
+    disturbance = torch.stack(disturbance, 1) if disturbance else torch.zeros(len(record), 0, n, dtype=torch.float64)
+    return left.reshape(len(lo), per_box), torch.stack(path, 1), disturbance
 
 
 @dataclass
