@@ -7,7 +7,7 @@ wider, without splitting and with ``tightness=1.5`` (splitting where the set gro
 ``--max-boxes`` sub-boxes). The oscillator
 is measured disturbance-free: with its disturbance, 10,000 random disturbance sequences never come near the worst case
 a sound set must contain, so the ratio would measure the sampling, not the set. Writes
-``benchmarks/results/tightness.json``.
+``benchmarks/results/tightness.json`` (``tightness_<max-boxes>.json`` with another ``--max-boxes``).
 """
 
 from __future__ import annotations
@@ -63,7 +63,7 @@ def main(runs: list[Path], max_boxes: int) -> None:
                              "sub_boxes": r.partitions, "ratio": r.tightness, "time_s": r.time_s})
                 print(f"{system:10s} box x{factor:<2d} target {tightness}: {r.verdict:7s} {r.partitions:5d} sub-boxes "
                       f"ratio {', '.join(f'{x:.2f}' for x in r.tightness)}  {r.time_s:.1f} s")
-    out = ROOT / "benchmarks" / "results" / "tightness.json"
+    out = ROOT / "benchmarks" / "results" / ("tightness.json" if max_boxes == 4096 else f"tightness_{max_boxes}.json")
     out.write_text(json.dumps({"rows": rows, "machine": machine(), "command": " ".join(sys.argv)}, indent=2) + "\n")
 
 
