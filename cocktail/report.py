@@ -38,13 +38,16 @@ def energy_key(results: dict) -> str:
     return "energy_normalised" if "energy_normalised" in any_clean else "energy"
 
 
-def markdown(results: dict, tables: tuple[str, ...] = ("I", "II", "attacks")) -> str:
-    """Table I (S_r, e, L of every method), Table II (kappa_D vs kappa* under attack), and every setting."""
+def markdown(results: dict, tables: tuple[str, ...] = ("I", "II", "attacks"), certified: dict | None = None) -> str:
+    """Table I (S_r, e, L of every method; the certified S_r where ``certified``, method -> share, has it), Table II
+    (kappa_D vs kappa* under attack), and every setting."""
     methods, ek = _methods(results), energy_key(results)
     unit = " (/ unit)" if ek == "energy_normalised" else ""
     head = "| | " + " | ".join(_label(m) for m in methods) + " |\n|---|" + "---|" * len(methods) + "\n"
     rows = {
         "S_r (%)": [_num(100 * results["methods"][m]["clean"]["safe_rate"], ".1f") for m in methods],
+        **({"S_r certified (%): evaluation states in certified cells": [
+            _num(None if m not in certified else 100 * certified[m], ".1f") for m in methods]} if certified else {}),
         f"e{unit}": [_num(results["methods"][m]["clean"][ek], ".1f") for m in methods],
         "L (spectral product, u in physical units)": [
             _num(results["methods"][m]["lipschitz"]["spectral_product"], ".1f") for m in methods],
@@ -128,7 +131,7 @@ def figure_safe_regions(system, reward, methods: dict, names: list[str], state_n
 
 def write_report(results: dict, figures: dict, run_dir: Path, logger=None) -> Path:
     """results.md and figures/*.png into the run dir (and the figures into TensorBoard)."""
-    text = markdown(results) + "\n## Figures\n" + "".join(
+    text = markdown(results, certified=certified_rates(run_dir)) + "\n## Figures\n" + "".join(
         f"\n![{k}](figures/{k}.png)\n" for k in figures)
     for key, fig in figures.items():
         if logger is not None:

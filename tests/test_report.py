@@ -33,6 +33,9 @@ def test_single_run_markdown_has_the_paper_tables():
     text = markdown(fake_results(0, 0.8, 10.0, 3.0))
     assert "## Table I" in text and "| S_r (%) | 80.0 | 100.0 |" in text
     assert "| L (spectral product, u in physical units) | 3.0 | - |" in text
+    assert "S_r certified" not in text
+    text = markdown(fake_results(0, 0.8, 10.0, 3.0), certified={"A_W": 0.95})  # from the run's verification files
+    assert "| S_r certified (%): evaluation states in certified cells | - | 95.0 |" in text
 
 
 def test_a_truncated_results_json_is_skipped_and_the_rest_aggregated(tmp_path):

@@ -229,6 +229,7 @@ def test_certified_boxes_are_safe_on_every_simulated_trajectory():
 def test_the_certified_verifier_writes_its_partition_and_counterexamples(tmp_path):
     from cocktail.experts import LinearController
     from cocktail.io import load_torch
+    from cocktail.verify.reach import certify
     from cocktail.verify.run import verify_layers
 
     cfg = make_cfg("system=oscillator", "verifier=certified", "verifier.certified.cells=6",
@@ -242,7 +243,7 @@ def test_the_certified_verifier_writes_its_partition_and_counterexamples(tmp_pat
     assert saved["counterexample_paths"].shape[1:] == (plant.horizon + 1, 2)
     assert (tmp_path / "certified_k.png").stat().st_size > 0  # a 2-D plant's partition is drawn
     assert 0 < out["evaluation_states_certified"] <= 1 and out["certified_fraction_of_X0"] > 0.5
-    from cocktail.verify.reach import certify  # no simulations asked for: nothing falsified, no counterexample
+    # no simulations asked for: nothing falsified, no counterexample
     r = certify(layers, plant, 4, 20, max_splits=1, counterexamples=0)
     assert not r.falsified.any() and r.counterexample_paths.shape == (0, 21, 2)
 
