@@ -10,7 +10,7 @@ import io
 
 import torch
 from matplotlib.figure import Figure
-from matplotlib.patches import Rectangle
+from matplotlib.patches import Patch, Rectangle
 
 
 def png_bytes(fig: Figure) -> bytes:
@@ -80,10 +80,12 @@ def partition(lo: torch.Tensor, hi: torch.Tensor, certified: torch.Tensor, falsi
         for a, b in zip(lo[mask].tolist(), hi[mask].tolist()):
             ax.add_patch(Rectangle(a[:2], b[0] - a[0], b[1] - a[1], facecolor=colour, edgecolor="white", lw=0.2,
                                    alpha=0.6))
-    ax.scatter(states[:, 0], states[:, 1], s=3, c="k")
+    dots = ax.scatter(states[:, 0], states[:, 1], s=3, c="k", label="evaluation state")
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
     ax.set_title(title)
+    ax.legend(handles=[dots, *(Patch(facecolor=c, alpha=0.6, label=k) for c, k in (
+        ("tab:green", "certified"), ("tab:red", "falsified"), ("tab:gray", "undecided")))], loc="upper right", fontsize=7)
     ax.autoscale()
     return fig
 
