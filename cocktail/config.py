@@ -306,7 +306,9 @@ class CertifiedConfig:
     max_splits: int = 10
     max_boxes: int = 20_000  # cap on the boxes propagated in one round
     steps: Optional[int] = None  # None: the plant's horizon T
-    counterexamples: int = 16  # simulated trajectories per unproved box, looking for one that leaves X
+    # simulated trajectories per unproved box and round, looking for one that leaves X (a box all of whose
+    # trajectories leave X is falsified and not split again)
+    counterexamples: int = 16
 
 
 @dataclass

@@ -220,7 +220,9 @@ def verify_invariant(layers, cfg, plant, name, out_dir) -> dict:
 @VERIFIERS.register("certified", label="certified safe rate")
 def verify_certified(layers, cfg, plant, name, out_dir) -> dict:
     """The fraction of X0 proved safe for the whole horizon: cells of X0 by reachability with splitting, absorbed
-    once inside the certified invariant set (where X is bounded), unproved cells searched for a counterexample."""
+    once inside the certified invariant set (where X is bounded) or a return box, unproved cells searched for a
+    counterexample. The partition and the counterexamples go to ``certified_<name>.pt`` (and a 2-D plant's picture to
+    ``certified_<name>.png``)."""
     from cocktail.metrics import evaluation_states
 
     c, v = cfg.verifier.certified, cfg.verifier
