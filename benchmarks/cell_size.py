@@ -5,9 +5,9 @@
 ``--controller`` is a method of the run (``kappa_star``, ``kappa_D``, ``direct``) or ``expert:NAME``, one of the
 run's network or linear experts (``expert:lqr``).
 
-For each half-width h: ``--cells`` cubes of half-width h centred at uniform random points of X0 (seed 1), clipped to X0, are
-propagated for the plant's horizon T with the certified verifier's zonotope step (no splitting, no absorbing set),
-with 40 and with 100 generators. Prints the share proved (every set inside X for T steps), the median and smallest
+For each half-width h: ``--cells`` cubes of half-width h centred at uniform random points of X0 (seed 1), clipped to
+X0, are propagated for the plant's horizon T with the certified verifier's zonotope step (no splitting, no absorbing
+set), with 40 and with 100 generators. Prints the share proved (every set inside X for T steps), the median and smallest
 step at which a cube's set leaves X, and the number of cubes of that size it would take to tile X0. This is what
 docs/verification.md uses to say why cartpole's kappa* is not certified. Writes ``benchmarks/results/cell_size.json``.
 """
@@ -62,7 +62,7 @@ def main() -> None:
             start = time.perf_counter()
             lo, hi = torch.maximum(centres - h, lo0), torch.minimum(centres + h, hi0)  # cubes clipped to X0
             boxes, ok = _propagate(layers, plant, lo, hi, plant.horizon, generators)
-            alive = torch.stack([inside_X(plant, lo, hi) for lo, hi in boxes])  # [T + 1, cells]
+            alive = torch.stack([inside_X(plant, b_lo, b_hi) for b_lo, b_hi in boxes])  # [T + 1, cells]
             left_at = torch.where(alive.all(0), plant.horizon + 1, (~alive).long().argmax(0))
             tiling = ((hi0 - lo0) / (2 * h)).prod().item()
             rows.append({"half_width": h, "max_generators": generators, "proved": ok.double().mean().item(),

@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 
 import torch
+from matplotlib.collections import PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.patches import Patch, Rectangle
 
@@ -76,16 +77,18 @@ def partition(lo: torch.Tensor, hi: torch.Tensor, certified: torch.Tensor, falsi
     """A 2-D partition of X0 into boxes: certified (green), falsified (red), undecided (grey); states as dots."""
     fig = Figure(figsize=(5, 5))
     ax = fig.subplots()
-    for colour, mask in (("tab:green", certified), ("tab:red", falsified), ("tab:gray", ~(certified | falsified))):
-        for a, b in zip(lo[mask].tolist(), hi[mask].tolist()):
-            ax.add_patch(Rectangle(a[:2], b[0] - a[0], b[1] - a[1], facecolor=colour, edgecolor="white", lw=0.2,
-                                   alpha=0.6))
+    colours = [("tab:green", "certified"), ("tab:red", "falsified"), ("tab:gray", "undecided")]
+    status = torch.where(certified, 0, torch.where(falsified, 1, 2))
+    corners = torch.stack([lo[:, :2], torch.stack([hi[:, 0], lo[:, 1]], -1), hi[:, :2],
+                           torch.stack([lo[:, 0], hi[:, 1]], -1)], 1)  # [K, 4, 2], one polygon per box
+    ax.add_collection(PolyCollection(corners.numpy(), facecolors=[colours[i][0] for i in status.tolist()],
+                                     edgecolors="white", linewidths=0.2, alpha=0.6))
     dots = ax.scatter(states[:, 0], states[:, 1], s=3, c="k", label="evaluation state")
     ax.set_xlabel(names[0])
     ax.set_ylabel(names[1])
     ax.set_title(title)
-    ax.legend(handles=[dots, *(Patch(facecolor=c, alpha=0.6, label=k) for c, k in (
-        ("tab:green", "certified"), ("tab:red", "falsified"), ("tab:gray", "undecided")))], loc="upper right", fontsize=7)
+    ax.legend(handles=[dots, *(Patch(facecolor=c, alpha=0.6, label=k) for c, k in colours)], loc="upper right",
+              fontsize=7)
     ax.autoscale()
     return fig
 

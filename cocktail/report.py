@@ -145,10 +145,16 @@ def certified_rates(run_dir: Path) -> dict[str, float]:
     ``verification.json`` or ``certified/<method>/verification.json`` (``benchmarks/certify_runs.sh``)."""
     out = {}
     for path in [run_dir / "verification.json", *sorted(run_dir.glob("certified/*/verification.json"))]:
-        if path.is_file():
-            for name, res in load_json(path)["controllers"].items():
-                if "evaluation_states_certified" in res.get("certified", {}):
-                    out[name] = res["certified"]["evaluation_states_certified"]
+        if not path.is_file():
+            continue
+        try:
+            controllers = load_json(path)["controllers"]
+        except (ArtefactError, KeyError, TypeError) as e:  # a broken verification file must not hide the results
+            log.warning("skipped %s: %s", path, e)
+            continue
+        for name, res in controllers.items():
+            if "evaluation_states_certified" in res.get("certified", {}):
+                out[name] = res["certified"]["evaluation_states_certified"]
     return out
 
 

@@ -64,6 +64,9 @@ def test_the_certified_safe_rate_joins_table_one_where_a_run_has_it(tmp_path):
     assert "| S_r certified (%): evaluation states in certified cells | - | 90.0 |" in md
     assert "oscillator,A_W,certified,safe_rate,0.9,0,0.9;\n" in csv
     assert "expert:a,certified" not in csv  # no run certified it: no row
+    (tmp_path / "1" / "certified" / "A_W").mkdir(parents=True)
+    (tmp_path / "1" / "certified" / "A_W" / "verification.json").write_text('{"contr')  # truncated: skipped
+    assert aggregate(tmp_path)[0]["oscillator"]["methods"]["A_W"]["certified"]["safe_rate"] == [0.9, None]
     save_json(fake_results(0, 0.8, 10.0, 3.0), tmp_path / "plain" / "results.json")
     md, _ = aggregate_markdown_csv(aggregate(tmp_path / "plain")[0])
     assert "S_r certified" not in md
