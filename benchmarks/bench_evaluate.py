@@ -19,10 +19,10 @@ from omegaconf import OmegaConf
 
 from cocktail.attacks import AttackedController, make_attack
 from cocktail.config import register
+from cocktail.context import Context
 from cocktail.evaluate import attack_settings, evaluate_methods
 from cocktail.machine import machine
 from cocktail.methods import load_methods
-from cocktail.stages import Context
 
 ROOT = Path(__file__).resolve().parents[1]
 

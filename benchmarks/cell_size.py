@@ -26,10 +26,10 @@ from omegaconf import OmegaConf
 from cocktail.config import register
 from cocktail.experts import build_expert
 from cocktail.machine import machine
+from cocktail.nets import as_layers
 from cocktail.systems import make_plant
-from cocktail.verify.bounds import as_layers
-from cocktail.verify.reach import _propagate, exact_bounds, inside_X
-from cocktail.verify.run import load_layers
+from cocktail.verify.reach import exact_bounds, inside_X, propagate
+from cocktail.verify.readers import load_layers
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -61,7 +61,7 @@ def main() -> None:
         for generators in (40, 100):
             start = time.perf_counter()
             lo, hi = torch.maximum(centres - h, lo0), torch.minimum(centres + h, hi0)  # cubes clipped to X0
-            boxes, ok = _propagate(layers, plant, lo, hi, plant.horizon, generators)
+            boxes, ok = propagate(layers, plant, lo, hi, plant.horizon, generators)
             alive = torch.stack([inside_X(plant, b_lo, b_hi) for b_lo, b_hi in boxes])  # [T + 1, cells]
             left_at = torch.where(alive.all(0), plant.horizon + 1, (~alive).long().argmax(0))
             tiling = ((hi0 - lo0) / (2 * h)).prod().item()

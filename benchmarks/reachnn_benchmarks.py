@@ -7,7 +7,7 @@ recursively, e.g. a clone of github.com/ChaoHuang2018/POLAR_Tool's ``examples/``
 with Cocktail. Writes ``benchmarks/results/reachnn.json`` and prints one row per network.
 
 The question of every case is POLAR's: does the reachable set at the last step lie inside the target box (a box on
-x0, x1; the other states are free)? Ours: the reach verifier (``cocktail.verify.reach``; the plants are ``cocktail/systems/reachnn.py``) with the ODE's flow enclosed
+x0, x1; the other states are free)? Ours: the reach verifier (``cocktail.verify.reach``; the plants are ``cocktail/verify/reachnn.py``) with the ODE's flow enclosed
 soundly, initial box split where unproved. Verdicts: Safe (proved), Unsafe (one of 10,000 simulated trajectories
 misses the target), Unknown. POLAR prints Yes (proved) or No (not proved). Our time includes the 10,000 simulated
 trajectories; POLAR's is its set computation, on its authors' machine, 12 threads.
@@ -24,9 +24,9 @@ from pathlib import Path
 import torch
 
 from cocktail.machine import machine
-from cocktail.systems.reachnn import BENCHMARKS, Benchmark
 from cocktail.verify.polar import read_polar
 from cocktail.verify.reach import reach
+from cocktail.verify.reachnn import BENCHMARKS, Benchmark
 
 ROOT = Path(__file__).resolve().parents[1]
 

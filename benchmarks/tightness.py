@@ -24,7 +24,7 @@ from cocktail.config import register
 from cocktail.machine import machine
 from cocktail.systems import make_plant
 from cocktail.verify.reach import reach
-from cocktail.verify.run import load_layers
+from cocktail.verify.readers import load_layers
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = {  # system -> (overrides, today's box, steps): conf/tuning/<system>.yaml's reach cases

@@ -32,9 +32,9 @@ from torchrl.record.loggers import Logger
 from tqdm import tqdm
 
 from cocktail.checkpoint import Checkpoint, HeldLog, seeded
-from cocktail.lipschitz import differentiable_spectral_product
 from cocktail.metrics import better
 from cocktail.systems import ControlSystem, sample_box
+from cocktail.verify.lipschitz import differentiable_spectral_product
 
 log = logging.getLogger(__name__)
 CHECKPOINT_KIND = "cocktail.closed_loop_checkpoint"

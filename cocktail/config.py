@@ -3,8 +3,9 @@
 Hydra merges each YAML into these dataclasses, so an unknown key (a typo) or a
 value of the wrong type is refused at composition time by OmegaConf. Values
 that are well-typed but impossible (a negative sampling period, an empty safe
-set, an initial set outside the safe set) are refused by :func:`validate`,
-which names the offending key.
+set, an initial set outside the safe set, an unknown choice) are refused by
+:func:`cocktail.validate.validate`, which names the offending key. This module
+is the ground floor: it imports no other ``cocktail`` module.
 """
 
 from __future__ import annotations
@@ -81,13 +82,6 @@ class SystemConfig:
     paper_experts: Optional[list[float]] = None
 
 
-class ExpertKind(str, Enum):
-    mlp = "mlp"
-    onnx = "onnx"
-    polynomial = "polynomial"
-    lqr = "lqr"
-
-
 @dataclass
 class SnapshotConfig:
     """Which DDPG training snapshot becomes the expert: by default the last one; with ``safe_rate``, among the
@@ -129,7 +123,7 @@ class DDPGConfig:
 
 @dataclass
 class ExpertConfig:
-    kind: ExpertKind = MISSING
+    kind: str = MISSING  # a kind of cocktail.experts.EXPERTS: mlp | onnx | polynomial | lqr
     # mlp / onnx: the checkpoint; ${cocktail.zoo:} is the package's shipped zoo.
     path: Optional[str] = None
     # polynomial: u = scale * sum_k coefficients[k] * prod_j s_j ** powers[k][j]
@@ -249,6 +243,7 @@ class Stage(str, Enum):
     refine = "refine"
     direct = "direct"
     evaluate = "evaluate"
+    export = "export"
     verify = "verify"
     report = "report"
 
@@ -380,188 +375,19 @@ def register() -> None:
         OmegaConf.register_new_resolver("cocktail.zoo", lambda: str(ZOO))
 
 
-def _require(ok: bool, key: str, message: str) -> None:
+def require(ok: bool, key: str, message: str) -> None:
+    """Raise :class:`ConfigError` ``"key: message"`` unless ``ok``."""
     if not ok:
         raise ConfigError(f"{key}: {message}")
 
 
-def _validate_box(box: Box, key: str, dim: int) -> None:
-    _require(len(box.low) == dim, f"{key}.low", f"expected {dim} values, got {len(box.low)}")
-    _require(len(box.high) == dim, f"{key}.high", f"expected {dim} values, got {len(box.high)}")
+def require_box(box: Box, key: str, dim: int) -> None:
+    """A box of ``dim`` values per side, no NaN, low < high in every dimension."""
+    require(len(box.low) == dim, f"{key}.low", f"expected {dim} values, got {len(box.low)}")
+    require(len(box.high) == dim, f"{key}.high", f"expected {dim} values, got {len(box.high)}")
     for i, (lo, hi) in enumerate(zip(box.low, box.high, strict=True)):
-        _require(not (math.isnan(lo) or math.isnan(hi)), key, f"dimension {i} is NaN")
-        _require(lo < hi, key, f"empty in dimension {i}: low={lo} >= high={hi}")
-
-
-def validate_system(system: SystemConfig | DictConfig) -> None:
-    """Refuse impossible plant settings, naming the key."""
-    n = len(system.state_names)
-    _require(n > 0, "system.state_names", "a plant needs at least one state")
-    # getattr: a plain dict config (no schema) may leave the optional keys out
-    ode, substeps = getattr(system, "ode", None), getattr(system, "substeps", SystemConfig.substeps)
-    _require((getattr(system, "dynamics", None) is None) != (ode is None), "system.dynamics",
-             "give exactly one of system.dynamics (a discrete step) and system.ode (a continuous-time right-hand side)")
-    _require(substeps > 0, "system.substeps", f"must be > 0, got {substeps}")
-    _require(system.tau > 0, "system.tau", f"must be > 0, got {system.tau}")
-    _require(system.horizon > 0, "system.horizon", f"must be > 0, got {system.horizon}")
-    _validate_box(system.safe, "system.safe", n)
-    _validate_box(system.init, "system.init", n)
-    _require(len(system.control.low) > 0, "system.control", "needs at least one control")
-    _validate_box(system.control, "system.control", len(system.control.low))
-    for i in range(n):
-        _require(
-            math.isfinite(system.init.low[i]) and math.isfinite(system.init.high[i]),
-            "system.init",
-            f"X0 must be bounded, dimension {i} is not",
-        )
-        _require(
-            system.safe.low[i] <= system.init.low[i] and system.init.high[i] <= system.safe.high[i],
-            "system.init",
-            f"X0 must lie inside X (system.safe), dimension {i} does not",
-        )
-    for i in range(len(system.control.low)):
-        _require(
-            math.isfinite(system.control.low[i]) and math.isfinite(system.control.high[i]),
-            "system.control",
-            f"U must be bounded, dimension {i} is not",
-        )
-    _require(len(system.disturbance) == n, "system.disturbance", f"expected {n} values")
-    _require(all(d >= 0 for d in system.disturbance), "system.disturbance", "half-widths must be >= 0")
-    if system.attack_scale is not None:
-        _require(len(system.attack_scale) == n, "system.attack_scale", f"expected {n} values")
-        _require(
-            all(math.isfinite(a) and a >= 0 for a in system.attack_scale),
-            "system.attack_scale",
-            "must be finite and >= 0",
-        )
-    else:
-        _require(
-            all(math.isfinite(lo) and math.isfinite(hi) for lo, hi in zip(system.safe.low, system.safe.high, strict=True)),
-            "system.attack_scale",
-            "must be given when X is unbounded in some dimension",
-        )
-
-
-def validate(cfg: DictConfig) -> None:
-    """Validate a composed config; raises :class:`ConfigError` naming the key.
-
-    Choices (attack kinds, losses, verifiers) are checked against their registries, the one list of each.
-    """
-    from cocktail.attacks import ATTACKS
-    from cocktail.verify.run import VERIFIERS
-
-    validate_system(cfg.system)
-    _require(cfg.num_threads > 0, "num_threads", "must be > 0")
-    _require(cfg.eval.num_initial_states > 0, "eval.num_initial_states", "must be > 0")
-    _require(cfg.eval.num_validation_states > 0, "eval.num_validation_states", "must be > 0")
-    _require(cfg.eval.validation_seed != cfg.eval.seed, "eval.validation_seed",
-             "must differ from eval.seed (selection must not see the evaluation states)")
-    _require(cfg.reward.punishment < 0, "reward.punishment", "must be negative (a punishment)")
-    _require(cfg.reward.control_weight >= 0, "reward.control_weight", "must be >= 0 so h decreases in |u|")
-    _require(cfg.reward.state_weight >= 0, "reward.state_weight", "must be >= 0")
-    for name, expert in cfg.expert.items():
-        validate_expert(expert, f"expert.{name}", cfg.system)
-    for key in ("mix", "switch"):
-        validate_ppo(cfg[key], key)
-    validate_distill(cfg.distill, len(cfg.system.state_names))
-    for key in ("refine", "direct"):
-        validate_closed_loop(cfg[key], key)
-    for kind in cfg.verifier.kinds:
-        VERIFIERS.check(kind, "verifier.kinds", ConfigError)
-    _require(cfg.verifier.reach.steps > 0, "verifier.reach.steps", "must be > 0")
-    n = len(cfg.system.state_names)
-    _require(cfg.verifier.reach.max_generators >= n, "verifier.reach.max_generators",
-             f"must be >= the state dimension ({n}): order reduction keeps at least one generator per state")
-    c = cfg.verifier.certified
-    _require(c.cells > 0 and c.max_boxes > 0 and c.max_splits >= 0 and c.counterexamples >= 0,
-             "verifier.certified", "cells and max_boxes must be > 0, max_splits and counterexamples >= 0")
-    _require(0 < cfg.verifier.reach.init_frac <= 1, "verifier.reach.init_frac", "must be in (0, 1]")
-    _require(cfg.verifier.bernstein.degree > 0, "verifier.bernstein.degree", "must be > 0")
-    _require(cfg.verifier.bernstein.region in ("init", "safe"), "verifier.bernstein.region", "is 'init' or 'safe'")
-    _require(cfg.verifier.invariant.cells > 1, "verifier.invariant.cells", "must be > 1")
-    for key in ("init", "target"):
-        box = cfg.verifier.reach[key]
-        if len(box.low) or len(box.high):
-            _validate_box(box, f"verifier.reach.{key}", len(cfg.system.state_names))
-    _require(cfg.verifier.reach.target_when in ("final", "any"), "verifier.reach.target_when", "is 'final' or 'any'")
-    _require(cfg.verifier.reach.tightness is None or cfg.verifier.reach.tightness > 1, "verifier.reach.tightness",
-             "must be > 1 (a multiple of the simulated hull's width) or null")
-    for name, attack in cfg.attack.items():
-        key = f"attack.{name}"
-        ATTACKS.check(attack.kind, f"{key}.kind", ConfigError)
-        _require(len(attack.eps) > 0 and all(e >= 0 for e in attack.eps), f"{key}.eps", "needs budgets >= 0")
-        _require(attack.steps > 0 and attack.horizon > 0, f"{key}.steps", "steps and horizon must be > 0")
-        _require(0 <= attack.start <= 1, f"{key}.start", "is a fraction of the box, in [0, 1]")
-
-
-def validate_distill(d, n: int) -> None:
-    from cocktail.distill import LOSSES
-
-    LOSSES.check(d.robust, "distill.robust", ConfigError)
-    _require(d.activation in ("relu", "tanh", "sigmoid"), "distill.activation", "must be relu, tanh or sigmoid")
-    _require(len(d.hidden) > 0 and all(h > 0 for h in d.hidden), "distill.hidden", "needs positive layer widths")
-    _require(0 <= d.p <= 1, "distill.p", f"is a probability, got {d.p}")
-    _require(d.l2 >= 0, "distill.l2", "must be >= 0")
-    if d.delta is not None:
-        _require(len(d.delta) == n and all(x >= 0 for x in d.delta), "distill.delta", f"needs {n} values >= 0")
-    _require(d.delta_frac >= 0, "distill.delta_frac", "must be >= 0")
-    for name in ("pgd_steps", "num_rollouts", "steps", "batch_size", "dagger_steps"):
-        _require(d[name] > 0, f"distill.{name}", "must be > 0")
-    _require(d.dagger_rounds >= 0, "distill.dagger_rounds", f"must be >= 0 (0: one-shot distillation), got {d.dagger_rounds}")
-
-
-def validate_closed_loop(c, key: str) -> None:
-    for name in ("iterations", "batch_size", "eval_every", "lr", "sharpness", "grad_clip"):
-        _require(c[name] > 0, f"{key}.{name}", "must be > 0")
-    for name in ("energy_weight", "teacher_weight", "lipschitz_weight", "attack_frac"):
-        _require(c[name] >= 0, f"{key}.{name}", "must be >= 0")
-    for name in ("energy_start", "adversarial", "margin"):
-        _require(0 <= c[name] <= 1, f"{key}.{name}", "is a fraction, in [0, 1]")
-    if c.lipschitz_budget is not None:
-        _require(c.lipschitz_budget > 0, f"{key}.lipschitz_budget", "must be > 0 (or null for none)")
-
-
-def validate_ppo(t, key: str) -> None:
-    from cocktail.ppo import LOSSES
-
-    LOSSES.check(t.loss, f"{key}.loss", ConfigError)
-    _require(t.lr_schedule in ("linear", "constant"), f"{key}.lr_schedule", "must be 'linear' or 'constant'")
-    _require(t.activation in ("relu", "tanh", "sigmoid"), f"{key}.activation", "must be relu, tanh or sigmoid")
-    _require(t.bound > 0, f"{key}.bound", "A_B must be > 0")
-    _require(abs(t.init_weight) < t.bound, f"{key}.init_weight", "must lie strictly inside [-bound, bound]")
-    _require(t.init_std > 0, f"{key}.init_std", "must be > 0")
-    for name in ("total_frames", "num_envs", "frames_per_batch", "epochs", "minibatch_size", "eval_every"):
-        _require(t[name] > 0, f"{key}.{name}", "must be > 0")
-    _require(t.frames_per_batch % t.num_envs == 0, f"{key}.frames_per_batch", "must be a multiple of num_envs")
-    _require(t.minibatch_size <= t.frames_per_batch, f"{key}.minibatch_size", "must be <= frames_per_batch")
-    _require(0 < t.gamma <= 1 and 0 <= t.lmbda <= 1, f"{key}.gamma", "gamma in (0, 1] and lmbda in [0, 1]")
-
-
-def validate_expert(expert, key: str, system) -> None:
-    n = len(system.state_names)
-    kind = ExpertKind(expert.kind)
-    if kind in (ExpertKind.mlp, ExpertKind.onnx):
-        _require(expert.path is not None, f"{key}.path", f"a {kind.value} expert needs a checkpoint path")
-    if kind is ExpertKind.polynomial:
-        _require(len(expert.coefficients) > 0, f"{key}.coefficients", "needs at least one term")
-        _require(len(expert.powers) == len(expert.coefficients), f"{key}.powers", "needs one row per coefficient")
-        for row in expert.powers:
-            _require(len(row) == n, f"{key}.powers", f"each row needs {n} exponents (one per state)")
-            _require(all(p >= 0 for p in row), f"{key}.powers", "exponents must be >= 0")
-    if kind is ExpertKind.lqr:
-        _require(len(expert.q) in (0, n), f"{key}.q", f"expected {n} values (diagonal of Q) or [] for identity")
-        _require(all(v >= 0 for v in expert.q), f"{key}.q", "must be >= 0")
-        m = len(system.control.low)
-        _require(len(expert.r) in (0, m), f"{key}.r", f"expected {m} values (diagonal of R) or [] for identity")
-        _require(all(v > 0 for v in expert.r), f"{key}.r", "must be > 0")
-    if expert.train is not None:
-        t = expert.train
-        for field_name in ("total_frames", "num_envs", "frames_per_batch", "batch_size", "buffer_size"):
-            _require(getattr(t, field_name) > 0, f"{key}.train.{field_name}", "must be > 0")
-        _require(0 < t.gamma <= 1, f"{key}.train.gamma", "must be in (0, 1]")
-        _require(t.frames_per_batch % t.num_envs == 0, f"{key}.train.frames_per_batch", "must be a multiple of num_envs")
-        unknown = set(t.reward) - set(RewardConfig.__dataclass_fields__)
-        _require(not unknown, f"{key}.train.reward", f"unknown reward keys {sorted(unknown)}")
+        require(not (math.isnan(lo) or math.isnan(hi)), key, f"dimension {i} is NaN")
+        require(lo < hi, key, f"empty in dimension {i}: low={lo} >= high={hi}")
 
 
 def to_container(cfg: DictConfig) -> dict:

@@ -9,9 +9,9 @@ from torch import nn
 from tqdm import tqdm
 
 from cocktail.attacks import make_attack
-from cocktail.lipschitz import lipschitz_entry
 from cocktail.machine import machine
 from cocktail.metrics import Scorer
+from cocktail.verify.lipschitz import lipschitz_entry
 
 
 def attack_settings(attacks) -> list[tuple[str, object, float]]:

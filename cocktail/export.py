@@ -20,13 +20,11 @@ from torch.nn.utils import parametrize
 
 from cocktail.config import to_container
 from cocktail.io import load_torch, save_bytes, save_torch
-from cocktail.nets import MLPController
+from cocktail.nets import EXPORT_KIND, MLPController, as_layers
 from cocktail.systems import clip_box
-from cocktail.verify.bounds import as_layers
 from cocktail.verify.polar import write_polar
 
 log = logging.getLogger(__name__)
-EXPORT_KIND = "cocktail.exported_controller"
 
 
 class Clipped(nn.Module):

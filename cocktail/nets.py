@@ -12,7 +12,11 @@ from torchrl.modules import MLP
 from cocktail.io import ArtefactError, load_torch, save_torch
 
 ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "sigmoid": nn.Sigmoid}
+# what a file holds (io.load_torch checks it): a controller checkpoint (distill/*.pt, experts, the zoo), and an
+# exported controllers/<method>.pt (cocktail.export)
 CHECKPOINT_KIND = "cocktail.controller"
+EXPORT_KIND = "cocktail.exported_controller"
+BOUNDABLE = (nn.Linear, nn.ReLU, nn.Tanh, nn.Sigmoid)  # the layers the verifiers (cocktail.verify.bounds) bound
 
 
 @dataclass
@@ -64,6 +68,14 @@ class MLPController(nn.Module):
         out = self.net(state)
         return self.out_scale * torch.tanh(out) if self.spec.output == "tanh" else out
 
+    def layers(self) -> list[nn.Module]:
+        """The network as float64 ``[Linear, act, ..., Linear]`` (the tanh output and its scale as two more layers)."""
+        layers = [double_layer(layer) for layer in self.net]
+        if self.spec.output == "tanh":
+            m = self.spec.out_features
+            layers += [nn.Tanh(), linear_layer(torch.diag(self.out_scale.double()), torch.zeros(m))]
+        return layers
+
     def save(self, path: str | Path, **extra) -> Path:
         return save_torch(
             {"kind": CHECKPOINT_KIND, "spec": asdict(self.spec), "state_dict": self.state_dict(), **extra}, path
@@ -78,3 +90,40 @@ class MLPController(nn.Module):
         except (KeyError, TypeError, ValueError, RuntimeError) as e:
             raise ArtefactError(f"checkpoint {path}: cannot rebuild the controller: {e}") from e
         return model
+
+
+def linear_layer(weight: torch.Tensor, bias: torch.Tensor) -> nn.Linear:
+    """A float64 ``nn.Linear`` with the given weight ``[m, n]`` and bias ``[m]``."""
+    lin = nn.Linear(weight.shape[1], weight.shape[0]).double()
+    with torch.no_grad():
+        lin.weight.copy_(torch.as_tensor(weight, dtype=torch.float64))
+        lin.bias.copy_(torch.as_tensor(bias, dtype=torch.float64))
+    return lin
+
+
+def double_layer(layer: nn.Module) -> nn.Module:
+    """A float64 copy of a Linear (with its effective weight, parametrisations included) or an activation."""
+    if isinstance(layer, nn.Linear):
+        return linear_layer(layer.weight.detach(), layer.bias.detach())
+    if isinstance(layer, BOUNDABLE):
+        return type(layer)()
+    raise TypeError(f"cannot bound layer {layer!r}: only Linear, ReLU, Tanh and Sigmoid")
+
+
+def as_layers(controller: nn.Module) -> list[nn.Module]:
+    """A controller as the float64 layer list the verifiers bound: its own ``layers()`` (single networks and linear
+    controllers have one), or an ``nn.Sequential`` of Linear / ReLU / Tanh / Sigmoid; raises for the others.
+
+    Example:
+        >>> net = MLPController(MLPSpec(2, 1, [4]))
+        >>> [type(layer).__name__ for layer in as_layers(net)]
+        ['Linear', 'ReLU', 'Linear']
+    """
+    if hasattr(controller, "layers"):
+        return controller.layers()
+    if isinstance(controller, nn.Sequential):
+        return [double_layer(x) for x in controller]
+    raise TypeError(
+        f"{type(controller).__name__} is not a feed-forward network of Linear/ReLU/Tanh/Sigmoid layers; "
+        "mixtures (A_W, A_S) and polynomials cannot be bounded by CROWN"
+    )

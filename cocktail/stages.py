@@ -1,9 +1,8 @@
 """The pipeline's stages: each reads what earlier stages wrote into the run dir and writes its own artefacts.
 
-``stage=all`` runs :func:`pipeline`'s list; a finished stage leaves ``stages/<stage>.json``, so re-running
-``stage=all`` into the same run dir skips it, and a training stage continues from its checkpoint. A stage named
-explicitly (``stage=mix``) always starts afresh. Stages are the only code that reads the root config: they hand
-library code its own section (``cfg.distill``, ``cfg.mix``, ...), a plant and the states to select on.
+Stages are the only code that reads the root config: they hand library code its own section (``cfg.distill``,
+``cfg.mix``, ...), a plant and the states to select on. When and in which process each runs is
+:mod:`cocktail.schedule`'s business.
 """
 
 from __future__ import annotations
@@ -11,8 +10,7 @@ from __future__ import annotations
 import logging
 import shutil
 import time
-from dataclasses import asdict, dataclass, field
-from functools import cached_property
+from dataclasses import asdict
 from pathlib import Path
 from typing import Callable
 
@@ -27,7 +25,8 @@ from cocktail.closed_loop import (
     check_differentiable,
     train_closed_loop,
 )
-from cocktail.config import ZOO, ConfigError, Stage, register, to_container, validate
+from cocktail.config import ZOO, Stage, register
+from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, side_evaluation
 from cocktail.distill import (
     collect_teacher_data,
     dagger,
@@ -37,7 +36,6 @@ from cocktail.distill import (
     train_student,
 )
 from cocktail.evaluate import evaluate_methods, evaluation_set_record
-from cocktail.experts import build_experts
 from cocktail.experts.ddpg import (
     expert_reward,
     save_expert,
@@ -56,10 +54,9 @@ from cocktail.io import (
 )
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
-from cocktail.lipschitz import controller_spectral_product
 from cocktail.machine import machine
 from cocktail.methods import METHODS, artefact, load_methods
-from cocktail.metrics import Scorer, better, evaluation_states, validation_states
+from cocktail.metrics import better
 from cocktail.mixing import MixedController
 from cocktail.nets import MLPController
 from cocktail.plots import maps, png_bytes, slice_grid
@@ -70,63 +67,13 @@ from cocktail.ppo import (
     single_expert_policy,
     train_policy,
 )
-from cocktail.report import (
-    figure_attack_control,
-    figure_phase_portrait,
-    figure_safe_regions,
-    markdown,
-    write_report,
-)
-from cocktail.systems import ControlSystem, make_plant
+from cocktail.report.figures import run_figures
+from cocktail.report.tables import write_report
+from cocktail.systems import ControlSystem
+from cocktail.verify.lipschitz import controller_spectral_product
 from cocktail.verify.run import verify_controllers
 
 log = logging.getLogger("cocktail")
-
-
-@dataclass
-class Context:
-    """What every stage gets: the composed config, the run dir, the logger, and whether to resume."""
-
-    cfg: DictConfig
-    run_dir: Path
-    logger: TensorboardLogger | None = None
-    resume: bool = False
-    lane: SideLane | None = None  # the process running ``lane_stages`` (parallel=true), if any
-    lane_stages: tuple[Stage, ...] = ()
-    lane_evaluates: bool = False  # the side lane also evaluates every method refine cannot change (EARLY_EVALUATION)
-    _scorers: dict = field(default_factory=dict)
-
-    def wait_for(self, *stages: Stage) -> None:
-        """Block until the artefacts of ``stages`` are there, for those the side lane makes (the others already are:
-        they ran before, in this process)."""
-        for stage in stages:
-            if self.lane is not None and stage in self.lane_stages:
-                self.lane.wait_for(_marker(self.run_dir, stage), stage.value)
-
-    def plant(self, batch_size: int = 1, seed: int | None = None, reward=None) -> ControlSystem:
-        cfg = self.cfg
-        return make_plant(cfg.system, cfg.reward if reward is None else reward, batch_size,
-                          cfg.seed if seed is None else seed)
-
-    @cached_property
-    def experts(self) -> nn.ModuleDict:
-        return build_experts(self.cfg.expert, self.plant(), self.run_dir)
-
-    @property
-    def validation(self) -> Scorer:
-        """The validation states: every model selection (PPO iterates, students, refinement) is made on them."""
-        return self._scorer(validation_states)
-
-    @property
-    def evaluation(self) -> Scorer:
-        """The reported evaluation set: read by the evaluate and report stages only."""
-        return self._scorer(evaluation_states)
-
-    def _scorer(self, states_of) -> Scorer:
-        if states_of not in self._scorers:
-            cfg = self.cfg
-            self._scorers[states_of] = Scorer(cfg.system, cfg.reward, states_of(self.plant(), cfg.eval), seed=cfg.seed)
-        return self._scorers[states_of]
 
 
 def _fmt(metrics: dict) -> str:
@@ -388,14 +335,14 @@ def selections(run_dir: Path) -> dict[str, str]:
 
 
 def stage_evaluate(ctx: Context) -> dict:
-    """Every method, clean and under every attack, into ``results.json``; every controller exported. With
+    """Every method, clean and under every attack, into ``results.json``. With
     ``parallel=true`` the side lane has evaluated every method but kappa* while ``refine`` ran, or, in a resumed run,
     takes every other method now (each method's evaluation is seeded on its own: the split changes no number)."""
     ctx.wait_for(*SIDE_LANE)
     cfg, start = ctx.cfg, time.perf_counter()
     save_torch(evaluation_set_record(ctx.evaluation.states, cfg.eval), ctx.run_dir / "evaluation_states.pt")
     methods = load_methods(ctx.experts, ctx.plant(), ctx.run_dir)
-    names, part, lane = list(methods), _side_evaluation(ctx.run_dir), None
+    names, part, lane = list(methods), side_evaluation(ctx.run_dir), None
     if ctx.lane is not None and ctx.lane_evaluates:
         ctx.lane.wait_for(part, "evaluate")
         side = list(load_json(part))
@@ -422,16 +369,9 @@ def stage_evaluate(ctx: Context) -> dict:
                "eval": {"num_initial_states": int(cfg.eval.num_initial_states), "seed": int(cfg.eval.seed)},
                "selected": selections(ctx.run_dir), **out}
     save_json(results, ctx.run_dir / "results.json")
-    plant = ctx.plant()
-    for name, controller in methods.items():
-        export_controller(name.replace(":", "_"), controller, cfg, plant, ctx.run_dir)
     log.info("evaluate: %d methods x %d settings in %.0f s", len(out["methods"]), 1 + len(out["attacks"]),
              out["wall_time_s"])
     return {"wall_time_s": out["wall_time_s"]}
-
-
-def _side_evaluation(run_dir: Path) -> Path:
-    return run_dir / "evaluate" / "side_lane.json"
 
 
 def evaluate_some(cfg: DictConfig, run_dir: Path, names: list[str] | None = None, ctx: Context | None = None) -> None:
@@ -444,7 +384,17 @@ def evaluate_some(cfg: DictConfig, run_dir: Path, names: list[str] | None = None
     methods = load_methods(ctx.experts, ctx.plant(), run_dir, report_missing=False)  # the main process reports them
     names = [n for n in methods if n not in EARLY_EVALUATION["changed_later"]] if names is None else names
     save_json(evaluate_methods({n: methods[n] for n in names}, ctx.evaluation, cfg.attack, seed=int(cfg.seed),
-                               logger=ctx.logger, progress=False)["methods"], _side_evaluation(run_dir))
+                               logger=ctx.logger, progress=False)["methods"], side_evaluation(run_dir))
+
+
+def stage_export(ctx: Context) -> dict:
+    """Every method's controller to ``controllers/<method>.onnx`` and ``.pt`` (clipped to U), for external tools."""
+    plant = ctx.plant()
+    written = {}
+    for name, controller in load_methods(ctx.experts, plant, ctx.run_dir).items():
+        path = export_controller(name.replace(":", "_"), controller, ctx.cfg, plant, ctx.run_dir)
+        written[name] = None if path is None else str(path)
+    return {"exported": written}
 
 
 def stage_verify(ctx: Context) -> dict:
@@ -458,22 +408,8 @@ def stage_verify(ctx: Context) -> dict:
 
 def stage_report(ctx: Context) -> dict:
     """results.md and the figures, from results.json and the run's controllers."""
-    cfg = ctx.cfg
     methods = load_methods(ctx.experts, ctx.plant(), ctx.run_dir)
-    states = ctx.evaluation.states
-    plant = ctx.plant(len(states))
-    figures = {}
-    if "fgsm" in cfg.attack:
-        figures["attack_control"] = figure_attack_control(plant, states, methods, cfg.attack.fgsm, "fgsm", 0.1,
-                                                          int(cfg.seed), cfg.system.name)
-    regions = [n for n in methods if n.startswith("expert:")][:2] + [n for n in ("A_S", "A_W", "kappa_star")
-                                                                      if n in methods]
-    figures["safe_regions"] = figure_safe_regions(cfg.system, cfg.reward, methods, regions,
-                                                  list(cfg.system.state_names), int(cfg.seed))
-    for name in ("kappa_star", "A_W"):
-        if name in methods:
-            figures[f"phase_{name}"] = figure_phase_portrait(plant, states, methods[name], name,
-                                                             list(cfg.system.state_names), cfg.system.name)
+    figures = run_figures(ctx.cfg, methods, ctx.evaluation.states)
     path = write_report(load_json(ctx.run_dir / "results.json"), figures, ctx.run_dir, ctx.logger)
     log.info("report: %s", path)
     return {"report": str(path)}
@@ -488,129 +424,7 @@ STAGES: dict[Stage, Callable[[Context], dict]] = {
     Stage.refine: stage_refine,
     Stage.direct: stage_direct,
     Stage.evaluate: stage_evaluate,
+    Stage.export: stage_export,
     Stage.verify: stage_verify,
     Stage.report: stage_report,
 }
-
-
-# the stages that need nothing the chain mix -> distill -> refine makes: with parallel=true they run in a second
-# process (cocktail/lanes.py); mix waits for A_S at its selection, evaluate for both
-SIDE_LANE = (Stage.switch, Stage.direct)
-# then the side lane evaluates every method but those "changed_later" (by refine), once the main process has finished
-# the stages "after" (A_W, kappa_D), while refine runs; evaluate itself is left with kappa*
-EARLY_EVALUATION = {"after": (Stage.mix, Stage.distill), "changed_later": ("kappa_star",)}
-
-
-def pipeline(cfg: DictConfig) -> list[Stage]:
-    stages = [Stage.plant] + ([Stage.experts] if cfg.experts.retrain else [])
-    # A_S first: it is one of the special cases A_W is selected against
-    return stages + [Stage.switch, Stage.mix, Stage.distill, Stage.refine, Stage.direct, Stage.evaluate, Stage.verify,
-                     Stage.report]
-
-
-def _flat(tree, prefix: str = "") -> dict:
-    if not isinstance(tree, dict):
-        return {prefix: tree}
-    return {k: v for key, sub in tree.items() for k, v in _flat(sub, f"{prefix}{key}.").items()} if tree else {
-        prefix: tree}
-
-
-def fingerprint(cfg: DictConfig) -> dict:
-    """The settings a run dir's artefacts depend on: the whole config but the stage, threads, the second process,
-    the restart flag and whether the experts stage is part of the pipeline."""
-    ignored = ("stage", "num_threads", "parallel", "fresh", "experts.retrain", "experts.install_dir")
-    return {k.rstrip("."): v for k, v in _flat(to_container(cfg)).items()
-            if not k.rstrip(".").startswith(ignored)}
-
-
-def check_resumable(cfg: DictConfig, run_dir: Path) -> None:
-    """Refuse to resume a run dir made under another config, naming the settings that differ."""
-    path = run_dir / "stages" / "config.json"
-    if cfg.fresh:
-        shutil.rmtree(run_dir / "stages", ignore_errors=True)  # markers only: artefacts are overwritten as stages rerun
-        return
-    if not path.is_file():
-        return
-    before, now = load_json(path), fingerprint(cfg)
-    first = ("system.name", "seed")  # the differences a user most likely made by mistake, named first
-    keys = sorted((k for k in set(before) | set(now) if before.get(k) != now.get(k)),
-                  key=lambda k: (k not in first, first.index(k) if k in first else 0, k))
-    if keys:
-        shown = ", ".join(f"{k} ({before.get(k)!r} -> {now.get(k)!r})" for k in keys[:8])
-        more = f" and {len(keys) - 8} more" if len(keys) > 8 else ""
-        raise ConfigError(f"{run_dir} holds a run made with other settings: {shown}{more}; resume it with its own "
-                          "settings, choose another hydra.run.dir, or start it afresh with fresh=true")
-
-
-def run(cfg: DictConfig, run_dir: Path) -> dict:
-    """Run ``cfg.stage`` (or the whole pipeline) into ``run_dir``; returns each stage's summary."""
-    validate(cfg)
-    torch.set_num_threads(cfg.num_threads)
-    torch.manual_seed(cfg.seed)  # the one global seed of a run; library code seeds its own blocks (checkpoint.seeded)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    requested = Stage(cfg.stage)
-    if requested is Stage.all:
-        check_resumable(cfg, run_dir)
-    save_json(fingerprint(cfg), run_dir / "stages" / "config.json")
-    ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)),
-                  resume=requested is Stage.all and not cfg.fresh)
-    stages = pipeline(cfg) if requested is Stage.all else [requested]
-    side = [s for s in stages if s in SIDE_LANE and not _marker(run_dir, s).is_file()]
-    if not (requested is Stage.all and cfg.parallel and lanes_available() and side):
-        side = []
-    try:
-        out = run_stages(ctx, stages, reuse=requested is Stage.all, side=side)
-    finally:
-        if ctx.lane is not None:
-            ctx.lane.close()
-    if (run_dir / "results.json").is_file() and Stage.evaluate.value in out:
-        print(markdown(load_json(run_dir / "results.json"), tables=("I", "II")))
-    return out
-
-
-def _marker(run_dir: Path, stage: Stage) -> Path:
-    return run_dir / "stages" / f"{stage.value}.json"
-
-
-def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage] = ()) -> dict:
-    """Run ``stages`` in order, each leaving its marker; ``reuse``: a stage whose marker is there is skipped. The
-    ``side`` stages go to a second process, started where the first of them would run (after the experts)."""
-    out = {}
-    for stage in stages:
-        if stage in side:
-            if ctx.lane is None:
-                evaluates = Stage.evaluate in stages and not (reuse and _marker(ctx.run_dir, Stage.evaluate).is_file())
-                if evaluates:
-                    _side_evaluation(ctx.run_dir).unlink(missing_ok=True)  # an interrupted run's partial result
-                label = ", ".join(s.value for s in side) + (", then evaluate (all but kappa*)" if evaluates else "")
-                ctx.lane = SideLane(side_lane, (ctx.cfg, ctx.run_dir, list(side), evaluates), label,
-                                    ctx.run_dir / "main.log")
-                ctx.lane_stages, ctx.lane_evaluates = tuple(side), evaluates
-            continue
-        marker = _marker(ctx.run_dir, stage)
-        if reuse and marker.is_file():
-            out[stage.value] = load_json(marker)
-            log.info("%s: finished in an earlier run, reused (%s)", stage.value, marker)
-            continue
-        # inside stage=all a stage resumes its own partial work (checkpoints); a stage named explicitly starts afresh
-        out[stage.value] = STAGES[stage](ctx)
-        save_json(out[stage.value], marker)
-    for stage in side:
-        ctx.wait_for(stage)
-        out[stage.value] = load_json(_marker(ctx.run_dir, stage))
-    return out
-
-
-def side_lane(cfg: DictConfig, run_dir: Path, stages: list[Stage], evaluates: bool) -> None:
-    """The side lane's process (:mod:`cocktail.lanes`): its own context, the same stages and markers; then, with
-    ``evaluates``, once the main process has finished mix and distill, the evaluation of every method but kappa*."""
-    register()  # the config's resolvers (``${cocktail.zoo:}``), which a new process has not registered yet
-    torch.set_num_threads(cfg.num_threads)
-    torch.manual_seed(cfg.seed)
-    ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)), resume=not cfg.fresh)
-    run_stages(ctx, stages, reuse=True)
-    if evaluates:
-        for stage in EARLY_EVALUATION["after"]:
-            while not _marker(run_dir, stage).is_file():  # the main process makes them (and stops this lane if it fails)
-                time.sleep(0.5)
-        evaluate_some(cfg, run_dir, ctx=ctx)

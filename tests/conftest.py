@@ -4,9 +4,11 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
+from torch import nn
 
 from cocktail.config import register
 from cocktail.metrics import Scorer, evaluation_states
+from cocktail.nets import as_layers
 from cocktail.systems import make_plant
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,3 +63,23 @@ def vdp_rhs(s, u):
     """The Van der Pol oscillator in continuous time (the shipped oscillator is its Euler step)."""
     s1, s2 = s.unbind(-1)
     return torch.stack((s2, (1 - s1**2) * s2 - s1 + u[..., 0]), dim=-1)
+
+
+ACTS = {"relu": nn.ReLU, "tanh": nn.Tanh, "sigmoid": nn.Sigmoid}
+
+
+def random_net(seed, n_in, width, depth, act, n_out=1):
+    torch.manual_seed(seed)
+    layers, d = [], n_in
+    for _ in range(depth):
+        layers += [nn.Linear(d, width), ACTS[act]()]
+        d = width
+    layers.append(nn.Linear(d, n_out))
+    return as_layers(nn.Sequential(*layers))
+
+
+def job(cfg, plant, out_dir):
+    """A verifier's job for a test: named "k", writing to ``out_dir``, the run's seed and evaluation states."""
+    from cocktail.verify.run import Job
+
+    return Job("k", out_dir, int(cfg.seed), evaluation_states(plant, cfg.eval))

@@ -93,7 +93,8 @@ def test_attacked_controller_reads_the_perturbed_state():
 
 
 def test_unknown_attack_kind_is_refused():
-    from cocktail.config import ConfigError, validate
+    from cocktail.config import ConfigError
+    from cocktail.validate import validate
 
     with pytest.raises(ConfigError, match=r"attack\.noise\.kind"):
         validate(make_cfg("attack.noise.kind=laser"))

@@ -11,11 +11,13 @@ from cocktail.closed_loop import (
     check_differentiable,
     train_closed_loop,
 )
-from cocktail.config import ConfigError, validate
+from cocktail.config import ConfigError
+from cocktail.context import Context
 from cocktail.metrics import Scorer, validation_states
 from cocktail.nets import MLPController, MLPSpec
-from cocktail.stages import Context, stage_direct
+from cocktail.stages import stage_direct
 from cocktail.systems import make_plant
+from cocktail.validate import validate
 
 QUICK = ["direct.iterations=60", "direct.batch_size=256", "direct.eval_every=20", "eval.num_validation_states=200"]
 

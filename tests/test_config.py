@@ -3,8 +3,9 @@ from conftest import SYSTEMS, make_cfg
 from hydra.errors import ConfigCompositionException, MissingConfigException
 from omegaconf.errors import ValidationError
 
-from cocktail.config import ConfigError, validate
-from cocktail.stages import run
+from cocktail.config import ConfigError
+from cocktail.schedule import run
+from cocktail.validate import validate
 
 
 @pytest.mark.parametrize("system", SYSTEMS)

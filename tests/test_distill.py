@@ -7,6 +7,7 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
+from cocktail.context import Context
 from cocktail.distill import (
     fgsm_step,
     load_buffer,
@@ -17,12 +18,12 @@ from cocktail.distill import (
 from cocktail.experts import LinearController, PolynomialController
 from cocktail.export import export_controller, load_exported_state
 from cocktail.io import ArtefactError
-from cocktail.lipschitz import controller_spectral_product
 from cocktail.mixing import MixedController
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.ppo import make_weights_net
-from cocktail.stages import Context, stage_distill
+from cocktail.stages import stage_distill
 from cocktail.systems import ControlSystem, make_plant
+from cocktail.verify.lipschitz import controller_spectral_product
 
 TEACHER = LinearController(torch.tensor([[2.0, 3.0]]))
 

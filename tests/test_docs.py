@@ -5,7 +5,7 @@ import importlib
 
 import pytest
 
-MODULES = ["cocktail.registry", "cocktail.checkpoint", "cocktail.keys", "cocktail.lipschitz", "cocktail.methods",
+MODULES = ["cocktail.registry", "cocktail.checkpoint", "cocktail.keys", "cocktail.verify.lipschitz", "cocktail.methods",
            "cocktail.metrics", "cocktail.mixing", "cocktail.systems.base", "cocktail.verify.polar"]
 
 

@@ -5,7 +5,7 @@ import pytest
 import torch
 from conftest import SYSTEMS, eval_scorer, make_cfg
 
-from cocktail.config import ZOO, ConfigError, validate
+from cocktail.config import ZOO, ConfigError
 from cocktail.experts import (
     OnnxController,
     PolynomialController,
@@ -15,9 +15,10 @@ from cocktail.experts import (
 from cocktail.experts.ddpg import expert_reward, train_ddpg
 from cocktail.export import export_onnx
 from cocktail.io import ArtefactError
-from cocktail.lipschitz import controller_spectral_product
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.systems import ControlSystem, make_plant
+from cocktail.validate import validate
+from cocktail.verify.lipschitz import controller_spectral_product
 
 
 def ddpg_plant(cfg, name):
@@ -179,7 +180,7 @@ def test_zoo_cards_are_reproduced_by_the_evaluation_code(system, name):
 
 def test_experts_stage_trains_into_the_run_dir_and_resumes(tmp_path):
     from cocktail.experts import build_experts
-    from cocktail.stages import run
+    from cocktail.schedule import run
 
     overrides = ["system=oscillator", "stage=experts", "expert=[ddpg_b,lqr]", "budget=smoke", "eval.num_initial_states=20",
                  "expert.ddpg_b.train.total_frames=2048", "expert.ddpg_b.train.init_random_frames=1024",
@@ -259,7 +260,7 @@ def test_snapshot_score_counts_the_failures_shared_with_the_partner():
 
 
 def test_paper_b_is_trained_against_the_zoo_paper_a_and_a_missing_complement_is_named(tmp_path):
-    from cocktail.stages import run
+    from cocktail.schedule import run
 
     overrides = ["system=oscillator", "stage=experts", "expert=[paper_b]", "budget=smoke",
                  *[o.format("paper_b") for o in TINY_DDPG]]
@@ -272,7 +273,7 @@ def test_paper_b_is_trained_against_the_zoo_paper_a_and_a_missing_complement_is_
 
 
 def test_the_smoke_budget_caps_ddpg_training(tmp_path):
-    from cocktail.stages import run
+    from cocktail.schedule import run
 
     cfg = make_cfg("system=oscillator", "stage=experts", "expert=[paper_a]", "budget=smoke",
                    "expert.paper_a.train.updates_per_batch=2")

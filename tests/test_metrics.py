@@ -5,9 +5,9 @@ import torch
 from conftest import make_cfg
 
 from cocktail.experts import LinearController
-from cocktail.lipschitz import controller_spectral_product, sampled_lower_bound
 from cocktail.metrics import Scorer, wilson_interval
 from cocktail.nets import MLPController, MLPSpec
+from cocktail.verify.lipschitz import controller_spectral_product, sampled_lower_bound
 
 
 def test_wilson_interval_known_values():

@@ -124,7 +124,7 @@ def test_a_w_is_never_below_its_special_cases_on_validation(tmp_path):
     """Warm-started at the best single expert and selected among the PPO iterates and the special cases."""
     import json
 
-    from cocktail.stages import run
+    from cocktail.schedule import run
 
     overrides = ["system=oscillator", "expert=[ddpg_a,lqr]", "budget=smoke", "verifier=none"]
     run(make_cfg(*overrides, "stage=switch"), tmp_path)

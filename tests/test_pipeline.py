@@ -65,7 +65,7 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
 
     if system == "oscillator":  # every exported single network verifies; a mixture is refused with the reason
         from cocktail.io import ArtefactError
-        from cocktail.verify.run import load_layers
+        from cocktail.verify.readers import load_layers
 
         for path in sorted((run_dir / "controllers").iterdir()):
             if path.stem in ("A_W", "A_S"):
@@ -156,8 +156,8 @@ def test_unknown_option_lists_the_existing_ones():
 
 
 def test_group_options_are_looked_up_in_every_config_dir():
+    from cocktail.cli import check_group_options
     from cocktail.config import ConfigError
-    from cocktail.main import check_group_options
 
     user_conf = str(ROOT / "docs" / "examples" / "user_plant" / "conf")
     check_group_options(["--config-dir", user_conf, "system=pendulum", "expert=[lqr]"])

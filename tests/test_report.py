@@ -1,6 +1,7 @@
 
 from cocktail.io import save_json
-from cocktail.report import aggregate, aggregate_markdown_csv, markdown
+from cocktail.report.aggregate import aggregate, aggregate_markdown_csv
+from cocktail.report.tables import markdown
 
 
 def fake_results(seed, rate, energy, lipschitz):

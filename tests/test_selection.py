@@ -5,10 +5,10 @@ import json
 import pytest
 from conftest import make_cfg
 
+import cocktail.context
 import cocktail.metrics
-import cocktail.stages
 from cocktail.metrics import evaluation_states, validation_states
-from cocktail.stages import run
+from cocktail.schedule import run
 from cocktail.systems import make_plant
 
 TRAINING_STAGES = ["plant", "mix", "switch", "distill"]
@@ -23,7 +23,7 @@ def forbid_evaluation_states(monkeypatch):
         raise EvaluationStatesRead("a stage read the reported evaluation states")
 
     monkeypatch.setattr(cocktail.metrics, "evaluation_states", refuse)
-    monkeypatch.setattr(cocktail.stages, "evaluation_states", refuse)
+    monkeypatch.setattr(cocktail.context, "evaluation_states", refuse)
 
 
 def test_training_stages_never_touch_the_evaluation_states(tmp_path, monkeypatch):

@@ -8,7 +8,7 @@ import pytest
 from conftest import ROOT, make_cfg
 
 from cocktail.io import ArtefactError, load_json
-from cocktail.stages import run
+from cocktail.schedule import run
 
 
 def cocktail(*args):
@@ -73,7 +73,7 @@ def test_corrupt_artefacts_are_reported_by_name(tmp_path):
 
 def test_resume_under_other_settings_is_refused_naming_them(tmp_path):
     from cocktail.config import ConfigError
-    from cocktail.stages import check_resumable
+    from cocktail.schedule import check_resumable
 
     run(make_cfg("system=oscillator", "stage=plant", "eval.num_validation_states=20"), tmp_path)
     assert (tmp_path / "stages" / "plant.json").is_file()

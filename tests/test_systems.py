@@ -163,7 +163,7 @@ def test_user_plant_from_own_config_dir(monkeypatch):
 
 def test_user_ode_plant_from_own_config_dir_simulates_and_verifies(monkeypatch, tmp_path):
     from cocktail.experts import lqr_controller
-    from cocktail.verify.bounds import as_layers
+    from cocktail.nets import as_layers
     from cocktail.verify.reach import reach
 
     example = ROOT / "docs" / "examples" / "user_plant"

@@ -14,9 +14,10 @@ import torch
 from omegaconf import DictConfig
 from torch import nn
 
-from cocktail.config import ZOO, ConfigError, ExpertKind
+from cocktail.config import ZOO, ConfigError, require
 from cocktail.io import ArtefactError
-from cocktail.nets import MLPController
+from cocktail.nets import MLPController, linear_layer
+from cocktail.registry import Registry
 from cocktail.systems import ControlSystem
 
 
@@ -47,6 +48,10 @@ class LinearController(nn.Module):
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         return -state @ self.gain.T
+
+    def layers(self) -> list[nn.Module]:
+        """One float64 Linear layer, ``-K``: the verifiers bound it like a network."""
+        return [linear_layer(-self.gain.double(), torch.zeros(self.gain.shape[0]))]
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -92,23 +97,59 @@ class OnnxController(nn.Module):
         return torch.from_numpy(out).to(state.dtype).reshape(state.shape[0], -1)
 
 
+# kind -> builder(name, cfg, plant, run_dir) -> the expert module; extra["check"](cfg, key, system) refuses impossible
+# settings of that kind, naming the key (called by cocktail.validate before any stage runs)
+EXPERTS = Registry("expert kind")
+
+
+def _checkpoint(name: str, cfg: DictConfig, plant: ControlSystem, run_dir: Path | None) -> Path:
+    """The file of an mlp / onnx expert: a checkpoint retrained in ``run_dir/experts`` wins over ``cfg.path``."""
+    path = Path(cfg.path)
+    retrained = run_dir / "experts" / f"{name}.pt" if run_dir is not None else None
+    if retrained is not None and retrained.is_file():
+        return retrained
+    if not path.is_file() and path.parent.parent == ZOO:  # a zoo expert this system does not ship
+        shipped = sorted(p.stem for p in path.parent.glob("*.pt"))
+        raise ArtefactError(f"system {plant.cfg.name} has no zoo expert {name!r} ({path}); its zoo holds "
+                            f"{shipped}, and lqr works on every plant; or train it: stage=experts expert=[{name}]")
+    return path
+
+
+def _check_path(cfg: DictConfig, key: str, system) -> None:
+    require(cfg.path is not None, f"{key}.path", f"a {cfg.kind} expert needs a checkpoint path")
+
+
+def _check_polynomial(cfg: DictConfig, key: str, system) -> None:
+    n = len(system.state_names)
+    require(len(cfg.coefficients) > 0, f"{key}.coefficients", "needs at least one term")
+    require(len(cfg.powers) == len(cfg.coefficients), f"{key}.powers", "needs one row per coefficient")
+    for row in cfg.powers:
+        require(len(row) == n, f"{key}.powers", f"each row needs {n} exponents (one per state)")
+        require(all(p >= 0 for p in row), f"{key}.powers", "exponents must be >= 0")
+
+
+def _check_lqr(cfg: DictConfig, key: str, system) -> None:
+    n, m = len(system.state_names), len(system.control.low)
+    require(len(cfg.q) in (0, n), f"{key}.q", f"expected {n} values (diagonal of Q) or [] for identity")
+    require(all(v >= 0 for v in cfg.q), f"{key}.q", "must be >= 0")
+    require(len(cfg.r) in (0, m), f"{key}.r", f"expected {m} values (diagonal of R) or [] for identity")
+    require(all(v > 0 for v in cfg.r), f"{key}.r", "must be > 0")
+
+
+EXPERTS.register("mlp", lambda name, cfg, plant, run_dir: MLPController.load(_checkpoint(name, cfg, plant, run_dir)),
+                 doc="a feed-forward network checkpoint (the zoo's DDPG actors)", check=_check_path)
+EXPERTS.register("onnx", lambda name, cfg, plant, run_dir: OnnxController(_checkpoint(name, cfg, plant, run_dir)),
+                 doc="any ONNX file, run in onnxruntime", check=_check_path)
+EXPERTS.register("polynomial", lambda name, cfg, plant, run_dir: PolynomialController(
+    list(cfg.coefficients), [list(p) for p in cfg.powers], cfg.scale), doc="u = scale * sum_k c_k prod_j s_j^p_kj",
+    check=_check_polynomial)
+EXPERTS.register("lqr", lambda name, cfg, plant, run_dir: lqr_controller(plant, list(cfg.q), list(cfg.r)),
+                 doc="the DARE gain of the plant linearised at the origin", check=_check_lqr)
+
+
 def build_expert(name: str, cfg: DictConfig, plant: ControlSystem, run_dir: Path | None = None) -> nn.Module:
-    """Build one expert from its config; a checkpoint retrained in ``run_dir/experts`` wins over the zoo."""
-    kind = ExpertKind(cfg.kind)
-    if kind is ExpertKind.polynomial:
-        expert = PolynomialController(list(cfg.coefficients), [list(p) for p in cfg.powers], cfg.scale)
-    elif kind is ExpertKind.lqr:
-        expert = lqr_controller(plant, list(cfg.q), list(cfg.r))
-    else:
-        path = Path(cfg.path)
-        retrained = run_dir / "experts" / f"{name}.pt" if run_dir is not None else None
-        if retrained is not None and retrained.is_file():
-            path = retrained
-        elif not path.is_file() and path.parent.parent == ZOO:  # a zoo expert this system does not ship
-            shipped = sorted(p.stem for p in path.parent.glob("*.pt"))
-            raise ArtefactError(f"system {plant.cfg.name} has no zoo expert {name!r} ({path}); its zoo holds "
-                                f"{shipped}, and lqr works on every plant; or train it: stage=experts expert=[{name}]")
-        expert = MLPController.load(path) if kind is ExpertKind.mlp else OnnxController(path)
+    """Build one expert from its config (``cfg.kind``, a kind of :data:`EXPERTS`), checked against the plant."""
+    expert = EXPERTS[cfg.kind].entry(name, cfg, plant, run_dir)
     _check_shapes(name, expert, plant)
     return expert.eval()
 

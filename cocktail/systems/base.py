@@ -8,6 +8,7 @@ perturbs ``"observation"`` only, so the plant always evolves from the true state
 
 from __future__ import annotations
 
+import math
 from functools import partial
 from typing import Callable
 
@@ -18,7 +19,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from cocktail.config import RewardConfig, SystemConfig, validate_system
+from cocktail.config import RewardConfig, SystemConfig, require, require_box
 from cocktail.keys import KEYS
 from cocktail.systems.ode import flow_enclosure, rk4_step
 
@@ -39,6 +40,55 @@ def sample_box(low: torch.Tensor, high: torch.Tensor, n: int, generator: torch.G
     """``n`` points uniform in the box ``[low, high]``, shape ``[n, dim]``."""
     u = torch.rand((n, low.numel()), generator=generator, dtype=low.dtype)
     return low + (high - low) * u
+
+
+def validate_system(system: SystemConfig | DictConfig) -> None:
+    """Refuse impossible plant settings, naming the key."""
+    n = len(system.state_names)
+    require(n > 0, "system.state_names", "a plant needs at least one state")
+    # getattr: a plain dict config (no schema) may leave the optional keys out
+    ode, substeps = getattr(system, "ode", None), getattr(system, "substeps", SystemConfig.substeps)
+    require((getattr(system, "dynamics", None) is None) != (ode is None), "system.dynamics",
+            "give exactly one of system.dynamics (a discrete step) and system.ode (a continuous-time right-hand side)")
+    require(substeps > 0, "system.substeps", f"must be > 0, got {substeps}")
+    require(system.tau > 0, "system.tau", f"must be > 0, got {system.tau}")
+    require(system.horizon > 0, "system.horizon", f"must be > 0, got {system.horizon}")
+    require_box(system.safe, "system.safe", n)
+    require_box(system.init, "system.init", n)
+    require(len(system.control.low) > 0, "system.control", "needs at least one control")
+    require_box(system.control, "system.control", len(system.control.low))
+    for i in range(n):
+        require(
+            math.isfinite(system.init.low[i]) and math.isfinite(system.init.high[i]),
+            "system.init",
+            f"X0 must be bounded, dimension {i} is not",
+        )
+        require(
+            system.safe.low[i] <= system.init.low[i] and system.init.high[i] <= system.safe.high[i],
+            "system.init",
+            f"X0 must lie inside X (system.safe), dimension {i} does not",
+        )
+    for i in range(len(system.control.low)):
+        require(
+            math.isfinite(system.control.low[i]) and math.isfinite(system.control.high[i]),
+            "system.control",
+            f"U must be bounded, dimension {i} is not",
+        )
+    require(len(system.disturbance) == n, "system.disturbance", f"expected {n} values")
+    require(all(d >= 0 for d in system.disturbance), "system.disturbance", "half-widths must be >= 0")
+    if system.attack_scale is not None:
+        require(len(system.attack_scale) == n, "system.attack_scale", f"expected {n} values")
+        require(
+            all(math.isfinite(a) and a >= 0 for a in system.attack_scale),
+            "system.attack_scale",
+            "must be finite and >= 0",
+        )
+    else:
+        require(
+            all(math.isfinite(lo) and math.isfinite(hi) for lo, hi in zip(system.safe.low, system.safe.high, strict=True)),
+            "system.attack_scale",
+            "must be given when X is unbounded in some dimension",
+        )
 
 
 class ControlSystem(EnvBase):
@@ -177,7 +227,7 @@ class ControlSystem(EnvBase):
 
     def enclose_step(self, Z, u):
         """An affine form containing every disturbance-free successor of the states of ``Z`` under the controls of
-        ``u`` (:mod:`cocktail.verify.affine`): the dynamics on affine forms, or, for an ODE, its flow enclosure."""
+        ``u`` (:mod:`cocktail.affine`): the dynamics on affine forms, or, for an ODE, its flow enclosure."""
         if self.rhs is None:
             return self.dynamics(Z, u, self.tau, **self.params)
         return flow_enclosure(self.rhs, Z, u, self.tau, self.substeps, **self.params)

@@ -18,7 +18,7 @@ from typing import Callable
 
 import torch
 
-from cocktail.verify.affine import Affine
+from cocktail.affine import Affine
 
 
 def rk4_step(rhs: Callable, state, u, tau: float, substeps: int, **params):

@@ -12,8 +12,9 @@ import torch
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig
 
-from cocktail.config import register, validate
-from cocktail.main import check_group_options, plain_errors
+from cocktail.cli import check_group_options, plain_errors
+from cocktail.config import register
+from cocktail.validate import validate
 from cocktail.verify.run import verify_controllers
 
 register()

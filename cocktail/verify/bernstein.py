@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from cocktail.lipschitz import local_lipschitz
 from cocktail.verify.bounds import forward
+from cocktail.verify.lipschitz import local_lipschitz
 
 
 def _grid(lo: torch.Tensor, hi: torch.Tensor, points: int) -> torch.Tensor:

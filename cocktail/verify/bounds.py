@@ -1,7 +1,7 @@
 """Sound bounds on a feed-forward controller over input boxes: interval bound propagation and CROWN.
 
-Networks are sequences of ``nn.Linear`` and ``ReLU`` / ``Tanh`` / ``Sigmoid`` layers (:func:`as_layers` turns a
-project controller into one). Everything is batched over ``K`` boxes and computed in float64.
+Networks are sequences of ``nn.Linear`` and ``ReLU`` / ``Tanh`` / ``Sigmoid`` layers (:func:`cocktail.nets.as_layers`
+turns a project controller into one). Everything is batched over ``K`` boxes and computed in float64.
 
 auto_LiRPA implements the same relaxations, but its PyPI release does not run on current torch; these networks are
 small enough that a direct implementation (backward linear relaxation, Zhang et al. 2018) is short.
@@ -14,49 +14,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from cocktail.experts import LinearController
-from cocktail.nets import MLPController
-
 ACTIVATIONS = (nn.ReLU, nn.Tanh, nn.Sigmoid)
-
-
-def as_layers(controller: nn.Module) -> list[nn.Module]:
-    """The controller as ``[Linear, act, Linear, ...]`` in float64; raises for controllers CROWN cannot read."""
-    if isinstance(controller, MLPController):
-        layers = [_to_double(layer) for layer in controller.net]
-        if controller.spec.output == "tanh":
-            scale = nn.Linear(controller.spec.out_features, controller.spec.out_features).double()
-            with torch.no_grad():
-                scale.weight.copy_(torch.diag(controller.out_scale.double()))
-                scale.bias.zero_()
-            layers += [nn.Tanh(), scale]
-        return layers
-    if isinstance(controller, LinearController):
-        m, n = controller.gain.shape
-        lin = nn.Linear(n, m).double()
-        with torch.no_grad():
-            lin.weight.copy_(-controller.gain)
-            lin.bias.zero_()
-        return [lin]
-    if isinstance(controller, nn.Sequential):
-        return [_to_double(x) for x in controller]
-    raise TypeError(
-        f"{type(controller).__name__} is not a feed-forward network of Linear/ReLU/Tanh/Sigmoid layers; "
-        "mixtures (A_W, A_S) and polynomials cannot be bounded by CROWN"
-    )
-
-
-def _to_double(layer: nn.Module) -> nn.Module:
-    """A float64 copy of a Linear (with its effective weight, parametrisations included) or an activation."""
-    if isinstance(layer, nn.Linear):
-        lin = nn.Linear(layer.in_features, layer.out_features).double()
-        with torch.no_grad():
-            lin.weight.copy_(layer.weight)
-            lin.bias.copy_(layer.bias)
-        return lin
-    if isinstance(layer, ACTIVATIONS):
-        return type(layer)()
-    raise TypeError(f"cannot bound layer {layer!r}: only Linear, ReLU, Tanh and Sigmoid")
 
 
 def forward(layers: list[nn.Module], x: torch.Tensor) -> torch.Tensor:
@@ -88,7 +46,7 @@ class LinearBounds:
     b_u: torch.Tensor
 
     def concretize(self, lo: torch.Tensor, hi: torch.Tensor, over=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """The bounds' extremes over the boxes, or over ``over`` (a zonotope, :class:`~cocktail.verify.affine.Affine`
+        """The bounds' extremes over the boxes, or over ``over`` (a zonotope, :class:`~cocktail.affine.Affine`
         [K, n], inside the boxes): ``A c + b +- (|A G| 1 + |A| r)``, tighter when the set is thin and tilted."""
         if over is not None:
             def extremes(A, b, sign):

@@ -3,7 +3,7 @@
 One step of the closed loop ``s' = f(s, clip(kappa(s), U)) + w`` maps a zonotope to a zonotope that contains every
 successor: the controller is enclosed by its CROWN linear bounds over the zonotope's box (the gap between the
 lower and upper line becomes a remainder), the plant's own dynamics function is evaluated in affine arithmetic
-(:mod:`cocktail.verify.affine`, which bounds the nonlinear terms soundly), and the disturbance box is added.
+(:mod:`cocktail.affine`, which bounds the nonlinear terms soundly), and the disturbance box is added.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from cocktail.affine import Affine
 from cocktail.systems import ControlSystem
-from cocktail.verify.affine import Affine
 from cocktail.verify.bounds import crown, forward
 
 
@@ -119,7 +119,7 @@ class ReachResult:
 
 
 @torch.no_grad()  # set computations need no autograd graph (about 40% faster)
-def _propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None):
+def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None):
     """Per-step boxes of every initial box; a box whose reachable set leaves X is frozen there (inconclusive).
 
     ``absorbed(lo, hi) -> [K] bool``: boxes for which it holds (inside a certified invariant set) are proved safe
@@ -150,7 +150,7 @@ def _propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None):
     return boxes, ok
 
 
-def _split(lo, hi):
+def bisect_widest(lo, hi):
     """Halve each box along its widest dimension (relative to the initial box's widths)."""
     width = hi - lo
     dim = width.argmax(-1)
@@ -188,12 +188,12 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
     sim_lo, sim_hi = sims[:, -1].amin(0), sims[:, -1].amax(0)
     slack = None if tightness is None else (tightness - 1) / 2 * (sim_hi - sim_lo)
 
-    def propagate(b_lo, b_hi):
-        boxes, ok = _propagate(layers, plant, b_lo, b_hi, steps, max_generators)
+    def propagate_leaves(b_lo, b_hi):
+        boxes, ok = propagate(layers, plant, b_lo, b_hi, steps, max_generators)
         return boxes, ok & target.proved(boxes) if target is not None else ok
 
     leaf_lo, leaf_hi = lo.double().unsqueeze(0), hi.double().unsqueeze(0)  # the initial sub-boxes
-    boxes, ok = propagate(leaf_lo, leaf_hi)
+    boxes, ok = propagate_leaves(leaf_lo, leaf_hi)
     for _ in range(max_splits):
         split = ~ok if not falsified else torch.zeros_like(ok)
         if slack is not None:
@@ -201,8 +201,8 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
             split |= ((f_lo < sim_lo - slack) | (f_hi > sim_hi + slack)).any(-1)
         if not split.any() or len(leaf_lo) + split.sum() > max_boxes:
             break
-        child_lo, child_hi = _split(leaf_lo[split], leaf_hi[split])
-        child_boxes, child_ok = propagate(child_lo, child_hi)
+        child_lo, child_hi = bisect_widest(leaf_lo[split], leaf_hi[split])
+        child_boxes, child_ok = propagate_leaves(child_lo, child_hi)
         leaf_lo, leaf_hi = torch.cat([leaf_lo[~split], child_lo]), torch.cat([leaf_hi[~split], child_hi])
         boxes = [(torch.cat([b[0][~split], c[0]]), torch.cat([b[1][~split], c[1]])) for b, c in zip(boxes, child_boxes)]
         ok = torch.cat([ok[~split], child_ok])
@@ -220,89 +220,6 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
     f_lo, f_hi = result.hull(steps)
     result.tightness = ((f_hi - f_lo) / (sim_hi - sim_lo).clamp_min(1e-12)).tolist()
     return result
-
-
-@dataclass
-class CertifiedResult:
-    certified_fraction: float  # of X0's volume, proved safe for the whole horizon
-    falsified_fraction: float  # of X0's volume, in boxes from which a simulated trajectory leaves X
-    boxes_lo: torch.Tensor  # [K, n] the final partition
-    boxes_hi: torch.Tensor
-    certified: torch.Tensor  # [K] bool
-    falsified: torch.Tensor  # [K] bool
-    rounds: int
-    time_s: float
-    # one simulated counterexample per falsified box, in the order of ``falsified.nonzero()``: its path [F, T + 1, n]
-    # and the disturbance it met [F, T, n] (so it replays exactly), leaving X at some step
-    counterexample_paths: torch.Tensor | None = None
-    counterexample_disturbances: torch.Tensor | None = None
-
-    def contains(self, states: torch.Tensor) -> torch.Tensor:
-        """[N] whether each state lies in a certified box."""
-        s = states.double().unsqueeze(1)
-        inside = ((s >= self.boxes_lo) & (s <= self.boxes_hi)).all(-1)  # [N, K]
-        return (inside & self.certified).any(-1)
-
-
-def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_splits: int = 4,
-            max_boxes: int = 20_000, max_generators: int = 40, absorbers: tuple = (),
-            counterexamples: int = 16, seed: int = 0) -> CertifiedResult:
-    """The certified safe rate: the fraction of X0 (by volume) from which every trajectory provably stays in X.
-
-    X0 is cut into ``cells_per_dim^n`` boxes; all boxes are propagated together (one batched zonotope computation per
-    step) for ``steps`` steps, or until a box's set lies inside one of the ``absorbers`` (certified sets a trajectory
-    never leaves X from: an :class:`InvariantResult`, a :class:`ReturnBox`). Every box not proved is simulated from
-    ``counterexamples`` random states (disturbance sampled): a trajectory that leaves X falsifies it, and is kept.
-    Boxes not proved are halved along their widest dimension for up to ``max_splits`` rounds, except those from which
-    every sampled trajectory leaves X: so the splitting goes to the undecided boxes and to the *mixed* ones, which hold
-    the boundary of the safe region (certified and falsified boxes alike would otherwise hide safe states there).
-    """
-    start = time.perf_counter()
-    n = plant.state_dim
-    lo0, hi0 = exact_bounds(plant)["init"]
-    size = (hi0 - lo0) / cells_per_dim
-    index = torch.stack(torch.meshgrid(*[torch.arange(cells_per_dim)] * n, indexing="ij"), -1).reshape(-1, n)
-    todo_lo = lo0 + index * size
-    todo_hi = torch.minimum(todo_lo + size, hi0)
-
-    def absorbed(lo, hi):
-        return torch.stack([a.covers(lo, hi) for a in absorbers]).any(0)
-    # the final partition: (lo, hi, certified, falsified) per round, and the falsified boxes' counterexamples
-    parts, paths, disturbances = [], [], []
-    rounds = 0
-    for depth in range(max_splits + 1):
-        rounds = depth + 1
-        _, ok = _propagate(layers, plant, todo_lo, todo_hi, steps, max_generators, absorbed if absorbers else None)
-        parts.append((todo_lo[ok], todo_hi[ok], True, False))
-        todo_lo, todo_hi = todo_lo[~ok], todo_hi[~ok]
-        left, _, _ = simulate_boxes(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth)
-        hopeless = left.all(-1) & (counterexamples > 0)  # every sample leaves X: splitting would find little
-        rest = ~hopeless
-        last = not rest.any() or depth == max_splits or 2 * int(rest.sum()) > max_boxes
-        falsified = hopeless | (left.any(-1) & last)  # boxes that leave the loop with their counterexample
-        boxes = torch.cat([hopeless.nonzero()[:, 0], (falsified & rest).nonzero()[:, 0]])
-        if len(boxes):  # each one's first sample that leaves X, replayed and recorded
-            first = left[boxes].long().argmax(-1)
-            _, p, w = simulate_boxes(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth,
-                                     record=boxes * counterexamples + first)
-            paths.append(p)
-            disturbances.append(w)
-        parts.append((todo_lo[hopeless], todo_hi[hopeless], False, True))
-        todo_lo, todo_hi = todo_lo[rest], todo_hi[rest]
-        if last:
-            parts.append((todo_lo, todo_hi, False, falsified[rest]))
-            break
-        todo_lo, todo_hi = _split(todo_lo, todo_hi)
-    boxes_lo, boxes_hi = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
-    flag = lambda v, k: v if isinstance(v, torch.Tensor) else torch.full((k,), v, dtype=torch.bool)  # noqa: E731
-    certified = torch.cat([flag(p[2], len(p[0])) for p in parts])
-    falsified = torch.cat([flag(p[3], len(p[0])) for p in parts])
-    volume = (boxes_hi - boxes_lo).prod(-1) / (hi0 - lo0).prod()
-    return CertifiedResult(volume[certified].sum().item(), volume[falsified].sum().item(), boxes_lo, boxes_hi,
-                           certified, falsified, rounds, time.perf_counter() - start,
-                           # per round: [hopeless..., last round's falsified rest...], the order of ``parts``
-                           torch.cat(paths) if paths else torch.zeros(0, steps + 1, n, dtype=torch.float64),
-                           torch.cat(disturbances) if paths else torch.zeros(0, steps, n, dtype=torch.float64))
 
 
 def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: int, seed: int = 0,
@@ -329,130 +246,3 @@ def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: in
             disturbance.append(w[record])
     disturbance = torch.stack(disturbance, 1) if disturbance else torch.zeros(len(record), 0, n, dtype=torch.float64)
     return left.reshape(len(lo), per_box), torch.stack(path, 1), disturbance
-
-
-@dataclass
-class InvariantResult:
-    cells: torch.Tensor  # [G1, G2, ...] bool: the certified invariant cells
-    grid_lo: torch.Tensor
-    cell_size: torch.Tensor
-    area_fraction: float
-    iterations: int
-    time_s: float
-
-    def covers(self, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-        """[K] whether each box [lo, hi] lies inside the union of the invariant cells."""
-        G = self.cells.shape[0]
-        if not self.cells.any():
-            return torch.zeros(lo.shape[0], dtype=torch.bool)
-        rel_lo, rel_hi = (lo - self.grid_lo) / self.cell_size, (hi - self.grid_lo) / self.cell_size
-        inside = (rel_lo >= 0).all(-1) & (rel_hi <= G).all(-1)
-        first = torch.floor(rel_lo).long().clamp(0, G - 1)
-        last = (torch.ceil(rel_hi).long() - 1).clamp(0, G - 1)
-        return inside & _all_kept(self.cells.double(), first, last)
-
-
-@dataclass
-class ReturnBox:
-    """A box B around where the closed loop comes to rest, proved to be a *return box*: from every state of B (every
-    disturbance), all trajectories stay in X for ``period`` steps and are back inside B at step ``period``. By
-    induction they then stay in X forever, so a reachable set that enters B is safe from then on. It needs no
-    bounded X, unlike the grid :func:`invariant_set` (cartpole's X is unbounded in both velocities), and a period
-    of several steps lets an oscillating, contracting loop qualify where no one-step invariant box exists."""
-
-    lo: torch.Tensor
-    hi: torch.Tensor
-    period: int
-    time_s: float
-
-    def covers(self, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-        """[K] whether each box [lo, hi] lies inside B."""
-        return ((lo >= self.lo) & (hi <= self.hi)).all(-1)
-
-
-def return_box(layers, plant: ControlSystem, fractions=(0.5, 0.25, 0.125, 0.0625, 0.03125, 0.015625),
-               max_period: int = 400, cells: int = 3, max_generators: int = 40, samples: int = 1000,
-               seed: int = 0) -> ReturnBox | None:
-    """The largest return box found: centred where simulated trajectories from X0 end up (the median of their last
-    states), with half-widths ``fraction`` x X0's half-widths, tried largest first; the period is the first step
-    (up to ``max_period``) at which every sub-box's set is back inside B, all earlier sets inside X. B is cut into
-    ``cells^n`` boxes for the proof (less wrapping). None if no candidate is proved."""
-    start = time.perf_counter()
-    lo0, hi0 = exact_bounds(plant)["init"]
-    sims = sample_trajectories(layers, plant, lo0, hi0, plant.horizon, samples, seed)
-    centre = sims[:, -1].median(0).values
-    n = plant.state_dim
-    index = torch.stack(torch.meshgrid(*[torch.arange(cells)] * n, indexing="ij"), -1).reshape(-1, n)
-    for fraction in fractions:
-        half = fraction * (hi0 - lo0) / 2
-        b_lo, b_hi = centre - half, centre + half
-        if not inside_X(plant, b_lo[None], b_hi[None]).item():
-            continue
-        size = (b_hi - b_lo) / cells
-        c_lo = b_lo + index * size
-        boxes, _ = _propagate(layers, plant, c_lo, torch.minimum(c_lo + size, b_hi), max_period, max_generators)
-        lo, hi = torch.stack([b[0] for b in boxes[1:]]), torch.stack([b[1] for b in boxes[1:]])  # [T, K, n]
-        in_x = inside_X(plant, lo, hi).all(-1)  # [T]: every sub-box's set inside X at step t
-        back = ((lo >= b_lo) & (hi <= b_hi)).all(-1).all(-1)
-        # a frozen box (it left X) stays outside X, so in_x's running product is "in X up to step t"
-        returned = (torch.cumprod(in_x.long(), 0).bool() & back).nonzero()
-        if len(returned):
-            return ReturnBox(b_lo, b_hi, int(returned[0]) + 1, time.perf_counter() - start)
-    return None
-
-
-@torch.no_grad()
-def invariant_set(layers, plant: ControlSystem, cells_per_dim: int, max_generators: int = 40,
-                  max_iterations: int = 1000) -> InvariantResult:
-    """The largest union of grid cells of X whose one-step successors (all disturbances) stay inside the union.
-
-    Each cell's successor box is over-approximated once; then cells whose successor box is not covered by the
-    remaining cells are removed until nothing changes. The remaining union S satisfies successors(S) within S,
-    so it is positively invariant (and inside X) for the closed loop.
-    """
-    start = time.perf_counter()
-    n = plant.state_dim
-    lo_x, hi_x = exact_bounds(plant)["safe"]
-    if not (lo_x.isfinite().all() and hi_x.isfinite().all()):
-        raise ValueError("an invariant set needs a bounded safe set X")
-    size = (hi_x - lo_x) / cells_per_dim
-    index = torch.stack(torch.meshgrid(*[torch.arange(cells_per_dim)] * n, indexing="ij"), -1).reshape(-1, n)
-    c_lo = lo_x + index * size
-    Z = closed_loop_step(layers, plant, Affine.from_box(c_lo, c_lo + size), max_generators)
-    s_lo, s_hi = Z.box()
-    inside = inside_X(plant, s_lo, s_hi)
-    # index range of the cells a successor box touches
-    first = torch.floor((s_lo - lo_x) / size).long().clamp(0, cells_per_dim - 1)
-    last = torch.ceil((s_hi - lo_x) / size).long().clamp(1, cells_per_dim) - 1
-    keep = inside.clone()
-    for iteration in range(1, max_iterations + 1):
-        grid = keep.reshape([cells_per_dim] * n).double()
-        covered = _all_kept(grid, first, last)
-        new_keep = keep & covered
-        if torch.equal(new_keep, keep):
-            break
-        keep = new_keep
-    return InvariantResult(keep.reshape([cells_per_dim] * n), lo_x, size, keep.double().mean().item(), iteration,
-                           time.perf_counter() - start)
-
-
-def _all_kept(grid: torch.Tensor, first: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
-    """For each index box [first, last] (inclusive), whether every cell in it is kept: an n-D prefix-sum count."""
-    n = grid.ndim
-    csum = grid
-    for d in range(n):
-        csum = csum.cumsum(d)
-    csum = torch.nn.functional.pad(csum, [1, 0] * n)  # csum[i1+1, ...] = sum of grid[:i1+1, ...]
-    total = torch.zeros(first.shape[0], dtype=grid.dtype)
-    # inclusion-exclusion over the 2^n corners
-    for corner in range(2**n):
-        idx, sign = [], 1
-        for d in range(n):
-            if corner >> d & 1:
-                idx.append(first[:, d])
-                sign = -sign
-            else:
-                idx.append(last[:, d] + 1)
-        total += sign * csum[tuple(idx)]
-    count = (last - first + 1).prod(-1).to(grid.dtype)
-    return total >= count - 0.5

@@ -22,8 +22,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from cocktail.nets import as_layers
 from cocktail.systems import sample_box
-from cocktail.verify.bounds import as_layers, hidden_bounds
+from cocktail.verify.bounds import hidden_bounds
 
 # Lipschitz constant of each activation (the paper's footnote: ReLU and Tanh 1, Sigmoid 1/4).
 ACTIVATION_LIPSCHITZ = {nn.ReLU: 1.0, nn.Tanh: 1.0, nn.Sigmoid: 0.25}

@@ -67,7 +67,7 @@ class Benchmark:
         """As a continuous-time plant: no disturbance, no control bound, and an X wide enough never to bind."""
         n = len(self.init_low)
         cfg = OmegaConf.structured(SystemConfig(
-            name=f"reachnn_b{self.number}", ode=f"cocktail.systems.reachnn.b{self.number}",
+            name=f"reachnn_b{self.number}", ode=f"cocktail.verify.reachnn.b{self.number}",
             substeps=substeps or self.substeps, state_names=[f"x{i}" for i in range(n)], tau=self.tau,
             horizon=self.steps, safe=Box([-1e3] * n, [1e3] * n), init=Box(list(self.init_low), list(self.init_high)),
             control=Box([-1e6], [1e6]), disturbance=[0.0] * n))

@@ -1,0 +1,80 @@
+"""What every stage gets (:class:`Context`), and the run dir's markers the stages and the scheduler share."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+from omegaconf import DictConfig
+from torch import nn
+from torchrl.record.loggers import TensorboardLogger
+
+from cocktail.config import Stage
+from cocktail.experts import build_experts
+from cocktail.lanes import SideLane
+from cocktail.metrics import Scorer, evaluation_states, validation_states
+from cocktail.systems import ControlSystem, make_plant
+
+# the stages that need nothing the chain mix -> distill -> refine makes: with parallel=true they run in a second
+# process (cocktail/lanes.py); mix waits for A_S at its selection, evaluate for both
+SIDE_LANE = (Stage.switch, Stage.direct)
+# then the side lane evaluates every method but those "changed_later" (by refine), once the main process has finished
+# the stages "after" (A_W, kappa_D), while refine runs; evaluate itself is left with kappa*
+EARLY_EVALUATION = {"after": (Stage.mix, Stage.distill), "changed_later": ("kappa_star",)}
+
+
+def marker(run_dir: Path, stage: Stage) -> Path:
+    """``stages/<stage>.json``: the stage finished (its summary)."""
+    return run_dir / "stages" / f"{stage.value}.json"
+
+
+def side_evaluation(run_dir: Path) -> Path:
+    """The side lane's share of the evaluation (entries of results.json)."""
+    return run_dir / "evaluate" / "side_lane.json"
+
+
+@dataclass
+class Context:
+    """What every stage gets: the composed config, the run dir, the logger, and whether to resume."""
+
+    cfg: DictConfig
+    run_dir: Path
+    logger: TensorboardLogger | None = None
+    resume: bool = False
+    lane: SideLane | None = None  # the process running ``lane_stages`` (parallel=true), if any
+    lane_stages: tuple[Stage, ...] = ()
+    lane_evaluates: bool = False  # the side lane also evaluates every method refine cannot change (EARLY_EVALUATION)
+    _scorers: dict = field(default_factory=dict)
+
+    def wait_for(self, *stages: Stage) -> None:
+        """Block until the artefacts of ``stages`` are there, for those the side lane makes (the others already are:
+        they ran before, in this process)."""
+        for stage in stages:
+            if self.lane is not None and stage in self.lane_stages:
+                self.lane.wait_for(marker(self.run_dir, stage), stage.value)
+
+    def plant(self, batch_size: int = 1, seed: int | None = None, reward=None) -> ControlSystem:
+        cfg = self.cfg
+        return make_plant(cfg.system, cfg.reward if reward is None else reward, batch_size,
+                          cfg.seed if seed is None else seed)
+
+    @cached_property
+    def experts(self) -> nn.ModuleDict:
+        return build_experts(self.cfg.expert, self.plant(), self.run_dir)
+
+    @property
+    def validation(self) -> Scorer:
+        """The validation states: every model selection (PPO iterates, students, refinement) is made on them."""
+        return self._scorer(validation_states)
+
+    @property
+    def evaluation(self) -> Scorer:
+        """The reported evaluation set: read by the evaluate and report stages only."""
+        return self._scorer(evaluation_states)
+
+    def _scorer(self, states_of) -> Scorer:
+        if states_of not in self._scorers:
+            cfg = self.cfg
+            self._scorers[states_of] = Scorer(cfg.system, cfg.reward, states_of(self.plant(), cfg.eval), seed=cfg.seed)
+        return self._scorers[states_of]

@@ -1,0 +1,103 @@
+"""One run's report: the paper's Table I and II and every attack setting from ``results.json``, into
+``results.md`` with the figures (:mod:`cocktail.report.figures`)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from cocktail.io import ArtefactError, load_json, save_bytes
+from cocktail.methods import label as _label
+from cocktail.methods import order as _order
+from cocktail.plots import png_bytes
+
+log = logging.getLogger(__name__)
+
+
+def _methods(results: dict) -> list[str]:
+    return _order(results["methods"])
+
+
+def _num(v, fmt: str) -> str:
+    return "-" if v is None else format(v, fmt)
+
+
+def energy_key(results: dict) -> str:
+    any_clean = next(iter(results["methods"].values()))["clean"]
+    return "energy_normalised" if "energy_normalised" in any_clean else "energy"
+
+
+def markdown(results: dict, tables: tuple[str, ...] = ("I", "II", "attacks"), certified: dict | None = None) -> str:
+    """Table I (S_r, e, L of every method; the certified S_r where ``certified``, method -> share, has it), Table II
+    (kappa_D vs kappa* under attack), and every setting."""
+    methods, ek = _methods(results), energy_key(results)
+    unit = " (/ unit)" if ek == "energy_normalised" else ""
+    head = "| | " + " | ".join(_label(m) for m in methods) + " |\n|---|" + "---|" * len(methods) + "\n"
+    rows = {
+        "S_r (%)": [_num(100 * results["methods"][m]["clean"]["safe_rate"], ".1f") for m in methods],
+        **({"S_r certified (%): evaluation states in certified cells": [
+            _num(None if m not in certified else 100 * certified[m], ".1f") for m in methods]} if certified else {}),
+        f"e{unit}": [_num(results["methods"][m]["clean"][ek], ".1f") for m in methods],
+        "L (spectral product, u in physical units)": [
+            _num(results["methods"][m]["lipschitz"]["spectral_product"], ".1f") for m in methods],
+        "L (spectral product, u / u_max: the paper's unit)": [
+            _num(results["methods"][m]["lipschitz"].get("spectral_product_normalised"), ".2f") for m in methods],
+        "L (sampled lower bound)": [_num(results["methods"][m]["lipschitz"]["sampled_lower"], ".1f") for m in methods],
+    }
+    out = [f"# Results: {results['system']}, seed {results['seed']}\n",
+           f"{results['eval']['num_initial_states']} initial states (evaluation seed {results['eval']['seed']}); "
+           f"energy e is the mean over safe trajectories of sum_t |u(t)|{unit}.\n",
+           "## Table I: clean\n", head + "".join(f"| {k} | " + " | ".join(v) + " |\n" for k, v in rows.items())]
+    attacks = results["attacks"]
+    pair = [m for m in ("kappa_D", "kappa_star") if m in results["methods"]]
+    if "II" in tables and pair and attacks:
+        out.append("\n## Table II: κ_D against κ* under attack and noise (S_r % / e)\n")
+        out.append("| setting | " + " | ".join(_label(m) for m in pair) + " |\n|---|" + "---|" * len(pair) + "\n")
+        for a in attacks:
+            cells = [f"{_num(100 * results['methods'][m][a]['safe_rate'], '.1f')} / "
+                     f"{_num(results['methods'][m][a][ek], '.1f')}" for m in pair]
+            out.append(f"| {a} | " + " | ".join(cells) + " |\n")
+    if "attacks" not in tables:
+        return "".join(out)
+    out.append("\n## Safe rate (%) of every method in every setting, and the worst case over attacks\n")
+    out.append("| method | clean | " + " | ".join(attacks) + " | worst |\n|---|---|" + "---|" * (len(attacks) + 1) + "\n")
+    for m in methods:
+        entry = results["methods"][m]
+        rates = [entry[a]["safe_rate"] for a in attacks]
+        worst = min(rates) if rates else entry["clean"]["safe_rate"]
+        cells = [_num(100 * entry["clean"]["safe_rate"], ".1f")] + [_num(100 * r, ".1f") for r in rates]
+        out.append(f"| {_label(m)} | " + " | ".join(cells) + f" | {100 * worst:.1f} |\n")
+    out.append(f"\nEvaluation wall time: {results['wall_time_s']:.1f} s on {results['machine']['processor']} "
+               f"({results['machine']['cpus']} CPUs), torch {results['machine']['torch']}.\n")
+    return "".join(out)
+
+
+def write_report(results: dict, figures: dict, run_dir: Path, logger=None) -> Path:
+    """results.md and figures/*.png into the run dir (and the figures into TensorBoard)."""
+    text = markdown(results, certified=certified_rates(run_dir)) + "\n## Figures\n" + "".join(
+        f"\n![{k}](figures/{k}.png)\n" for k in figures)
+    for key, fig in figures.items():
+        if logger is not None:
+            logger.experiment.add_figure(f"report/{key}", fig, close=False)
+        save_bytes(png_bytes(fig), run_dir / "figures" / f"{key}.png")
+    return save_bytes(text.encode(), run_dir / "results.md")
+
+
+def certified_rates(run_dir: Path) -> dict[str, float]:
+    """Method -> the share of the evaluation states in certified cells (the certified S_r), from the run's own
+    ``verification.json`` or ``certified/<method>/verification.json`` (``benchmarks/certify_runs.sh``)."""
+    out = {}
+    for path in [run_dir / "verification.json", *sorted(run_dir.glob("certified/*/verification.json"))]:
+        if not path.is_file():
+            continue
+        try:
+            controllers = load_json(path)["controllers"]
+        except (ArtefactError, KeyError, TypeError) as e:  # a broken verification file must not hide the results
+            log.warning("skipped %s: %s", path, e)
+            continue
+        for name, res in controllers.items():
+            if "evaluation_states_certified" in res.get("certified", {}):
+                out[name] = res["certified"]["evaluation_states_certified"]
+    return out
+
+

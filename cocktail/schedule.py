@@ -1,0 +1,146 @@
+"""How the stages are scheduled: the pipeline's order, resuming a run dir (markers, the settings it was made with),
+and the second process (``parallel=true``) that runs the side lane's stages beside the main chain.
+
+``stage=all`` runs :func:`pipeline`'s list; a finished stage leaves ``stages/<stage>.json``, so re-running
+``stage=all`` into the same run dir skips it, and a training stage continues from its checkpoint. A stage named
+explicitly (``stage=mix``) always starts afresh.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+from torchrl.record.loggers import TensorboardLogger
+
+from cocktail.config import ConfigError, Stage, register, to_container
+from cocktail.context import (
+    EARLY_EVALUATION,
+    SIDE_LANE,
+    Context,
+    marker,
+    side_evaluation,
+)
+from cocktail.io import load_json, save_json
+from cocktail.lanes import SideLane
+from cocktail.lanes import available as lanes_available
+from cocktail.report.tables import markdown
+from cocktail.stages import STAGES, evaluate_some
+from cocktail.validate import validate
+
+log = logging.getLogger("cocktail")
+
+
+def pipeline(cfg: DictConfig) -> list[Stage]:
+    stages = [Stage.plant] + ([Stage.experts] if cfg.experts.retrain else [])
+    # A_S first: it is one of the special cases A_W is selected against
+    return stages + [Stage.switch, Stage.mix, Stage.distill, Stage.refine, Stage.direct, Stage.evaluate, Stage.export,
+                     Stage.verify, Stage.report]
+
+
+def _flat(tree, prefix: str = "") -> dict:
+    if not isinstance(tree, dict):
+        return {prefix: tree}
+    return {k: v for key, sub in tree.items() for k, v in _flat(sub, f"{prefix}{key}.").items()} if tree else {
+        prefix: tree}
+
+
+def fingerprint(cfg: DictConfig) -> dict:
+    """The settings a run dir's artefacts depend on: the whole config but the stage, threads, the second process,
+    the restart flag and whether the experts stage is part of the pipeline."""
+    ignored = ("stage", "num_threads", "parallel", "fresh", "experts.retrain", "experts.install_dir")
+    return {k.rstrip("."): v for k, v in _flat(to_container(cfg)).items()
+            if not k.rstrip(".").startswith(ignored)}
+
+
+def check_resumable(cfg: DictConfig, run_dir: Path) -> None:
+    """Refuse to resume a run dir made under another config, naming the settings that differ."""
+    path = run_dir / "stages" / "config.json"
+    if cfg.fresh:
+        shutil.rmtree(run_dir / "stages", ignore_errors=True)  # markers only: artefacts are overwritten as stages rerun
+        return
+    if not path.is_file():
+        return
+    before, now = load_json(path), fingerprint(cfg)
+    first = ("system.name", "seed")  # the differences a user most likely made by mistake, named first
+    keys = sorted((k for k in set(before) | set(now) if before.get(k) != now.get(k)),
+                  key=lambda k: (k not in first, first.index(k) if k in first else 0, k))
+    if keys:
+        shown = ", ".join(f"{k} ({before.get(k)!r} -> {now.get(k)!r})" for k in keys[:8])
+        more = f" and {len(keys) - 8} more" if len(keys) > 8 else ""
+        raise ConfigError(f"{run_dir} holds a run made with other settings: {shown}{more}; resume it with its own "
+                          "settings, choose another hydra.run.dir, or start it afresh with fresh=true")
+
+
+def run(cfg: DictConfig, run_dir: Path) -> dict:
+    """Run ``cfg.stage`` (or the whole pipeline) into ``run_dir``; returns each stage's summary."""
+    validate(cfg)
+    torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)  # the one global seed of a run; library code seeds its own blocks (checkpoint.seeded)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    requested = Stage(cfg.stage)
+    if requested is Stage.all:
+        check_resumable(cfg, run_dir)
+    save_json(fingerprint(cfg), run_dir / "stages" / "config.json")
+    ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)),
+                  resume=requested is Stage.all and not cfg.fresh)
+    stages = pipeline(cfg) if requested is Stage.all else [requested]
+    side = [s for s in stages if s in SIDE_LANE and not marker(run_dir, s).is_file()]
+    if not (requested is Stage.all and cfg.parallel and lanes_available() and side):
+        side = []
+    try:
+        out = run_stages(ctx, stages, reuse=requested is Stage.all, side=side)
+    finally:
+        if ctx.lane is not None:
+            ctx.lane.close()
+    if (run_dir / "results.json").is_file() and Stage.evaluate.value in out:
+        print(markdown(load_json(run_dir / "results.json"), tables=("I", "II")))
+    return out
+
+
+def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage] = ()) -> dict:
+    """Run ``stages`` in order, each leaving its marker; ``reuse``: a stage whose marker is there is skipped. The
+    ``side`` stages go to a second process, started where the first of them would run (after the experts)."""
+    out = {}
+    for stage in stages:
+        if stage in side:
+            if ctx.lane is None:
+                evaluates = Stage.evaluate in stages and not (reuse and marker(ctx.run_dir, Stage.evaluate).is_file())
+                if evaluates:
+                    side_evaluation(ctx.run_dir).unlink(missing_ok=True)  # an interrupted run's partial result
+                label = ", ".join(s.value for s in side) + (", then evaluate (all but kappa*)" if evaluates else "")
+                ctx.lane = SideLane(side_lane, (ctx.cfg, ctx.run_dir, list(side), evaluates), label,
+                                    ctx.run_dir / "main.log")
+                ctx.lane_stages, ctx.lane_evaluates = tuple(side), evaluates
+            continue
+        done = marker(ctx.run_dir, stage)
+        if reuse and done.is_file():
+            out[stage.value] = load_json(done)
+            log.info("%s: finished in an earlier run, reused (%s)", stage.value, done)
+            continue
+        # inside stage=all a stage resumes its own partial work (checkpoints); a stage named explicitly starts afresh
+        out[stage.value] = STAGES[stage](ctx)
+        save_json(out[stage.value], done)
+    for stage in side:
+        ctx.wait_for(stage)
+        out[stage.value] = load_json(marker(ctx.run_dir, stage))
+    return out
+
+
+def side_lane(cfg: DictConfig, run_dir: Path, stages: list[Stage], evaluates: bool) -> None:
+    """The side lane's process (:mod:`cocktail.lanes`): its own context, the same stages and markers; then, with
+    ``evaluates``, once the main process has finished mix and distill, the evaluation of every method but kappa*."""
+    register()  # the config's resolvers (``${cocktail.zoo:}``), which a new process has not registered yet
+    torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)
+    ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)), resume=not cfg.fresh)
+    run_stages(ctx, stages, reuse=True)
+    if evaluates:
+        for stage in EARLY_EVALUATION["after"]:
+            while not marker(run_dir, stage).is_file():  # the main process makes them (and stops this lane if it fails)
+                time.sleep(0.5)
+        evaluate_some(cfg, run_dir, ctx=ctx)

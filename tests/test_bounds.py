@@ -1,0 +1,57 @@
+"""CROWN, IBP, the Lipschitz bounds and the Bernstein approximation contain what sampling finds."""
+
+import torch
+from conftest import ACTS, random_net
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cocktail.verify.bernstein import approximate, bernstein_eval
+from cocktail.verify.bounds import crown, forward, ibp
+from cocktail.verify.lipschitz import (
+    local_lipschitz,
+    sampled_lower_bound,
+    spectral_product,
+)
+
+
+def test_crown_and_ibp_contain_the_network(seed, n_in, width, depth, act, scale, parallel):
+    layers = random_net(seed, n_in, width, depth, act, n_out=2)
+    g = torch.Generator().manual_seed(seed)
+    lo = torch.randn(8, n_in, generator=g, dtype=torch.float64) * 2
+    hi = lo + scale * torch.rand(8, n_in, generator=g, dtype=torch.float64)
+    x = lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * torch.rand(8, 500, n_in, generator=g, dtype=torch.float64)
+    y = forward(layers, x)
+    b = crown(layers, lo, hi, parallel=parallel)  # CROWN's adaptive lower ReLU lines, or DeepZ's parallel ones
+    lower = (b.A_l.unsqueeze(1) @ x.unsqueeze(-1)).squeeze(-1) + b.b_l.unsqueeze(1)
+    upper = (b.A_u.unsqueeze(1) @ x.unsqueeze(-1)).squeeze(-1) + b.b_u.unsqueeze(1)
+    assert (lower <= y + 1e-9).all() and (y <= upper + 1e-9).all()
+    i_lo, i_hi = ibp(layers, lo, hi)
+    assert (i_lo.unsqueeze(1) <= y + 1e-9).all() and (y <= i_hi.unsqueeze(1) + 1e-9).all()
+    c_lo, c_hi = b.concretize(lo, hi)
+    assert (c_lo.unsqueeze(1) <= y + 1e-9).all() and (y <= c_hi.unsqueeze(1) + 1e-9).all()
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), width=st.integers(2, 16), act=st.sampled_from(sorted(ACTS)))
+def test_lipschitz_bounds_are_ordered(seed, width, act):
+    layers = random_net(seed, 2, width, 2, act)
+    lo, hi = torch.tensor([-1.0, -1.0], dtype=torch.float64), torch.tensor([1.0, 1.0], dtype=torch.float64)
+    sampled = sampled_lower_bound(layers, lo, hi, samples=2000, seed=seed)
+    local = local_lipschitz(layers, lo[None], hi[None]).item()
+    assert sampled <= local * (1 + 1e-9) + 1e-12
+    assert local <= spectral_product(layers) * (1 + 1e-9)
+
+
+def test_bernstein_error_bound_holds():
+    layers = random_net(1, 2, 12, 1, "tanh")
+    lo, hi = torch.tensor([-1.0, -0.5], dtype=torch.float64), torch.tensor([1.0, 0.5], dtype=torch.float64)
+    result = approximate(layers, lo, hi, degree=4, target=10.0)  # one box
+    assert result.partitions == 1
+    from cocktail.verify.bernstein import _grid as grid
+    nodes = grid(lo[None], hi[None], 5)
+    coeffs = forward(layers, nodes)[..., 0]
+    x = lo + (hi - lo) * torch.rand(20_000, 2, dtype=torch.float64)
+    err = (forward(layers, x)[:, 0] - bernstein_eval(coeffs, lo[None], hi[None], x[None], 4)[0]).abs().max().item()
+    assert err <= result.epsilon
+    finer = approximate(layers, lo, hi, degree=4, target=result.epsilon / 4)
+    assert finer.partitions > 1 and finer.epsilon <= result.epsilon / 4

@@ -1,0 +1,114 @@
+"""Proofs over X0: invariant sets, return boxes and the certified safe rate, re-simulated."""
+
+import pytest
+import torch
+from conftest import job, make_cfg
+from torch import nn
+
+from cocktail.nets import as_layers
+from cocktail.systems import ControlSystem
+from cocktail.verify.bounds import forward
+from cocktail.verify.certify import invariant_set
+
+
+def test_invariant_cells_really_map_into_the_set():
+    cfg = make_cfg("system=oscillator")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    # an LQR-like stabilising feedback gives a non-empty invariant set
+    lin = nn.Linear(2, 1).double()
+    with torch.no_grad():
+        lin.weight.copy_(torch.tensor([[-4.0, -6.0]]))
+        lin.bias.zero_()
+    result = invariant_set([lin], plant, cells_per_dim=32)
+    assert 0.2 < result.area_fraction <= 1.0
+    cells = result.cells
+    idx = cells.nonzero().double()
+    g = torch.Generator().manual_seed(0)
+    s = result.grid_lo + (idx.repeat_interleave(50, 0) + torch.rand(len(idx) * 50, 2, generator=g, dtype=torch.float64)) * result.cell_size
+    w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * plant.disturbance.double()
+    nxt = plant.dynamics(s, plant.clip_control(forward([lin], s)), plant.tau) + w
+    j = torch.floor((nxt - result.grid_lo) / result.cell_size).long()
+    assert ((j >= 0) & (j < 32)).all()
+    assert cells[j[:, 0], j[:, 1]].all()
+
+
+def test_certified_boxes_are_safe_on_every_simulated_trajectory():
+    """Every verdict re-checked: 10,000+ trajectories from the certified boxes never leave X."""
+    from cocktail.experts import LinearController
+    from cocktail.verify.certify import certify, invariant_set
+    from cocktail.verify.reach import exact_bounds, sample_trajectories
+
+    cfg = make_cfg("system=oscillator")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    inv = invariant_set(layers, plant, 32)
+    r = certify(layers, plant, 8, plant.horizon, max_splits=3, absorbers=(inv,), counterexamples=8)
+    assert 0.5 < r.certified_fraction <= 1.0 and r.certified_fraction + r.falsified_fraction <= 1.0 + 1e-12
+    lo, hi = r.boxes_lo[r.certified], r.boxes_hi[r.certified]
+    per_box = max(1, 10_000 // len(lo))
+    for i in torch.randperm(len(lo), generator=torch.Generator().manual_seed(0))[:200]:
+        sims = sample_trajectories(layers, plant, lo[i], hi[i], plant.horizon, per_box, seed=int(i))
+        assert ((sims >= plant.safe_low.double()) & (sims <= plant.safe_high.double())).all()
+    # every falsified box comes with a counterexample that replays exactly: it starts in the box, follows the
+    # closed loop with a disturbance inside the plant's bound, and leaves X
+    assert r.falsified_fraction > 0  # about 1.25% of X0 leaves X in one step whatever u is
+    paths, w = r.counterexample_paths, r.counterexample_disturbances
+    lo, hi = r.boxes_lo[r.falsified], r.boxes_hi[r.falsified]
+    assert len(paths) == len(lo) and ((paths[:, 0] >= lo) & (paths[:, 0] <= hi)).all()
+    assert (w.abs() <= plant.disturbance.double()).all()
+    s = paths[:, 0]
+    for t in range(plant.horizon):
+        s = plant.dynamics(s, plant.clip_control(forward(layers, s)), plant.tau, **plant.params) + w[:, t]
+        torch.testing.assert_close(s, paths[:, t + 1], rtol=0, atol=1e-12)
+    safe_lo, safe_hi = exact_bounds(plant)["safe"]
+    assert (~((paths >= safe_lo) & (paths <= safe_hi)).all(-1)).any(-1).all()
+    # boundary refinement: boxes holding both outcomes were split, so the partition is finer than the 8 x 8 cells
+    # on both sides of the boundary
+    cell = (r.boxes_hi - r.boxes_lo).prod(-1).max()
+    smaller = (r.boxes_hi - r.boxes_lo).prod(-1) < cell / 2
+    assert (smaller & r.falsified).any() and (smaller & r.certified).any()
+
+
+def test_the_certified_verifier_writes_its_partition_and_counterexamples(tmp_path):
+    from cocktail.experts import LinearController
+    from cocktail.io import load_torch
+    from cocktail.verify.certify import certify
+    from cocktail.verify.run import verify_layers
+
+    cfg = make_cfg("system=oscillator", "verifier=certified", "verifier.certified.cells=6",
+                   "verifier.certified.max_splits=2", "verifier.invariant.cells=16")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    out = verify_layers(layers, plant, cfg.verifier, job(cfg, plant, tmp_path))["certified"]
+    saved = load_torch(out["partition_file"])
+    assert len(saved["boxes_low"]) == out["boxes"] and saved["certified"].dtype == torch.bool
+    assert len(saved["counterexample_paths"]) == int(saved["falsified"].sum()) > 0  # one per falsified box
+    assert saved["counterexample_paths"].shape[1:] == (plant.horizon + 1, 2)
+    assert (tmp_path / "certified_k.png").stat().st_size > 0  # a 2-D plant's partition is drawn
+    assert 0 < out["evaluation_states_certified"] <= 1 and out["certified_fraction_of_X0"] > 0.5
+    # no simulations asked for: nothing falsified, no counterexample
+    r = certify(layers, plant, 4, 20, max_splits=1, counterexamples=0)
+    assert not r.falsified.any() and r.counterexample_paths.shape == (0, 21, 2)
+
+
+@pytest.mark.parametrize("system", ["oscillator", "threed", "cartpole"])
+def test_a_return_box_is_returned_to_by_10000_simulated_trajectories(system):
+    """The return box's claim, re-checked: from 10,000 states of B (disturbance sampled), every trajectory stays in X
+    and is inside B again after each of three periods. Cartpole's X is unbounded: no grid invariant set exists."""
+    from cocktail.experts import LinearController, build_experts
+    from cocktail.verify.certify import return_box
+    from cocktail.verify.reach import sample_trajectories
+
+    cfg = make_cfg(f"system={system}", "expert=[lqr]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    if system == "oscillator":  # the disturbance needs a faster loop than the LQR of Q = I, R = I
+        layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    else:
+        layers = as_layers(build_experts(cfg.expert, plant)["lqr"])
+    box = return_box(layers, plant)
+    assert box is not None
+    sims = sample_trajectories(layers, plant, box.lo, box.hi, 3 * box.period, 10_000, seed=3)
+    assert ((sims >= plant.safe_low.double()) & (sims <= plant.safe_high.double())).all()
+    for k in (1, 2, 3):
+        at = sims[:, k * box.period]
+        assert ((at >= box.lo) & (at <= box.hi)).all(), k

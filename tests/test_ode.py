@@ -1,0 +1,102 @@
+"""Continuous-time plants: RK4 simulation, the flow enclosure, reach on ODEs and the ReachNN benchmark plants."""
+
+import pytest
+import torch
+from conftest import make_cfg
+
+from cocktail.affine import Affine
+from cocktail.nets import as_layers
+from cocktail.systems import ControlSystem
+from cocktail.verify.reach import reach
+
+
+def ode_oscillator(*extra):
+    cfg = make_cfg("system=oscillator", "system.dynamics=null", "system.ode=conftest.vdp_rhs", *extra)
+    return cfg, ControlSystem(cfg.system, batch_size=1)
+
+
+def exact_flow(plant, s, u, tau):
+    """The ODE's flow over tau, to within ~1e-12: RK4 with 400 substeps in float64."""
+    from cocktail.systems.ode import rk4_step
+
+    return rk4_step(plant.rhs, s.double(), u.double(), tau, 400)
+
+
+def test_an_ode_plant_is_simulated_with_rk4_substeps():
+    _, plant = ode_oscillator()
+    s, u = torch.tensor([[0.5, -0.3]]), torch.tensor([[2.0]])
+    stepped = plant.next_state(s, u)
+    torch.testing.assert_close(stepped.double(), exact_flow(plant, s, u, plant.tau), atol=1e-6, rtol=0)
+    euler = s + plant.tau * plant.rhs(s, u)
+    assert (stepped - euler).abs().max() > 1e-4  # really integrated, not one Euler step
+
+
+@pytest.mark.parametrize("width", [0.02, 0.2, 1.0])
+def test_the_flow_enclosure_contains_the_exact_flow(width):
+    """10,000 sampled (state, control) pairs: the ODE's exact successor lies in the enclosure, and the enclosure
+    is not much wider than the sampled successors."""
+    from cocktail.affine import Affine
+    from cocktail.systems.ode import flow_enclosure
+
+    _, plant = ode_oscillator()
+    lo = torch.tensor([[0.3, -0.4]], dtype=torch.float64)
+    hi = lo + width
+    Z = Affine.from_box(lo, hi)
+    u = Affine(torch.tensor([[1.0]], dtype=torch.float64), torch.zeros(1, 1, 2, dtype=torch.float64),
+               torch.tensor([[0.5]], dtype=torch.float64))  # u in [0.5, 1.5], any value at any state
+    out_lo, out_hi = flow_enclosure(plant.rhs, Z, u, plant.tau, 10).box()
+    g = torch.Generator().manual_seed(0)
+    s = lo + (hi - lo) * torch.rand(10_000, 2, generator=g, dtype=torch.float64)
+    us = 0.5 + torch.rand(10_000, 1, generator=g, dtype=torch.float64)
+    nxt = exact_flow(plant, s, us, plant.tau)
+    assert (nxt >= out_lo).all() and (nxt <= out_hi).all()
+    assert ((out_hi - out_lo) / (nxt.amax(0) - nxt.amin(0))).max() < 1.5
+
+
+def test_reach_on_an_ode_plant_contains_the_exact_trajectories():
+    from cocktail.experts import LinearController
+    from cocktail.verify.reach import exact_bounds
+
+    _, plant = ode_oscillator("system.disturbance=[0.0,0.0]")
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    lo, hi = torch.tensor([0.5, 0.5], dtype=torch.float64), torch.tensor([0.6, 0.6], dtype=torch.float64)
+    r = reach(layers, plant, lo, hi, 40, max_splits=0, samples=500)
+    assert r.verdict == "Safe"
+    g = torch.Generator().manual_seed(1)
+    s = lo + (hi - lo) * torch.rand(10_000, 2, generator=g, dtype=torch.float64)
+    u_lo, u_hi = exact_bounds(plant)["control"]
+    for t in range(1, 41):
+        u = (-(s @ torch.tensor([[2.0, 3.0]], dtype=torch.float64).T)).clamp(u_lo, u_hi)
+        s = exact_flow(plant, s, u, plant.tau)
+        h_lo, h_hi = r.hull(t)
+        assert (s >= h_lo - 1e-12).all() and (s <= h_hi + 1e-12).all(), t
+
+
+def test_a_plant_needs_exactly_one_of_dynamics_and_ode():
+    from cocktail.config import ConfigError
+    from cocktail.validate import validate
+
+    with pytest.raises(ConfigError, match="exactly one of system.dynamics"):
+        validate(make_cfg("system=oscillator", "system.ode=conftest.vdp_rhs"))
+    with pytest.raises(ConfigError, match="exactly one of system.dynamics"):
+        validate(make_cfg("system=oscillator", "system.dynamics=null"))
+
+
+@pytest.mark.parametrize("number", [1, 2, 3, 4, 5, 6])
+def test_the_reachnn_benchmark_plants_enclose_their_exact_flow(number):
+    """The ReachNN benchmarks' plants (benchmarks/reachnn_benchmarks.py), on their own initial boxes and a control interval: the exact
+    successors of 10,000 sampled (state, control) pairs lie in the flow enclosure."""
+    from cocktail.verify.reachnn import BENCHMARKS
+
+    b = BENCHMARKS[number - 1]
+    plant = b.plant()
+    lo, hi = (torch.tensor(v, dtype=torch.float64)[None] for v in (b.init_low, b.init_high))
+    n = lo.shape[-1]
+    u = Affine(torch.tensor([[0.2]], dtype=torch.float64), torch.zeros(1, 1, n, dtype=torch.float64),
+               torch.tensor([[0.5]], dtype=torch.float64))  # u in [-0.3, 0.7]
+    out_lo, out_hi = plant.enclose_step(Affine.from_box(lo, hi), u).box()
+    g = torch.Generator().manual_seed(number)
+    s = lo + (hi - lo) * torch.rand(10_000, n, generator=g, dtype=torch.float64)
+    us = -0.3 + torch.rand(10_000, 1, generator=g, dtype=torch.float64)
+    nxt = exact_flow(plant, s, us, plant.tau)
+    assert (nxt >= out_lo).all() and (nxt <= out_hi).all()

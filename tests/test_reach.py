@@ -1,0 +1,163 @@
+"""Reachable sets: the closed-loop step's enclosures, reach and reach-avoid verdicts hold on simulated trajectories."""
+
+import pytest
+import torch
+from conftest import job, make_cfg, random_net
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cocktail.affine import Affine
+from cocktail.nets import as_layers
+from cocktail.systems import ControlSystem
+from cocktail.verify.reach import reach
+
+
+@pytest.mark.parametrize("system", ["oscillator", "threed", "cartpole"])
+def test_affine_dynamics_contain_sampled_successors(system):
+    cfg = make_cfg(f"system={system}")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    g = torch.Generator().manual_seed(0)
+    n, K = plant.state_dim, 16
+    lo = plant.init_low.double() + (plant.init_high - plant.init_low).double() * torch.rand(K, n, generator=g) * 0.8
+    hi = lo + 0.1 * (plant.init_high - plant.init_low).double()
+    Z = Affine.from_box(lo, hi)
+    u = Affine(torch.full((K, 1), 3.0, dtype=torch.float64), torch.zeros(K, 1, n, dtype=torch.float64),
+               torch.ones(K, 1, dtype=torch.float64))
+    b_lo, b_hi = plant.dynamics(Z, u, plant.tau, **plant.params).box()
+    x = lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * torch.rand(K, 4000, n, generator=g, dtype=torch.float64)
+    us = 2.0 + 2.0 * torch.rand(K, 4000, 1, generator=g, dtype=torch.float64)
+    y = plant.dynamics(x, us, plant.tau, **plant.params)
+    assert (y >= b_lo.unsqueeze(1) - 1e-12).all() and (y <= b_hi.unsqueeze(1) + 1e-12).all()
+
+
+@pytest.mark.parametrize("system", ["oscillator", "threed"])
+def test_simulated_trajectories_stay_inside_the_reachable_sets(system):
+    cfg = make_cfg(f"system={system}")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = random_net(3, plant.state_dim, 16, 1, "relu")
+    lo = (plant.init_low * 0.1).double()
+    hi = lo + 0.05 * (plant.init_high - plant.init_low).double()
+    result = reach(layers, plant, lo, hi, steps=10, max_splits=0, samples=5000)
+    sims = result.simulated  # disturbance sampled
+    for t in range(11):
+        h_lo, h_hi = result.hull(t)
+        assert (sims[:, t] >= h_lo - 1e-9).all() and (sims[:, t] <= h_hi + 1e-9).all(), t
+    assert min(result.tightness) >= 1 - 1e-9
+
+
+def test_stated_bounds_are_used_exactly_not_their_float32_roundings():
+    from cocktail.verify.reach import exact_bounds
+
+    cfg = make_cfg("system=cartpole", "system.init.low=[-0.2,-0.2,-0.2,-0.2]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    assert plant.safe_high[2].item() > 0.209  # float32 rounds X up
+    bounds = exact_bounds(plant)
+    assert bounds["safe"][1][2].item() == 0.209 and bounds["init"][0][0].item() == -0.2
+
+
+def test_max_generators_below_the_state_dimension_is_refused():
+    from cocktail.config import ConfigError
+    from cocktail.validate import validate
+
+    with pytest.raises(ConfigError, match="verifier.reach.max_generators"):
+        validate(make_cfg("system=threed", "verifier.reach.max_generators=2"))
+
+
+REACH_AVOID = [  # (target low, high, when, expected verdict) for a stabilising linear feedback from [0.5, 0.6]^2
+    ([-0.1, -0.1], [0.1, 0.1], "final", "Safe"),
+    ([-0.2, -0.2], [0.2, 0.2], "any", "Safe"),
+    ([1.5, 1.5], [2.0, 2.0], "any", "Unsafe"),   # never gets there
+    ([-0.01, -0.01], [0.01, 0.01], "final", "Unsafe"),  # not yet there after 60 steps
+]
+
+
+@pytest.mark.parametrize("low, high, when, expected", REACH_AVOID)
+def test_reach_avoid_verdicts_hold_on_10000_simulated_trajectories(low, high, when, expected):
+    from cocktail.experts import LinearController
+    from cocktail.verify.reach import Target, exact_bounds, sample_trajectories
+
+    cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    lo, hi = torch.tensor([0.5, 0.5], dtype=torch.float64), torch.tensor([0.6, 0.6], dtype=torch.float64)
+    target = Target(torch.tensor(low, dtype=torch.float64), torch.tensor(high, dtype=torch.float64), when)
+    r = reach(layers, plant, lo, hi, 60, max_splits=2, samples=10_000, target=target)
+    assert r.verdict == expected
+    safe_lo, safe_hi = exact_bounds(plant)["safe"]
+    sims = sample_trajectories(layers, plant, lo, hi, 60, 10_000, seed=1)  # independent of the verifier's own
+    holds = target.met(sims) & ((sims >= safe_lo) & (sims <= safe_hi)).all(-1).all(-1)
+    if expected == "Safe":
+        assert holds.all() and r.counterexample is None
+    else:  # the counterexample is a real trajectory of the closed loop that violates the property
+        assert not holds.all() and r.violation == "misses the target"
+        assert not target.met(r.counterexample[None]).item()
+        replay = sample_trajectories(layers, plant, r.counterexample[0], r.counterexample[0], 60, 1)[0]
+        torch.testing.assert_close(replay, r.counterexample)
+
+
+def test_reach_avoid_from_the_config_writes_the_counterexample(tmp_path):
+    import json
+
+    from cocktail.verify.run import verify_layers
+
+    cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]", "verifier=reach", "verifier.reach.steps=30",
+                   "verifier.reach.init={low: [0.5, 0.5], high: [0.6, 0.6]}", "verifier.reach.samples=2000",
+                   "verifier.reach.target={low: [1.5, 1.5], high: [2.0, 2.0]}", "verifier.reach.target_when=any",
+                   "verifier.reach.max_splits=1")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    from cocktail.experts import LinearController
+
+    out = verify_layers(as_layers(LinearController(torch.tensor([[2.0, 3.0]]))), plant, cfg.verifier, job(cfg, plant, tmp_path))["reach"]
+    assert out["verdict"] == "Unsafe" and "reach" in out["property"]
+    saved = json.loads((tmp_path / "counterexample_k.json").read_text())
+    assert saved["violation"] == "misses the target" and len(saved["trajectory"]) == 31
+
+
+def test_a_target_of_the_wrong_size_is_refused():
+    from cocktail.config import ConfigError
+    from cocktail.validate import validate
+
+    with pytest.raises(ConfigError, match="verifier.reach.target"):
+        validate(make_cfg("system=threed", "verifier.reach.target={low: [0, 0], high: [1, 1]}"))
+    with pytest.raises(ConfigError, match="verifier.reach.target_when"):
+        validate(make_cfg("system=threed", "verifier.reach.target_when=sometimes"))
+    with pytest.raises(ConfigError, match="verifier.reach.tightness"):
+        validate(make_cfg("system=threed", "verifier.reach.tightness=0.9"))
+
+
+def test_splitting_where_the_set_grows_meets_the_tightness_target_and_stays_sound():
+    """verifier.reach.tightness: the initial box is split where the last set reaches past the simulated hull; the
+    hull of the last sets ends within 1.5x the simulated hull's width, and every simulated state stays inside.
+    Disturbance-free: with one, random disturbances never reach the worst case a sound set must contain."""
+    from cocktail.experts import LinearController
+
+    cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    lo, hi = torch.tensor([0.5, 0.5], dtype=torch.float64), torch.tensor([1.5, 1.5], dtype=torch.float64)
+    loose = reach(layers, plant, lo, hi, 30, max_splits=0)
+    tight = reach(layers, plant, lo, hi, 30, max_splits=10, tightness=1.5)
+    assert max(loose.tightness) > 1.5 >= max(tight.tightness)
+    for t in range(31):
+        h_lo, h_hi = tight.hull(t)
+        assert (tight.simulated[:, t] >= h_lo - 1e-12).all() and (tight.simulated[:, t] <= h_hi + 1e-12).all()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-3, 3), st.floats(0.01, 3), st.floats(-2, 0), st.floats(0, 2), st.integers(0, 2**31 - 1))
+def test_the_clip_enclosure_contains_the_clipped_values(centre, radius, low, high, seed):
+    """clip(x, U) for 2,000 points of random affine forms (two symbols and a remainder) lies in the enclosure."""
+    from cocktail.verify.reach import clip_enclosure
+
+    g = torch.Generator().manual_seed(seed)
+    G = (torch.rand(1, 1, 2, generator=g, dtype=torch.float64) * 2 - 1) * radius
+    u = Affine(torch.tensor([[centre]], dtype=torch.float64), G, torch.tensor([[radius / 4]], dtype=torch.float64))
+    lo_u, hi_u = torch.tensor([low], dtype=torch.float64), torch.tensor([high], dtype=torch.float64)
+    out = clip_enclosure(u, lo_u, hi_u)
+    eps = torch.rand(2000, 2, generator=g, dtype=torch.float64) * 2 - 1
+    e = (torch.rand(2000, generator=g, dtype=torch.float64) * 2 - 1) * radius / 4
+    x = centre + eps @ G[0, 0] + e
+    y = x.clamp(low, high)
+    # the enclosure as a function of the same symbols: c + G eps, within the remainder
+    form = out.c[0, 0] + eps @ out.G[0, 0]
+    assert ((y - form).abs() <= out.r[0, 0] + 1e-12).all()

@@ -1,0 +1,89 @@
+"""Controller files into the verifiers: ONNX, checkpoints and POLAR read back exactly; the verify stage and its command line."""
+
+import pytest
+import torch
+from conftest import job, make_cfg
+
+from cocktail.export import export_controller
+from cocktail.io import ArtefactError
+from cocktail.nets import MLPController, MLPSpec, as_layers
+from cocktail.systems import ControlSystem
+from cocktail.verify.bounds import forward
+from cocktail.verify.readers import load_layers
+from cocktail.verify.run import verify_controllers
+
+
+def test_verify_an_onnx_file_end_to_end(tmp_path):
+    cfg = make_cfg("system=threed", "verifier=all", f"verifier.path={tmp_path / 'controllers' / 'k.onnx'}",
+                   "verifier.bernstein.max_partitions=64")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    torch.manual_seed(0)
+    net = MLPController(MLPSpec(3, 1, [10]))
+    with torch.no_grad():
+        net.net[-1].weight.mul_(0.1)
+    export_controller("k", net, cfg, plant, tmp_path)
+    onnx_layers = load_layers(tmp_path / "controllers" / "k.onnx")
+    x = torch.rand(50, 3, dtype=torch.float64) - 0.5
+    torch.testing.assert_close(forward(onnx_layers, x), forward(as_layers(net), x), atol=1e-6, rtol=0)
+    out = verify_controllers(cfg, tmp_path)
+    r = out["controllers"]["k"]
+    assert set(r) == {"lipschitz", "bernstein", "reach", "invariant"}
+    assert r["reach"]["verdict"] in ("Safe", "Unsafe", "Unknown")
+    assert (tmp_path / "verification.json").is_file() and (tmp_path / "figures" / "reach_k.png").is_file()
+
+
+def test_verify_command_line_on_an_onnx_file(tmp_path):
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    cfg = make_cfg("system=oscillator")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    torch.manual_seed(0)
+    export_controller("student", MLPController(MLPSpec(2, 1, [8])), cfg, plant, tmp_path)
+    proc = subprocess.run(
+        [sys.executable, "-m", "cocktail.verify", "system=oscillator", "verifier=reach",
+         f"verifier.path={tmp_path / 'controllers' / 'student.onnx'}", "verifier.reach.steps=5",
+         "verifier.reach.init={low: [0.1, 0.1], high: [0.12, 0.12]}", f"hydra.run.dir={tmp_path / 'run'}"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    out = (tmp_path / "run" / "verification.json").read_text()
+    assert '"verdict"' in out and '"steps": 5' in out
+    assert "  reach: verdict " in proc.stdout and f"written: {tmp_path / 'run' / 'verification.json'}" in proc.stdout
+
+
+def test_an_op_the_verifier_cannot_enclose_is_reported_not_raised(tmp_path):
+    from cocktail.verify.run import verify_layers
+
+    cfg = make_cfg("system=oscillator", "system.dynamics=conftest.log1p_oscillator", "verifier=all",
+                   "verifier.invariant.cells=8", "verifier.reach.samples=100", "verifier.bernstein.max_partitions=4")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    torch.manual_seed(0)
+    layers = as_layers(MLPController(MLPSpec(2, 1, [8])))
+    out = verify_layers(layers, plant, cfg.verifier, job(cfg, plant, tmp_path))
+    assert "log1p is not supported on affine forms" in out["reach"]["not_verifiable"]
+    assert "log1p" in out["invariant"]["not_verifiable"]
+    assert out["lipschitz"]["spectral_product"] > 0  # the verifiers that need no plant still run
+
+
+@pytest.mark.parametrize("output", ["linear", "tanh"])
+def test_polar_round_trip_matches_the_controller(output, tmp_path):
+    from cocktail.verify.polar import read_polar, write_polar
+
+    torch.manual_seed(0)
+    spec = MLPSpec(3, 1, [16, 8], "tanh", output=output, out_scale=[10.0] if output == "tanh" else None)
+    net = MLPController(spec)
+    path = write_polar(as_layers(net), tmp_path / "k.polar")
+    lines = path.read_text().split("\n")
+    if output == "linear":
+        assert lines[:8] == ["3", "1", "2", "16", "8", "tanh", "tanh", "Affine"]
+    else:  # u_max * tanh(.): the scaling is one more (1-wide, affine) layer
+        assert lines[:10] == ["3", "1", "3", "16", "8", "1", "tanh", "tanh", "tanh", "Affine"]
+    layers = load_layers(path)  # any non-.onnx/.pt file is read as POLAR
+    s = torch.rand(200, 3) - 0.5
+    torch.testing.assert_close(forward(layers, s.double()).float(), net(s).detach(), atol=1e-5, rtol=0)
+    assert read_polar(path)[0].in_features == 3
+    (tmp_path / "bad.polar").write_text("3\n1\n")
+    with pytest.raises(ArtefactError, match="truncated"):
+        read_polar(tmp_path / "bad.polar")
