@@ -304,6 +304,9 @@ class CertifiedConfig:
     # simulated trajectories per unproved box and round, looking for one that leaves X (a box all of whose
     # trajectories leave X is falsified and not split again)
     counterexamples: int = 16
+    # observation attack budgets (fractions of system.attack_scale, the evaluation's attack model) also certified, each
+    # a cell proved safe for every perturbation |delta_i| <= eps * attack_scale_i at every step
+    eps: list[float] = field(default_factory=lambda: [0.05])
 
 
 @dataclass

@@ -20,7 +20,7 @@ from torch.nn.utils import parametrize
 
 from cocktail.config import to_container
 from cocktail.io import load_torch, save_bytes, save_torch
-from cocktail.nets import EXPORT_KIND, MLPController, as_layers
+from cocktail.nets import EXPORT_KIND, MLPController, as_layers, layers_record
 from cocktail.systems import clip_box
 from cocktail.verify.polar import write_polar
 
@@ -86,16 +86,29 @@ def export_controller(method: str, controller: nn.Module, cfg: DictConfig, plant
     clipped = Clipped(controller, plant.u_low, plant.u_high).eval()
     out = run_dir / "controllers"
     export_onnx(clipped, plant.state_dim, out / f"{method}.onnx")
-    if isinstance(controller, MLPController):  # for POLAR / ReachNN (the clip to U is the verifier's, as in POLAR)
-        write_polar(as_layers(frozen(controller)), out / f"{method}.polar")
-    # a single network also carries its architecture, so that it can be rebuilt (and verified) from this file
-    network = {"spec": asdict(controller.spec), "network_state_dict": frozen(controller).state_dict()} if isinstance(
-        controller, MLPController) else {}
+    # a single network (a student, a neural or linear expert) also carries its layers, so that it can be verified from
+    # this file, and goes to POLAR / ReachNN's format (the clip to U is the verifier's, as in POLAR); a mixture has none
+    network = {}
+    if is_network(controller):
+        layers = as_layers(frozen(controller))
+        write_polar(layers, out / f"{method}.polar")
+        network["layers"] = layers_record(layers)
+        if isinstance(controller, MLPController):
+            network.update(spec=asdict(controller.spec), network_state_dict=frozen(controller).state_dict())
     return save_torch(
         {"kind": EXPORT_KIND, "method": method, "config": to_container(cfg), "state_dict": clipped.state_dict(),
          **network},
         out / f"{method}.pt",
     )
+
+
+def is_network(controller: nn.Module) -> bool:
+    """Whether ``controller`` is one feed-forward network the verifiers can bound (not a mixture, not a polynomial)."""
+    try:
+        as_layers(controller)
+    except TypeError:
+        return False
+    return True
 
 
 def load_exported_state(path: Path) -> tuple[str, DictConfig, dict]:

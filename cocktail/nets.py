@@ -127,3 +127,24 @@ def as_layers(controller: nn.Module) -> list[nn.Module]:
         f"{type(controller).__name__} is not a feed-forward network of Linear/ReLU/Tanh/Sigmoid layers; "
         "mixtures (A_W, A_S) and polynomials cannot be bounded by CROWN"
     )
+
+
+def layers_record(layers: list[nn.Module]) -> list[dict]:
+    """A layer list as plain data (for an exported ``.pt``): ``{"linear": weight, "bias": bias}`` or
+    ``{"activation": "ReLU"}`` per layer; :func:`layers_from_record` rebuilds it."""
+    return [{"linear": layer.weight.detach().double().clone(), "bias": layer.bias.detach().double().clone()}
+            if isinstance(layer, nn.Linear) else {"activation": type(layer).__name__} for layer in layers]
+
+
+def layers_from_record(record: list[dict]) -> list[nn.Module]:
+    """The float64 layers of :func:`layers_record`."""
+    by_name = {cls.__name__: cls for cls in BOUNDABLE}
+    out = []
+    for entry in record:
+        if "linear" in entry:
+            out.append(linear_layer(entry["linear"], entry["bias"]))
+        elif entry.get("activation") in by_name:
+            out.append(by_name[entry["activation"]]())
+        else:
+            raise ValueError(f"not a layer of a boundable network: {entry!r}")
+    return out

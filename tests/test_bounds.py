@@ -14,6 +14,9 @@ from cocktail.verify.lipschitz import (
 )
 
 
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), n_in=st.integers(1, 4), width=st.integers(1, 24), depth=st.integers(1, 3),
+       act=st.sampled_from(sorted(ACTS)), scale=st.floats(0.01, 3.0), parallel=st.booleans())
 def test_crown_and_ibp_contain_the_network(seed, n_in, width, depth, act, scale, parallel):
     layers = random_net(seed, n_in, width, depth, act, n_out=2)
     g = torch.Generator().manual_seed(seed)

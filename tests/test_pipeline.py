@@ -80,7 +80,7 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
         again = cocktail(f"system={system}", "budget=smoke", f"hydra.run.dir={run_dir}")
         assert again.returncode == 0, again.stderr[-3000:]
         reused = (again.stdout + again.stderr).count("finished in an earlier run, reused")
-        assert reused == 9  # plant, switch, mix, distill, refine, direct, evaluate, verify, report
+        assert reused == 10  # plant, switch, mix, distill, refine, direct, evaluate, export, verify, report
         assert (run_dir / "results.json").stat().st_mtime_ns == before
 
 

@@ -87,3 +87,27 @@ def test_polar_round_trip_matches_the_controller(output, tmp_path):
     (tmp_path / "bad.polar").write_text("3\n1\n")
     with pytest.raises(ArtefactError, match="truncated"):
         read_polar(tmp_path / "bad.polar")
+
+
+@pytest.mark.parametrize("system", ["oscillator", "cartpole"])
+def test_every_exported_network_or_linear_expert_file_verifies(system, tmp_path):
+    """The exported lqr expert (ONNX has a Neg) and an MLP read back as the function they compute, from the .onnx,
+    the .pt and the .polar; a polynomial is refused with the reason, not called a mixture."""
+    from cocktail.experts import build_experts
+
+    cfg = make_cfg(f"system={system}", "expert=[lqr,ddpg_a]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    experts = build_experts(cfg.expert, plant)
+    x = (torch.rand(64, plant.state_dim, dtype=torch.float64) - 0.5) * 0.4
+    for name, expert in experts.items():
+        export_controller(f"expert_{name}", expert, cfg, plant, tmp_path)
+        want = expert(x.float()).double()
+        for suffix in (".onnx", ".pt", ".polar"):
+            layers = load_layers(tmp_path / "controllers" / f"expert_{name}{suffix}")
+            torch.testing.assert_close(forward(layers, x), want, atol=1e-4, rtol=1e-5, msg=f"{name}{suffix}")
+    cfg_poly = make_cfg("system=threed", "expert=[polynomial_threed]")
+    plant3 = ControlSystem(cfg_poly.system, batch_size=1)
+    poly = build_experts(cfg_poly.expert, plant3)["polynomial_threed"]
+    export_controller("expert_polynomial_threed", poly, cfg_poly, plant3, tmp_path)
+    with pytest.raises(ArtefactError, match="not one feed-forward network .*polynomial"):
+        load_layers(tmp_path / "controllers" / "expert_polynomial_threed.pt")

@@ -45,7 +45,7 @@ class CertifiedResult:
 
 def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_splits: int = 4,
             max_boxes: int = 20_000, max_generators: int = 40, absorbers: tuple = (),
-            counterexamples: int = 16, seed: int = 0) -> CertifiedResult:
+            counterexamples: int = 16, seed: int = 0, attack: torch.Tensor | None = None) -> CertifiedResult:
     """The certified safe rate: the fraction of X0 (by volume) from which every trajectory provably stays in X.
 
     X0 is cut into ``cells_per_dim^n`` boxes; all boxes are propagated together (one batched zonotope computation per
@@ -55,6 +55,10 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
     Boxes not proved are halved along their widest dimension for up to ``max_splits`` rounds, except those from which
     every sampled trajectory leaves X: so the splitting goes to the undecided boxes and to the *mixed* ones, which hold
     the boundary of the safe region (certified and falsified boxes alike would otherwise hide safe states there).
+
+    With ``attack`` (half-widths [n]) a box is certified only if no observation perturbation within the box at any
+    step (and no disturbance) takes a trajectory out of X; the absorbers must then be proved under the same attack,
+    and the counterexamples are attacked trajectories (their disturbances hold ``[w, delta]``).
     """
     start = time.perf_counter()
     n = plant.state_dim
@@ -71,10 +75,12 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
     rounds = 0
     for depth in range(max_splits + 1):
         rounds = depth + 1
-        _, ok = propagate(layers, plant, todo_lo, todo_hi, steps, max_generators, absorbed if absorbers else None)
+        _, ok = propagate(layers, plant, todo_lo, todo_hi, steps, max_generators, absorbed if absorbers else None,
+                          attack)
         parts.append((todo_lo[ok], todo_hi[ok], True, False))
         todo_lo, todo_hi = todo_lo[~ok], todo_hi[~ok]
-        left, _, _ = simulate_boxes(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth)
+        left, _, _ = simulate_boxes(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth,
+                                    attack=attack)
         hopeless = left.all(-1) & (counterexamples > 0)  # every sample leaves X: splitting would find little
         rest = ~hopeless
         last = not rest.any() or depth == max_splits or 2 * int(rest.sum()) > max_boxes
@@ -83,7 +89,7 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
         if len(boxes):  # each one's first sample that leaves X, replayed and recorded
             first = left[boxes].long().argmax(-1)
             _, p, w = simulate_boxes(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth,
-                                     record=boxes * counterexamples + first)
+                                     record=boxes * counterexamples + first, attack=attack)
             paths.append(p)
             disturbances.append(w)
         parts.append((todo_lo[hopeless], todo_hi[hopeless], False, True))
@@ -101,7 +107,8 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
                            certified, falsified, rounds, time.perf_counter() - start,
                            # per round: [hopeless..., last round's falsified rest...], the order of ``parts``
                            torch.cat(paths) if paths else torch.zeros(0, steps + 1, n, dtype=torch.float64),
-                           torch.cat(disturbances) if paths else torch.zeros(0, steps, n, dtype=torch.float64))
+                           torch.cat(disturbances) if paths else torch.zeros(0, steps, n if attack is None else 2 * n,
+                                                                             dtype=torch.float64))
 
 
 @dataclass
@@ -145,11 +152,12 @@ class ReturnBox:
 
 def return_box(layers, plant: ControlSystem, fractions=(0.5, 0.25, 0.125, 0.0625, 0.03125, 0.015625),
                max_period: int = 400, cells: int = 3, max_generators: int = 40, samples: int = 1000,
-               seed: int = 0) -> ReturnBox | None:
+               seed: int = 0, attack: torch.Tensor | None = None) -> ReturnBox | None:
     """The largest return box found: centred where simulated trajectories from X0 end up (the median of their last
     states), with half-widths ``fraction`` x X0's half-widths, tried largest first; the period is the first step
     (up to ``max_period``) at which every sub-box's set is back inside B, all earlier sets inside X. B is cut into
-    ``cells^n`` boxes for the proof (less wrapping). None if no candidate is proved."""
+    ``cells^n`` boxes for the proof (less wrapping); with ``attack``, proved under that observation attack. None if no
+    candidate is proved."""
     start = time.perf_counter()
     lo0, hi0 = exact_bounds(plant)["init"]
     sims = sample_trajectories(layers, plant, lo0, hi0, plant.horizon, samples, seed)
@@ -163,7 +171,8 @@ def return_box(layers, plant: ControlSystem, fractions=(0.5, 0.25, 0.125, 0.0625
             continue
         size = (b_hi - b_lo) / cells
         c_lo = b_lo + index * size
-        boxes, _ = propagate(layers, plant, c_lo, torch.minimum(c_lo + size, b_hi), max_period, max_generators)
+        boxes, _ = propagate(layers, plant, c_lo, torch.minimum(c_lo + size, b_hi), max_period, max_generators,
+                             attack=attack)
         lo, hi = torch.stack([b[0] for b in boxes[1:]]), torch.stack([b[1] for b in boxes[1:]])  # [T, K, n]
         in_x = inside_X(plant, lo, hi).all(-1)  # [T]: every sub-box's set inside X at step t
         back = ((lo >= b_lo) & (hi <= b_hi)).all(-1).all(-1)
@@ -176,12 +185,12 @@ def return_box(layers, plant: ControlSystem, fractions=(0.5, 0.25, 0.125, 0.0625
 
 @torch.no_grad()
 def invariant_set(layers, plant: ControlSystem, cells_per_dim: int, max_generators: int = 40,
-                  max_iterations: int = 1000) -> InvariantResult:
+                  max_iterations: int = 1000, attack: torch.Tensor | None = None) -> InvariantResult:
     """The largest union of grid cells of X whose one-step successors (all disturbances) stay inside the union.
 
     Each cell's successor box is over-approximated once; then cells whose successor box is not covered by the
     remaining cells are removed until nothing changes. The remaining union S satisfies successors(S) within S,
-    so it is positively invariant (and inside X) for the closed loop.
+    so it is positively invariant (and inside X) for the closed loop (under ``attack``, if given).
     """
     start = time.perf_counter()
     n = plant.state_dim
@@ -191,7 +200,7 @@ def invariant_set(layers, plant: ControlSystem, cells_per_dim: int, max_generato
     size = (hi_x - lo_x) / cells_per_dim
     index = torch.stack(torch.meshgrid(*[torch.arange(cells_per_dim)] * n, indexing="ij"), -1).reshape(-1, n)
     c_lo = lo_x + index * size
-    Z = closed_loop_step(layers, plant, Affine.from_box(c_lo, c_lo + size), max_generators)
+    Z = closed_loop_step(layers, plant, Affine.from_box(c_lo, c_lo + size), max_generators, attack)
     s_lo, s_hi = Z.box()
     inside = inside_X(plant, s_lo, s_hi)
     # index range of the cells a successor box touches

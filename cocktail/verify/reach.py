@@ -68,8 +68,14 @@ def clip_enclosure(u: Affine, u_low: torch.Tensor, u_high: torch.Tensor) -> Affi
     return _scaled(u, lam, offset, torch.where(cross, lam * (u_low - b_lo) / 2, 0.0))
 
 
-def closed_loop_step(layers, plant: ControlSystem, Z: Affine, max_generators: int) -> Affine:
-    u = controller_enclosure(layers, Z, *exact_bounds(plant)["control"])
+def closed_loop_step(layers, plant: ControlSystem, Z: Affine, max_generators: int,
+                     attack: torch.Tensor | None = None) -> Affine:
+    """A zonotope containing every successor of every state of Z (every disturbance). With ``attack`` (half-widths
+    [n]), the controller reads the state perturbed by any delta with |delta_i| <= attack_i, chosen anew at every
+    step: its enclosure is taken over Z widened by that box (an interval remainder, independent of Z's symbols), while
+    the plant moves the true state."""
+    observed = Z if attack is None else Affine(Z.c, Z.G, Z.r + attack.double())
+    u = controller_enclosure(layers, observed, *exact_bounds(plant)["control"])
     nxt = plant.enclose_step(Z, u)
     nxt = Affine(nxt.c, nxt.G, nxt.r + plant.disturbance.double())
     return nxt.absorb_remainder().reduce(max_generators)
@@ -119,8 +125,9 @@ class ReachResult:
 
 
 @torch.no_grad()  # set computations need no autograd graph (about 40% faster)
-def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None):
+def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attack=None):
     """Per-step boxes of every initial box; a box whose reachable set leaves X is frozen there (inconclusive).
+    ``attack``: the observation perturbation's half-widths (:func:`closed_loop_step`).
 
     ``absorbed(lo, hi) -> [K] bool``: boxes for which it holds (inside a certified invariant set) are proved safe
     from then on and are not propagated further.
@@ -136,7 +143,7 @@ def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None):
             Z, active = Z.select(keep), active[keep]
         if active.numel():
             try:
-                Z = closed_loop_step(layers, plant, Z, max_generators)
+                Z = closed_loop_step(layers, plant, Z, max_generators, attack)
             except ValueError:  # the enclosure grew so wide that an operation became undefined (1/[-a, b])
                 ok[active] = False
                 active = active[:0]
@@ -223,11 +230,15 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
 
 
 def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: int, seed: int = 0,
-                   record: torch.Tensor | None = None):
+                   record: torch.Tensor | None = None, attack: torch.Tensor | None = None):
     """``per_box`` closed-loop trajectories from uniform random states of each box ([K, n]), disturbance sampled, all
     in one batch. Returns ``left`` [K, per_box] (whether each leaves X within ``steps``) and, for the samples
     ``record`` (flat indices ``box * per_box + sample``), their paths [R, steps + 1, n] and disturbances [R, steps, n]:
-    the same seed replays the same trajectories, so a counterexample found once is recorded by a second call."""
+    the same seed replays the same trajectories, so a counterexample found once is recorded by a second call.
+
+    With ``attack`` (half-widths [n]) the controller reads ``s + delta``, every delta_i a random sign times attack_i
+    (a corner of the box, where a bounded attack is strongest); the disturbances returned then hold
+    ``[w, delta]`` [R, steps, 2n], so an attacked counterexample replays exactly too."""
     g = torch.Generator().manual_seed(seed)
     n = lo.shape[-1]
     u01 = torch.rand((len(lo), per_box, n), generator=g, dtype=torch.float64)
@@ -236,13 +247,20 @@ def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: in
     safe_lo, safe_hi = exact_bounds(plant)["safe"]
     record = torch.zeros(0, dtype=torch.long) if record is None else record
     path, disturbance = [s[record]], []
+    width = n if attack is None else 2 * n
     with torch.no_grad():
         for _ in range(steps if len(s) else 0):
-            u = plant.clip_control(forward(layers, s))
             w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * plant.disturbance.double()
-            s = torch.nan_to_num(plant.dynamics(s, u, plant.tau, **plant.params) + w, nan=1e9)
+            if attack is None:
+                u = plant.clip_control(forward(layers, s))
+            else:
+                delta = torch.sign(torch.rand(s.shape, generator=g, dtype=s.dtype) - 0.5) * attack.double()
+                u = plant.clip_control(forward(layers, s + delta))
+                w = torch.cat([w, delta], -1)
+            s = torch.nan_to_num(plant.dynamics(s, u, plant.tau, **plant.params) + w[..., :n], nan=1e9)
             left |= ~((s >= safe_lo) & (s <= safe_hi)).all(-1)
             path.append(s[record])
             disturbance.append(w[record])
-    disturbance = torch.stack(disturbance, 1) if disturbance else torch.zeros(len(record), 0, n, dtype=torch.float64)
+    disturbance = torch.stack(disturbance, 1) if disturbance else torch.zeros(len(record), 0, width,
+                                                                              dtype=torch.float64)
     return left.reshape(len(lo), per_box), torch.stack(path, 1), disturbance

@@ -16,6 +16,7 @@ from cocktail.nets import (
     MLPController,
     MLPSpec,
     as_layers,
+    layers_from_record,
     linear_layer,
 )
 from cocktail.systems import ControlSystem
@@ -42,7 +43,18 @@ def layers_from_onnx(path: Path) -> list[nn.Module]:
         return linear_layer(torch.from_numpy(np.array(W, dtype=np.float64)), torch.from_numpy(np.array(b, dtype=np.float64)))
 
     acts = {"Relu": nn.ReLU, "Tanh": nn.Tanh, "Sigmoid": nn.Sigmoid}
-    pending = None  # a MatMul waiting for its Add
+    dims = model.graph.input[0].type.tensor_type.shape.dim
+    width = dims[-1].dim_value if dims else 0  # of the current values (an elementwise Neg needs it)
+    pending = None  # the weight of a MatMul waiting for its Add
+
+    def push(layer: nn.Module) -> None:
+        nonlocal pending, width
+        if pending is not None:  # a MatMul with no Add: a layer without bias
+            W, pending = pending, None
+            push(linear(W, np.zeros(W.shape[0])))
+        layers.append(layer)
+        width = layer.out_features if isinstance(layer, nn.Linear) else width
+
     for node in model.graph.node:
         op = node.op_type
         if op == "Constant":
@@ -52,18 +64,26 @@ def layers_from_onnx(path: Path) -> list[nn.Module]:
             W = consts[node.input[1]]
             if not (attrs.get("transB") and attrs["transB"].i):
                 W = W.T
-            b = consts[node.input[2]] if len(node.input) > 2 else np.zeros(W.shape[0])
-            layers.append(linear(W, b))
+            push(linear(W, consts[node.input[2]] if len(node.input) > 2 else np.zeros(W.shape[0])))
         elif op == "MatMul":
-            pending = consts[node.input[1]].T
+            W = consts[node.input[1]].T
+            if pending is not None:
+                push(linear(pending, np.zeros(pending.shape[0])))
+            pending = W
         elif op == "Add" and pending is not None:
-            layers.append(linear(pending, consts[node.input[1]]))
-            pending = None
+            W, pending = pending, None
+            push(linear(W, consts[node.input[1]]))
         elif op in acts:
-            layers.append(acts[op]())
+            push(acts[op]())
         elif op == "Mul" and any(i in consts for i in node.input):  # a constant scale
             scale = next(consts[i] for i in node.input if i in consts).reshape(-1)
-            layers.append(linear(np.diag(scale), np.zeros(len(scale))))
+            push(linear(np.diag(scale), np.zeros(len(scale))))
+        elif op == "Neg":  # of a constant (folded), or of the values: the linear layer -I
+            if node.input[0] in consts:
+                consts[node.output[0]] = -consts[node.input[0]]
+            else:
+                n = pending.shape[0] if pending is not None else width
+                push(linear(-np.eye(n), np.zeros(n)))
         elif op == "Identity":  # the exporter passes some constants (a buffer such as u_max) through Identity
             if node.input[0] in consts:
                 consts[node.output[0]] = consts[node.input[0]]
@@ -71,8 +91,8 @@ def layers_from_onnx(path: Path) -> list[nn.Module]:
             continue
         else:
             raise ArtefactError(f"{path}: ONNX operator {op} is not supported by the verifiers "
-                                "(feed-forward Gemm/MatMul/Add/Relu/Tanh/Sigmoid/Mul networks only; an exported A_W "
-                                "or A_S is a mixture of experts, not one network: verify kappa_star instead)")
+                                "(feed-forward Gemm/MatMul/Add/Neg/Relu/Tanh/Sigmoid/Mul networks only; an exported "
+                                "A_W or A_S is a mixture of experts, not one network: verify kappa_star instead)")
     if pending is not None:
         layers.append(linear(pending, np.zeros(pending.shape[0])))
     return layers
@@ -92,10 +112,15 @@ def load_layers(path: Path) -> list[nn.Module]:
     if ckpt.get("kind") == CHECKPOINT_KIND:
         return as_layers(MLPController.load(path))
     if ckpt.get("kind") == EXPORT_KIND:
+        if "layers" in ckpt:
+            try:
+                return layers_from_record(ckpt["layers"])
+            except (ValueError, KeyError, TypeError, RuntimeError) as e:
+                raise ArtefactError(f"{path}: its layers cannot be rebuilt: {e}") from e
         if "spec" not in ckpt:
-            raise ArtefactError(f"{path} holds {ckpt['method']}, a mixture of experts (a state-dependent weighting "
-                                "of several controllers), not one feed-forward network: the verifiers need a single "
-                                "network, such as controllers/kappa_star.pt")
+            raise ArtefactError(f"{path} holds {ckpt['method']}, which is not one feed-forward network (a mixture of "
+                                "experts such as A_W or A_S, or a polynomial): the verifiers need a single network or "
+                                "a linear controller, such as controllers/kappa_star.pt or an exported lqr expert")
         model = MLPController(MLPSpec(**ckpt["spec"]))
         model.load_state_dict(ckpt["network_state_dict"])
         return as_layers(model)

@@ -135,29 +135,39 @@ def verify_invariant(layers, plant, v: DictConfig, job: Job) -> dict:
 def verify_certified(layers, plant, v: DictConfig, job: Job) -> dict:
     """The fraction of X0 proved safe for the whole horizon: cells of X0 by reachability with splitting, absorbed
     once inside the certified invariant set (where X is bounded) or a return box, unproved cells searched for a
-    counterexample. The partition and the counterexamples go to ``certified_<name>.pt`` (and a 2-D plant's picture to
-    ``certified_<name>.png``)."""
+    counterexample; then the same under each observation attack budget of ``certified.eps`` (``under_attack``). The
+    partition and the counterexamples go to ``certified_<name>.pt`` (``certified_<name>_eps<eps>.pt``; a 2-D plant's
+    picture beside it)."""
+    out = certified_rate(layers, plant, v, job, None, "")
+    out["under_attack"] = {f"{eps:g}": certified_rate(layers, plant, v, job, eps * plant.attack_scale.double(),
+                                                      f"_eps{eps:g}") for eps in v.certified.eps}
+    return out
+
+
+def certified_rate(layers, plant, v: DictConfig, job: Job, attack: torch.Tensor | None, suffix: str) -> dict:
+    """One certified safe rate (clean, or under the observation attack with half-widths ``attack``)."""
     c = v.certified
     steps = plant.horizon if c.steps is None else c.steps
     start = time.perf_counter()
     bounded = bool(plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all())
-    grid = invariant_set(layers, plant, v.invariant.cells, v.reach.max_generators) if bounded else None
-    box = return_box(layers, plant, max_generators=v.reach.max_generators, seed=job.seed)
+    grid = invariant_set(layers, plant, v.invariant.cells, v.reach.max_generators, attack=attack) if bounded else None
+    box = return_box(layers, plant, max_generators=v.reach.max_generators, seed=job.seed, attack=attack)
     absorbers = tuple(a for a in (grid, box) if a is not None)  # an empty grid covers nothing
     r = certify(layers, plant, c.cells, steps, c.max_splits, c.max_boxes, v.reach.max_generators, absorbers,
-                c.counterexamples, seed=job.seed)
+                c.counterexamples, seed=job.seed, attack=attack)
     certified_states = r.contains(job.states).double().mean().item()
     elapsed = time.perf_counter() - start  # the figure and the file below are not part of the verification
     # the partition and one replayable counterexample per falsified box (path and disturbance), for the user to load
     partition_file = save_torch({"boxes_low": r.boxes_lo, "boxes_high": r.boxes_hi, "certified": r.certified,
                                  "falsified": r.falsified, "counterexample_paths": r.counterexample_paths,
                                  "counterexample_disturbances": r.counterexample_disturbances,
-                                 "state_names": list(plant.cfg.state_names), "steps": steps},
-                                job.out_dir / f"certified_{job.name}.pt")
+                                 "attack": attack, "state_names": list(plant.cfg.state_names), "steps": steps},
+                                job.out_dir / f"certified_{job.name}{suffix}.pt")
     if plant.state_dim == 2:
+        under = "" if attack is None else f" under attack {suffix.removeprefix('_eps')}"
         fig = partition(r.boxes_lo, r.boxes_hi, r.certified, r.falsified, job.states, list(plant.cfg.state_names),
-                        f"{plant.cfg.name}: {job.name}, evaluation states certified {100 * certified_states:.1f}%")
-        save_bytes(png_bytes(fig), job.out_dir / f"certified_{job.name}.png")
+                        f"{plant.cfg.name}: {job.name}{under}, evaluation states certified {100 * certified_states:.1f}%")
+        save_bytes(png_bytes(fig), job.out_dir / f"certified_{job.name}{suffix}.png")
     return {"certified_fraction_of_X0": r.certified_fraction, "falsified_fraction_of_X0": r.falsified_fraction,
             "evaluation_states_certified": certified_states, "steps": steps,
             "cells_per_dim": c.cells, "boxes": len(r.boxes_lo), "rounds": r.rounds,

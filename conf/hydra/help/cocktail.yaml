@@ -14,7 +14,7 @@ header: |
     python -m cocktail.main stage=evaluate hydra.run.dir=RUN       one stage, in an existing run dir
     python -m cocktail.main -m system=oscillator,threed seed=0,1,2 a sweep (Hydra multirun)
 
-  Stages (stage=...): all, plant, experts, switch, mix, distill, refine, direct, evaluate, verify, report.
+  Stages (stage=...): all, plant, experts, switch, mix, distill, refine, direct, evaluate, export, verify, report.
   A run dir resumes where it stopped; fresh=true starts it afresh. stage=all uses two processes (parallel=false:
   one, e.g. in a sweep that already runs one job per core). Metrics: S_r = share of initial states whose
   trajectory stays in X for the whole horizon; e = mean over safe trajectories of sum_t |u(t)|; L = product of the
