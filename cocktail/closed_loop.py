@@ -60,12 +60,14 @@ def check_differentiable(plant: ControlSystem) -> None:
 class ClosedLoop:
     """The differentiable closed loop of ``plant``: rollouts, the safety penalty, the energy."""
 
-    def __init__(self, plant: ControlSystem, margin: float, sharpness: float):
+    def __init__(self, plant: ControlSystem, margin: float, sharpness: float, settle_from: float = 0.75):
         self.plant, self.margin, self.sharpness = plant, float(margin), float(sharpness)
         half = (plant.safe_high - plant.safe_low) / 2
         self.bounded = half.isfinite()
         self.halfwidth = torch.where(self.bounded, half, 1.0)
         self.centre = torch.where(self.bounded, (plant.safe_high + plant.safe_low) / 2, 0.0)
+        self.settle_from = int(settle_from * plant.horizon)
+        self.init_centre, self.init_half = (plant.init_high + plant.init_low) / 2, (plant.init_high - plant.init_low) / 2
 
     def penalty(self, s: torch.Tensor) -> torch.Tensor:
         """Smooth penalty on how far each state goes past ``1 - margin`` of X's half-width, ``[B]``."""
@@ -73,13 +75,16 @@ class ClosedLoop:
         return (nn.functional.softplus(self.sharpness * d) / self.sharpness * self.bounded).sum(-1)
 
     def rollout(self, controller: nn.Module, s0: torch.Tensor, noise: torch.Tensor,
-                delta: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-trajectory summed penalty and energy ``[B]``; ``noise`` is the disturbance ``[T, B, n]``, ``delta``
-        an optional observation perturbation ``[T, B, n]``."""
+                delta: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per-trajectory summed penalty, energy and settling ``[B]``; ``noise`` is the disturbance ``[T, B, n]``,
+        ``delta`` an optional observation perturbation ``[T, B, n]``. Settling is the mean squared distance from X0's
+        centre (in X0's half-widths) over the last quarter of the horizon: a loop that comes to rest there contracts,
+        which is what lets a reachable-set proof end in a return box."""
         plant, s = self.plant, s0
         alive = torch.ones(len(s0), dtype=torch.bool)
         penalty = torch.zeros(len(s0))
         energy = torch.zeros(len(s0))
+        settle = torch.zeros(len(s0))
         for t in range(noise.shape[0]):
             obs = s if delta is None else s + delta[t]
             u = plant.clip_control(controller(obs))
@@ -87,11 +92,14 @@ class ClosedLoop:
             live = alive.float()
             penalty = penalty + live * torch.nan_to_num(self.penalty(nxt), nan=0.0, posinf=0.0)
             energy = energy + live * u.abs().sum(-1) / plant.u_scale
+            if t >= self.settle_from:
+                away = ((nxt - self.init_centre) / self.init_half).square().mean(-1)
+                settle = settle + live * torch.nan_to_num(away, nan=0.0, posinf=0.0) / (noise.shape[0] - self.settle_from)
             inside = plant.in_safe_set(nxt)[..., 0] & torch.isfinite(nxt).all(-1)
             alive = alive & inside
             # a trajectory that left X is frozen (detached): it no longer contributes and cannot blow up
             s = torch.where(alive.unsqueeze(-1), nxt, torch.nan_to_num(s.detach()))
-        return penalty, energy
+        return penalty, energy, settle
 
 
 def train_closed_loop(
@@ -151,10 +159,10 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
         delta = None
         if attack_box is not None and torch.rand((), generator=g) < train.adversarial:
             delta = closed_loop_fgsm(loop, controller, s0, w, attack_box)
-        penalty, energy = loop.rollout(controller, s0, w, delta)
+        penalty, energy, settle = loop.rollout(controller, s0, w, delta)
         lam = train.energy_weight if it >= energy_from else 0.0
-        loss = penalty.mean() + lam * energy.mean() / horizon
-        terms = {"safety": penalty.mean().item(), "energy": energy.mean().item()}
+        loss = penalty.mean() + lam * energy.mean() / horizon + train.settle_weight * settle.mean()
+        terms = {"safety": penalty.mean().item(), "energy": energy.mean().item(), "settle": settle.mean().item()}
         if teacher is not None and train.teacher_weight > 0:
             idx = torch.randint(len(teacher_states), (train.batch_size,), generator=g)
             fit = nn.functional.mse_loss(controller(teacher_states[idx]), teacher_u[idx]) / plant.u_scale**2
@@ -202,6 +210,6 @@ def closed_loop_fgsm(loop: ClosedLoop, controller: nn.Module, s0: torch.Tensor, 
     """One sign-gradient step on every step's observation perturbation that increases the safety penalty of the
     whole closed-loop trajectory (through the plant): ``box * sign(d penalty / d delta)``, ``[T, B, n]``."""
     delta = torch.zeros((*noise.shape[:2], s0.shape[-1]), requires_grad=True)
-    penalty, _ = loop.rollout(controller, s0, noise, delta)
+    penalty, _, _ = loop.rollout(controller, s0, noise, delta)
     (grad,) = torch.autograd.grad(penalty.sum(), delta)
     return (box * grad.sign()).detach()

@@ -210,6 +210,9 @@ class ClosedLoopConfig:
     adversarial: float = 0.0  # fraction of iterations on closed-loop FGSM observations
     attack_frac: float = 0.1  # their budget, as a fraction of system.attack_scale
     teacher_weight: float = 0.0  # weight of MSE(student, A_W) / u_max^2 on the distillation buffer's states
+    # weight of the settling term: the mean squared distance from X0's centre (in X0's half-widths) over the last
+    # quarter of the horizon; a loop that comes to rest contracts, so its reachable sets can end in a return box
+    settle_weight: float = 0.0
     lipschitz_budget: Optional[float] = None  # refine: soft cap on L, as a multiple of kappa_D's L
     lipschitz_weight: float = 1.0
     grad_clip: float = 1.0
@@ -226,6 +229,11 @@ class RefineConfig(ClosedLoopConfig):
     # below the plain student's L: kappa* stays the smoother, more verifiable of the two (the paper's claim), while
     # the refinement may trade some of the robust student's smoothness for energy
     lipschitz_budget: Optional[float] = 0.95
+    # also refine a linear kappa* (no hidden layer, nothing for the verifier to relax; started at the plant's LQR), and
+    # choose between the two on validation with the certified share among the criteria (cocktail/provable.py)
+    linear: bool = False
+    # validation S_r (and certified share) within which two kappa* candidates count as equal (0.3 points)
+    certified_tolerance: float = 0.003
 
 
 @dataclass

@@ -18,17 +18,11 @@ from omegaconf import DictConfig
 from torchrl.record.loggers import TensorboardLogger
 
 from cocktail.config import ConfigError, Stage, register, to_container
-from cocktail.context import (
-    EARLY_EVALUATION,
-    SIDE_LANE,
-    Context,
-    marker,
-    side_evaluation,
-)
+from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, marker, side_evaluation
 from cocktail.io import load_json, save_json
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
-from cocktail.report.tables import markdown
+from cocktail.report.tables import attacked_rates, certified_rates, markdown
 from cocktail.stages import STAGES, evaluate_some
 from cocktail.validate import validate
 
@@ -98,7 +92,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
         if ctx.lane is not None:
             ctx.lane.close()
     if (run_dir / "results.json").is_file() and Stage.evaluate.value in out:
-        print(markdown(load_json(run_dir / "results.json"), tables=("I", "II")))
+        print(markdown(load_json(run_dir / "results.json"), tables=("I", "II"), certified=certified_rates(run_dir),
+                       certified_attacked=attacked_rates(run_dir)))
     return out
 
 

@@ -20,38 +20,14 @@ from torch import nn
 from torchrl.record.loggers import TensorboardLogger
 
 from cocktail.checkpoint import seeded
-from cocktail.closed_loop import (
-    NotDifferentiable,
-    check_differentiable,
-    train_closed_loop,
-)
+from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
 from cocktail.config import ZOO, Stage, register
 from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, side_evaluation
-from cocktail.distill import (
-    collect_teacher_data,
-    dagger,
-    load_buffer,
-    make_student,
-    save_buffer,
-    train_student,
-)
+from cocktail.distill import collect_teacher_data, dagger, load_buffer, make_student, save_buffer, train_student
 from cocktail.evaluate import evaluate_methods, evaluation_set_record
-from cocktail.experts.ddpg import (
-    expert_reward,
-    save_expert,
-    snapshot_score,
-    train_card,
-    train_ddpg,
-)
+from cocktail.experts.ddpg import expert_reward, save_expert, snapshot_score, train_card, train_ddpg
 from cocktail.export import export_controller
-from cocktail.io import (
-    ArtefactError,
-    load_json,
-    load_torch,
-    save_bytes,
-    save_json,
-    save_torch,
-)
+from cocktail.io import ArtefactError, load_json, load_torch, save_bytes, save_json, save_torch
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
 from cocktail.machine import machine
@@ -60,13 +36,8 @@ from cocktail.metrics import better
 from cocktail.mixing import MixedController
 from cocktail.nets import MLPController
 from cocktail.plots import maps, png_bytes, slice_grid
-from cocktail.ppo import (
-    POLICY_KIND,
-    load_policy,
-    save_policy,
-    single_expert_policy,
-    train_policy,
-)
+from cocktail.ppo import POLICY_KIND, load_policy, save_policy, single_expert_policy, train_policy
+from cocktail.provable import certified_share, eligible, linear_start, most_provable
 from cocktail.report.figures import run_figures
 from cocktail.report.tables import write_report
 from cocktail.systems import ControlSystem
@@ -272,7 +243,9 @@ def _differentiable_plant(ctx: Context, stage: str) -> ControlSystem | None:
 
 def stage_refine(ctx: Context) -> dict:
     """Fine-tune kappa* through the differentiable closed loop; it replaces the distilled kappa* only if it is
-    better on validation (safe rate, then energy)."""
+    better on validation (safe rate, then energy). With ``refine.linear`` a linear kappa* (from the plant's LQR) is
+    refined beside it, and the two are chosen between with the certified share of the validation states among the
+    criteria (:mod:`cocktail.provable`)."""
     cfg, r, out = ctx.cfg, ctx.cfg.refine, ctx.run_dir / "refine"
     if not r.enabled:
         return {"skipped": "refine.enabled=false"}
@@ -282,30 +255,45 @@ def stage_refine(ctx: Context) -> dict:
     if plant is None:
         return {"skipped": "the plant is not differentiable"}
     distilled_path = ctx.run_dir / METHODS["kappa_star"].extra["path"]
-    student = MLPController.load(distilled_path)
+    starts = {"network": MLPController.load(distilled_path)}
     teacher = load_policy(artefact(ctx.run_dir, "A_W"), ctx.experts, plant)
-    states = load_buffer(ctx.run_dir / "distill" / "buffer", cfg.distill.batch_size)[:]["state"]
+    buffer = load_buffer(ctx.run_dir / "distill" / "buffer", cfg.distill.batch_size)
+    if r.linear:
+        starts["linear"] = linear_start(plant)
     plain = MLPController.load(artefact(ctx.run_dir, "kappa_D"))
     budget = r.lipschitz_budget * controller_spectral_product(plain) if r.lipschitz_budget else None
-    refined, card = train_closed_loop(student, plant, r, ctx.validation, "refine", teacher=teacher,
-                                      teacher_states=states, attack_box=r.attack_frac * plant.attack_scale,
-                                      lipschitz_budget=budget, logger=ctx.logger, checkpoint=out / "checkpoint.pt",
-                                      resume=ctx.resume)
+    refined, cards = {}, {}
+    for name, start in starts.items():
+        tag = "refine" if name == "network" else f"refine_{name}"
+        refined[name], card = train_closed_loop(
+            start, plant, r, ctx.validation, tag, teacher=teacher, teacher_states=buffer[:]["state"],
+            attack_box=r.attack_frac * plant.attack_scale, lipschitz_budget=budget, logger=ctx.logger,
+            checkpoint=out / f"{tag.removeprefix('refine').strip('_') or 'checkpoint'}.pt", resume=ctx.resume)
+        card["lipschitz"] = {"kappa_D": controller_spectral_product(plain), "start": controller_spectral_product(start),
+                             "budget": budget, "end": controller_spectral_product(refined[name])}
+        cards[name] = card
+    candidates = {name: dict(card["best"]) for name, card in cards.items()}
+    if len(eligible(candidates, r.certified_tolerance)) > 1:  # the proof decides only between equally safe ones
+        for name in candidates:
+            candidates[name]["certified"] = certified_share(refined[name], plant, cfg.verifier,
+                                                            ctx.validation.states, int(cfg.seed))
+    chosen = most_provable(candidates, r.certified_tolerance)
+    card = {**cards[chosen], "candidates": {n: {"validation": candidates[n], "selected": c["selected"],
+                                                "wall_time_s": c["wall_time_s"]} for n, c in cards.items()}}
     target = ctx.run_dir / METHODS["kappa_star"].extra["refined"]
-    accepted = card["selected"] != "start"
-    card["selected"] = f"refined ({card['selected']})" if accepted else "distilled"
-    card["lipschitz"] = {"kappa_D": controller_spectral_product(plain), "start": controller_spectral_product(student),
-                         "budget": budget,
-                         "end": controller_spectral_product(refined)}
+    accepted = chosen != "network" or card["selected"] != "start"
+    card["selected"] = ("distilled" if not accepted else f"refined ({card['selected']})") + (
+        f", {chosen}" if r.linear else "")
+    card["wall_time_s"] = sum(c["wall_time_s"] for c in cards.values())
     if accepted:
-        refined.save(target, card={"method": "kappa_star", "refined_from": str(distilled_path), **card})
+        refined[chosen].save(target, card={"method": "kappa_star", "refined_from": str(distilled_path), **card})
     else:
         target.unlink(missing_ok=True)  # a stale refinement from an earlier run must not stand in for kappa*
         log.info("refine: no iterate beat the distilled kappa* on validation; it is kept")
-    summary = {**card["best"], "selected": card["selected"], "wall_time_s": card["wall_time_s"]}
+    summary = {**candidates[chosen], "selected": card["selected"], "wall_time_s": card["wall_time_s"]}
     save_json({**card, "summary": summary, "refine": OmegaConf.to_container(r, resolve=True), "machine": machine()},
               out / "card.json")
-    log.info("refine: kappa* is %s (%s, %.0f s)", card["selected"], _fmt(card["best"]), card["wall_time_s"])
+    log.info("refine: kappa* is %s (%s, %.0f s)", card["selected"], _fmt(candidates[chosen]), card["wall_time_s"])
     return summary
 
 

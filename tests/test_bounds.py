@@ -7,11 +7,7 @@ from hypothesis import strategies as st
 
 from cocktail.verify.bernstein import approximate, bernstein_eval
 from cocktail.verify.bounds import crown, forward, ibp
-from cocktail.verify.lipschitz import (
-    local_lipschitz,
-    sampled_lower_bound,
-    spectral_product,
-)
+from cocktail.verify.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
 
 
 @settings(max_examples=40, deadline=None)

@@ -112,3 +112,76 @@ def test_a_return_box_is_returned_to_by_10000_simulated_trajectories(system):
     for k in (1, 2, 3):
         at = sims[:, k * box.period]
         assert ((at >= box.lo) & (at <= box.hi)).all(), k
+
+
+def attacked_paths(layers, plant, s, steps, attack, adversarial, generator):
+    """Closed-loop paths from ``s`` under an observation attack within ``attack``: random corners of the box, or, with
+    ``adversarial``, one sign-gradient step per step that pushes the next state toward X's boundary (the largest
+    normalised distance from X's centre)."""
+    centre, half = (plant.safe_high + plant.safe_low).double() / 2, (plant.safe_high - plant.safe_low).double() / 2
+    bounded = half.isfinite()
+    paths = [s]
+    for _ in range(steps):
+        if adversarial:
+            delta = torch.zeros_like(s, requires_grad=True)
+            nxt = plant.dynamics(s, plant.clip_control(forward(layers, s + delta)), plant.tau, **plant.params)
+            reach = ((nxt - centre).abs() / torch.where(bounded, half, 1.0))[:, bounded].max(-1).values
+            (grad,) = torch.autograd.grad(reach.sum(), delta)
+            delta = attack * grad.sign()
+        else:
+            delta = torch.sign(torch.rand(s.shape, generator=generator, dtype=s.dtype) - 0.5) * attack
+        w = (torch.rand(s.shape, generator=generator, dtype=s.dtype) * 2 - 1) * plant.disturbance.double()
+        with torch.no_grad():
+            s = plant.dynamics(s, plant.clip_control(forward(layers, s + delta)), plant.tau, **plant.params) + w
+        paths.append(s)
+    return torch.stack(paths, 1)
+
+
+def test_boxes_certified_under_attack_are_safe_under_random_and_adversarial_attacks():
+    """The certificate under attack re-checked: from the boxes certified at eps 0.05, trajectories under random and
+    gradient attacks within the budget (and the disturbance) never leave X; the attacked certificate is no larger
+    than the clean one, and every attacked counterexample replays with its perturbation inside the budget."""
+    from cocktail.experts import LinearController
+    from cocktail.verify.certify import certify, invariant_set
+
+    cfg = make_cfg("system=oscillator")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    attack = 0.05 * plant.attack_scale.double()
+    clean = certify(layers, plant, 8, plant.horizon, max_splits=2, absorbers=(invariant_set(layers, plant, 32),),
+                    counterexamples=8)
+    inv = invariant_set(layers, plant, 32, attack=attack)
+    r = certify(layers, plant, 8, plant.horizon, max_splits=2, absorbers=(inv,), counterexamples=8, attack=attack)
+    assert 0.3 < r.certified_fraction <= clean.certified_fraction
+    lo, hi = r.boxes_lo[r.certified], r.boxes_hi[r.certified]
+    g = torch.Generator().manual_seed(0)
+    s = lo + (hi - lo) * torch.rand((len(lo), plant.state_dim), generator=g, dtype=torch.float64)
+    s = torch.cat([s, lo, hi])  # interior points and corners of every certified box
+    for adversarial in (False, True):
+        paths = attacked_paths(layers, plant, s, plant.horizon, attack, adversarial, g)
+        assert ((paths >= plant.safe_low.double()) & (paths <= plant.safe_high.double())).all(), adversarial
+    paths, wd = r.counterexample_paths, r.counterexample_disturbances
+    assert len(paths) == int(r.falsified.sum()) > 0 and wd.shape[-1] == 2 * plant.state_dim
+    w, delta = wd[..., :2], wd[..., 2:]
+    assert (w.abs() <= plant.disturbance.double()).all() and (delta.abs() <= attack + 1e-12).all()
+    x = paths[:, 0]
+    for t in range(plant.horizon):
+        u = plant.clip_control(forward(layers, x + delta[:, t]))
+        x = plant.dynamics(x, u, plant.tau, **plant.params) + w[:, t]
+        torch.testing.assert_close(x, paths[:, t + 1], rtol=0, atol=1e-12)
+
+
+def test_the_certified_verifier_reports_each_attack_budget_from_the_clean_certified_boxes(tmp_path):
+    from cocktail.experts import LinearController
+    from cocktail.verify.run import verify_layers
+
+    cfg = make_cfg("system=oscillator", "verifier=certified", "verifier.certified.cells=6",
+                   "verifier.certified.max_splits=2", "verifier.invariant.cells=16", "verifier.certified.eps=[0.05,0.1]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    out = verify_layers(layers, plant, cfg.verifier, job(cfg, plant, tmp_path))["certified"]
+    small, large = out["under_attack"]["0.05"], out["under_attack"]["0.1"]
+    assert 0 < large["certified_fraction_of_X0"] <= small["certified_fraction_of_X0"] <= out["certified_fraction_of_X0"]
+    assert small["falsified_fraction_of_X0"] >= out["falsified_fraction_of_X0"]
+    assert small["certified_fraction_of_X0"] + small["falsified_fraction_of_X0"] <= 1 + 1e-12
+    assert (tmp_path / "certified_k_eps0.05.pt").is_file() and (tmp_path / "certified_k_eps0.1.png").is_file()

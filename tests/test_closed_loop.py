@@ -6,11 +6,7 @@ import pytest
 import torch
 from conftest import make_cfg
 
-from cocktail.closed_loop import (
-    NotDifferentiable,
-    check_differentiable,
-    train_closed_loop,
-)
+from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
 from cocktail.config import ConfigError
 from cocktail.context import Context
 from cocktail.metrics import Scorer, validation_states
@@ -84,3 +80,30 @@ def test_closed_loop_gradients_are_finite_on_every_plant():
         plant = make_plant(cfg.system)
         check_differentiable(plant)
         assert math.isfinite(plant.u_scale)
+
+
+def test_most_provable_prefers_the_certified_candidate_only_among_the_equally_safe():
+    from cocktail.provable import eligible, most_provable
+
+    net = {"safe_rate": 1.0, "energy": 50.0, "certified": 0.0}
+    lin = {"safe_rate": 0.999, "energy": 70.0, "certified": 0.95}
+    assert most_provable({"network": net, "linear": lin}, 0.003) == "linear"  # as safe, far more certified
+    assert most_provable({"network": net, "linear": {**lin, "safe_rate": 0.99}}, 0.003) == "network"  # less safe
+    assert eligible({"network": net, "linear": {**lin, "safe_rate": 0.99}}, 0.003) == ["network"]
+    # certified shares within the tolerance: the one selection rule (safe rate, then energy) decides
+    assert most_provable({"network": net, "linear": {**lin, "certified": 0.002}}, 0.003) == "network"
+    assert most_provable({"network": {**net, "energy": 80.0}, "linear": {**lin, "certified": 0.002,
+                                                                          "safe_rate": 1.0}}, 0.003) == "linear"
+
+
+def test_the_linear_candidate_starts_at_the_plants_lqr_and_is_certified_on_cartpole():
+    from cocktail.experts import lqr_controller
+    from cocktail.provable import certified_share, linear_start
+
+    cfg = make_cfg("system=cartpole")
+    plant = make_plant(cfg.system, cfg.reward)
+    start = linear_start(plant)
+    s = torch.rand(32, 4) * 0.4 - 0.2
+    torch.testing.assert_close(start(s), lqr_controller(plant, [], [])(s))
+    states = torch.rand(100, 4, generator=torch.Generator().manual_seed(0)) * 0.4 - 0.2
+    assert certified_share(start, plant, cfg.verifier, states, seed=0) == 1.0

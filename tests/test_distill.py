@@ -8,13 +8,7 @@ from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
 from cocktail.context import Context
-from cocktail.distill import (
-    fgsm_step,
-    load_buffer,
-    pgd_step,
-    save_buffer,
-    train_student,
-)
+from cocktail.distill import fgsm_step, load_buffer, pgd_step, save_buffer, train_student
 from cocktail.experts import LinearController, PolynomialController
 from cocktail.export import export_controller, load_exported_state
 from cocktail.io import ArtefactError

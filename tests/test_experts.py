@@ -6,12 +6,7 @@ import torch
 from conftest import SYSTEMS, eval_scorer, make_cfg
 
 from cocktail.config import ZOO, ConfigError
-from cocktail.experts import (
-    OnnxController,
-    PolynomialController,
-    build_expert,
-    lqr_gain,
-)
+from cocktail.experts import OnnxController, PolynomialController, build_expert, lqr_gain
 from cocktail.experts.ddpg import expert_reward, train_ddpg
 from cocktail.export import export_onnx
 from cocktail.io import ArtefactError
@@ -178,6 +173,7 @@ def test_zoo_cards_are_reproduced_by_the_evaluation_code(system, name):
     assert controller_spectral_product(expert) == pytest.approx(card["evaluation"]["lipschitz"], rel=1e-6)
 
 
+@pytest.mark.slow  # an end-to-end run: `pytest -m 'not slow'` leaves it out
 def test_experts_stage_trains_into_the_run_dir_and_resumes(tmp_path):
     from cocktail.experts import build_experts
     from cocktail.schedule import run

@@ -32,6 +32,7 @@ def smoke_run(system: str, tmp_path_factory) -> Path:
     return _smoke_runs[system]
 
 
+@pytest.mark.slow  # an end-to-end run: `pytest -m 'not slow'` leaves it out
 @pytest.mark.parametrize("system", SYSTEMS)
 def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
     run_dir = smoke_run(system, tmp_path_factory)
@@ -91,6 +92,7 @@ def results_without_timings(path: Path) -> dict:
     return results
 
 
+@pytest.mark.slow  # an end-to-end run: `pytest -m 'not slow'` leaves it out
 def test_sigkill_in_every_stage_then_resume_gives_the_uninterrupted_results(tmp_path, tmp_path_factory):
     """Fault injection: SIGKILL (no cleanup, no atexit) shortly after each stage's marker appears, i.e. inside the
     next stage (PPO, DAgger, refinement and evaluation are all cut mid-way), restarting the same command each time."""
@@ -134,6 +136,7 @@ def test_the_reach_box_can_be_given_on_the_command_line_for_any_plant(tmp_path):
     assert "0.01" in proc.stdout
 
 
+@pytest.mark.slow  # an end-to-end run: `pytest -m 'not slow'` leaves it out
 def test_user_plant_whole_pipeline(tmp_path):
     example = ROOT / "docs" / "examples" / "user_plant"
     proc = subprocess.run(

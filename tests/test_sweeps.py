@@ -16,6 +16,7 @@ def cocktail(*args):
                           timeout=600)
 
 
+@pytest.mark.slow  # an end-to-end run: `pytest -m 'not slow'` leaves it out
 @pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
 def test_multirun_through_launcher(launcher, tmp_path):
     extra = ["hydra.launcher.n_jobs=2"] if launcher == "joblib" else []
@@ -41,6 +42,7 @@ def tiny(run_dir, *extra):
     return json.loads((run_dir / "results.json").read_text())
 
 
+@pytest.mark.slow  # an end-to-end run: `pytest -m 'not slow'` leaves it out
 def test_same_config_and_seed_give_the_same_results(tmp_path):
     """Also with A_S and direct in a second process (parallel=true, the default) against one process."""
     a, b = tiny(tmp_path / "a"), tiny(tmp_path / "b", "parallel=false")
@@ -56,6 +58,7 @@ def test_same_config_and_seed_give_the_same_results(tmp_path):
     assert c["methods"]["A_W"] != a["methods"]["A_W"] or c["methods"]["kappa_star"] != a["methods"]["kappa_star"]
 
 
+@pytest.mark.slow  # an end-to-end run: `pytest -m 'not slow'` leaves it out
 def test_corrupt_artefacts_are_reported_by_name(tmp_path):
     tiny(tmp_path)
     best = tmp_path / "mix" / "best.pt"

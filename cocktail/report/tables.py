@@ -27,9 +27,11 @@ def energy_key(results: dict) -> str:
     return "energy_normalised" if "energy_normalised" in any_clean else "energy"
 
 
-def markdown(results: dict, tables: tuple[str, ...] = ("I", "II", "attacks"), certified: dict | None = None) -> str:
+def markdown(results: dict, tables: tuple[str, ...] = ("I", "II", "attacks"), certified: dict | None = None,
+             certified_attacked: dict | None = None) -> str:
     """Table I (S_r, e, L of every method; the certified S_r where ``certified``, method -> share, has it), Table II
-    (kappa_D vs kappa* under attack), and every setting."""
+    (kappa_D vs kappa* under attack, the worst case over attacks and, from ``certified_attacked`` (eps -> method ->
+    share), the certified S_r under each attack budget), and every setting."""
     methods, ek = _methods(results), energy_key(results)
     unit = " (/ unit)" if ek == "energy_normalised" else ""
     head = "| | " + " | ".join(_label(m) for m in methods) + " |\n|---|" + "---|" * len(methods) + "\n"
@@ -57,6 +59,16 @@ def markdown(results: dict, tables: tuple[str, ...] = ("I", "II", "attacks"), ce
             cells = [f"{_num(100 * results['methods'][m][a]['safe_rate'], '.1f')} / "
                      f"{_num(results['methods'][m][a][ek], '.1f')}" for m in pair]
             out.append(f"| {a} | " + " | ".join(cells) + " |\n")
+        attacked = certified_attacked or {}
+        for eps in sorted({a.rpartition("@")[2] for a in attacks} | set(attacked), key=float):
+            at = [a for a in attacks if a.rpartition("@")[2] == eps]
+            if at:
+                worst = [min(results["methods"][m][a]["safe_rate"] for a in at) for m in pair]
+                out.append(f"| worst over attacks @{eps} (S_r %) | " + " | ".join(_num(100 * w, ".1f") for w in worst)
+                           + " |\n")
+            if eps in attacked:
+                out.append(f"| certified under attack @{eps} (%): evaluation states in certified cells | " + " | ".join(
+                    _num(None if m not in attacked[eps] else 100 * attacked[eps][m], ".1f") for m in pair) + " |\n")
     if "attacks" not in tables:
         return "".join(out)
     out.append("\n## Safe rate (%) of every method in every setting, and the worst case over attacks\n")
@@ -74,7 +86,8 @@ def markdown(results: dict, tables: tuple[str, ...] = ("I", "II", "attacks"), ce
 
 def write_report(results: dict, figures: dict, run_dir: Path, logger=None) -> Path:
     """results.md and figures/*.png into the run dir (and the figures into TensorBoard)."""
-    text = markdown(results, certified=certified_rates(run_dir)) + "\n## Figures\n" + "".join(
+    text = markdown(results, certified=certified_rates(run_dir), certified_attacked=attacked_rates(run_dir)) + (
+        "\n## Figures\n") + "".join(
         f"\n![{k}](figures/{k}.png)\n" for k in figures)
     for key, fig in figures.items():
         if logger is not None:
@@ -83,9 +96,22 @@ def write_report(results: dict, figures: dict, run_dir: Path, logger=None) -> Pa
     return save_bytes(text.encode(), run_dir / "results.md")
 
 
-def certified_rates(run_dir: Path) -> dict[str, float]:
-    """Method -> the share of the evaluation states in certified cells (the certified S_r), from the run's own
-    ``verification.json`` or ``certified/<method>/verification.json`` (``benchmarks/certify_runs.sh``)."""
+def attacked_rates(run_dir: Path) -> dict[str, dict[str, float]]:
+    """Attack budget -> method -> the certified S_r under that observation attack, for every budget certified."""
+    budgets = set()
+    for path in [run_dir / "verification.json", *sorted(run_dir.glob("certified/*/verification.json"))]:
+        try:
+            budgets |= {eps for res in load_json(path)["controllers"].values()
+                        for eps in res.get("certified", {}).get("under_attack", {})} if path.is_file() else set()
+        except (ArtefactError, KeyError, TypeError, AttributeError):  # certified_rates warns about a broken file
+            continue
+    return {eps: certified_rates(run_dir, eps) for eps in sorted(budgets, key=float)}
+
+
+def certified_rates(run_dir: Path, eps: str | None = None) -> dict[str, float]:
+    """Method -> the share of the evaluation states in certified cells (the certified S_r; with ``eps``, certified
+    under that observation attack budget), from the run's own ``verification.json`` or
+    ``certified/<method>/verification.json`` (``benchmarks/certify_runs.sh``)."""
     out = {}
     for path in [run_dir / "verification.json", *sorted(run_dir.glob("certified/*/verification.json"))]:
         if not path.is_file():
@@ -96,8 +122,10 @@ def certified_rates(run_dir: Path) -> dict[str, float]:
             log.warning("skipped %s: %s", path, e)
             continue
         for name, res in controllers.items():
-            if "evaluation_states_certified" in res.get("certified", {}):
-                out[name] = res["certified"]["evaluation_states_certified"]
+            entry = res.get("certified", {})
+            entry = entry if eps is None else entry.get("under_attack", {}).get(eps, {})
+            if "evaluation_states_certified" in entry:
+                out[name] = entry["evaluation_states_certified"]
     return out
 
 

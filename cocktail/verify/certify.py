@@ -45,7 +45,8 @@ class CertifiedResult:
 
 def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_splits: int = 4,
             max_boxes: int = 20_000, max_generators: int = 40, absorbers: tuple = (),
-            counterexamples: int = 16, seed: int = 0, attack: torch.Tensor | None = None) -> CertifiedResult:
+            counterexamples: int = 16, seed: int = 0, attack: torch.Tensor | None = None,
+            initial: tuple[torch.Tensor, torch.Tensor] | None = None) -> CertifiedResult:
     """The certified safe rate: the fraction of X0 (by volume) from which every trajectory provably stays in X.
 
     X0 is cut into ``cells_per_dim^n`` boxes; all boxes are propagated together (one batched zonotope computation per
@@ -59,6 +60,10 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
     With ``attack`` (half-widths [n]) a box is certified only if no observation perturbation within the box at any
     step (and no disturbance) takes a trajectory out of X; the absorbers must then be proved under the same attack,
     and the counterexamples are attacked trajectories (their disturbances hold ``[w, delta]``).
+
+    ``initial`` (boxes lo, hi [K, n] inside X0) replaces the grid: only those boxes are tried (the rest of X0 counts
+    as neither certified nor falsified). Under attack the clean run's certified boxes are a sound and much smaller
+    start: an attacked trajectory set contains the clean one, so no other box can be certified under attack.
     """
     start = time.perf_counter()
     n = plant.state_dim
@@ -67,6 +72,8 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
     index = torch.stack(torch.meshgrid(*[torch.arange(cells_per_dim)] * n, indexing="ij"), -1).reshape(-1, n)
     todo_lo = lo0 + index * size
     todo_hi = torch.minimum(todo_lo + size, hi0)
+    if initial is not None:
+        todo_lo, todo_hi = initial[0].double(), initial[1].double()
 
     def absorbed(lo, hi):
         return torch.stack([a.covers(lo, hi) for a in absorbers]).any(0)

@@ -24,12 +24,8 @@ from cocktail.plots import grid_image, partition, png_bytes, reach_sets
 from cocktail.registry import Registry
 from cocktail.systems import ControlSystem, make_plant
 from cocktail.verify.bernstein import approximate
-from cocktail.verify.certify import certify, invariant_set, return_box
-from cocktail.verify.lipschitz import (
-    local_lipschitz,
-    sampled_lower_bound,
-    spectral_product,
-)
+from cocktail.verify.certify import CertifiedResult, certify, invariant_set, return_box
+from cocktail.verify.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
 from cocktail.verify.reach import Target, exact_bounds, reach
 from cocktail.verify.readers import check_input_size, load_layers
 
@@ -138,14 +134,20 @@ def verify_certified(layers, plant, v: DictConfig, job: Job) -> dict:
     counterexample; then the same under each observation attack budget of ``certified.eps`` (``under_attack``). The
     partition and the counterexamples go to ``certified_<name>.pt`` (``certified_<name>_eps<eps>.pt``; a 2-D plant's
     picture beside it)."""
-    out = certified_rate(layers, plant, v, job, None, "")
-    out["under_attack"] = {f"{eps:g}": certified_rate(layers, plant, v, job, eps * plant.attack_scale.double(),
-                                                      f"_eps{eps:g}") for eps in v.certified.eps}
+    out, clean = certified_rate(layers, plant, v, job, None, "")
+    initial = (clean.boxes_lo[clean.certified], clean.boxes_hi[clean.certified])
+    out["under_attack"] = {}
+    for eps in v.certified.eps:
+        attacked, _ = certified_rate(layers, plant, v, job, eps * plant.attack_scale.double(), f"_eps{eps:g}", initial)
+        attacked["falsified_fraction_of_X0"] += clean.falsified_fraction  # a clean counterexample is attacked by 0
+        out["under_attack"][f"{eps:g}"] = {**attacked, "tried": "the boxes certified without attack"}
     return out
 
 
-def certified_rate(layers, plant, v: DictConfig, job: Job, attack: torch.Tensor | None, suffix: str) -> dict:
-    """One certified safe rate (clean, or under the observation attack with half-widths ``attack``)."""
+def certified_rate(layers, plant, v: DictConfig, job: Job, attack: torch.Tensor | None, suffix: str,
+                   initial: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[dict, CertifiedResult]:
+    """One certified safe rate (clean, or under the observation attack with half-widths ``attack``, tried on the
+    ``initial`` boxes only: the clean run's certified ones), with the verifier's result."""
     c = v.certified
     steps = plant.horizon if c.steps is None else c.steps
     start = time.perf_counter()
@@ -154,7 +156,7 @@ def certified_rate(layers, plant, v: DictConfig, job: Job, attack: torch.Tensor 
     box = return_box(layers, plant, max_generators=v.reach.max_generators, seed=job.seed, attack=attack)
     absorbers = tuple(a for a in (grid, box) if a is not None)  # an empty grid covers nothing
     r = certify(layers, plant, c.cells, steps, c.max_splits, c.max_boxes, v.reach.max_generators, absorbers,
-                c.counterexamples, seed=job.seed, attack=attack)
+                c.counterexamples, seed=job.seed, attack=attack, initial=initial)
     certified_states = r.contains(job.states).double().mean().item()
     elapsed = time.perf_counter() - start  # the figure and the file below are not part of the verification
     # the partition and one replayable counterexample per falsified box (path and disturbance), for the user to load
@@ -174,7 +176,7 @@ def certified_rate(layers, plant, v: DictConfig, job: Job, attack: torch.Tensor 
             "invariant_set": "grid" if grid is not None and grid.area_fraction > 0 else "none",
             "return_box": None if box is None else {"low": box.lo.tolist(), "high": box.hi.tolist(),
                                                     "period": box.period},
-            "partition_file": str(partition_file), "time_s": elapsed}
+            "partition_file": str(partition_file), "time_s": elapsed}, r
 
 
 def verify_layers(layers: list[nn.Module], plant: ControlSystem, v: DictConfig, job: Job) -> dict:

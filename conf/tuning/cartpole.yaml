@@ -17,6 +17,9 @@ verifier:
 refine:
   iterations: 150
   energy_weight: 3.0
+  # the ReLU kappa* is as safe as A_W but certified from none of X0 (its loop, like A_W's, lets the cart drift: no
+  # return box); a linear kappa* from the plant's LQR is certified from all of it (docs/verification.md)
+  linear: true
 direct:
   iterations: 250
   energy_weight: 3.0

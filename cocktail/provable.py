@@ -1,0 +1,71 @@
+"""Choosing kappa* with its proof in view: the certified share of the validation states among the selection's criteria.
+
+A ReLU student distilled from a high-gain teacher can be as safe as its teacher and still unprovable: a few unstable
+neurons near where the trajectories gather widen every reachable set by a gap proportional to its width, and a
+slowly contracting mode never wins that width back (docs/verification.md, "Certified safe rate"). A linear student has
+no unstable neuron, so its sets contract with the closed loop, provided the loop is asymptotically stable. The refine
+stage therefore refines a linear kappa* (started at the plant's LQR, :func:`linear_start`) beside the distilled
+network, and :func:`most_provable` chooses between them on the validation states: among
+the candidates whose safe rate is within ``tolerance`` of the best, the one certified from more validation states
+(by more than ``tolerance``), else the safer, then the one with less energy.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from cocktail.experts import lqr_controller
+from cocktail.metrics import better
+from cocktail.nets import MLPController, MLPSpec, as_layers
+from cocktail.systems import ControlSystem
+from cocktail.verify.certify import certify, invariant_set, return_box
+
+
+def linear_start(plant: ControlSystem) -> MLPController:
+    """The linear candidate's start: the plant's LQR (Q = I, R = I, linearised at the origin) as a network with no
+    hidden layer, ``u = W s + b`` with ``W = -K``, ``b = 0``. A linear start must stabilise the loop: A_W's own
+    linearisation need not (cartpole's has an eigenvalue of 1.0036, a cart that drifts, and no return box)."""
+    gain = lqr_controller(plant, [], []).gain
+    net = MLPController(MLPSpec(plant.state_dim, plant.control_dim, []))
+    with torch.no_grad():
+        net.net[0].weight.copy_(-gain)
+        net.net[0].bias.zero_()
+    return net
+
+
+def certified_share(controller: nn.Module, plant: ControlSystem, v, states: torch.Tensor, seed: int) -> float:
+    """The share of ``states`` inside cells of X0 the certified verifier (``v`` is ``cfg.verifier``) proves safe for
+    the whole horizon, absorbed by the grid invariant set (bounded X) or a return box as in the verify stage."""
+    layers = as_layers(controller)
+    c = v.certified
+    bounded = bool(plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all())
+    grid = invariant_set(layers, plant, v.invariant.cells, v.reach.max_generators) if bounded else None
+    box = return_box(layers, plant, max_generators=v.reach.max_generators, seed=seed)
+    absorbers = tuple(a for a in (grid, box) if a is not None)
+    steps = plant.horizon if c.steps is None else c.steps
+    r = certify(layers, plant, c.cells, steps, c.max_splits, c.max_boxes, v.reach.max_generators, absorbers,
+                c.counterexamples, seed=seed)
+    return r.contains(states).double().mean().item()
+
+
+def eligible(candidates: dict[str, dict], tolerance: float) -> list[str]:
+    """The candidates whose validation safe rate is within ``tolerance`` of the best one's."""
+    best = max(m["safe_rate"] for m in candidates.values())
+    return [name for name, m in candidates.items() if m["safe_rate"] >= best - tolerance]
+
+
+def most_provable(candidates: dict[str, dict], tolerance: float) -> str:
+    """Among the :func:`eligible` candidates (metrics with ``certified``, the certified share), the one certified from
+    more than ``tolerance`` more validation states; where no one is, the one selection rule
+    (:func:`cocktail.metrics.better`: safe rate, then energy). Ties keep the earlier candidate."""
+    chosen = None
+    for name in eligible(candidates, tolerance):
+        if chosen is None:
+            chosen = name
+            continue
+        mine, theirs = candidates[name].get("certified", 0.0), candidates[chosen].get("certified", 0.0)
+        if mine > theirs + tolerance or (abs(mine - theirs) <= tolerance and better(candidates[name],
+                                                                                   candidates[chosen])):
+            chosen = name
+    return chosen
