@@ -29,10 +29,10 @@ from typing import Callable
 import torch
 from torch import nn
 from torchrl.record.loggers import Logger
-from tqdm import tqdm
 
 from cocktail.checkpoint import Checkpoint, HeldLog, seeded
 from cocktail.metrics import better
+from cocktail.progress import progress_bar
 from cocktail.systems import ControlSystem, sample_box
 from cocktail.verify.lipschitz import differentiable_spectral_product
 
@@ -151,8 +151,8 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
             teacher_u = teacher(teacher_states)
     start = time.perf_counter()
     energy_from = int(train.energy_start * train.iterations)
-    for it in tqdm(range(done, train.iterations), desc=tag, disable=not progress, leave=False,
-                   initial=done, total=train.iterations):
+    for it in progress_bar(range(done, train.iterations), desc=tag, show=progress, initial=done,
+                           total=train.iterations):
         controller.train()
         s0 = sample_box(plant.init_low, plant.init_high, train.batch_size, g)
         w = (2 * torch.rand((horizon, train.batch_size, n), generator=g) - 1) * plant.disturbance

@@ -25,13 +25,13 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.record.loggers import Logger
-from tqdm import tqdm
 
 from cocktail.checkpoint import atomic_dir, seeded
 from cocktail.io import ArtefactError
 from cocktail.keys import KEYS
 from cocktail.metrics import as_policy
 from cocktail.nets import MLPController, MLPSpec
+from cocktail.progress import progress_bar
 from cocktail.registry import Registry
 from cocktail.rollout import alive_mask, simulate
 from cocktail.systems import ControlSystem, sample_box
@@ -199,7 +199,7 @@ def train_student(buffer: ReplayBuffer, d: DictConfig, plant: ControlSystem, los
         g = torch.Generator().manual_seed(d.seed)
         lam = d.l2 if inputs.extra["l2"] else 0.0
         clock = time.perf_counter()
-        for step in tqdm(range(steps), desc=f"distill {tag}", disable=not progress, leave=False):
+        for step in progress_bar(range(steps), desc=f"distill {tag}", show=progress):
             batch = buffer.sample()
             s, u = batch[KEYS.state], batch[KEYS.u]
             s = inputs.entry(student, s, u, delta, d, g)

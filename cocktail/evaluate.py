@@ -6,11 +6,11 @@ import time
 
 import torch
 from torch import nn
-from tqdm import tqdm
 
 from cocktail.attacks import make_attack
 from cocktail.machine import machine
 from cocktail.metrics import Scorer
+from cocktail.progress import progress_bar
 from cocktail.verify.lipschitz import lipschitz_entry
 
 
@@ -48,7 +48,7 @@ def evaluate_methods(methods: dict[str, nn.Module], scorer: Scorer, attacks, see
     plant = scorer.plant
     labels = ["clean"] + [label for label, _, _ in attack_settings(attacks)]
     results = {}
-    for name, controller in tqdm(methods.items(), desc="evaluate", disable=not progress, leave=False):
+    for name, controller in progress_bar(methods.items(), desc="evaluate", show=progress):
         entry = dict(zip(labels, scorer.blocks(EverySetting(controller, attacks, plant, seed), len(labels)),
                          strict=True))
         entry["lipschitz"] = lipschitz_entry(controller, plant.init_low, plant.init_high,

@@ -25,7 +25,6 @@ from torchrl.modules import MLP, OneHotCategorical, ProbabilisticActor, TanhNorm
 from torchrl.objectives import ClipPPOLoss, KLPENPPOLoss
 from torchrl.objectives.value import GAE
 from torchrl.record.loggers import Logger
-from tqdm import tqdm
 
 from cocktail.checkpoint import Checkpoint, HeldLog, seeded
 from cocktail.io import load_torch, save_torch
@@ -33,6 +32,7 @@ from cocktail.keys import KEYS
 from cocktail.metrics import better
 from cocktail.mixing import MixedController, MixingTransform
 from cocktail.nets import ACTIVATIONS
+from cocktail.progress import progress_bar
 from cocktail.registry import Registry
 from cocktail.systems import ControlSystem
 
@@ -174,7 +174,7 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
     start = time.perf_counter()
     if done_iterations == 0:
         evaluate(0)  # the initial policy is a candidate too (every weight init_weight, or a uniform choice)
-    bar = tqdm(total=iterations, initial=done_iterations, desc=f"PPO {tag}", disable=not progress, leave=False)
+    bar = progress_bar(total=iterations, initial=done_iterations, desc=f"PPO {tag}", show=progress)
     for it, data in enumerate(collector, start=done_iterations):
         if it >= iterations:
             break

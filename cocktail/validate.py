@@ -8,7 +8,9 @@ losses, verifiers), so that none of them has to import it: the pipeline (:mod:`c
 
 from __future__ import annotations
 
-from omegaconf import DictConfig
+import dataclasses
+
+from omegaconf import DictConfig, OmegaConf
 
 from cocktail.attacks import ATTACKS
 from cocktail.config import ConfigError, RewardConfig, require, require_box
@@ -25,6 +27,9 @@ def validate(cfg: DictConfig) -> None:
     Choices (expert kinds, attack kinds, losses, verifiers) are checked against their registries, the one list of
     each.
     """
+    unknown = unknown_keys(cfg)
+    require(not unknown, unknown[0] if unknown else "", "not a setting (a typo?); Hydra's '+key=value' adds keys the "
+            "schema does not have, and nothing would read this one")
     validate_system(cfg.system)
     require(cfg.num_threads > 0, "num_threads", "must be > 0")
     require(cfg.eval.num_initial_states > 0, "eval.num_initial_states", "must be > 0")
@@ -68,6 +73,21 @@ def validate(cfg: DictConfig) -> None:
         require(len(attack.eps) > 0 and all(e >= 0 for e in attack.eps), f"{key}.eps", "needs budgets >= 0")
         require(attack.steps > 0 and attack.horizon > 0, f"{key}.steps", "steps and horizon must be > 0")
         require(0 <= attack.start <= 1, f"{key}.start", "is a fraction of the box, in [0, 1]")
+
+
+def unknown_keys(node: DictConfig, prefix: str = "") -> list[str]:
+    """Keys under ``node`` that its schema (the dataclass of each structured node) does not declare: what
+    ``+system.taux=1`` or ``+distill.pp=3`` adds. Values of free-form dicts (``system.params``, ``expert``) are
+    checked against their own element schema where they have one."""
+    out = []
+    schema = OmegaConf.get_type(node)
+    declared = {f.name for f in dataclasses.fields(schema)} if dataclasses.is_dataclass(schema) else None
+    for key in node.keys():
+        if declared is not None and key not in declared:
+            out.append(f"{prefix}{key}")
+        elif isinstance(node[key], DictConfig):  # a section (a None-valued optional one has no keys)
+            out += unknown_keys(node[key], f"{prefix}{key}.")
+    return out
 
 
 def validate_distill(d, n: int) -> None:

@@ -36,6 +36,14 @@ def test_typos_and_wrong_types_are_refused_at_composition(override):
         make_cfg(override)
 
 
+@pytest.mark.parametrize("override, key", [("+system.taux=1", "system.taux"), ("+distill.pp=3", "distill.pp"),
+                                           ("+expert.ddpg_a.pth=x", "expert.ddpg_a.pth")])
+def test_a_typo_added_with_plus_is_refused_naming_the_key(override, key):
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.") + ": not a setting"):
+        validate(make_cfg(override))
+    validate(make_cfg("+system.params.k=1"))  # a free-form dict (a plant's parameters) takes new keys
+
+
 def test_unbounded_X_needs_attack_scale():
     with pytest.raises(ConfigError, match="system.attack_scale"):
         validate(make_cfg("system=cartpole", "system.attack_scale=null"))

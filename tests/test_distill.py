@@ -116,3 +116,18 @@ def test_onnx_export_matches_torch(method, tmp_path):
 def test_distill_without_teacher_names_the_missing_checkpoint(tmp_path):
     with pytest.raises(ArtefactError, match=r"mix/best\.pt"):
         stage_distill(Context(make_cfg("system=oscillator"), tmp_path))
+
+
+def test_no_progress_bar_when_the_output_is_not_a_terminal(capfd, monkeypatch):
+    """A run whose output goes to a file writes no carriage returns: bars only on a terminal, TQDM_DISABLE honoured."""
+    import sys
+
+    from cocktail.progress import progress_bar
+
+    cfg = make_cfg("distill.steps=50")
+    train_student(teacher_buffer(), cfg.distill, make_plant(cfg.system), "mse", "d", progress=True)
+    assert "\r" not in capfd.readouterr().err  # pytest's captured stderr is not a terminal
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True, raising=False)
+    assert not progress_bar(range(3)).disable
+    monkeypatch.setenv("TQDM_DISABLE", "1")
+    assert progress_bar(range(3)).disable

@@ -111,3 +111,23 @@ def test_every_exported_network_or_linear_expert_file_verifies(system, tmp_path)
     export_controller("expert_polynomial_threed", poly, cfg_poly, plant3, tmp_path)
     with pytest.raises(ArtefactError, match="not one feed-forward network .*polynomial"):
         load_layers(tmp_path / "controllers" / "expert_polynomial_threed.pt")
+
+
+def test_verifying_nothing_is_an_error_and_a_second_verifier_keeps_the_firsts_results(tmp_path):
+    cfg = make_cfg("system=oscillator", "verifier=lipschitz", "parallel=false")
+    with pytest.raises(ArtefactError, match="nothing to verify"):
+        verify_controllers(cfg, tmp_path)
+    assert not (tmp_path / "verification.json").exists()
+    torch.manual_seed(0)
+    for name in ("kappa_D", "kappa_star"):
+        MLPController(MLPSpec(2, 1, [8])).save(tmp_path / "distill" / f"{name}.pt")
+    first = verify_controllers(cfg, tmp_path)["controllers"]
+    assert set(first) == {"kappa_D", "kappa_star"} and set(first["kappa_D"]) == {"lipschitz"}
+    second = make_cfg("system=oscillator", "verifier=certified", "verifier.certified.cells=4",
+                      "verifier.certified.max_splits=0", "verifier.certified.eps=[]", "verifier.invariant.cells=8",
+                      "parallel=true")  # the two controllers split between two processes
+    merged = verify_controllers(second, tmp_path)
+    assert merged["kinds"] == ["certified", "lipschitz"]
+    for name in ("kappa_D", "kappa_star"):
+        assert set(merged["controllers"][name]) == {"lipschitz", "certified"}
+        assert merged["controllers"][name]["lipschitz"] == first[name]["lipschitz"]

@@ -17,7 +17,6 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.modules import MLP, AdditiveGaussianModule, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from torchrl.record.loggers import Logger
-from tqdm import tqdm
 
 from cocktail.checkpoint import Checkpoint, HeldLog, atomic_dir, seeded
 from cocktail.config import DDPGConfig, RewardConfig, SnapshotConfig
@@ -26,6 +25,7 @@ from cocktail.keys import KEYS
 from cocktail.machine import machine
 from cocktail.metrics import Scorer
 from cocktail.nets import MLPController, MLPSpec
+from cocktail.progress import progress_bar
 from cocktail.systems import ControlSystem
 
 log = logging.getLogger(__name__)
@@ -132,7 +132,7 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
         auto_register_policy_transforms=False,  # the policy is state-feedback: it needs no InitTracker
     )
     start = time.perf_counter()
-    bar = tqdm(total=train.total_frames, initial=frames, desc=f"DDPG {name}", disable=not progress, leave=False)
+    bar = progress_bar(total=train.total_frames, initial=frames, desc=f"DDPG {name}", show=progress)
     for data in collector:
         if frames >= train.total_frames:
             break

@@ -15,8 +15,10 @@ from omegaconf import DictConfig
 from torch import nn
 
 from cocktail.affine import NotEnclosable
-from cocktail.config import ConfigError
-from cocktail.io import save_bytes, save_json, save_torch
+from cocktail.config import ConfigError, register
+from cocktail.io import ArtefactError, load_json, save_bytes, save_json, save_torch
+from cocktail.lanes import SideLane
+from cocktail.lanes import available as lanes_available
 from cocktail.machine import machine
 from cocktail.methods import artefact
 from cocktail.metrics import evaluation_states
@@ -199,16 +201,56 @@ def verify_layers(layers: list[nn.Module], plant: ControlSystem, v: DictConfig, 
 
 def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
     """The ``verify`` stage (also ``python -m cocktail.verify``): ``verifier.path``, or each of
-    ``verifier.controllers`` from the run dir; reads the root config."""
-    plant = make_plant(cfg.system, cfg.reward)
+    ``verifier.controllers`` from the run dir; reads the root config. With ``parallel=true`` (and two controllers or
+    more) a second process verifies every other controller. The results join those already in the run dir's
+    ``verification.json`` (another verifier's are kept); verifying nothing is an error."""
     if cfg.verifier.path:
         targets = {Path(cfg.verifier.path).stem: Path(cfg.verifier.path)}
     else:
         targets = {m: artefact(run_dir, m) for m in cfg.verifier.controllers}
-        for m, path in list(targets.items()):
-            if not path.is_file():
-                log.info("verify: %s not found (%s); skipped", m, path)
-                del targets[m]
+        missing = {m: p for m, p in targets.items() if not p.is_file()}
+        if missing == targets:
+            raise ArtefactError(f"nothing to verify: none of verifier.controllers {list(targets)} is in {run_dir} "
+                                f"(looked for {', '.join(str(p) for p in targets.values())}); give a run dir with "
+                                "hydra.run.dir=... or a file with verifier.path=...")
+        for m, path in missing.items():
+            log.info("verify: %s not found (%s); skipped", m, path)
+            del targets[m]
+    names = list(targets)
+    side = names[1::2] if cfg.parallel and lanes_available() and len(names) > 1 else []
+    part = run_dir / "verify" / "side_lane.json"
+    part.unlink(missing_ok=True)
+    lane = SideLane(verify_some, (cfg, run_dir, {n: targets[n] for n in side}, part), f"verify {', '.join(side)}",
+                    run_dir / "main.log") if side else None
+    try:
+        results = verify_some(cfg, run_dir, {n: targets[n] for n in names if n not in side})
+        if lane is not None:
+            lane.wait_for(part, "verify")
+            results.update(load_json(part))
+    finally:
+        if lane is not None:
+            lane.close()
+    path = run_dir / "verification.json"
+    before = load_json(path) if path.is_file() else {}
+    if (before.get("system"), before.get("seed")) == (cfg.system.name, int(cfg.seed)):  # the same run's: merged
+        for name, entry in before.get("controllers", {}).items():
+            results[name] = {**entry, **results.get(name, {})}
+    kinds = sorted(set(before.get("kinds", [])) | set(cfg.verifier.kinds)) if "controllers" in before else list(
+        cfg.verifier.kinds)
+    out = {"system": cfg.system.name, "seed": int(cfg.seed), "kinds": kinds,
+           "controllers": {n: results[n] for n in sorted(results, key=lambda n: (n not in names, n))},
+           "machine": machine()}
+    save_json(out, path)
+    return out
+
+
+def verify_some(cfg: DictConfig, run_dir: Path, targets: dict[str, Path], out: Path | None = None) -> dict:
+    """Every verifier of ``cfg.verifier.kinds`` on each controller file of ``targets`` (name -> path); with ``out``
+    (the side lane's share) the results also go there."""
+    if out is not None:  # a new process: the config's resolvers and the thread count, as in the main one
+        register()
+        torch.set_num_threads(cfg.num_threads)
+    plant = make_plant(cfg.system, cfg.reward)
     states = evaluation_states(plant, cfg.eval)
     results = {}
     for name, path in targets.items():
@@ -216,7 +258,6 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
         check_input_size(layers, plant, f"controller {path}")
         results[name] = verify_layers(layers, plant, cfg.verifier, Job(name, run_dir / "figures", int(cfg.seed), states))
         log.info("verify %s: %s", name, {k: v.get("time_s") for k, v in results[name].items()})
-    out = {"system": cfg.system.name, "seed": int(cfg.seed), "kinds": list(cfg.verifier.kinds), "controllers": results,
-           "machine": machine()}
-    save_json(out, run_dir / "verification.json")
-    return out
+    if out is not None:
+        save_json(results, out)
+    return results
