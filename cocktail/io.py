@@ -11,6 +11,9 @@ from typing import Any
 
 import torch
 
+UMASK = os.umask(0)  # read once (os.umask can only be read by setting it), and set back at once
+os.umask(UMASK)
+
 
 class ArtefactError(RuntimeError):
     """A checkpoint or artefact that is missing, truncated or not what it claims to be."""
@@ -24,6 +27,7 @@ def _atomic(path: Path, write) -> Path:
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()
+            os.fchmod(f.fileno(), 0o666 & ~UMASK)  # mkstemp makes 0600: give the file the mode open() would
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
@@ -64,7 +68,9 @@ def load_torch(path: str | Path, *, kind: str | None = None) -> dict:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises several types for truncated/corrupt files
-        raise ArtefactError(f"checkpoint {path} is corrupt or truncated ({type(e).__name__}: {e})") from e
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise ArtefactError(f"checkpoint {path} is corrupt or truncated ({type(e).__name__}: {first}); delete it "
+                            "and re-run the stage that writes it (or the run with fresh=true)") from None
     if not isinstance(obj, dict) or (kind is not None and obj.get("kind") != kind):
         found = obj.get("kind") if isinstance(obj, dict) else type(obj).__name__
         raise ArtefactError(f"checkpoint {path} is not a {kind!r} checkpoint (found {found!r})")

@@ -19,14 +19,17 @@ from torchrl.record.loggers import TensorboardLogger
 
 from cocktail.config import ConfigError, Stage, register, to_container
 from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, marker, side_evaluation
+from cocktail.experts import build_expert
 from cocktail.io import load_json, save_json
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
 from cocktail.report.tables import attacked_rates, certified_rates, markdown
 from cocktail.stages import STAGES, evaluate_some
+from cocktail.systems import make_plant
 from cocktail.validate import validate
 
 log = logging.getLogger("cocktail")
+RESULTS = ("results.json", "results.md", "verification.json")  # what a run dir reports, written by its last stages
 
 
 def pipeline(cfg: DictConfig) -> list[Stage]:
@@ -54,8 +57,10 @@ def fingerprint(cfg: DictConfig) -> dict:
 def check_resumable(cfg: DictConfig, run_dir: Path) -> None:
     """Refuse to resume a run dir made under another config, naming the settings that differ."""
     path = run_dir / "stages" / "config.json"
-    if cfg.fresh:
-        shutil.rmtree(run_dir / "stages", ignore_errors=True)  # markers only: artefacts are overwritten as stages rerun
+    if cfg.fresh:  # markers and results only: the other artefacts are overwritten as their stages rerun
+        shutil.rmtree(run_dir / "stages", ignore_errors=True)
+        for stale in RESULTS:  # a fresh run that fails must not show the old run's results
+            (run_dir / stale).unlink(missing_ok=True)
         return
     if not path.is_file():
         return
@@ -70,9 +75,22 @@ def check_resumable(cfg: DictConfig, run_dir: Path) -> None:
                           "settings, choose another hydra.run.dir, or start it afresh with fresh=true")
 
 
+def check_experts(cfg: DictConfig, run_dir: Path) -> None:
+    """Every expert loads and fits the plant before any stage runs (a missing or wrong-size file would otherwise stop
+    the run only after the plant and switch stages); those the experts stage is about to train are checked then."""
+    if Stage(cfg.stage) in (Stage.plant, Stage.verify):  # neither reads the experts
+        return
+    training = cfg.experts.retrain or Stage(cfg.stage) is Stage.experts
+    plant = make_plant(cfg.system, cfg.reward)
+    for name, expert in cfg.expert.items():
+        if not (training and expert.train is not None):
+            build_expert(name, expert, plant, run_dir)
+
+
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     """Run ``cfg.stage`` (or the whole pipeline) into ``run_dir``; returns each stage's summary."""
     validate(cfg)
+    check_experts(cfg, run_dir)
     torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)  # the one global seed of a run; library code seeds its own blocks (checkpoint.seeded)
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -355,6 +355,7 @@ def stage_evaluate(ctx: Context) -> dict:
     out["wall_time_s"] = time.perf_counter() - start
     results = {"system": cfg.system.name, "seed": int(cfg.seed),
                "eval": {"num_initial_states": int(cfg.eval.num_initial_states), "seed": int(cfg.eval.seed)},
+               "energy_unit": cfg.system.energy_unit,
                "selected": selections(ctx.run_dir), **out}
     save_json(results, ctx.run_dir / "results.json")
     log.info("evaluate: %d methods x %d settings in %.0f s", len(out["methods"]), 1 + len(out["attacks"]),

@@ -277,3 +277,17 @@ def test_the_smoke_budget_caps_ddpg_training(tmp_path):
     run(cfg, tmp_path)
     card = json.loads((tmp_path / "experts" / "paper_a.json").read_text())
     assert card["training"]["frames"] == 4096 and card["train"]["total_frames"] == 4096
+
+
+def test_a_wrong_expert_file_stops_the_run_before_any_stage(tmp_path):
+    from cocktail.schedule import run
+
+    net = MLPController(MLPSpec(3, 1, [4]))  # three inputs: the oscillator has two states
+    path = export_onnx(net, 3, tmp_path / "three.onnx")
+    cfg = make_cfg("system=oscillator", "expert=[ddpg_a,onnx]", f"expert.onnx.path={path}", "budget=smoke")
+    with pytest.raises(ArtefactError, match="expects 3 inputs"):
+        run(cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists()  # nothing ran, nothing was written
+    with pytest.raises(ArtefactError, match="ONNX file not found"):
+        run(make_cfg("system=oscillator", "expert=[ddpg_a,onnx]", f"expert.onnx.path={tmp_path / 'nope.onnx'}",
+                     "stage=mix"), tmp_path / "run")

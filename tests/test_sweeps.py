@@ -85,5 +85,8 @@ def test_resume_under_other_settings_is_refused_naming_them(tmp_path):
         check_resumable(make_cfg("system=threed", "eval.num_validation_states=20"), tmp_path)
     with pytest.raises(ConfigError, match=r"seed \(0 -> 1\)"):
         run(make_cfg("system=oscillator", "eval.num_validation_states=20", "seed=1"), tmp_path)
+    for stale in ("results.json", "results.md", "verification.json"):
+        (tmp_path / stale).write_text("{}")
     check_resumable(make_cfg("system=threed", "fresh=true"), tmp_path)  # explicit: start afresh
     assert not (tmp_path / "stages").exists()
+    assert not any((tmp_path / stale).exists() for stale in ("results.json", "results.md", "verification.json"))

@@ -33,7 +33,8 @@ def markdown(results: dict, tables: tuple[str, ...] = ("I", "II", "attacks"), ce
     (kappa_D vs kappa* under attack, the worst case over attacks and, from ``certified_attacked`` (eps -> method ->
     share), the certified S_r under each attack budget), and every setting."""
     methods, ek = _methods(results), energy_key(results)
-    unit = " (/ unit)" if ek == "energy_normalised" else ""
+    per = results.get("energy_unit")  # older results.json files do not record it
+    unit = "" if ek != "energy_normalised" else f" (/ {per:g}, system.energy_unit)" if per else " (/ unit)"
     head = "| | " + " | ".join(_label(m) for m in methods) + " |\n|---|" + "---|" * len(methods) + "\n"
     rows = {
         "S_r (%)": [_num(100 * results["methods"][m]["clean"]["safe_rate"], ".1f") for m in methods],
