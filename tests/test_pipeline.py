@@ -63,6 +63,10 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
         assert v["lipschitz"]["sampled_lower_X0"] <= v["lipschitz"]["certified_local_X0"] <= v["lipschitz"]["spectral_product"] + 1e-9
         assert v["bernstein"]["epsilon"] > 0
         assert ("area_fraction_of_X" in v["invariant"]) == (system != "cartpole")
+        c = v["certified"]  # verifier=all: the certified safe rate, clean and at eps 0.05, with the share in Table I
+        assert 0 <= c["under_attack"]["0.05"]["certified_fraction_of_X0"] <= c["certified_fraction_of_X0"] <= 1
+    assert "S_r certified (%)" in (run_dir / "results.md").read_text()
+    assert "certified under attack @0.05" in (run_dir / "results.md").read_text()
 
     if system == "oscillator":  # every exported single network verifies; a mixture is refused with the reason
         from cocktail.io import ArtefactError

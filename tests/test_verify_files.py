@@ -15,7 +15,7 @@ from cocktail.verify.run import verify_controllers
 
 def test_verify_an_onnx_file_end_to_end(tmp_path):
     cfg = make_cfg("system=threed", "verifier=all", f"verifier.path={tmp_path / 'controllers' / 'k.onnx'}",
-                   "verifier.bernstein.max_partitions=64")
+                   "verifier.bernstein.max_partitions=64", "verifier.certified.cells=3", "verifier.certified.max_splits=0")
     plant = ControlSystem(cfg.system, batch_size=1)
     torch.manual_seed(0)
     net = MLPController(MLPSpec(3, 1, [10]))
@@ -27,7 +27,8 @@ def test_verify_an_onnx_file_end_to_end(tmp_path):
     torch.testing.assert_close(forward(onnx_layers, x), forward(as_layers(net), x), atol=1e-6, rtol=0)
     out = verify_controllers(cfg, tmp_path)
     r = out["controllers"]["k"]
-    assert set(r) == {"lipschitz", "bernstein", "reach", "invariant"}
+    assert set(r) == {"lipschitz", "bernstein", "reach", "invariant", "certified"}
+    assert set(r["certified"]["under_attack"]) == {"0.05"}  # verifier=all: clean and under attack
     assert r["reach"]["verdict"] in ("Safe", "Unsafe", "Unknown")
     assert (tmp_path / "verification.json").is_file() and (tmp_path / "figures" / "reach_k.png").is_file()
 
@@ -57,13 +58,14 @@ def test_an_op_the_verifier_cannot_enclose_is_reported_not_raised(tmp_path):
     from cocktail.verify.run import verify_layers
 
     cfg = make_cfg("system=oscillator", "system.dynamics=conftest.log1p_oscillator", "verifier=all",
-                   "verifier.invariant.cells=8", "verifier.reach.samples=100", "verifier.bernstein.max_partitions=4")
+                   "verifier.invariant.cells=8", "verifier.reach.samples=100", "verifier.bernstein.max_partitions=4",
+                   "verifier.certified.cells=2")
     plant = ControlSystem(cfg.system, batch_size=1)
     torch.manual_seed(0)
     layers = as_layers(MLPController(MLPSpec(2, 1, [8])))
     out = verify_layers(layers, plant, cfg.verifier, job(cfg, plant, tmp_path))
     assert "log1p is not supported on affine forms" in out["reach"]["not_verifiable"]
-    assert "log1p" in out["invariant"]["not_verifiable"]
+    assert "log1p" in out["invariant"]["not_verifiable"] and "log1p" in out["certified"]["not_verifiable"]
     assert out["lipschitz"]["spectral_product"] > 0  # the verifiers that need no plant still run
 
 

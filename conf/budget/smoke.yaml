@@ -26,6 +26,10 @@ distill:
 verifier:
   bernstein:
     max_partitions: 64
+  certified:
+    cells: 3
+    max_splits: 1
+    counterexamples: 4
   invariant:
     cells: 16
   reach:
