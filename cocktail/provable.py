@@ -19,7 +19,7 @@ from cocktail.experts import lqr_controller
 from cocktail.metrics import better
 from cocktail.nets import MLPController, MLPSpec, as_layers
 from cocktail.systems import ControlSystem
-from cocktail.verify.certify import certify, invariant_set, return_box
+from cocktail.verify.certify import certified_safe_rate
 
 
 def linear_start(plant: ControlSystem) -> MLPController:
@@ -37,15 +37,7 @@ def linear_start(plant: ControlSystem) -> MLPController:
 def certified_share(controller: nn.Module, plant: ControlSystem, v, states: torch.Tensor, seed: int) -> float:
     """The share of ``states`` inside cells of X0 the certified verifier (``v`` is ``cfg.verifier``) proves safe for
     the whole horizon, absorbed by the grid invariant set (bounded X) or a return box as in the verify stage."""
-    layers = as_layers(controller)
-    c = v.certified
-    bounded = bool(plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all())
-    grid = invariant_set(layers, plant, v.invariant.cells, v.reach.max_generators) if bounded else None
-    box = return_box(layers, plant, max_generators=v.reach.max_generators, seed=seed)
-    absorbers = tuple(a for a in (grid, box) if a is not None)
-    steps = plant.horizon if c.steps is None else c.steps
-    r = certify(layers, plant, c.cells, steps, c.max_splits, c.max_boxes, v.reach.max_generators, absorbers,
-                c.counterexamples, seed=seed)
+    r, _, _ = certified_safe_rate(as_layers(controller), plant, v, seed)
     return r.contains(states).double().mean().item()
 
 

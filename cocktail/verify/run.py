@@ -26,7 +26,7 @@ from cocktail.plots import grid_image, partition, png_bytes, reach_sets
 from cocktail.registry import Registry
 from cocktail.systems import ControlSystem, make_plant
 from cocktail.verify.bernstein import approximate
-from cocktail.verify.certify import CertifiedResult, certify, invariant_set, return_box
+from cocktail.verify.certify import CertifiedResult, certified_safe_rate, invariant_set
 from cocktail.verify.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
 from cocktail.verify.reach import Target, exact_bounds, reach
 from cocktail.verify.readers import check_input_size, load_layers
@@ -153,12 +153,7 @@ def certified_rate(layers, plant, v: DictConfig, job: Job, attack: torch.Tensor 
     c = v.certified
     steps = plant.horizon if c.steps is None else c.steps
     start = time.perf_counter()
-    bounded = bool(plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all())
-    grid = invariant_set(layers, plant, v.invariant.cells, v.reach.max_generators, attack=attack) if bounded else None
-    box = return_box(layers, plant, max_generators=v.reach.max_generators, seed=job.seed, attack=attack)
-    absorbers = tuple(a for a in (grid, box) if a is not None)  # an empty grid covers nothing
-    r = certify(layers, plant, c.cells, steps, c.max_splits, c.max_boxes, v.reach.max_generators, absorbers,
-                c.counterexamples, seed=job.seed, attack=attack, initial=initial)
+    r, grid, box = certified_safe_rate(layers, plant, v, job.seed, attack, initial)
     certified_states = r.contains(job.states).double().mean().item()
     elapsed = time.perf_counter() - start  # the figure and the file below are not part of the verification
     # the partition and one replayable counterexample per falsified box (path and disturbance), for the user to load
