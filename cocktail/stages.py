@@ -257,18 +257,18 @@ def stage_refine(ctx: Context) -> dict:
     distilled_path = ctx.run_dir / METHODS["kappa_star"].extra["path"]
     starts = {"network": MLPController.load(distilled_path)}
     teacher = load_policy(artefact(ctx.run_dir, "A_W"), ctx.experts, plant)
-    buffer = load_buffer(ctx.run_dir / "distill" / "buffer", cfg.distill.batch_size)
+    states = load_buffer(ctx.run_dir / "distill" / "buffer", cfg.distill.batch_size)[:]["state"]
     if r.linear:
         starts["linear"] = linear_start(plant)
     plain = MLPController.load(artefact(ctx.run_dir, "kappa_D"))
     budget = r.lipschitz_budget * controller_spectral_product(plain) if r.lipschitz_budget else None
     refined, cards = {}, {}
     for name, start in starts.items():
-        tag = "refine" if name == "network" else f"refine_{name}"
+        tag, checkpoint = ("refine", "checkpoint.pt") if name == "network" else (f"refine_{name}", f"{name}.pt")
         refined[name], card = train_closed_loop(
-            start, plant, r, ctx.validation, tag, teacher=teacher, teacher_states=buffer[:]["state"],
+            start, plant, r, ctx.validation, tag, teacher=teacher, teacher_states=states,
             attack_box=r.attack_frac * plant.attack_scale, lipschitz_budget=budget, logger=ctx.logger,
-            checkpoint=out / f"{tag.removeprefix('refine').strip('_') or 'checkpoint'}.pt", resume=ctx.resume)
+            checkpoint=out / checkpoint, resume=ctx.resume)
         card["lipschitz"] = {"kappa_D": controller_spectral_product(plain), "start": controller_spectral_product(start),
                              "budget": budget, "end": controller_spectral_product(refined[name])}
         cards[name] = card

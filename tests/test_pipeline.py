@@ -65,6 +65,15 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
         assert ("area_fraction_of_X" in v["invariant"]) == (system != "cartpole")
         c = v["certified"]  # verifier=all: the certified safe rate, clean and at eps 0.05, with the share in Table I
         assert 0 <= c["under_attack"]["0.05"]["certified_fraction_of_X0"] <= c["certified_fraction_of_X0"] <= 1
+    if system == "cartpole":  # refine.linear: both candidates on validation, chosen with their certified shares
+        card = json.loads((run_dir / "refine" / "card.json").read_text())
+        assert set(card["candidates"]) == {"network", "linear"}
+        assert card["selected"].endswith((", network", ", linear"))
+        from cocktail.provable import eligible
+
+        validation = {n: c["validation"] for n, c in card["candidates"].items()}
+        certified = [n for n, v in validation.items() if "certified" in v]  # only where the proof had to decide
+        assert certified == (list(validation) if len(eligible(validation, 0.003)) > 1 else [])
     assert "S_r certified (%)" in (run_dir / "results.md").read_text()
     assert "certified under attack @0.05" in (run_dir / "results.md").read_text()
 
