@@ -11,7 +11,7 @@ from cocktail.metrics import evaluation_states, validation_states
 from cocktail.schedule import run
 from cocktail.systems import make_plant
 
-TRAINING_STAGES = ["plant", "mix", "switch", "distill"]
+TRAINING_STAGES = ["plant", "mix", "switch", "distill", "refine"]
 
 
 class EvaluationStatesRead(AssertionError):
@@ -27,11 +27,15 @@ def forbid_evaluation_states(monkeypatch):
 
 
 def test_training_stages_never_touch_the_evaluation_states(tmp_path, monkeypatch):
-    overrides = ["system=oscillator", "budget=smoke", "verifier=none"]
+    # refine with both candidates: its choice by certified share must be made on validation states too
+    overrides = ["system=oscillator", "budget=smoke", "verifier=none", "refine.linear=true", "refine.iterations=4",
+                 "refine.eval_every=2", "refine.certified_tolerance=1.0"]
     forbid_evaluation_states(monkeypatch)
     for stage in TRAINING_STAGES:
         run(make_cfg(*overrides, f"stage={stage}"), tmp_path)
     assert (tmp_path / "distill" / "kappa_star.pt").is_file()
+    card = json.loads((tmp_path / "refine" / "card.json").read_text())
+    assert all("certified" in c["validation"] for c in card["candidates"].values())  # the proof was consulted
     with pytest.raises(EvaluationStatesRead):  # the guard is live: the evaluate stage does read them
         run(make_cfg(*overrides, "stage=evaluate"), tmp_path)
 
