@@ -11,6 +11,8 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, SYSTEMS
 
+from cocktail.verify.lipschitz import ROUND_UP
+
 METHODS = {"A_S", "A_W", "kappa_D", "kappa_star"}
 
 
@@ -60,7 +62,8 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
     for student in ("kappa_D", "kappa_star"):
         v = verification["controllers"][student]
         assert v["reach"]["verdict"] in ("Safe", "Unsafe", "Unknown")
-        assert v["lipschitz"]["sampled_lower_X0"] <= v["lipschitz"]["certified_local_X0"] <= v["lipschitz"]["spectral_product"] + 1e-9
+        lip = v["lipschitz"]  # the certified bound is rounded up by a relative ROUND_UP (a linear kappa* meets the product)
+        assert lip["sampled_lower_X0"] <= lip["certified_local_X0"] <= lip["spectral_product"] * (1 + ROUND_UP)
         assert v["bernstein"]["epsilon"] > 0
         assert ("area_fraction_of_X" in v["invariant"]) == (system != "cartpole")
         c = v["certified"]  # verifier=all: the certified safe rate, clean and at eps 0.05, with the share in Table I
