@@ -26,10 +26,11 @@ distill:
 verifier:
   bernstein:
     max_partitions: 64
-  certified:
-    cells: 3
-    max_splits: 1
-    counterexamples: 4
+  certified:   # a coarse proof of the first 20 steps: the smoke run checks that the verifier runs, not its share
+    cells: 2
+    max_splits: 0
+    counterexamples: 2
+    steps: 20
   invariant:
     cells: 16
   reach:
