@@ -125,10 +125,11 @@ def test_verifying_nothing_is_an_error_and_a_second_verifier_keeps_the_firsts_re
         MLPController(MLPSpec(2, 1, [8])).save(tmp_path / "distill" / f"{name}.pt")
     first = verify_controllers(cfg, tmp_path)["controllers"]
     assert set(first) == {"kappa_D", "kappa_star"} and set(first["kappa_D"]) == {"lipschitz"}
-    second = make_cfg("system=oscillator", "verifier=certified", "verifier.certified.cells=4",
+    second = make_cfg("system=oscillator", "verifier=certified", "verifier.certified.cells=8",
                       "verifier.certified.max_splits=0", "verifier.certified.eps=[]", "verifier.invariant.cells=8",
                       "parallel=true")  # the two controllers split between two processes
     merged = verify_controllers(second, tmp_path)
+    assert (tmp_path / "verify" / "side_lane.json").is_file()  # the second process verified its share
     assert merged["kinds"] == ["certified", "lipschitz"]
     for name in ("kappa_D", "kappa_star"):
         assert set(merged["controllers"][name]) == {"lipschitz", "certified"}

@@ -197,7 +197,7 @@ def verify_layers(layers: list[nn.Module], plant: ControlSystem, v: DictConfig, 
 def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
     """The ``verify`` stage (also ``python -m cocktail.verify``): ``verifier.path``, or each of
     ``verifier.controllers`` from the run dir; reads the root config. With ``parallel=true`` (and two controllers or
-    more) a second process verifies every other controller. The results join those already in the run dir's
+    more to certify on a grid of 64 cells or more) a second process verifies every other controller. The results join those already in the run dir's
     ``verification.json`` (another verifier's are kept); verifying nothing is an error."""
     if cfg.verifier.path:
         targets = {Path(cfg.verifier.path).stem: Path(cfg.verifier.path)}
@@ -212,7 +212,9 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
             log.info("verify: %s not found (%s); skipped", m, path)
             del targets[m]
     names = list(targets)
-    side = names[1::2] if cfg.parallel and lanes_available() and len(names) > 1 else []
+    # a second process pays where certification takes longer than starting one (about 5 s): a grid of 64 cells or more
+    costly = "certified" in cfg.verifier.kinds and cfg.verifier.certified.cells ** len(cfg.system.state_names) >= 64
+    side = names[1::2] if cfg.parallel and costly and lanes_available() and len(names) > 1 else []
     part = run_dir / "verify" / "side_lane.json"
     part.unlink(missing_ok=True)
     lane = SideLane(verify_some, (cfg, run_dir, {n: targets[n] for n in side}, part), f"verify {', '.join(side)}",
