@@ -107,3 +107,20 @@ def test_the_linear_candidate_starts_at_the_plants_lqr_and_is_certified_on_cartp
     torch.testing.assert_close(start(s), lqr_controller(plant, [], [])(s))
     states = torch.rand(100, 4, generator=torch.Generator().manual_seed(0)) * 0.4 - 0.2
     assert certified_share(start, plant, cfg.verifier, states, seed=0) == 1.0
+
+
+def test_the_settling_term_is_larger_for_a_loop_that_does_not_come_to_rest():
+    """Cartpole's LQR comes to rest; A_W's linearisation (a drifting cart, measured in docs/verification.md) does not,
+    though both stay in X: the settling term tells them apart, the safety penalty does not."""
+    from cocktail.closed_loop import ClosedLoop
+    from cocktail.experts import lqr_controller
+
+    cfg = make_cfg("system=cartpole")
+    plant = make_plant(cfg.system, cfg.reward)
+    loop = ClosedLoop(plant, 0.1, 20.0)
+    s0 = torch.rand(64, 4, generator=torch.Generator().manual_seed(0)) * 0.2 - 0.1
+    noise = torch.zeros(plant.horizon, 64, 4)
+    drifting = torch.tensor([[-6.19, 30.2, 218.0, 97.8]])
+    _, _, rests = loop.rollout(lqr_controller(plant, [], []), s0, noise)
+    _, _, drifts = loop.rollout(lambda s: s @ drifting.T - 4.83, s0, noise)
+    assert (rests >= 0).all() and rests.mean() < 0.5 * drifts.mean(), (rests.mean(), drifts.mean())
