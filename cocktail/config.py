@@ -315,6 +315,9 @@ class CertifiedConfig:
     # observation attack budgets (fractions of system.attack_scale, the evaluation's attack model) also certified, each
     # a cell proved safe for every perturbation |delta_i| <= eps * attack_scale_i at every step
     eps: list[float] = field(default_factory=lambda: [0.05])
+    # zonotope generators kept under attack (None: reach.max_generators): every step adds one symbol per attacked
+    # component, and reducing them into a box is what loosens a slowly contracting loop's sets
+    attack_generators: Optional[int] = None
 
 
 @dataclass

@@ -59,6 +59,13 @@ def singular_oscillator(s, u, tau):
     return torch.stack((s1 + tau * s2, s2 + tau * (s1.abs().sqrt() + u[..., 0])), dim=-1)
 
 
+def double_integrator(s, u, tau):
+    """A linear plant (position, velocity; the exact step under a constant force, so the force moves both): its
+    attacked reachable sets have a closed form to compare with."""
+    s1, s2 = s.unbind(-1)
+    return torch.stack((s1 + tau * s2 + tau**2 / 2 * u[..., 0], s2 + tau * u[..., 0]), dim=-1)
+
+
 def vdp_rhs(s, u):
     """The Van der Pol oscillator in continuous time (the shipped oscillator is its Euler step)."""
     s1, s2 = s.unbind(-1)

@@ -171,6 +171,32 @@ def test_boxes_certified_under_attack_are_safe_under_random_and_adversarial_atta
         torch.testing.assert_close(x, paths[:, t + 1], rtol=0, atol=1e-12)
 
 
+def test_an_attacked_linear_loop_is_enclosed_exactly():
+    """For a linear plant and controller, s' = M s + B K delta with M = A + B K, the attacked reachable set is a
+    zonotope: its half-widths at step t are |M^t| r0 + sum_k |M^k B K| a. The verifier's sets must equal it (no
+    reduction at this generator budget), so the attack's control error moves the state along B alone; an interval
+    remainder would box it into every component and grow far beyond (0 % of cartpole certified at eps 0.05)."""
+    from cocktail.experts import LinearController
+    from cocktail.verify.reach import propagate
+
+    cfg = make_cfg("system=oscillator", "system.dynamics=conftest.double_integrator", "system.disturbance=[0.0,0.0]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    K = torch.tensor([[-0.5, -1.25]], dtype=torch.float64)
+    layers = as_layers(LinearController(-K))  # LinearController(gain) applies u = -gain s
+    attack, tau, steps = torch.tensor([0.05, 0.02], dtype=torch.float64), float(cfg.system.tau), 30
+    A = torch.tensor([[1.0, tau], [0.0, 1.0]], dtype=torch.float64)
+    B = torch.tensor([[tau**2 / 2], [tau]], dtype=torch.float64)
+    M, lo, hi = A + B @ K, torch.tensor([[0.1, -0.2]], dtype=torch.float64), torch.tensor([[0.2, 0.1]], dtype=torch.float64)
+    boxes, _ = propagate(layers, plant, lo, hi, steps, max_generators=4 * steps + 2, attack=attack)
+    c, G, from_attack = (lo + hi)[0] / 2, torch.diag((hi - lo)[0] / 2), torch.zeros(2, dtype=torch.float64)
+    for t in range(steps):
+        from_attack = from_attack + (torch.linalg.matrix_power(M, t) @ B @ K).abs() @ attack
+        Mt = torch.linalg.matrix_power(M, t + 1)
+        half = (Mt @ G).abs().sum(-1) + from_attack
+        torch.testing.assert_close(boxes[t + 1][0][0], Mt @ c - half, rtol=0, atol=1e-12)
+        torch.testing.assert_close(boxes[t + 1][1][0], Mt @ c + half, rtol=0, atol=1e-12)
+
+
 def test_the_certified_verifier_reports_each_attack_budget_from_the_clean_certified_boxes(tmp_path):
     from cocktail.experts import LinearController
     from cocktail.verify.run import verify_layers

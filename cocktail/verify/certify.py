@@ -253,11 +253,12 @@ def certified_safe_rate(layers, plant: ControlSystem, v, seed: int = 0, attack: 
     and a return box as absorbers, then :func:`certify` over ``v.certified``'s grid, for its steps (None: the
     horizon). Returns the result, the grid invariant set (None where X is unbounded) and the return box (or None)."""
     c = v.certified
+    generators = v.reach.max_generators if attack is None or c.attack_generators is None else c.attack_generators
     bounded = bool(plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all())
-    grid = invariant_set(layers, plant, v.invariant.cells, v.reach.max_generators, attack=attack) if bounded else None
-    box = return_box(layers, plant, max_generators=v.reach.max_generators, seed=seed, attack=attack)
+    grid = invariant_set(layers, plant, v.invariant.cells, generators, attack=attack) if bounded else None
+    box = return_box(layers, plant, max_generators=generators, seed=seed, attack=attack)
     absorbers = tuple(a for a in (grid, box) if a is not None)  # an empty grid covers nothing
     steps = plant.horizon if c.steps is None else c.steps
-    r = certify(layers, plant, c.cells, steps, c.max_splits, c.max_boxes, v.reach.max_generators, absorbers,
+    r = certify(layers, plant, c.cells, steps, c.max_splits, c.max_boxes, generators, absorbers,
                 c.counterexamples, seed=seed, attack=attack, initial=initial)
     return r, grid, box

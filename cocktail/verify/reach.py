@@ -72,9 +72,15 @@ def closed_loop_step(layers, plant: ControlSystem, Z: Affine, max_generators: in
                      attack: torch.Tensor | None = None) -> Affine:
     """A zonotope containing every successor of every state of Z (every disturbance). With ``attack`` (half-widths
     [n]), the controller reads the state perturbed by any delta with |delta_i| <= attack_i, chosen anew at every
-    step: its enclosure is taken over Z widened by that box (an interval remainder, independent of Z's symbols), while
-    the plant moves the true state."""
-    observed = Z if attack is None else Affine(Z.c, Z.G, Z.r + attack.double())
+    step, while the plant moves the true state. Each attacked component is a fresh symbol of the form, not an
+    interval remainder: the control error it causes then moves the state along the plant's input direction (B du),
+    where a remainder would be boxed into independent errors in every component, motions no force can cause."""
+    observed = Z
+    if attack is not None:
+        attacked = attack.double().nonzero().squeeze(-1)
+        fresh = torch.diag(attack.double())[:, attacked].expand(*Z.c.shape, len(attacked))
+        Z = Affine(Z.c, torch.cat([Z.G, torch.zeros_like(fresh)], -1), Z.r)
+        observed = Affine(Z.c, torch.cat([Z.G[..., :-len(attacked)], fresh], -1), Z.r)
     u = controller_enclosure(layers, observed, *exact_bounds(plant)["control"])
     nxt = plant.enclose_step(Z, u)
     nxt = Affine(nxt.c, nxt.G, nxt.r + plant.disturbance.double())

@@ -8,6 +8,9 @@ verifier:
   certified:   # 6^n cells of X0: the 16^n default is too many boxes in 4-D
     cells: 6
     max_splits: 1
+    # the slow cart mode keeps every attack symbol for ~200 steps: 40 generators box them and certify nothing at
+    # eps 0.05, 200 certify all of X0 (docs/verification.md)
+    attack_generators: 200
   reach:
     steps: 20
   bernstein:
