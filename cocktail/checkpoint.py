@@ -100,3 +100,5 @@ class HeldLog:
         for name, value, step in self.pending:
             self.logger.log_scalar(name, value, step=step)
         self.pending.clear()
+        if hasattr(self.logger, "flush"):  # onto disk with the checkpoint, or a kill would lose what it holds
+            self.logger.flush()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -34,18 +35,76 @@ def side_evaluation(run_dir: Path) -> Path:
     return run_dir / "evaluate" / "side_lane.json"
 
 
+class StageLog:
+    """A stage's TensorBoard run, ``tensorboard/<stage>/``, in which no (tag, step) is ever recorded twice: a resumed
+    stage that redoes work (a distillation has no checkpoint; a killed run's evaluation starts again) would otherwise
+    draw its points again. ``afresh`` (a stage named explicitly, ``fresh=true``) removes the stage's earlier curves
+    first, so that a re-run replaces them. TorchRL's ``log_scalar`` and ``experiment``, plus :meth:`flush`.
+
+    Example:
+        >>> import tempfile
+        >>> run_dir = Path(tempfile.mkdtemp())
+        >>> log = StageLog(run_dir, Stage.distill)
+        >>> log.log_scalar("distill/mse", 1.0, step=0); log.flush()
+        >>> again = StageLog(run_dir, Stage.distill)  # a resumed run
+        >>> again.log_scalar("distill/mse", 1.0, step=0)  # already there: not drawn twice
+        >>> sorted(again.seen)
+        [('distill/mse', 0)]
+    """
+
+    def __init__(self, run_dir: Path, stage: Stage, afresh: bool = False):
+        directory = Path(run_dir) / "tensorboard" / stage.value
+        if afresh:
+            shutil.rmtree(directory, ignore_errors=True)
+        self.seen = logged_points(directory)
+        self.logger = TensorboardLogger(exp_name=stage.value, log_dir=str(directory.parent))
+
+    @property
+    def experiment(self):
+        return self.logger.experiment
+
+    def log_scalar(self, name: str, value: float, step: int | None = None) -> None:
+        key = (name, int(step or 0))
+        if key not in self.seen:
+            self.seen.add(key)
+            self.logger.log_scalar(name, value, step=step)
+
+    def flush(self) -> None:
+        self.experiment.flush()
+
+    def close(self) -> None:
+        self.experiment.close()
+
+
+def logged_points(directory: Path) -> set[tuple[str, int]]:
+    """Every (tag, step) of the scalars in the TensorBoard event files of ``directory``."""
+    if not directory.is_dir():
+        return set()
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(directory), size_guidance={"scalars": 0}).Reload()
+    return {(tag, e.step) for tag in events.Tags()["scalars"] for e in events.Scalars(tag)}
+
+
 @dataclass
 class Context:
     """What every stage gets: the composed config, the run dir, the logger, and whether to resume."""
 
     cfg: DictConfig
     run_dir: Path
-    logger: TensorboardLogger | None = None
+    logger: StageLog | None = None  # the running stage's (:meth:`log_for`)
     resume: bool = False
     lane: SideLane | None = None  # the process running ``lane_stages`` (parallel=true), if any
     lane_stages: tuple[Stage, ...] = ()
     lane_evaluates: bool = False  # the side lane also evaluates every method refine cannot change (EARLY_EVALUATION)
     _scorers: dict = field(default_factory=dict)
+
+    def log_for(self, stage: Stage, afresh: bool) -> StageLog:
+        """Make ``stage``'s TensorBoard run the logger of what follows (the previous stage's is closed)."""
+        if self.logger is not None:
+            self.logger.close()
+        self.logger = StageLog(self.run_dir, stage, afresh)
+        return self.logger
 
     def wait_for(self, *stages: Stage) -> None:
         """Block until the artefacts of ``stages`` are there, for those the side lane makes (the others already are:

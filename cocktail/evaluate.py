@@ -56,7 +56,8 @@ def evaluate_methods(methods: dict[str, nn.Module], scorer: Scorer, attacks, see
         results[name] = entry
         if logger is not None:
             for label in labels:
-                logger.log_scalar(f"evaluate/{name}/{label}/safe_rate", entry[label]["safe_rate"], step=0)
+                for metric in ("safe_rate", "energy"):
+                    logger.log_scalar(f"evaluate/{name}/{label}/{metric}", entry[label][metric], step=0)
     return {"attacks": labels[1:], "methods": results, "wall_time_s": time.perf_counter() - start,
             "machine": machine()}
 

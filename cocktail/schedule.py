@@ -3,7 +3,9 @@ and the second process (``parallel=true``) that runs the side lane's stages besi
 
 ``stage=all`` runs :func:`pipeline`'s list; a finished stage leaves ``stages/<stage>.json``, so re-running
 ``stage=all`` into the same run dir skips it, and a training stage continues from its checkpoint. A stage named
-explicitly (``stage=mix``) always starts afresh.
+explicitly (``stage=mix``) always starts afresh, under its own settings only: a setting an earlier stage used must
+be the one it used (:data:`OWNERS`), and the later stages' markers are dropped, since their artefacts came from
+what this stage replaces. ``stages/config.json`` is always the settings the run dir's artefacts were made with.
 """
 
 from __future__ import annotations
@@ -15,7 +17,6 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig
-from torchrl.record.loggers import TensorboardLogger
 
 from cocktail.config import ConfigError, Stage, register, to_container
 from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, marker, side_evaluation
@@ -54,11 +55,27 @@ def fingerprint(cfg: DictConfig) -> dict:
             if not k.rstrip(".").startswith(ignored)}
 
 
+# The first stage whose artefacts a setting changes (the longest matching prefix); any other setting changes them all.
+OWNERS = {"expert": Stage.experts, "experts": Stage.experts, "eval.num_validation_states": Stage.experts,
+          "eval.validation_seed": Stage.experts, "switch": Stage.switch, "mix": Stage.mix, "distill": Stage.distill,
+          "refine": Stage.refine, "direct": Stage.direct, "eval": Stage.evaluate, "attack": Stage.evaluate,
+          "verifier": Stage.verify}
+ORDER = list(Stage)[1:]  # plant ... report
+
+
+def owner(key: str) -> Stage:
+    """The first stage whose artefacts the setting ``key`` (a dotted path) changes."""
+    prefixes = [p for p in OWNERS if key == p or key.startswith(p + ".")]
+    return OWNERS[max(prefixes, key=len)] if prefixes else Stage.plant
+
+
 def check_resumable(cfg: DictConfig, run_dir: Path) -> None:
-    """Refuse to resume a run dir made under another config, naming the settings that differ."""
+    """Refuse to resume a run dir made under another config, naming the settings that differ; for a stage named
+    explicitly, only the settings of earlier stages must be the same (its own are its to change)."""
     path = run_dir / "stages" / "config.json"
-    if cfg.fresh:  # markers and results only: the other artefacts are overwritten as their stages rerun
+    if cfg.fresh:  # markers, results and curves only: the other artefacts are overwritten as their stages rerun
         shutil.rmtree(run_dir / "stages", ignore_errors=True)
+        shutil.rmtree(run_dir / "tensorboard", ignore_errors=True)
         for stale in RESULTS:  # a fresh run that fails must not show the old run's results
             (run_dir / stale).unlink(missing_ok=True)
         return
@@ -68,11 +85,28 @@ def check_resumable(cfg: DictConfig, run_dir: Path) -> None:
     first = ("system.name", "seed")  # the differences a user most likely made by mistake, named first
     keys = sorted((k for k in set(before) | set(now) if before.get(k) != now.get(k)),
                   key=lambda k: (k not in first, first.index(k) if k in first else 0, k))
+    requested = Stage(cfg.stage)
+    if requested is not Stage.all:  # the stage's own settings and later ones may change
+        keys = [k for k in keys if ORDER.index(owner(k)) < ORDER.index(requested)]
     if keys:
         shown = ", ".join(f"{k} ({before.get(k)!r} -> {now.get(k)!r})" for k in keys[:8])
         more = f" and {len(keys) - 8} more" if len(keys) > 8 else ""
-        raise ConfigError(f"{run_dir} holds a run made with other settings: {shown}{more}; resume it with its own "
-                          "settings, choose another hydra.run.dir, or start it afresh with fresh=true")
+        if requested is Stage.all:
+            since = min((owner(k) for k in keys), key=ORDER.index)
+            raise ConfigError(f"{run_dir} holds a run made with other settings: {shown}{more}; resume it with its "
+                              f"own settings, run stage={since.value} (the first stage they concern) with these ones first, "
+                              "choose another hydra.run.dir, or start it afresh with fresh=true")
+        raise ConfigError(f"stage={requested.value} would mix settings in {run_dir}: its earlier stages were made "
+                          f"with {shown}{more}; run it with those, choose another hydra.run.dir, or start afresh with "
+                          "fresh=true")
+
+
+def drop_later_markers(run_dir: Path, stage: Stage) -> None:
+    """A stage run on its own replaces what the later stages were made from: they run again in the next stage=all,
+    their old curves gone (the stage's own go when it starts: :class:`cocktail.context.StageLog`)."""
+    for later in ORDER[ORDER.index(stage) + 1:]:
+        marker(run_dir, later).unlink(missing_ok=True)
+        shutil.rmtree(run_dir / "tensorboard" / later.value, ignore_errors=True)
 
 
 def check_experts(cfg: DictConfig, run_dir: Path) -> None:
@@ -95,11 +129,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     torch.manual_seed(cfg.seed)  # the one global seed of a run; library code seeds its own blocks (checkpoint.seeded)
     run_dir.mkdir(parents=True, exist_ok=True)
     requested = Stage(cfg.stage)
-    if requested is Stage.all:
-        check_resumable(cfg, run_dir)
+    check_resumable(cfg, run_dir)
+    if requested is not Stage.all:
+        drop_later_markers(run_dir, requested)
     save_json(fingerprint(cfg), run_dir / "stages" / "config.json")
-    ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)),
-                  resume=requested is Stage.all and not cfg.fresh)
+    ctx = Context(cfg, run_dir, resume=requested is Stage.all and not cfg.fresh)
     stages = pipeline(cfg) if requested is Stage.all else [requested]
     side = [s for s in stages if s in SIDE_LANE and not marker(run_dir, s).is_file()]
     if not (requested is Stage.all and cfg.parallel and lanes_available() and side):
@@ -109,6 +143,8 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     finally:
         if ctx.lane is not None:
             ctx.lane.close()
+        if ctx.logger is not None:
+            ctx.logger.close()
     if (run_dir / "results.json").is_file() and Stage.evaluate.value in out:
         print(markdown(load_json(run_dir / "results.json"), tables=("I", "II"), certified=certified_rates(run_dir),
                        certified_attacked=attacked_rates(run_dir)))
@@ -136,6 +172,7 @@ def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage]
             log.info("%s: finished in an earlier run, reused (%s)", stage.value, done)
             continue
         # inside stage=all a stage resumes its own partial work (checkpoints); a stage named explicitly starts afresh
+        ctx.log_for(stage, afresh=not reuse)
         out[stage.value] = STAGES[stage](ctx)
         save_json(out[stage.value], done)
     for stage in side:
@@ -150,10 +187,13 @@ def side_lane(cfg: DictConfig, run_dir: Path, stages: list[Stage], evaluates: bo
     register()  # the config's resolvers (``${cocktail.zoo:}``), which a new process has not registered yet
     torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
-    ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)), resume=not cfg.fresh)
+    ctx = Context(cfg, run_dir, resume=not cfg.fresh)
     run_stages(ctx, stages, reuse=True)
     if evaluates:
         for stage in EARLY_EVALUATION["after"]:
             while not marker(run_dir, stage).is_file():  # the main process makes them (and stops this lane if it fails)
                 time.sleep(0.5)
+        ctx.log_for(Stage.evaluate, afresh=False)
         evaluate_some(cfg, run_dir, ctx=ctx)
+    if ctx.logger is not None:
+        ctx.logger.close()

@@ -17,7 +17,6 @@ from typing import Callable
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
-from torchrl.record.loggers import TensorboardLogger
 
 from cocktail.checkpoint import seeded
 from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
@@ -369,7 +368,8 @@ def evaluate_some(cfg: DictConfig, run_dir: Path, names: list[str] | None = None
     if ctx is None:
         register()  # the config's resolvers (``${cocktail.zoo:}``), which a new process has not registered yet
         torch.set_num_threads(cfg.num_threads)
-        ctx = Context(cfg, run_dir, TensorboardLogger(exp_name="tensorboard", log_dir=str(run_dir)))
+        ctx = Context(cfg, run_dir)
+        ctx.log_for(Stage.evaluate, afresh=False)
     methods = load_methods(ctx.experts, ctx.plant(), run_dir, report_missing=False)  # the main process reports them
     names = [n for n in methods if n not in EARLY_EVALUATION["changed_later"]] if names is None else names
     save_json(evaluate_methods({n: methods[n] for n in names}, ctx.evaluation, cfg.attack, seed=int(cfg.seed),

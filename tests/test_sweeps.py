@@ -7,7 +7,7 @@ import sys
 import pytest
 from conftest import ROOT, make_cfg
 
-from cocktail.io import ArtefactError, load_json
+from cocktail.io import ArtefactError, load_json, save_json
 from cocktail.schedule import run
 
 
@@ -74,6 +74,35 @@ def test_corrupt_artefacts_are_reported_by_name(tmp_path):
         run(make_cfg("system=oscillator", "budget=smoke"), tmp_path)
 
 
+def test_a_stage_run_on_its_own_may_change_its_own_settings_only(tmp_path):
+    """stage=X into a run dir: a setting an earlier stage used is refused (the run dir would hold seed 0's policy and
+    seed 5's verification); X's own settings are recorded as the run's, and the later stages' markers dropped."""
+    from cocktail.config import ConfigError, Stage
+    from cocktail.context import marker
+    from cocktail.schedule import fingerprint, owner
+
+    base = ("system=oscillator", "stage=plant", "eval.num_validation_states=20")
+    run(make_cfg(*base), tmp_path)
+    for done in (Stage.mix, Stage.verify, Stage.report):  # as if the whole pipeline had run
+        save_json({}, marker(tmp_path, done))
+    with pytest.raises(ConfigError, match=r"stage=verify would mix settings.*seed \(0 -> 5\)"):
+        run(make_cfg(*base[:1], "stage=verify", base[2], "seed=5"), tmp_path)
+    with pytest.raises(ConfigError, match=r"direct\.batch_size"):  # the README's verify line without budget=smoke
+        run(make_cfg(*base[:1], "stage=verify", base[2], "direct.batch_size=7"), tmp_path)
+    assert marker(tmp_path, Stage.report).is_file()  # nothing changed by a refused run
+    verify_only = make_cfg(*base[:1], "stage=report", base[2], "verifier=certified")
+    assert owner("verifier.certified.cells") is Stage.verify and owner("eval.validation_seed") is Stage.experts
+    with pytest.raises(ConfigError, match="verifier.kinds"):  # report comes after verify: verify's settings are fixed
+        run(verify_only, tmp_path)
+    verify = make_cfg(*base[:1], "stage=verify", base[2], "verifier=lipschitz", "verifier.controllers=[]")
+    with pytest.raises(ArtefactError, match="nothing to verify"):  # allowed: it ran (and found no controller)
+        run(verify, tmp_path)
+    assert load_json(tmp_path / "stages" / "config.json") == fingerprint(verify)
+    assert marker(tmp_path, Stage.mix).is_file() and not marker(tmp_path, Stage.report).is_file()
+    with pytest.raises(ConfigError, match=r"verifier\.kinds.*run stage=verify"):  # the old command now names it
+        run(make_cfg(*base[:1], base[2]), tmp_path)
+
+
 def test_resume_under_other_settings_is_refused_naming_them(tmp_path):
     from cocktail.config import ConfigError
     from cocktail.schedule import check_resumable
@@ -90,3 +119,38 @@ def test_resume_under_other_settings_is_refused_naming_them(tmp_path):
     check_resumable(make_cfg("system=threed", "fresh=true"), tmp_path)  # explicit: start afresh
     assert not (tmp_path / "stages").exists()
     assert not any((tmp_path / stale).exists() for stale in ("results.json", "results.md", "verification.json"))
+
+
+def test_tensorboard_holds_one_point_per_step_after_a_resume_and_a_rerun(tmp_path, monkeypatch):
+    """As TensorBoard's UI loads the run dir: a resumed stage that redoes its work (distill has no checkpoint) adds no
+    second point at a step, and a stage run again on its own replaces its curve and the later stages' curves."""
+    from tensorboard.backend.event_processing.event_multiplexer import EventMultiplexer
+
+    from cocktail import schedule
+    from cocktail.config import Stage
+    from cocktail.context import Context, marker
+
+    def curves():
+        mux = EventMultiplexer().AddRunsFromDirectory(str(tmp_path / "tensorboard")).Reload()
+        return {(run, tag): [(e.step, e.value) for e in mux.Scalars(run, tag)]
+                for run, tags in mux.Runs().items() for tag in tags["scalars"]}
+
+    value = {"v": 3.0}
+
+    def fake_stage(ctx):
+        for step in (0, 200):
+            ctx.logger.log_scalar("distill/kappa_D/mse", value["v"] - step / 100, step=step)
+        return {}
+
+    monkeypatch.setitem(schedule.STAGES, Stage.distill, fake_stage)
+    monkeypatch.setitem(schedule.STAGES, Stage.evaluate, fake_stage)
+    cfg = make_cfg("system=oscillator")
+    for _ in range(2):  # the second: a run killed before distill's marker was written, resumed
+        schedule.run_stages(Context(cfg, tmp_path, resume=True), [Stage.distill, Stage.evaluate], reuse=True)
+        marker(tmp_path, Stage.distill).unlink()
+        marker(tmp_path, Stage.evaluate).unlink()
+    assert curves()[("distill", "distill/kappa_D/mse")] == [(0, 3.0), (200, 1.0)]
+    value["v"] = 5.0
+    schedule.drop_later_markers(tmp_path, Stage.distill)  # as stage=distill does
+    schedule.run_stages(Context(cfg, tmp_path), [Stage.distill], reuse=False)
+    assert curves() == {("distill", "distill/kappa_D/mse"): [(0, 5.0), (200, 3.0)]}  # evaluate's stale curve gone
