@@ -14,6 +14,7 @@ and a restart resumes both lanes from their markers and checkpoints. Elsewhere t
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import logging
 import multiprocessing
@@ -31,9 +32,37 @@ log = logging.getLogger("cocktail")
 PR_SET_PDEATHSIG = 1
 
 
+STANDARD_START_METHODS = (None, "fork", "spawn", "forkserver")
+
+
+def unavailable() -> str | None:
+    """Why this process cannot start a side lane, or None: it needs Linux (to tie its life to the main process), a
+    second core, and a process that may start children the standard way. A launcher's worker (joblib's loky) sets a
+    start method of its own, which a spawned child cannot take: it would die before its first line."""
+    method = multiprocessing.get_start_method(allow_none=True)
+    if sys.platform != "linux":
+        return f"a side lane needs Linux, not {sys.platform}"
+    if (multiprocessing.cpu_count() or 1) < 2:
+        return "one core"
+    if method not in STANDARD_START_METHODS:
+        return f"this process runs under the {method!r} start method (a launcher's worker), which a child cannot take"
+    if multiprocessing.current_process().daemon:
+        return "this process is a daemon (a launcher's worker), which may not start children"
+    return None
+
+
+_told = False
+
+
 def available() -> bool:
-    """A side lane needs Linux (to tie its life to the main process) and a second core."""
-    return sys.platform == "linux" and (multiprocessing.cpu_count() or 1) >= 2
+    """Whether a side lane can start here; the first time it cannot, says why (``parallel=true`` then runs in one
+    process)."""
+    global _told
+    reason = unavailable()
+    if reason is not None and not _told:
+        log.info("parallel=true, but one process: %s", reason)
+        _told = True
+    return reason is None
 
 
 def _die_with(parent: int) -> None:
@@ -54,6 +83,21 @@ def _lane_main(target: Callable, args: tuple, label: str, log_file: Path, parent
         sys.exit(1)
 
 
+@contextlib.contextmanager
+def _stderr_to(path: Path):
+    """This process's stderr (file descriptor 2) appends to ``path`` while inside; a child started then keeps it."""
+    sys.stderr.flush()
+    target, saved = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666), os.dup(2)
+    try:
+        os.dup2(target, 2)
+        yield
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(target)
+
+
 class SideLane:
     """``target(*args)`` in a second process, which logs to ``log_file``; :meth:`wait_for` blocks until a file the
     target writes is there (a stage's marker, a partial result)."""
@@ -62,7 +106,8 @@ class SideLane:
         self.label, self.log_file = label, log_file
         self.process = multiprocessing.get_context("spawn").Process(
             target=_lane_main, args=(target, args, label, log_file, os.getpid()), daemon=True)
-        self.process.start()
+        with _stderr_to(log_file):  # a lane that dies before its logging starts leaves its traceback in the log too
+            self.process.start()
         log.info("side lane: %s in a second process (pid %d)", label, self.process.pid)
 
     def wait_for(self, path: Path, what: str) -> None:

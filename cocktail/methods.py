@@ -15,6 +15,7 @@ from pathlib import Path
 
 from torch import nn
 
+from cocktail.io import ArtefactError, load_json
 from cocktail.nets import MLPController
 from cocktail.ppo import load_policy
 from cocktail.registry import Registry
@@ -55,7 +56,17 @@ def artefact(run_dir: Path, name: str) -> Path:
     return refined if refined is not None and refined.is_file() else run_dir / extra["path"]
 
 
-_reported_missing: set[Path] = set()
+_reported_missing: set[Path] = set()  # once per run, not once per stage
+
+
+def skipped_on_purpose(run_dir: Path, name: str) -> bool:
+    """Whether the stage that makes the method (its artefact's directory) finished by skipping it (A_S with one
+    expert): nothing is missing then."""
+    done = run_dir / "stages" / f"{Path(METHODS[name].extra['path']).parts[0]}.json"
+    try:
+        return done.is_file() and "skipped" in load_json(done)
+    except ArtefactError:
+        return False
 
 
 def load_methods(experts: nn.ModuleDict, plant: ControlSystem, run_dir: Path,
@@ -66,7 +77,7 @@ def load_methods(experts: nn.ModuleDict, plant: ControlSystem, run_dir: Path,
     for name in METHODS:
         path = artefact(run_dir, name)
         if not path.is_file():
-            if report_missing and path not in _reported_missing:  # once per run, not once per stage
+            if report_missing and path not in _reported_missing and not skipped_on_purpose(run_dir, name):
                 _reported_missing.add(path)
                 log.warning("%s not found (%s); skipped", name, path)
             continue

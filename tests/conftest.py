@@ -90,3 +90,15 @@ def job(cfg, plant, out_dir):
     from cocktail.verify.run import Job
 
     return Job("k", out_dir, int(cfg.seed), evaluation_states(plant, cfg.eval))
+
+
+def dies_on_arrival():
+    """Raises where it is called: unpickled in a spawned child, before the child's own code (and logging) runs."""
+    raise ValueError("cannot find context for 'loky'")
+
+
+class FailsToUnpickle:
+    """An argument whose unpickling, in the child, raises as a launcher worker's start method does."""
+
+    def __reduce__(self):
+        return dies_on_arrival, ()

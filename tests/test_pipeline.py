@@ -165,7 +165,7 @@ def test_user_plant_whole_pipeline(tmp_path):
     assert results["system"] == "pendulum"
     assert {"expert:lqr", "A_W", "kappa_D", "kappa_star", "direct"} == set(results["methods"])
     assert json.loads((tmp_path / "stages" / "switch.json").read_text())["skipped"]
-    assert (tmp_path / "main.log").read_text().count("A_S not found") == 1  # said once, not by every stage
+    assert "not found" not in (tmp_path / "main.log").read_text()  # A_S was skipped on purpose: nothing is missing
 
 
 def test_unknown_option_lists_the_existing_ones():

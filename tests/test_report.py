@@ -48,9 +48,14 @@ def test_a_truncated_results_json_is_skipped_and_the_rest_aggregated(tmp_path):
     (tmp_path / "1" / "results.json").write_text('{"system": "oscil')
     table, skipped = aggregate(tmp_path)
     assert table["oscillator"]["seeds"] == [0] and skipped == [str(tmp_path / "1" / "results.json")]
+    for seed in (0, 1):  # the skipped run's verification must not be counted either
+        save_json({"system": "oscillator", "seed": seed, "controllers": {"kappa_star": {"lipschitz": {
+            "spectral_product": 2.0 + seed}}}}, tmp_path / str(seed) / "verification.json")
     proc = subprocess.run([sys.executable, "-m", "cocktail.report", str(tmp_path)], capture_output=True, text=True)
     assert proc.returncode == 1 and "1/results.json" in proc.stderr
-    assert (tmp_path / "summary.md").is_file()
+    summary = (tmp_path / "summary.md").read_text()
+    assert "**Left out**" in summary and "1/results.json`" in summary
+    assert "### oscillator (seeds [0], mean ± std)" in summary
 
 
 def test_the_certified_safe_rate_joins_table_one_where_a_run_has_it(tmp_path):

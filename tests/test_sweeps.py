@@ -154,3 +154,26 @@ def test_tensorboard_holds_one_point_per_step_after_a_resume_and_a_rerun(tmp_pat
     schedule.drop_later_markers(tmp_path, Stage.distill)  # as stage=distill does
     schedule.run_stages(Context(cfg, tmp_path), [Stage.distill], reuse=False)
     assert curves() == {("distill", "distill/kappa_D/mse"): [(0, 5.0), (200, 3.0)]}  # evaluate's stale curve gone
+
+
+def test_a_side_lane_that_cannot_start_falls_back_or_leaves_its_error_in_the_log(tmp_path, monkeypatch, caplog):
+    """Inside a launcher's worker (a start method of its own) the run says it uses one process; a lane that dies
+    before its logging starts still leaves its traceback in the log the error message names."""
+    import multiprocessing
+
+    from conftest import FailsToUnpickle
+
+    from cocktail import lanes
+
+    lane = lanes.SideLane(print, (FailsToUnpickle(),), "a doomed lane", tmp_path / "main.log")
+    with pytest.raises(ArtefactError, match=r"stopped \(exit code 1\).*main\.log"):
+        lane.wait_for(tmp_path / "never", "switch")
+    lane.close()
+    assert "cannot find context for 'loky'" in (tmp_path / "main.log").read_text()
+    monkeypatch.setattr(multiprocessing, "get_start_method", lambda allow_none=False: "loky")
+    monkeypatch.setattr(lanes, "_told", False)
+    with caplog.at_level("INFO", logger="cocktail"):
+        assert not lanes.available() and not lanes.available()
+    assert [r.getMessage() for r in caplog.records] == [
+        "parallel=true, but one process: this process runs under the 'loky' start method (a launcher's worker), "
+        "which a child cannot take"]

@@ -52,6 +52,7 @@ def test_verify_command_line_on_an_onnx_file(tmp_path):
     out = (tmp_path / "run" / "verification.json").read_text()
     assert '"verdict"' in out and '"steps": 5' in out
     assert "  reach: verdict " in proc.stdout and f"written: {tmp_path / 'run' / 'verification.json'}" in proc.stdout
+    assert (tmp_path / "run" / "verify.log").is_file() and not (tmp_path / "run" / "__main__.log").exists()
 
 
 def test_an_op_the_verifier_cannot_enclose_is_reported_not_raised(tmp_path):

@@ -118,11 +118,21 @@ VERIFY_FIELDS = [
 ]
 
 
-def verification_markdown(root: Path) -> str:
-    """Mean ± std over seeds of every verifier's figures, per system and student; verdicts listed per seed."""
+def verification_markdown(root: Path, skipped: list[str] = ()) -> str:
+    """Mean ± std over seeds of every verifier's figures, per system and student; verdicts listed per seed. The runs
+    whose results.json is in ``skipped`` are left out, so that both tables count the same runs; an unreadable
+    verification.json is added to ``skipped``."""
     table: dict = {}
+    left_out = {Path(p).parent for p in skipped}
     for path in sorted(root.rglob("verification.json")):
-        v = load_json(path)
+        if any(run == path.parent or run in path.parents for run in left_out):
+            continue
+        try:
+            v = load_json(path)
+        except ArtefactError as e:
+            log.warning("skipped: %s", e)
+            skipped.append(str(path))
+            continue
         for name, res in v["controllers"].items():
             entry = table.setdefault(v["system"], {}).setdefault(name, {"seeds": [], "verdicts": [], "tight": []})
             if v["seed"] not in entry["seeds"]:  # a run's extra verification files (certified/) add no seed
@@ -155,9 +165,12 @@ def main() -> None:
     if not table:
         raise SystemExit(f"no readable results.json under {args.path}" + (f" (skipped {skipped})" if skipped else ""))
     md, csv = aggregate_markdown_csv(table)
-    verification = verification_markdown(args.path)
+    verification = verification_markdown(args.path, skipped)
     if verification:
         md += "\n## Verification\n" + verification
+    if skipped:
+        md += ("\n**Left out** (unreadable; a run's verification goes with its results):\n\n"
+               + "".join(f"- `{p}`\n" for p in skipped))
     save_bytes(md.encode(), args.path / "summary.md")
     save_bytes(csv.encode(), args.path / "summary.csv")
     print(md)

@@ -44,4 +44,6 @@ def summary(figures: dict) -> str:
 if __name__ == "__main__":
     with plain_errors("cocktail.verify"):
         check_group_options(sys.argv[1:])
+    if not any(a.startswith("hydra.job.name=") for a in sys.argv[1:]):
+        sys.argv.append("hydra.job.name=verify")  # the log is verify.log, not Hydra's name for this file, __main__.log
     main()
