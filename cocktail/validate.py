@@ -17,7 +17,7 @@ from cocktail.config import ConfigError, RewardConfig, require, require_box
 from cocktail.distill import LOSSES as DISTILL_LOSSES
 from cocktail.experts import EXPERTS
 from cocktail.ppo import LOSSES as PPO_LOSSES
-from cocktail.systems import validate_system
+from cocktail.systems import check_plant_function, validate_system
 from cocktail.verify.run import VERIFIERS
 
 
@@ -31,6 +31,7 @@ def validate(cfg: DictConfig) -> None:
     require(not unknown, unknown[0] if unknown else "", "not a setting (a typo?); Hydra's '+key=value' adds keys the "
             "schema does not have, and nothing would read this one")
     validate_system(cfg.system)
+    check_plant_function(cfg.system)
     require(cfg.num_threads > 0, "num_threads", "must be > 0")
     require(cfg.eval.num_initial_states > 0, "eval.num_initial_states", "must be > 0")
     require(cfg.eval.num_validation_states > 0, "eval.num_validation_states", "must be > 0")

@@ -102,3 +102,8 @@ class FailsToUnpickle:
 
     def __reduce__(self):
         return dies_on_arrival, ()
+
+
+def three_states(s, u, tau):
+    """A step that returns three states for a two-state plant."""
+    return torch.cat([s, u], -1)

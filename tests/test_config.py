@@ -41,7 +41,9 @@ def test_typos_and_wrong_types_are_refused_at_composition(override):
 def test_a_typo_added_with_plus_is_refused_naming_the_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.") + ": not a setting"):
         validate(make_cfg(override))
-    validate(make_cfg("+system.params.k=1"))  # a free-form dict (a plant's parameters) takes new keys
+    # a free-form dict (a plant's parameters) takes new keys; the plant's function then refuses one it does not take
+    with pytest.raises(ConfigError, match="unexpected keyword argument 'k'"):
+        validate(make_cfg("+system.params.k=1"))
 
 
 def test_unbounded_X_needs_attack_scale():

@@ -208,3 +208,21 @@ def test_noise_blocks_must_divide_the_batch():
     cfg = make_cfg("system=oscillator")
     with pytest.raises(ValueError, match="noise_blocks=3 must be >= 1 and divide the batch size 4"):
         ControlSystem(cfg.system, batch_size=4, noise_blocks=3)
+
+
+@pytest.mark.parametrize("override, message", [
+    ("system.dynamics=my_plants.nowhere.step", r"system\.dynamics: cannot import 'my_plants\.nowhere\.step': "
+                                               r"ModuleNotFoundError: No module named 'my_plants'"),
+    ("system.dynamics=cocktail.systems.oscillator.dynamix", r"cannot import 'cocktail\.systems\.oscillator\.dynamix'"),
+    ("system.dynamics=conftest.vdp_rhs", r"conftest\.vdp_rhs\(state \[2, 2\], u \[2, 1\], tau, \*\*system\.params\) "
+                                         r"raised TypeError: vdp_rhs\(\) takes 2 positional arguments but 3"),
+    ("+system.params.k=1.0", r"unexpected keyword argument 'k' \(system\.params: \['k'\]\)"),
+    ("system.dynamics=conftest.three_states", r"must return a tensor of shape \[2, 2\] \(next states\), got \(2, 3\)"),
+])
+def test_a_user_plant_mistake_is_named_in_one_line(override, message):
+    from cocktail.config import ConfigError
+    from cocktail.validate import validate
+
+    with pytest.raises(ConfigError, match=message) as raised:
+        validate(make_cfg("system=oscillator", override))
+    assert "\n" not in str(raised.value)

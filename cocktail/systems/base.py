@@ -8,6 +8,7 @@ perturbs ``"observation"`` only, so the plant always evolves from the true state
 
 from __future__ import annotations
 
+import logging
 import math
 from functools import partial
 from typing import Callable
@@ -19,7 +20,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from cocktail.config import RewardConfig, SystemConfig, require, require_box
+from cocktail.config import ConfigError, RewardConfig, SystemConfig, require, require_box
 from cocktail.keys import KEYS
 from cocktail.systems.ode import flow_enclosure, rk4_step
 
@@ -89,6 +90,34 @@ def validate_system(system: SystemConfig | DictConfig) -> None:
             "system.attack_scale",
             "must be given when X is unbounded in some dimension",
         )
+
+
+def check_plant_function(system) -> None:
+    """The plant's function imports, takes the documented arguments and returns a batch of states: a user plant's
+    mistake is named in one line (the key, the function, what it did) before any stage runs (:func:`validate`)."""
+    n, m = len(system.state_names), len(system.control.low)
+    key = "system.dynamics" if getattr(system, "dynamics", None) is not None else "system.ode"
+    path = getattr(system, key.removeprefix("system."))
+    hydra_log = logging.getLogger("hydra.utils")  # it would log the failure again, over several lines
+    hydra_log.disabled, was = True, hydra_log.disabled
+    try:
+        fn = get_method(path)
+    except Exception as e:  # Hydra wraps every import failure (a missing module, a misspelt name) in its own error
+        cause = e.__cause__ or e
+        raise ConfigError(f"{key}: cannot import {path!r}: {type(cause).__name__}: {str(cause).splitlines()[0]}") from e
+    finally:
+        hydra_log.disabled = was
+    s, u = torch.zeros(2, n), torch.zeros(2, m)
+    params = dict(system.params or {})
+    call = f"{path}(state [2, {n}], u [2, {m}]{', tau' if key == 'system.dynamics' else ''}, **system.params)"
+    try:
+        out = fn(s, u, float(system.tau), **params) if key == "system.dynamics" else fn(s, u, **params)
+    except Exception as e:
+        raise ConfigError(f"{key}: {call} raised {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''} "
+                          f"(system.params: {sorted(params)})") from e
+    require(isinstance(out, torch.Tensor) and tuple(out.shape) == (2, n), key,
+            f"{call} must return a tensor of shape [2, {n}] ({'next states' if key == 'system.dynamics' else 'ds/dt'}), "
+            f"got {tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__}")
 
 
 class ControlSystem(EnvBase):
