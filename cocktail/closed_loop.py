@@ -13,8 +13,8 @@ one sign-gradient step, through the plant, of the safety penalty with respect to
 
 The same trainer gives two methods: ``direct`` (a student trained from scratch, no experts: the frontier baseline)
 and the ``refine`` stage (kappa* fine-tuned from its distilled weights, kept near the teacher A_W and under a
-Lipschitz budget). Both keep the iterate that is best on the validation states (safe rate, then energy), and the
-starting controller is a candidate too, so refinement never returns something worse on validation than it got.
+Lipschitz budget). Both keep the iterate that the one selection rule (:func:`cocktail.metrics.choose`) picks on the
+validation states, and the starting controller is a candidate too, so refinement never returns something worse on validation than it got.
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from torch import nn
 from torchrl.record.loggers import Logger
 
 from cocktail.checkpoint import Checkpoint, HeldLog, seeded
-from cocktail.metrics import better
+from cocktail.metrics import Selection
 from cocktail.progress import progress_bar
 from cocktail.systems import ControlSystem, sample_box
 from cocktail.verify.lipschitz import differentiable_spectral_product
@@ -133,18 +133,18 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=train.iterations, eta_min=0.1 * train.lr)
     g = torch.Generator().manual_seed(train.seed)
     horizon, n = plant.horizon, plant.state_dim
-    best_state = copy.deepcopy(controller.state_dict())
-    best = select(controller.eval())
-    history = [{"iteration": 0, **best}]
-    selected, done, skipped = "start", 0, 0
+    start_metrics = select(controller.eval())
+    selection = Selection()
+    selection.offer("start", start_metrics, copy.deepcopy(controller.state_dict()))
+    history = [{"iteration": 0, **start_metrics}]
+    done, skipped = 0, 0
     ckpt = Checkpoint(checkpoint, CHECKPOINT_KIND) if checkpoint is not None else None
     if ckpt is not None and ckpt.exists():  # an interrupted run continues where it was
         state = ckpt.load(generators={"train": g})
         controller.load_state_dict(state["controller"])
         optim.load_state_dict(state["optim"])
         scheduler.load_state_dict(state["scheduler"])
-        best, best_state, history, selected, done = (state[k] for k in
-                                                     ("best", "best_state", "history", "selected", "iteration"))
+        selection, history, done = Selection(state["selection"]), state["history"], state["iteration"]
         log.info("%s: resuming at iteration %d of %d", tag, done, train.iterations)
     if teacher is not None and teacher_states is not None:
         with torch.no_grad():
@@ -191,14 +191,14 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
                 for k, v in metrics.items():
                     if isinstance(v, float) and math.isfinite(v):
                         held.log_scalar(f"{tag}/validation/{k}", v, step=it + 1)
-            if better(metrics, best):
-                best, best_state, selected = metrics, copy.deepcopy(controller.state_dict()), f"iteration {it + 1}"
+            selection.offer(f"iteration {it + 1}", metrics, copy.deepcopy(controller.state_dict()))
             if ckpt is not None:
                 ckpt.save({"controller": controller.state_dict(), "optim": optim.state_dict(),
-                           "scheduler": scheduler.state_dict(), "best": best, "best_state": best_state,
-                           "history": history, "selected": selected, "iteration": it + 1}, generators={"train": g})
+                           "scheduler": scheduler.state_dict(), "selection": selection.kept,
+                           "history": history, "iteration": it + 1}, generators={"train": g})
                 held.flush()
     held.flush()
+    selected, best, best_state = selection.chosen
     controller.load_state_dict(best_state)
     card = {"selected": selected, "best": best, "history": history, "skipped_steps": skipped,
             "wall_time_s": time.perf_counter() - start, "iterations": int(train.iterations)}

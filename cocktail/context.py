@@ -135,5 +135,6 @@ class Context:
     def _scorer(self, states_of) -> Scorer:
         if states_of not in self._scorers:
             cfg = self.cfg
-            self._scorers[states_of] = Scorer(cfg.system, cfg.reward, states_of(self.plant(), cfg.eval), seed=cfg.seed)
+            self._scorers[states_of] = Scorer(cfg.system, cfg.reward, states_of(self.plant(), cfg.eval), seed=cfg.seed,
+                                              same_safety_states=cfg.eval.same_safety_states)
         return self._scorers[states_of]

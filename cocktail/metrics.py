@@ -61,22 +61,65 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
-def better(a: dict, b: dict | None) -> bool:
-    """The one model-selection rule: higher safe rate, then lower energy (NaN energy, nothing safe, loses)."""
-    if b is None:
-        return True
-    if a["safe_rate"] != b["safe_rate"]:
-        return a["safe_rate"] > b["safe_rate"]
-    ea, eb = a["energy"], b["energy"]
-    return not math.isnan(ea) and (math.isnan(eb) or ea < eb)
+def choose(candidates: dict[str, dict]) -> str:
+    """The one model-selection rule. Candidates whose validation safe rate is within the slack of the best one's
+    (``slack`` in their metrics: ``eval.same_safety_states`` validation states, as a rate) count as equally safe, and
+    among them the one with the least energy wins; ties keep the earlier candidate, NaN energy (nothing safe) loses.
+    So a 9x-energy expert no longer wins by one or two validation states out of 500.
+
+    Example:
+        >>> choose({"a": {"safe_rate": 0.99, "energy": 600.0, "slack": 0.004},
+        ...         "b": {"safe_rate": 0.988, "energy": 65.0, "slack": 0.004},
+        ...         "c": {"safe_rate": 0.98, "energy": 10.0, "slack": 0.004}})
+        'b'
+    """
+    best = max(m["safe_rate"] for m in candidates.values())
+    slack = max(m.get("slack", 0.0) for m in candidates.values())
+    order = {name: i for i, name in enumerate(candidates)}
+    same = [n for n, m in candidates.items() if m["safe_rate"] >= best - slack - 1e-9]
+    return min(same, key=lambda n: (math.isnan(candidates[n]["energy"]), 0.0 if math.isnan(candidates[n]["energy"])
+                                    else candidates[n]["energy"], order[n]))
+
+
+class Selection:
+    """:func:`choose` over candidates offered one at a time (a trainer's iterates), keeping only those that can still
+    be chosen (within the slack of the best so far) with their payload (weights). Its :attr:`kept` is what a
+    checkpoint saves.
+
+    Example:
+        >>> sel = Selection()
+        >>> sel.offer("it 0", {"safe_rate": 0.9, "energy": 5.0}, "w0"), sel.offer("it 1", {"safe_rate": 0.95,
+        ...     "energy": 9.0}, "w1")
+        (True, True)
+        >>> sel.chosen
+        ('it 1', {'safe_rate': 0.95, 'energy': 9.0}, 'w1')
+    """
+
+    def __init__(self, kept: dict | None = None):
+        self.kept: dict[str, tuple[dict, object]] = dict(kept or {})
+
+    def offer(self, name: str, metrics: dict, payload=None) -> bool:
+        """Add a candidate; returns whether the chosen one changed (its payload is then the one to save)."""
+        before = self.chosen[0] if self.kept else None
+        self.kept[name] = (metrics, payload)
+        best = max(m["safe_rate"] for m, _ in self.kept.values())
+        slack = max(m.get("slack", 0.0) for m, _ in self.kept.values())
+        self.kept = {n: v for n, v in self.kept.items() if v[0]["safe_rate"] >= best - slack - 1e-9}
+        return self.chosen[0] != before
+
+    @property
+    def chosen(self) -> tuple[str, dict, object]:
+        name = choose({n: m for n, (m, _) in self.kept.items()})
+        return name, *self.kept[name]
 
 
 class Scorer:
     """S_r with its Wilson interval, e (mean over safe trajectories of sum_t |u(t)|_1) and the mean return of a
     controller from ``states``; the disturbance is drawn with ``seed`` afresh for every controller."""
 
-    def __init__(self, system, reward, states: torch.Tensor, seed: int = 0):
+    def __init__(self, system, reward, states: torch.Tensor, seed: int = 0, same_safety_states: int = 0):
         self.states, self.seed = states, int(seed)
+        self.slack = same_safety_states / len(states)  # :func:`choose`'s slack, carried by every metrics dict
         self.system, self.reward = system, reward
         self.energy_unit = system.energy_unit
         self._block_plants: dict[int, ControlSystem] = {}
@@ -98,6 +141,7 @@ class Scorer:
     def summary(self, per_traj: dict[str, torch.Tensor]) -> dict:
         out = summarize(per_traj)
         out["safe_rate_ci95"] = list(wilson_interval(int(per_traj["safe"].sum()), len(per_traj["safe"])))
+        out["slack"] = self.slack
         if self.energy_unit:
             out["energy_normalised"] = out["energy"] / self.energy_unit
         return out

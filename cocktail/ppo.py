@@ -8,6 +8,7 @@ paper's objective, ratio * advantage - beta * KL) or ``ClipPPOLoss``.
 from __future__ import annotations
 
 import logging
+import copy
 import math
 import time
 from pathlib import Path
@@ -29,7 +30,7 @@ from torchrl.record.loggers import Logger
 from cocktail.checkpoint import Checkpoint, HeldLog, seeded
 from cocktail.io import load_torch, save_torch
 from cocktail.keys import KEYS
-from cocktail.metrics import better
+from cocktail.metrics import Selection
 from cocktail.mixing import MixedController, MixingTransform
 from cocktail.nets import ACTIVATIONS
 from cocktail.progress import progress_bar
@@ -134,14 +135,14 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
         batch_size=train.minibatch_size,
     )
     controller = MixedController(weights_net, experts, mode, train.bound, plant.u_low, plant.u_high)
-    best, best_state, history, done_iterations = None, None, [], 0
+    selection, history, done_iterations = Selection(), [], 0
     checkpoint = Checkpoint(out_dir / "checkpoint.pt", CHECKPOINT_KIND)
     if resume and checkpoint.exists():  # a run killed mid-training resumes from its last checkpoint
         ckpt = checkpoint.load(generators={"plant": plant.rng})
         loss.load_state_dict(ckpt["loss"])
         optim.load_state_dict(ckpt["optim"])
         scheduler.load_state_dict(ckpt["scheduler"])
-        best, best_state, history = ckpt["best"], ckpt["best_state"], ckpt["history"]
+        selection, history = Selection(ckpt["selection"]), ckpt["history"]
         done_iterations = ckpt["iteration"]
         log.info("%s: resuming from iteration %d of %d (%s)", tag, done_iterations, iterations, checkpoint.path)
     collector = Collector(env, actor, frames_per_batch=train.frames_per_batch,
@@ -150,12 +151,11 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
 
     def save_checkpoint(iteration: int) -> None:
         checkpoint.save({"iteration": iteration, "loss": loss.state_dict(), "optim": optim.state_dict(),
-                         "scheduler": scheduler.state_dict(), "best": best, "best_state": best_state,
+                         "scheduler": scheduler.state_dict(), "selection": selection.kept,
                          "history": history}, generators={"plant": plant.rng})
         held.flush()
 
     def evaluate(frames: int) -> None:
-        nonlocal best, best_state
         metrics = select(controller)
         history.append({"frames": frames, **metrics})
         if logger is not None:
@@ -167,9 +167,11 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
                     mean = controller.weights(select.states).mean(0)
                 for name, w in zip(experts, mean.tolist(), strict=True):
                     held.log_scalar(f"{tag}/validation/weight/{name}", w, step=frames)
-        if better(metrics, best):
-            best, best_state = metrics, {k: v.clone() for k, v in weights_net.state_dict().items()}
-            save_policy(weights_net, mode, train, list(experts), out_dir / "best.pt", metrics)
+        if selection.offer(f"frames {frames}", metrics, {k: v.clone() for k, v in weights_net.state_dict().items()}):
+            _, chosen, state = selection.chosen  # not always this iterate: an earlier one may be chosen again
+            net = copy.deepcopy(weights_net)
+            net.load_state_dict(state)
+            save_policy(net, mode, train, list(experts), out_dir / "best.pt", chosen)
 
     start = time.perf_counter()
     if done_iterations == 0:
@@ -207,9 +209,10 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
     bar.close()
     collector.shutdown()
     held.flush()
+    selected, best, best_state = selection.chosen
     weights_net.load_state_dict(best_state)
     stats = {"wall_time_s": time.perf_counter() - start, "frames": iterations * train.frames_per_batch,
-             "best": best, "history": history, "resumed_from_iteration": done_iterations}
+             "best": best, "iterate": selected, "history": history, "resumed_from_iteration": done_iterations}
     return controller.eval(), stats
 
 

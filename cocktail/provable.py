@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from cocktail.experts import lqr_controller
-from cocktail.metrics import better
+from cocktail.metrics import choose
 from cocktail.nets import MLPController, MLPSpec, as_layers
 from cocktail.systems import ControlSystem
 from cocktail.verify.certify import certified_safe_rate
@@ -48,16 +48,9 @@ def eligible(candidates: dict[str, dict], tolerance: float) -> list[str]:
 
 
 def most_provable(candidates: dict[str, dict], tolerance: float) -> str:
-    """Among the :func:`eligible` candidates (metrics with ``certified``, the certified share), the one certified from
-    more than ``tolerance`` more validation states; where no one is, the one selection rule
-    (:func:`cocktail.metrics.better`: safe rate, then energy). Ties keep the earlier candidate."""
-    chosen = None
-    for name in eligible(candidates, tolerance):
-        if chosen is None:
-            chosen = name
-            continue
-        mine, theirs = candidates[name].get("certified", 0.0), candidates[chosen].get("certified", 0.0)
-        if mine > theirs + tolerance or (abs(mine - theirs) <= tolerance and better(candidates[name],
-                                                                                   candidates[chosen])):
-            chosen = name
-    return chosen
+    """Among the :func:`eligible` candidates (metrics with ``certified``, the certified share), those certified from
+    within ``tolerance`` of the most certified one; among them, the one selection rule
+    (:func:`cocktail.metrics.choose`: as safe within the slack, then the least energy)."""
+    names = eligible(candidates, tolerance)
+    top = max(candidates[n].get("certified", 0.0) for n in names)
+    return choose({n: candidates[n] for n in names if candidates[n].get("certified", 0.0) >= top - tolerance})

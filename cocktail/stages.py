@@ -31,7 +31,7 @@ from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
 from cocktail.machine import machine
 from cocktail.methods import METHODS, artefact, load_methods
-from cocktail.metrics import better
+from cocktail.metrics import choose
 from cocktail.mixing import MixedController
 from cocktail.nets import MLPController
 from cocktail.plots import maps, png_bytes, slice_grid
@@ -174,11 +174,7 @@ def _weight_figure(ctx: Context, a_w: MixedController, winner: str) -> None:
 
 
 def _best(candidates: dict[str, dict], names: list[str]) -> str:
-    best = None
-    for name in names:  # ties keep the earlier name: PPO's iterate wins only if strictly better
-        if best is None or better(candidates[name], candidates[best]):
-            best = name
-    return best
+    return choose({name: candidates[name] for name in names})  # ties keep the earlier name
 
 
 def stage_switch(ctx: Context) -> dict:
@@ -242,8 +238,8 @@ def _differentiable_plant(ctx: Context, stage: str) -> ControlSystem | None:
 
 def stage_refine(ctx: Context) -> dict:
     """Fine-tune kappa* through the differentiable closed loop; it replaces the distilled kappa* only if it is
-    better on validation (safe rate, then energy). With ``refine.linear`` a linear kappa* (from the plant's LQR) is
-    refined beside it, and the two are chosen between with the certified share of the validation states among the
+    chosen on validation (:func:`cocktail.metrics.choose`). With ``refine.linear`` a linear kappa* (from the plant's
+    LQR) is refined beside it, and the two are chosen between with the certified share of the validation states among the
     criteria (:mod:`cocktail.provable`)."""
     cfg, r, out = ctx.cfg, ctx.cfg.refine, ctx.run_dir / "refine"
     if not r.enabled:

@@ -132,8 +132,10 @@ def test_a_w_is_never_below_its_special_cases_on_validation(tmp_path):
     card = json.loads((tmp_path / "mix" / "card.json").read_text())
     assert set(card["candidates"]) == {"expert:ddpg_a", "expert:lqr", "A_S", "ppo"}
     chosen = card["candidates"][card["selected"]]
-    for name, metrics in card["candidates"].items():
-        assert chosen["safe_rate"] >= metrics["safe_rate"], name
+    best = max(m["safe_rate"] for m in card["candidates"].values())
+    assert chosen["safe_rate"] >= best - chosen["slack"]  # equally safe: within eval.same_safety_states of the best
+    for name, metrics in card["candidates"].items():  # and the least energy of those
+        assert metrics["safe_rate"] < best - chosen["slack"] or chosen["energy"] <= metrics["energy"], name
     # the saved A_W is the selected policy: re-scored on validation it reproduces the card
     from cocktail.experts import build_experts
     from cocktail.metrics import Scorer, validation_states

@@ -62,3 +62,28 @@ def test_expert_snapshot_selection_never_touches_the_evaluation_states(tmp_path,
     run(make_cfg("system=oscillator", "budget=smoke", "stage=experts", "expert=[paper_b]", *tiny), tmp_path)
     card = json.loads((tmp_path / "experts" / "paper_b.json").read_text())
     assert card["training"]["scored_snapshots"]  # the snapshots were scored (on the validation states)
+
+
+def test_one_rule_picks_the_least_energy_among_the_equally_safe_and_the_iterates_agree():
+    """The issue's case: a 9x-energy expert one validation state safer than A_S is not chosen; the incremental
+    Selection (a trainer's iterates) returns what choose() returns over all of them, and keeps no hopeless one."""
+    import random
+
+    from cocktail.metrics import Selection, choose
+
+    slack = 1 / 500
+    assert choose({"ddpg_a": {"safe_rate": 0.988, "energy": 599.0, "slack": slack},
+                   "A_S": {"safe_rate": 0.986, "energy": 64.5, "slack": slack}}) == "A_S"
+    assert choose({"ddpg_a": {"safe_rate": 0.988, "energy": 599.0, "slack": slack},
+                   "A_S": {"safe_rate": 0.980, "energy": 64.5, "slack": slack}}) == "ddpg_a"  # 4 states: safer wins
+    assert choose({"a": {"safe_rate": 1.0, "energy": float("nan")}, "b": {"safe_rate": 1.0, "energy": 3.0}}) == "b"
+    rng = random.Random(0)
+    for _ in range(200):
+        offered = {f"it {i}": {"safe_rate": rng.choice([0.97, 0.98, 0.982, 0.984, 0.99]), "energy": rng.uniform(1, 9),
+                               "slack": slack} for i in range(12)}
+        sel = Selection()
+        for name, m in offered.items():
+            sel.offer(name, m, name)
+        assert sel.chosen[0] == choose(offered) == sel.chosen[2]
+        best = max(m["safe_rate"] for m in offered.values())
+        assert all(m["safe_rate"] >= best - slack - 1e-9 for m, _ in sel.kept.values())
