@@ -129,7 +129,8 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     held = HeldLog(logger)  # logged once the checkpoint covers it
     loop = ClosedLoop(plant, train.margin, train.sharpness)
     controller = copy.deepcopy(controller).train()
-    optim = torch.optim.Adam(controller.parameters(), lr=train.lr)
+    trainable = [p for p in controller.parameters() if p.requires_grad]  # a mixture's experts are frozen
+    optim = torch.optim.Adam(trainable, lr=train.lr)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=train.iterations, eta_min=0.1 * train.lr)
     g = torch.Generator().manual_seed(train.seed)
     horizon, n = plant.horizon, plant.state_dim
@@ -178,7 +179,7 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
             continue
         optim.zero_grad()
         loss.backward()
-        nn.utils.clip_grad_norm_(controller.parameters(), train.grad_clip)
+        nn.utils.clip_grad_norm_(trainable, train.grad_clip)
         optim.step()
         scheduler.step()
         if logger is not None and it % 10 == 0:

@@ -241,6 +241,17 @@ class DirectConfig(ClosedLoopConfig):
     iterations: int = 500
 
 
+@dataclass
+class MixGradientConfig(ClosedLoopConfig):
+    """A_W's weights network trained by gradient through the closed loop, over the same fixed experts (A_W∇), from
+    the A_W that PPO's selection handed over; on a differentiable plant only. The better of the two on validation
+    (:func:`cocktail.metrics.choose`) is the teacher of the distillation."""
+
+    iterations: int = 200
+    batch_size: int = 128
+    energy_start: float = 0.0  # it starts at a selected A_W, already safe: no safety-only phase
+
+
 class Stage(str, Enum):
     all = "all"
     plant = "plant"
@@ -368,6 +379,7 @@ class Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
     experts: ExpertsStageConfig = field(default_factory=ExpertsStageConfig)
     mix: PPOConfig = field(default_factory=PPOConfig)
+    mix_gradient: MixGradientConfig = field(default_factory=MixGradientConfig)
     switch: PPOConfig = field(default_factory=PPOConfig)
     distill: DistillConfig = field(default_factory=DistillConfig)
     refine: RefineConfig = field(default_factory=RefineConfig)

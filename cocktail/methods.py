@@ -29,6 +29,9 @@ METHODS.register("A_S", None, label="A_S", path="switch/best.pt", kind="mixture"
                  doc="switching: PPO picks one expert per step")
 METHODS.register("A_W", None, label="A_W", path="mix/best.pt", kind="mixture",
                  doc="adaptive mixing: PPO weights the experts per step")
+METHODS.register("A_W_grad", None, label="A_W∇", path="mix/gradient.pt", kind="mixture",
+                 doc="the same mixture of the same experts, its weights network trained by gradient through the "
+                 "closed loop from A_W (differentiable plants)")
 METHODS.register("kappa_D", None, label="κ_D", path="distill/kappa_D.pt", kind="network",
                  doc="A_W distilled with plain MSE")
 METHODS.register("kappa_star", None, label="κ*", path="distill/kappa_star.pt", kind="network",
@@ -54,6 +57,21 @@ def artefact(run_dir: Path, name: str) -> Path:
     extra = METHODS[name].extra
     refined = run_dir / extra["refined"] if "refined" in extra else None
     return refined if refined is not None and refined.is_file() else run_dir / extra["path"]
+
+
+def teacher_path(run_dir: Path) -> Path:
+    """The distillation's teacher: A_W or A_W∇, whichever the mix stage chose (``mix/card.json``)."""
+    card = run_dir / "mix" / "card.json"
+    return artefact(run_dir, load_json(card).get("teacher", "A_W") if card.is_file() else "A_W")
+
+
+def selections(run_dir: Path) -> dict[str, str]:
+    """Which candidate each selecting stage returned (e.g. A_W: "ppo", "expert:lqr" or "A_S")."""
+    cards = {"A_W": run_dir / "mix" / "card.json", "kappa_star": run_dir / "refine" / "card.json"}
+    out = {m: load_json(p)["selected"] for m, p in cards.items() if p.is_file() and "selected" in load_json(p)}
+    if cards["A_W"].is_file() and "teacher" in load_json(cards["A_W"]):  # A_W or A_W∇: what the students learned from
+        out["teacher"] = load_json(cards["A_W"])["teacher"]
+    return out
 
 
 _reported_missing: set[Path] = set()  # once per run, not once per stage

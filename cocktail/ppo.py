@@ -7,8 +7,8 @@ paper's objective, ratio * advantage - beta * KL) or ``ClipPPOLoss``.
 
 from __future__ import annotations
 
-import logging
 import copy
+import logging
 import math
 import time
 from pathlib import Path

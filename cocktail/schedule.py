@@ -57,7 +57,8 @@ def fingerprint(cfg: DictConfig) -> dict:
 
 # The first stage whose artefacts a setting changes (the longest matching prefix); any other setting changes them all.
 OWNERS = {"expert": Stage.experts, "experts": Stage.experts, "eval.num_validation_states": Stage.experts,
-          "eval.validation_seed": Stage.experts, "switch": Stage.switch, "mix": Stage.mix, "distill": Stage.distill,
+          "eval.validation_seed": Stage.experts, "switch": Stage.switch, "mix": Stage.mix, "mix_gradient": Stage.mix,
+          "distill": Stage.distill,
           "refine": Stage.refine, "direct": Stage.direct, "eval": Stage.evaluate, "attack": Stage.evaluate,
           "verifier": Stage.verify}
 ORDER = list(Stage)[1:]  # plant ... report

@@ -30,7 +30,7 @@ from cocktail.io import ArtefactError, load_json, load_torch, save_bytes, save_j
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
 from cocktail.machine import machine
-from cocktail.methods import METHODS, artefact, load_methods
+from cocktail.methods import METHODS, artefact, load_methods, selections, teacher_path
 from cocktail.metrics import choose
 from cocktail.mixing import MixedController
 from cocktail.nets import MLPController
@@ -107,14 +107,14 @@ def trained_expert(ctx: Context, name: str) -> MLPController:
                         f"nor in the zoo of {ctx.cfg.system.name}: train it first, e.g. stage=experts expert=[{name}]")
 
 
-def _mixing(ctx: Context, mode: str, init_weights: list[float] | None = None) -> dict:
+def _mixing(ctx: Context, mode: str, init_weights: list[float] | None = None) -> tuple[MixedController, dict]:
     key = "mix" if mode == "weights" else "switch"
     train = ctx.cfg[key]
     plant = ctx.plant(train.num_envs)
-    _, stats = train_policy(plant, ctx.experts, mode, train, ctx.run_dir / key, ctx.validation, seed=ctx.cfg.seed,
-                            logger=ctx.logger, resume=ctx.resume, init_weights=init_weights)
+    policy, stats = train_policy(plant, ctx.experts, mode, train, ctx.run_dir / key, ctx.validation,
+                                 seed=ctx.cfg.seed, logger=ctx.logger, resume=ctx.resume, init_weights=init_weights)
     log.info("%s: best PPO iterate on validation %s (%.0f s)", key, _fmt(stats["best"]), stats["wall_time_s"])
-    return stats
+    return policy, stats
 
 
 def _single_expert(ctx: Context, i: int) -> MixedController:
@@ -137,13 +137,13 @@ def stage_mix(ctx: Context) -> dict:
         best_single = _best(candidates, list(candidates))
         init_weights = [1.0 if n == best_single else 0.0 for n in candidates]
         log.info("mix: warm start from %s (%s)", best_single, _fmt(candidates[best_single]))
-    stats = _mixing(ctx, "weights", init_weights)
+    ppo, stats = _mixing(ctx, "weights", init_weights)
     ctx.wait_for(Stage.switch)
     if artefact(ctx.run_dir, "A_S").is_file():
         path = artefact(ctx.run_dir, "A_S")
         cases["A_S"] = (load_policy(path, ctx.experts, ctx.plant()), path)
         candidates["A_S"] = ctx.validation(cases["A_S"][0])
-    candidates["ppo"] = stats["best"]
+    candidates["ppo"], cases["ppo"] = stats["best"], (ppo, None)
     winner = _best(candidates, list(candidates))
     if winner != "ppo":  # a special case is better on validation: it is A_W
         policy, source = cases[winner]
@@ -154,9 +154,37 @@ def stage_mix(ctx: Context) -> dict:
                         candidates[winner])
     log.info("mix: A_W is %s on validation (%s)", winner, _fmt(candidates[winner]))
     _weight_figure(ctx, load_policy(artefact(ctx.run_dir, "A_W"), ctx.experts, ctx.plant()), winner)
+    # the gradient needs weights, not A_S's choice: it starts from the chosen one among PPO's A_W and each expert alone
+    start = choose({n: m for n, m in candidates.items() if n != "A_S"})
+    gradient = _gradient_mixture(ctx, cases[start][0], start)
+    teacher = "A_W" if "best" not in gradient else choose({"A_W": candidates[winner], "A_W_grad": gradient["best"]})
+    log.info("mix: the teacher of the distillation is %s", teacher)
     save_json({"method": "A_W", "experts": list(ctx.experts), "selected": winner, "candidates": candidates,
-               **stats, "machine": machine()}, out / "card.json")
-    return {**candidates[winner], "selected": winner, "wall_time_s": stats["wall_time_s"]}
+               "teacher": teacher, "gradient": gradient, **stats, "machine": machine()}, out / "card.json")
+    return {**candidates[winner], "selected": winner, "teacher": teacher, "wall_time_s": stats["wall_time_s"]}
+
+
+def _gradient_mixture(ctx: Context, policy: MixedController, start: str) -> dict:
+    """A_W∇ (``mix_gradient``): A_W's weights network trained by gradient through the closed loop, the experts
+    fixed, kept (and started) as the one selection rule says on validation; skipped, with the reason, where the
+    plant or an expert gives no gradient."""
+    g, plant = ctx.cfg.mix_gradient, ctx.plant()
+    if not g.enabled:
+        return {"skipped": "mix_gradient.enabled=false"}
+    try:
+        check_differentiable(plant)
+        if not policy.differentiable:
+            raise NotDifferentiable("an expert gives no gradient (an ONNX file)")
+    except NotDifferentiable as e:
+        log.info("mix: no A_W∇: %s", e)
+        return {"skipped": str(e)}
+    policy.experts.requires_grad_(False)  # the experts are given: only the weights are learned
+    trained, card = train_closed_loop(policy, plant, g, ctx.validation, "mix_gradient", logger=ctx.logger,
+                                      checkpoint=ctx.run_dir / "mix" / "gradient_checkpoint.pt", resume=ctx.resume)
+    save_policy(trained.weights_net, "weights", ctx.cfg.mix, list(ctx.experts), artefact(ctx.run_dir, "A_W_grad"),
+                card["best"])
+    log.info("mix: A_W∇ from %s: %s (%s, %.0f s)", start, _fmt(card["best"]), card["selected"], card["wall_time_s"])
+    return {**card, "start": start}
 
 
 def _weight_figure(ctx: Context, a_w: MixedController, winner: str) -> None:
@@ -182,7 +210,7 @@ def stage_switch(ctx: Context) -> dict:
     if len(ctx.cfg.expert) < 2:
         log.info("switch: A_S needs at least two experts to choose from; skipped")
         return {"skipped": "fewer than two experts"}
-    stats = _mixing(ctx, "switch")
+    _, stats = _mixing(ctx, "switch")
     save_json({"method": "A_S", "experts": list(ctx.experts), **stats, "machine": machine()},
               ctx.run_dir / "switch" / "card.json")
     return {**stats["best"], "wall_time_s": stats["wall_time_s"]}
@@ -191,9 +219,9 @@ def stage_switch(ctx: Context) -> dict:
 def stage_distill(ctx: Context) -> dict:
     """Distil A_W into kappa_D (MSE) and kappa* (``distill.robust``) from a saved replay buffer."""
     cfg, d = ctx.cfg, ctx.cfg.distill
-    path = artefact(ctx.run_dir, "A_W")
+    path = teacher_path(ctx.run_dir)
     if not path.is_file():
-        raise ArtefactError(f"the teacher A_W was not found at {path}: run stage=mix into this run dir first")
+        raise ArtefactError(f"the teacher (A_W or A_W∇) was not found at {path}: run stage=mix into this run dir first")
     teacher = load_policy(path, ctx.experts, ctx.plant())
     out = ctx.run_dir / "distill"
     buffer_path = out / "buffer"
@@ -251,7 +279,7 @@ def stage_refine(ctx: Context) -> dict:
         return {"skipped": "the plant is not differentiable"}
     distilled_path = ctx.run_dir / METHODS["kappa_star"].extra["path"]
     starts = {"network": MLPController.load(distilled_path)}
-    teacher = load_policy(artefact(ctx.run_dir, "A_W"), ctx.experts, plant)
+    teacher = load_policy(teacher_path(ctx.run_dir), ctx.experts, plant)
     states = load_buffer(ctx.run_dir / "distill" / "buffer", cfg.distill.batch_size)[:]["state"]
     if r.linear:
         starts["linear"] = linear_start(plant)
@@ -309,12 +337,6 @@ def stage_direct(ctx: Context) -> dict:
     save_json({**card, "direct": OmegaConf.to_container(d, resolve=True), "machine": machine()}, out / "card.json")
     log.info("direct: %s (%.0f s)", _fmt(card["best"]), card["wall_time_s"])
     return {**card["best"], "wall_time_s": card["wall_time_s"]}
-
-
-def selections(run_dir: Path) -> dict[str, str]:
-    """Which candidate each selecting stage returned (e.g. A_W: "ppo", "expert:lqr" or "A_S")."""
-    cards = {"A_W": run_dir / "mix" / "card.json", "kappa_star": run_dir / "refine" / "card.json"}
-    return {m: load_json(p)["selected"] for m, p in cards.items() if p.is_file() and "selected" in load_json(p)}
 
 
 def stage_evaluate(ctx: Context) -> dict:

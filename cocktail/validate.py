@@ -45,7 +45,7 @@ def validate(cfg: DictConfig) -> None:
     for key in ("mix", "switch"):
         validate_ppo(cfg[key], key)
     validate_distill(cfg.distill, len(cfg.system.state_names))
-    for key in ("refine", "direct"):
+    for key in ("refine", "direct", "mix_gradient"):
         validate_closed_loop(cfg[key], key)
     for kind in cfg.verifier.kinds:
         VERIFIERS.check(kind, "verifier.kinds", ConfigError)

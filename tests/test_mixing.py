@@ -144,8 +144,20 @@ def test_a_w_is_never_below_its_special_cases_on_validation(tmp_path):
     cfg = make_cfg(*overrides)
     plant = make_plant(cfg.system, cfg.reward)
     a_w = load_policy(tmp_path / "mix" / "best.pt", build_experts(cfg.expert, plant), plant)
-    again = Scorer(cfg.system, cfg.reward, validation_states(plant, cfg.eval), seed=cfg.seed)(a_w)
+    scorer = Scorer(cfg.system, cfg.reward, validation_states(plant, cfg.eval), seed=cfg.seed)
+    again = scorer(a_w)
     assert again["safe_rate"] == chosen["safe_rate"] and again["energy"] == pytest.approx(chosen["energy"], rel=1e-5)
+    # A_W∇ starts from a weights mixture (never A_S's argmax), is kept by the one rule, and teaches if it is chosen
+    from cocktail.metrics import choose
+
+    grad = card["gradient"]
+    assert grad["start"] in card["candidates"] and grad["start"] != "A_S"
+    assert {"iteration": 0 if grad["selected"] == "start" else int(grad["selected"].split()[-1]),
+            **grad["best"]} in grad["history"]
+    again = scorer(load_policy(tmp_path / "mix" / "gradient.pt", build_experts(cfg.expert, plant), plant))
+    assert again["safe_rate"] == grad["best"]["safe_rate"]
+    assert again["energy"] == pytest.approx(grad["best"]["energy"], rel=1e-5)
+    assert card["teacher"] == choose({"A_W": chosen, "A_W_grad": grad["best"]})
 
 
 class Interrupt(Exception):

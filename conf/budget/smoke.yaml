@@ -36,6 +36,10 @@ verifier:
   reach:
     samples: 1000
     max_splits: 2
+mix_gradient:
+  iterations: 10
+  batch_size: 64
+  eval_every: 5
 refine:
   iterations: 20
   batch_size: 128
