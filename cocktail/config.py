@@ -238,7 +238,12 @@ class RefineConfig(ClosedLoopConfig):
 
 @dataclass
 class DirectConfig(ClosedLoopConfig):
+    """The baseline without experts: a controller trained from scratch through the closed loop, of its own
+    architecture (the frontier a user could reach without any expert, so not kappa*'s small ReLU student)."""
+
     iterations: int = 500
+    hidden: list[int] = field(default_factory=lambda: [64, 64])
+    activation: str = "tanh"
 
 
 @dataclass

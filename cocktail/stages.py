@@ -22,7 +22,7 @@ from cocktail.checkpoint import seeded
 from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
 from cocktail.config import ZOO, Stage, register
 from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, side_evaluation
-from cocktail.distill import collect_teacher_data, dagger, load_buffer, make_student, save_buffer, train_student
+from cocktail.distill import collect_teacher_data, dagger, load_buffer, save_buffer, train_student
 from cocktail.evaluate import evaluate_methods, evaluation_set_record
 from cocktail.experts.ddpg import expert_reward, save_expert, snapshot_score, train_card, train_ddpg
 from cocktail.export import export_controller
@@ -33,7 +33,7 @@ from cocktail.machine import machine
 from cocktail.methods import METHODS, artefact, load_methods, selections, teacher_path
 from cocktail.metrics import choose
 from cocktail.mixing import MixedController
-from cocktail.nets import MLPController
+from cocktail.nets import MLPController, MLPSpec
 from cocktail.plots import maps, png_bytes, slice_grid
 from cocktail.ppo import POLICY_KIND, load_policy, save_policy, single_expert_policy, train_policy
 from cocktail.provable import certified_share, eligible, linear_start, most_provable
@@ -321,15 +321,16 @@ def stage_refine(ctx: Context) -> dict:
 
 
 def stage_direct(ctx: Context) -> dict:
-    """The frontier baseline: a student of kappa*'s architecture trained from scratch through the closed loop."""
-    cfg, d, out = ctx.cfg, ctx.cfg.direct, ctx.run_dir / "direct"
+    """The frontier baseline: a controller of ``direct``'s own architecture trained from scratch through the closed
+    loop, with no expert."""
+    d, out = ctx.cfg.direct, ctx.run_dir / "direct"
     if not d.enabled:
         return {"skipped": "direct.enabled=false"}
     plant = _differentiable_plant(ctx, "direct")
     if plant is None:
         return {"skipped": "the plant is not differentiable"}
     with seeded(d.seed):
-        student = make_student(cfg.distill, plant)
+        student = MLPController(MLPSpec(plant.state_dim, plant.control_dim, list(d.hidden), d.activation))
     trained, card = train_closed_loop(student, plant, d, ctx.validation, "direct",
                                       attack_box=d.attack_frac * plant.attack_scale, logger=ctx.logger,
                                       checkpoint=out / "checkpoint.pt", resume=ctx.resume)

@@ -47,6 +47,8 @@ def validate(cfg: DictConfig) -> None:
     validate_distill(cfg.distill, len(cfg.system.state_names))
     for key in ("refine", "direct", "mix_gradient"):
         validate_closed_loop(cfg[key], key)
+    require(cfg.direct.activation in ("relu", "tanh", "sigmoid"), "direct.activation", "must be relu, tanh or sigmoid")
+    require(all(h > 0 for h in cfg.direct.hidden), "direct.hidden", "layer widths must be > 0")
     for kind in cfg.verifier.kinds:
         VERIFIERS.check(kind, "verifier.kinds", ConfigError)
     require(cfg.verifier.reach.steps > 0, "verifier.reach.steps", "must be > 0")

@@ -23,6 +23,7 @@ refine:
   # the ReLU kappa* is as safe as A_W but certified from none of X0 (its loop, like A_W's, lets the cart drift: no
   # return box); a linear kappa* from the plant's LQR is certified from all of it (docs/verification.md)
   linear: true
-direct:
-  iterations: 250
+direct:   # the 2x64 tanh baseline, seed 0, validation: 250 iterations at lr 3e-3 100 % / 85 N-steps, these 100 % / 47
+  iterations: 500
+  lr: 1.0e-2
   energy_weight: 3.0
