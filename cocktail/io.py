@@ -40,19 +40,19 @@ def save_torch(obj: Any, path: str | Path) -> Path:
     return _atomic(Path(path), lambda f: torch.save(obj, f))
 
 
-def _strict(obj: Any) -> Any:
+def json_safe(obj: Any) -> Any:
     """NaN and infinities become null, so every JSON we write is standard JSON."""
     if isinstance(obj, float) and not math.isfinite(obj):
         return None
     if isinstance(obj, dict):
-        return {k: _strict(v) for k, v in obj.items()}
+        return {k: json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_strict(v) for v in obj]
+        return [json_safe(v) for v in obj]
     return obj
 
 
 def save_json(obj: Any, path: str | Path) -> Path:
-    text = json.dumps(_strict(obj), indent=2, allow_nan=False) + "\n"
+    text = json.dumps(json_safe(obj), indent=2, allow_nan=False) + "\n"
     return _atomic(Path(path), lambda f: f.write(text.encode()))
 
 

@@ -21,7 +21,7 @@ from omegaconf import DictConfig
 from cocktail.config import ConfigError, Stage, register, to_container
 from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, marker, side_evaluation
 from cocktail.experts import build_expert
-from cocktail.io import load_json, save_json
+from cocktail.io import json_safe, load_json, save_json
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
 from cocktail.report.tables import attacked_rates, certified_rates, markdown
@@ -51,8 +51,8 @@ def fingerprint(cfg: DictConfig) -> dict:
     """The settings a run dir's artefacts depend on: the whole config but the stage, threads, the second process,
     the restart flag and whether the experts stage is part of the pipeline."""
     ignored = ("stage", "num_threads", "parallel", "fresh", "experts.retrain", "experts.install_dir")
-    return {k.rstrip("."): v for k, v in _flat(to_container(cfg)).items()
-            if not k.rstrip(".").startswith(ignored)}
+    return json_safe({k.rstrip("."): v for k, v in _flat(to_container(cfg)).items()  # as config.json holds them
+                      if not k.rstrip(".").startswith(ignored)})
 
 
 # The first stage whose artefacts a setting changes (the longest matching prefix); any other setting changes them all.

@@ -211,3 +211,9 @@ def test_the_certified_verifier_reports_each_attack_budget_from_the_clean_certif
     assert small["falsified_fraction_of_X0"] >= out["falsified_fraction_of_X0"]
     assert small["certified_fraction_of_X0"] + small["falsified_fraction_of_X0"] <= 1 + 1e-12
     assert (tmp_path / "certified_k_eps0.05.pt").is_file() and (tmp_path / "certified_k_eps0.1.png").is_file()
+    # a controller certified nowhere without attack is certified nowhere under it, without another proof attempt
+    unstable = as_layers(LinearController(torch.tensor([[-5.0, -5.0]], dtype=torch.float64)))
+    out = verify_layers(unstable, plant, cfg.verifier, job(cfg, plant, tmp_path))["certified"]
+    assert out["certified_fraction_of_X0"] == 0
+    assert all(a["certified_fraction_of_X0"] == 0 and a["tried"].startswith("nothing") and
+               a["falsified_fraction_of_X0"] == out["falsified_fraction_of_X0"] for a in out["under_attack"].values())

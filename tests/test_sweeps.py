@@ -103,6 +103,16 @@ def test_a_stage_run_on_its_own_may_change_its_own_settings_only(tmp_path):
         run(make_cfg(*base[:1], base[2]), tmp_path)
 
 
+def test_a_plant_with_an_unbounded_x_resumes(tmp_path):
+    """config.json stores X's infinite bounds as null: the same settings must still compare equal (cartpole)."""
+    from cocktail.schedule import check_resumable, fingerprint
+
+    cfg = make_cfg("system=cartpole", "stage=verify")
+    save_json(fingerprint(cfg), tmp_path / "stages" / "config.json")
+    check_resumable(cfg, tmp_path)
+    check_resumable(make_cfg("system=cartpole"), tmp_path)
+
+
 def test_resume_under_other_settings_is_refused_naming_them(tmp_path):
     from cocktail.config import ConfigError
     from cocktail.schedule import check_resumable

@@ -140,6 +140,11 @@ def verify_certified(layers, plant, v: DictConfig, job: Job) -> dict:
     initial = (clean.boxes_lo[clean.certified], clean.boxes_hi[clean.certified])
     out["under_attack"] = {}
     for eps in v.certified.eps:
+        if not clean.certified.any():  # an attacked set contains the clean one: nothing more can be proved
+            out["under_attack"][f"{eps:g}"] = {
+                "certified_fraction_of_X0": 0.0, "falsified_fraction_of_X0": clean.falsified_fraction,
+                "evaluation_states_certified": 0.0, "time_s": 0.0, "tried": "nothing: no box is certified without attack"}
+            continue
         attacked, _ = certified_rate(layers, plant, v, job, eps * plant.attack_scale.double(), f"_eps{eps:g}", initial)
         attacked["falsified_fraction_of_X0"] += clean.falsified_fraction  # a clean counterexample is attacked by 0
         out["under_attack"][f"{eps:g}"] = {**attacked, "tried": "the boxes certified without attack"}

@@ -7,7 +7,9 @@ distill:
 verifier:
   certified:   # 6^n cells of X0: the 16^n default is too many boxes in 4-D
     cells: 6
-    max_splits: 1
+    # no split round: on cartpole it certified no further cell for any controller (kappa* is certified in the first
+    # round, kappa_D and direct in neither), and it doubled the 2x64 tanh direct's 107 s
+    max_splits: 0
     # the slow cart mode keeps every attack symbol for ~200 steps: 40 generators box them and certify nothing at
     # eps 0.05, 200 certify all of X0 (docs/verification.md)
     attack_generators: 200
