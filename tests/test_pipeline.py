@@ -11,9 +11,10 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, SYSTEMS
 
+from cocktail.methods import METHODS as REGISTRY
 from cocktail.verify.lipschitz import ROUND_UP
 
-METHODS = {"A_S", "A_W", "kappa_D", "kappa_star"}
+METHODS = {"A_S", "A_W", "A_W_grad", "kappa_D", "kappa_star"}
 
 
 def cocktail(*args, cwd=ROOT):
@@ -48,9 +49,9 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
         for setting in ["clean", *attacks]:
             assert 0.0 <= entry[setting]["safe_rate"] <= 1.0
             assert entry[setting]["energy"] is None or entry[setting]["energy"] >= 0
-        mixture = name in ("A_S", "A_W")
+        mixture = name in REGISTRY and REGISTRY[name].extra["kind"] == "mixture"  # A_S, A_W, A_W∇
         assert (entry["lipschitz"]["spectral_product"] is None) == (mixture or "polynomial" in name)
-    for method in ["A_S", "A_W", "kappa_D", "kappa_star", *(m.replace(":", "_") for m in experts)]:
+    for method in ["A_S", "A_W", "A_W_grad", "kappa_D", "kappa_star", *(m.replace(":", "_") for m in experts)]:
         assert (run_dir / "controllers" / f"{method}.onnx").is_file()
         assert (run_dir / "controllers" / f"{method}.pt").is_file()
     assert (run_dir / "results.md").read_text().startswith(f"# Results: {system}")
@@ -85,7 +86,7 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
         from cocktail.verify.readers import load_layers
 
         for path in sorted((run_dir / "controllers").iterdir()):
-            if path.stem in ("A_W", "A_S"):
+            if path.stem in REGISTRY and REGISTRY[path.stem].extra["kind"] == "mixture":  # A_W, A_S, A_W∇
                 with pytest.raises(ArtefactError, match="mixture"):
                     load_layers(path)
             elif "polynomial" not in path.stem:
@@ -163,7 +164,7 @@ def test_user_plant_whole_pipeline(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads((tmp_path / "results.json").read_text())
     assert results["system"] == "pendulum"
-    assert {"expert:lqr", "A_W", "kappa_D", "kappa_star", "direct"} == set(results["methods"])
+    assert {"expert:lqr", "A_W", "A_W_grad", "kappa_D", "kappa_star", "direct"} == set(results["methods"])
     assert json.loads((tmp_path / "stages" / "switch.json").read_text())["skipped"]
     assert "not found" not in (tmp_path / "main.log").read_text()  # A_S was skipped on purpose: nothing is missing
 

@@ -60,18 +60,20 @@ def test_same_config_and_seed_give_the_same_results(tmp_path):
 
 @pytest.mark.slow  # an end-to-end run: `pytest -m 'not slow'` leaves it out
 def test_corrupt_artefacts_are_reported_by_name(tmp_path):
+    from cocktail.methods import teacher_path
+
     tiny(tmp_path)
-    best = tmp_path / "mix" / "best.pt"
-    best.write_bytes(best.read_bytes()[:64])
-    with pytest.raises(ArtefactError, match=r"mix/best\.pt"):
-        run(make_cfg("system=oscillator", "budget=smoke", "stage=distill"), tmp_path)
+    teacher = teacher_path(tmp_path)  # A_W or A_W∇, whichever the mix stage chose
+    teacher.write_bytes(teacher.read_bytes()[:64])
+    with pytest.raises(ArtefactError, match=teacher.name.replace(".", r"\.")):
+        tiny(tmp_path, "stage=distill")
     (tmp_path / "results.json").write_text('{"system": "oscill')
     with pytest.raises(ArtefactError, match="results.json"):
         load_json(tmp_path / "results.json")
     marker = tmp_path / "stages" / "plant.json"
     marker.write_text("{broken")
     with pytest.raises(ArtefactError, match="plant.json"):
-        run(make_cfg("system=oscillator", "budget=smoke"), tmp_path)
+        tiny(tmp_path)
 
 
 def test_a_stage_run_on_its_own_may_change_its_own_settings_only(tmp_path):

@@ -37,9 +37,9 @@ verifier:
     samples: 1000
     max_splits: 2
 mix_gradient:
-  iterations: 10
-  batch_size: 64
-  eval_every: 5
+  iterations: 4
+  batch_size: 32
+  eval_every: 2
 refine:
   iterations: 20
   batch_size: 128
@@ -48,3 +48,4 @@ direct:
   iterations: 20
   batch_size: 128
   eval_every: 10
+  hidden: [16]   # the smoke run checks that the stage runs, not the baseline's strength
