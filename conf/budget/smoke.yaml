@@ -41,11 +41,11 @@ mix_gradient:
   batch_size: 32
   eval_every: 2
 refine:
-  iterations: 20
+  iterations: 10
   batch_size: 128
-  eval_every: 10
+  eval_every: 5
 direct:
-  iterations: 20
+  iterations: 10
   batch_size: 128
-  eval_every: 10
+  eval_every: 5
   hidden: [16]   # the smoke run checks that the stage runs, not the baseline's strength
