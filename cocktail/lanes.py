@@ -78,6 +78,9 @@ def _lane_main(target: Callable, args: tuple, label: str, log_file: Path, parent
     logging.basicConfig(level=logging.INFO, handlers=[handler])
     try:
         target(*args)
+    except KeyboardInterrupt:  # Ctrl-C, or the main process stopping the lane: not a failure of the lane
+        log.info("side lane: %s interrupted", label)
+        sys.exit(130)
     except BaseException:
         log.exception("side lane: %s failed", label)
         sys.exit(1)
@@ -121,7 +124,12 @@ class SideLane:
             log.info("%s: waited %.0f s for the side lane", what, time.perf_counter() - waited)
 
     def close(self) -> None:
-        """Stop the lane if it still runs (the main process failed or was interrupted), else reap it."""
+        """Stop the lane if it still runs (the main process failed or was interrupted), else reap it. It is asked to
+        stop as Ctrl-C would (SIGINT), so that it exits through its own clean-up; a lane killed outright leaves its
+        semaphores to the resource tracker, which then warns of "leaked semaphore objects"."""
+        if self.process.is_alive():
+            os.kill(self.process.pid, signal.SIGINT)
+            self.process.join(timeout=10)
         if self.process.is_alive():
             self.process.terminate()
         self.process.join()

@@ -107,3 +107,15 @@ class FailsToUnpickle:
 def three_states(s, u, tau):
     """A step that returns three states for a two-state plant."""
     return torch.cat([s, u], -1)
+
+
+def holds_a_semaphore_and_waits(started):
+    """A side lane's target that holds a semaphore (as tqdm's lock does), says so in the file ``started``, and would
+    run for a minute."""
+    import multiprocessing
+    import time
+
+    lock = multiprocessing.get_context("spawn").Lock()
+    with lock:
+        started.touch()
+        time.sleep(60)

@@ -189,3 +189,22 @@ def test_a_side_lane_that_cannot_start_falls_back_or_leaves_its_error_in_the_log
     assert [r.getMessage() for r in caplog.records] == [
         "parallel=true, but one process: this process runs under the 'loky' start method (a launcher's worker), "
         "which a child cannot take"]
+
+
+def test_a_stopped_side_lane_exits_through_its_own_clean_up(tmp_path):
+    """The main process stopping its lane (Ctrl-C, a failure) asks it to stop as Ctrl-C would: it exits by its own
+    clean-up (exit code 130), not killed (-15), so no semaphore is left for the resource tracker to warn about."""
+    import time
+
+    from conftest import holds_a_semaphore_and_waits
+
+    from cocktail.lanes import SideLane
+
+    lane = SideLane(holds_a_semaphore_and_waits, (tmp_path / "started",), "a long lane", tmp_path / "main.log")
+    while not (tmp_path / "started").is_file():  # inside its target
+        assert lane.process.is_alive()
+        time.sleep(0.1)
+    start = time.perf_counter()
+    lane.close()
+    assert lane.process.exitcode == 130 and time.perf_counter() - start < 10
+    assert "a long lane interrupted" in (tmp_path / "main.log").read_text()
