@@ -73,12 +73,17 @@ def choose(candidates: dict[str, dict]) -> str:
         ...         "c": {"safe_rate": 0.98, "energy": 10.0, "slack": 0.004}})
         'b'
     """
-    best = max(m["safe_rate"] for m in candidates.values())
-    slack = max(m.get("slack", 0.0) for m in candidates.values())
     order = {name: i for i, name in enumerate(candidates)}
-    same = [n for n, m in candidates.items() if m["safe_rate"] >= best - slack - 1e-9]
+    same = equally_safe(candidates)
     return min(same, key=lambda n: (math.isnan(candidates[n]["energy"]), 0.0 if math.isnan(candidates[n]["energy"])
                                     else candidates[n]["energy"], order[n]))
+
+
+def equally_safe(candidates: dict[str, dict]) -> list[str]:
+    """The candidates whose safe rate is within the slack of the best one's (in their order)."""
+    best = max(m["safe_rate"] for m in candidates.values())
+    slack = max(m.get("slack", 0.0) for m in candidates.values())
+    return [n for n, m in candidates.items() if m["safe_rate"] >= best - slack - 1e-9]
 
 
 class Selection:
@@ -102,9 +107,8 @@ class Selection:
         """Add a candidate; returns whether the chosen one changed (its payload is then the one to save)."""
         before = self.chosen[0] if self.kept else None
         self.kept[name] = (metrics, payload)
-        best = max(m["safe_rate"] for m, _ in self.kept.values())
-        slack = max(m.get("slack", 0.0) for m, _ in self.kept.values())
-        self.kept = {n: v for n, v in self.kept.items() if v[0]["safe_rate"] >= best - slack - 1e-9}
+        same = equally_safe({n: m for n, (m, _) in self.kept.items()})  # the others can never be chosen again
+        self.kept = {n: self.kept[n] for n in same}
         return self.chosen[0] != before
 
     @property
