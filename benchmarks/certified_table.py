@@ -40,7 +40,7 @@ def main(runs: list[Path]) -> None:
     print("|---|---|---|---|---|---|---|")
     for (system, name), rows in per_seed.items():
         emp, cert, secs = np.array(rows).T
-        stat = lambda x: f"{x.mean():.1f} ± {x.std(ddof=1) if len(x) > 1 else 0:.1f}"  # noqa: E731  sample std, as the report
+        stat = lambda x: f"{x.mean():.1f} ± {x.std(ddof=1) if len(x) > 1 else 0:.1f}"  # sample std, as the report
         print(f"| {system} | {name} | {len(rows)} | {stat(emp)} | {stat(cert)} | {stat(emp - cert)} | {stat(secs)} |")
 
 

@@ -175,7 +175,16 @@ ATTACKS.register("pgd", lambda box, plant, seed, cfg: OutputDeviation(box, seed,
                  label="PGD", doc="k projected sign-gradient steps on the output deviation")
 ATTACKS.register("safety", lambda box, plant, seed, cfg: SafetyAttack(
     box, plant, seed, steps=cfg.steps, horizon=cfg.horizon, start=cfg.start), label="closed-loop safety",
-    doc="sign-gradient ascent through the plant on the distance to X's boundary")
+    doc="sign-gradient ascent through the plant on the distance to X's boundary", needs_plant_gradient=True)
+
+
+def runnable(attacks, plant) -> tuple[dict, dict[str, str]]:
+    """The attacks of ``cfg.attack`` this plant can run, and, for the others, why not (a closed-loop attack needs
+    gradients through the plant, which a black box such as a Gymnasium env has not)."""
+    blocked = {name: f"{ATTACKS[a.kind].label} needs gradients through the plant; {plant.black_box}"
+               for name, a in attacks.items()
+               if ATTACKS[a.kind].extra.get("needs_plant_gradient") and plant.black_box is not None}
+    return {name: a for name, a in attacks.items() if name not in blocked}, blocked
 
 
 def make_attack(cfg, eps: float | list[float], plant, seed: int = 0) -> Attack:

@@ -46,6 +46,8 @@ class NotDifferentiable(RuntimeError):
 
 def check_differentiable(plant: ControlSystem) -> None:
     """Raise :class:`NotDifferentiable` with the reason if gradients do not flow through ``plant.next_state``."""
+    if plant.black_box is not None:
+        raise NotDifferentiable(plant.black_box)
     s = ((plant.init_low + plant.init_high) / 2).expand(4, -1).clone()
     u = torch.zeros(4, plant.control_dim, requires_grad=True)
     try:

@@ -14,7 +14,7 @@ import math
 from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -49,6 +49,18 @@ class RewardConfig:
 
 
 @dataclass
+class GymConfig:
+    """A Gymnasium environment as the plant (``cocktail/systems/gym.py``): stepped from the states Cocktail gives it,
+    so evaluation, validation and every attack run from fixed states, as for every plant."""
+
+    id: str = MISSING  # a registered id ("InvertedPendulum-v5"), or "package.module:Class" of an env of your own
+    kwargs: dict[str, Any] = field(default_factory=dict)  # passed to gymnasium.make / the class
+    # How the plant's state is read from and set on the env; None: detected. "hook": the env's own
+    # state_vector() / set_state_vector(s) methods; "mujoco": qpos and qvel (set_state); "classic": unwrapped.state
+    state: Optional[str] = None
+
+
+@dataclass
 class SystemConfig:
     """A plant: ``s' = dynamics(s, clip(u, control), tau, **params) + w``, or, for a continuous-time plant,
     ``s' = flow of ds/dt = ode(s, u, **params) over tau + w`` (u held over the period; RK4 with ``substeps`` steps
@@ -63,6 +75,10 @@ class SystemConfig:
     # f(state, u, **params) -> ds/dt (dotted paths)
     dynamics: Optional[str] = None
     ode: Optional[str] = None
+    gym: Optional[GymConfig] = None  # or a Gymnasium env: a black box (no gradients, no formal verification)
+    # Gymnasium plants whose observation is not their state: a torch function state [B, n] -> observation [B, k]
+    # (dotted path). Controllers read the observation, attacks perturb it; X, X0 and the disturbance stay in states.
+    observation: Optional[str] = None
     substeps: int = 10  # ode: integration substeps per control period
     state_names: list[str] = MISSING
     tau: float = MISSING
@@ -72,7 +88,7 @@ class SystemConfig:
     control: Box = field(default_factory=Box)  # U
     disturbance: list[float] = MISSING
     params: dict[str, float] = field(default_factory=dict)
-    # Per-dimension scale of observation attacks (eps is a fraction of it);
+    # Per-dimension scale of observation attacks (eps is a fraction of it; one per observed value);
     # None means the half-width of X.
     attack_scale: Optional[list[float]] = None
     # Energy is also reported divided by this unit (the paper's cartpole table uses 30 N).

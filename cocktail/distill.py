@@ -87,7 +87,7 @@ def labelled_visits(behaviour: nn.Module, teacher: nn.Module, d: DictConfig, pla
         states.append(traj[KEYS.state][alive_mask(traj)])
     states = torch.cat(states)
     with torch.no_grad():
-        return TensorDict({KEYS.state: states, KEYS.u: teacher(states),
+        return TensorDict({KEYS.state: states, KEYS.u: teacher(plant.observe(states)),
                            "round": torch.full((len(states),), dagger_round, dtype=torch.int64)},
                           batch_size=[len(states)])
 
@@ -138,7 +138,7 @@ def load_buffer(path: Path, batch_size: int) -> ReplayBuffer:
 
 
 def make_student(d: DictConfig, plant: ControlSystem) -> MLPController:
-    spec = MLPSpec(plant.state_dim, plant.control_dim, list(d.hidden), d.activation, spectral_norm=d.spectral_norm)
+    spec = MLPSpec(plant.obs_dim, plant.control_dim, list(d.hidden), d.activation, spectral_norm=d.spectral_norm)
     return MLPController(spec)
 
 
@@ -201,7 +201,7 @@ def train_student(buffer: ReplayBuffer, d: DictConfig, plant: ControlSystem, los
         clock = time.perf_counter()
         for step in progress_bar(range(steps), desc=f"distill {tag}", show=progress):
             batch = buffer.sample()
-            s, u = batch[KEYS.state], batch[KEYS.u]
+            s, u = plant.observe(batch[KEYS.state]), batch[KEYS.u]
             s = inputs.entry(student, s, u, delta, d, g)
             fit = nn.functional.mse_loss(student(s), u)
             objective = fit + lam * l2_penalty(student) if lam else fit
@@ -213,6 +213,6 @@ def train_student(buffer: ReplayBuffer, d: DictConfig, plant: ControlSystem, los
                 logger.log_scalar(f"distill/{tag}/mse", fit.item(), step=step)
     with torch.no_grad():
         data = buffer[:]
-        mse = nn.functional.mse_loss(student(data[KEYS.state]), data[KEYS.u]).item()
+        mse = nn.functional.mse_loss(student(plant.observe(data[KEYS.state])), data[KEYS.u]).item()
     return student.eval(), {"wall_time_s": time.perf_counter() - clock, "train_mse": mse, "loss": loss,
                             "pairs": len(buffer)}

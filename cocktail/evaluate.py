@@ -7,7 +7,7 @@ import time
 import torch
 from torch import nn
 
-from cocktail.attacks import make_attack
+from cocktail.attacks import make_attack, runnable
 from cocktail.machine import machine
 from cocktail.metrics import Scorer
 from cocktail.progress import progress_bar
@@ -46,19 +46,20 @@ def evaluate_methods(methods: dict[str, nn.Module], scorer: Scorer, attacks, see
     """
     start = time.perf_counter()
     plant = scorer.plant
+    attacks, skipped = runnable(attacks, plant)
+    low, high = plant.observation_box()
     labels = ["clean"] + [label for label, _, _ in attack_settings(attacks)]
     results = {}
     for name, controller in progress_bar(methods.items(), desc="evaluate", show=progress):
         entry = dict(zip(labels, scorer.blocks(EverySetting(controller, attacks, plant, seed), len(labels)),
                          strict=True))
-        entry["lipschitz"] = lipschitz_entry(controller, plant.init_low, plant.init_high,
-                                             plant.u_high.abs().max().item())
+        entry["lipschitz"] = lipschitz_entry(controller, low, high, plant.u_high.abs().max().item())
         results[name] = entry
         if logger is not None:
             for label in labels:
                 for metric in ("safe_rate", "energy"):
                     logger.log_scalar(f"evaluate/{name}/{label}/{metric}", entry[label][metric], step=0)
-    return {"attacks": labels[1:], "methods": results, "wall_time_s": time.perf_counter() - start,
+    return {"attacks": labels[1:], **({"attacks_skipped": skipped} if skipped else {}), "methods": results, "wall_time_s": time.perf_counter() - start,
             "machine": machine()}
 
 

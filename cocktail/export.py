@@ -85,7 +85,7 @@ def export_controller(method: str, controller: nn.Module, cfg: DictConfig, plant
         return None
     clipped = Clipped(controller, plant.u_low, plant.u_high).eval()
     out = run_dir / "controllers"
-    export_onnx(clipped, plant.state_dim, out / f"{method}.onnx")
+    export_onnx(clipped, plant.obs_dim, out / f"{method}.onnx")
     # a single network (a student, a neural or linear expert) also carries its layers, so that it can be verified from
     # this file, and goes to POLAR / ReachNN's format (the clip to U is the verifier's, as in POLAR); a mixture has none
     network = {}

@@ -79,10 +79,11 @@ _reported_missing: set[Path] = set()  # once per run, not once per stage
 
 def skipped_on_purpose(run_dir: Path, name: str) -> bool:
     """Whether the stage that makes the method (its artefact's directory) finished by skipping it (A_S with one
-    expert): nothing is missing then."""
+    expert; A_W∇, refine and direct on a plant without gradients): nothing is missing then."""
     done = run_dir / "stages" / f"{Path(METHODS[name].extra['path']).parts[0]}.json"
     try:
-        return done.is_file() and "skipped" in load_json(done)
+        record = load_json(done) if done.is_file() else {}
+        return "skipped" in record or "skipped" in record.get(name, {})
     except ArtefactError:
         return False
 

@@ -117,10 +117,10 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
     tag = "mix" if mode == "weights" else "switch"
     held = HeldLog(logger)  # logged once the checkpoint covers it
     env = TransformedEnv(plant, MixingTransform(experts, plant.u_low, plant.u_high, mode, train.bound))
-    weights_net = make_weights_net(plant.state_dim, len(experts), mode, train, init_weights)
+    weights_net = make_weights_net(plant.obs_dim, len(experts), mode, train, init_weights)
     actor = make_actor(weights_net, env, mode, train)
     critic = ValueOperator(
-        MLP(in_features=plant.state_dim, out_features=1, num_cells=list(train.hidden),
+        MLP(in_features=plant.obs_dim, out_features=1, num_cells=list(train.hidden),
             activation_class=ACTIVATIONS[train.activation]),
         in_keys=[KEYS.observation],
     )
@@ -164,7 +164,7 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
                     held.log_scalar(f"{tag}/validation/{k}", v, step=frames)
             if hasattr(select, "states"):  # the deterministic weights, as distillation and evaluation see them
                 with torch.no_grad():
-                    mean = controller.weights(select.states).mean(0)
+                    mean = controller.weights(select.plant.observe(select.states)).mean(0)
                 for name, w in zip(experts, mean.tolist(), strict=True):
                     held.log_scalar(f"{tag}/validation/weight/{name}", w, step=frames)
         if selection.offer(f"frames {frames}", metrics, {k: v.clone() for k, v in weights_net.state_dict().items()}):
@@ -230,6 +230,6 @@ def load_policy(path: Path, experts: nn.ModuleDict, plant: ControlSystem) -> Mix
     if ckpt["experts"] != list(experts):
         raise ValueError(f"{path} was trained with experts {ckpt['experts']}, but the run selects {list(experts)}")
     train = OmegaConf.create(ckpt["train"])
-    net = make_weights_net(plant.state_dim, len(experts), ckpt["mode"], train)
+    net = make_weights_net(plant.obs_dim, len(experts), ckpt["mode"], train)
     net.load_state_dict(ckpt["state_dict"])
     return MixedController(net, experts, ckpt["mode"], train.bound, plant.u_low, plant.u_high).eval()

@@ -27,7 +27,7 @@ def linear_start(plant: ControlSystem) -> MLPController:
     hidden layer, ``u = W s + b`` with ``W = -K``, ``b = 0``. A linear start must stabilise the loop: A_W's own
     linearisation need not (cartpole's has an eigenvalue of 1.0036, a cart that drifts, and no return box)."""
     gain = lqr_controller(plant, [], []).gain
-    net = MLPController(MLPSpec(plant.state_dim, plant.control_dim, []))
+    net = MLPController(MLPSpec(plant.obs_dim, plant.control_dim, []))
     with torch.no_grad():
         net.net[0].weight.copy_(-gain)
         net.net[0].bias.zero_()

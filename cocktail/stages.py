@@ -120,7 +120,7 @@ def _mixing(ctx: Context, mode: str, init_weights: list[float] | None = None) ->
 def _single_expert(ctx: Context, i: int) -> MixedController:
     """Expert i alone as a mixing policy (one-hot weights): a special case of A_W."""
     train, plant = ctx.cfg.mix, ctx.plant()
-    net = single_expert_policy(i, plant.state_dim, len(ctx.experts), train)
+    net = single_expert_policy(i, plant.obs_dim, len(ctx.experts), train)
     return MixedController(net, ctx.experts, "weights", train.bound, plant.u_low, plant.u_high).eval()
 
 
@@ -161,7 +161,8 @@ def stage_mix(ctx: Context) -> dict:
     log.info("mix: the teacher of the distillation is %s", teacher)
     save_json({"method": "A_W", "experts": list(ctx.experts), "selected": winner, "candidates": candidates,
                "teacher": teacher, "gradient": gradient, **stats, "machine": machine()}, out / "card.json")
-    return {**candidates[winner], "selected": winner, "teacher": teacher, "wall_time_s": stats["wall_time_s"]}
+    return {**candidates[winner], "selected": winner, "teacher": teacher, "wall_time_s": stats["wall_time_s"],
+            **({"A_W_grad": {"skipped": gradient["skipped"]}} if "skipped" in gradient else {})}
 
 
 def _gradient_mixture(ctx: Context, policy: MixedController, start: str) -> dict:
@@ -192,7 +193,7 @@ def _weight_figure(ctx: Context, a_w: MixedController, winner: str) -> None:
     plant, names = ctx.plant(), list(ctx.cfg.system.state_names)
     grid, extent = slice_grid(plant.init_low, plant.init_high)
     with torch.no_grad():
-        w = a_w.weights(grid.reshape(-1, plant.state_dim)).reshape(*grid.shape[:2], -1)
+        w = a_w.weights(plant.observe(grid.reshape(-1, plant.state_dim))).reshape(*grid.shape[:2], -1)
     bound = ctx.cfg.mix.bound
     fig = maps({f"weight of {e}": w[..., i] for i, e in enumerate(ctx.experts)}, extent, names,
                f"{ctx.cfg.system.name}: A_W weights over X0 (selected: {winner})", vmin=-bound, vmax=bound)
@@ -254,14 +255,15 @@ def stage_distill(ctx: Context) -> dict:
     return results
 
 
-def _differentiable_plant(ctx: Context, stage: str) -> ControlSystem | None:
+def _differentiable_plant(ctx: Context, stage: str) -> tuple[ControlSystem | None, str]:
+    """The plant, or None and why no gradient flows through it (the stage's skip reason)."""
     plant = ctx.plant()
     try:
         check_differentiable(plant)
     except NotDifferentiable as e:
         log.warning("%s: skipped, %s", stage, e)
-        return None
-    return plant
+        return None, str(e)
+    return plant, ""
 
 
 def stage_refine(ctx: Context) -> dict:
@@ -274,9 +276,9 @@ def stage_refine(ctx: Context) -> dict:
         return {"skipped": "refine.enabled=false"}
     if ctx.resume and (out / "card.json").is_file():
         return load_json(out / "card.json")["summary"]
-    plant = _differentiable_plant(ctx, "refine")
+    plant, why = _differentiable_plant(ctx, "refine")
     if plant is None:
-        return {"skipped": "the plant is not differentiable"}
+        return {"skipped": why}
     distilled_path = ctx.run_dir / METHODS["kappa_star"].extra["path"]
     starts = {"network": MLPController.load(distilled_path)}
     teacher = load_policy(teacher_path(ctx.run_dir), ctx.experts, plant)
@@ -326,11 +328,11 @@ def stage_direct(ctx: Context) -> dict:
     d, out = ctx.cfg.direct, ctx.run_dir / "direct"
     if not d.enabled:
         return {"skipped": "direct.enabled=false"}
-    plant = _differentiable_plant(ctx, "direct")
+    plant, why = _differentiable_plant(ctx, "direct")
     if plant is None:
-        return {"skipped": "the plant is not differentiable"}
+        return {"skipped": why}
     with seeded(d.seed):
-        student = MLPController(MLPSpec(plant.state_dim, plant.control_dim, list(d.hidden), d.activation))
+        student = MLPController(MLPSpec(plant.obs_dim, plant.control_dim, list(d.hidden), d.activation))
     trained, card = train_closed_loop(student, plant, d, ctx.validation, "direct",
                                       attack_box=d.attack_frac * plant.attack_scale, logger=ctx.logger,
                                       checkpoint=out / "checkpoint.pt", resume=ctx.resume)

@@ -13,8 +13,10 @@ from cocktail.systems import make_plant
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"
-# every plant shipped in conf/system/
-SYSTEMS = sorted(p.stem for p in (CONF / "system").glob("*.yaml"))
+# every torch plant shipped in conf/system/ (differentiable, verifiable), and every Gymnasium one (tests/test_gym.py)
+_PLANTS = {p.stem: "\ngym:" in "\n" + p.read_text() for p in (CONF / "system").glob("*.yaml")}
+SYSTEMS = sorted(name for name, gym in _PLANTS.items() if not gym)
+GYM_SYSTEMS = sorted(name for name, gym in _PLANTS.items() if gym)
 
 register()
 

@@ -60,7 +60,7 @@ def test_a_plant_without_gradients_skips_the_closed_loop_stages(tmp_path):
     with pytest.raises(NotDifferentiable, match="oscillator"):
         check_differentiable(make_plant(cfg.system))
     out = stage_direct(Context(cfg, tmp_path))
-    assert "not differentiable" in out["skipped"] and not (tmp_path / "direct").exists()
+    assert "cannot be differentiated" in out["skipped"] and not (tmp_path / "direct").exists()
 
 
 @pytest.mark.parametrize("override, key", [("distill.dagger_rounds=-1", "distill.dagger_rounds"),

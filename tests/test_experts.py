@@ -6,8 +6,9 @@ import torch
 from conftest import SYSTEMS, eval_scorer, make_cfg
 
 from cocktail.config import ZOO, ConfigError
-from cocktail.experts import OnnxController, PolynomialController, build_expert, lqr_gain
+from cocktail.experts import PolynomialController, build_expert, lqr_gain
 from cocktail.experts.ddpg import expert_reward, train_ddpg
+from cocktail.experts.imported import onnx_expert
 from cocktail.export import export_onnx
 from cocktail.io import ArtefactError
 from cocktail.nets import MLPController, MLPSpec
@@ -58,7 +59,7 @@ def test_onnx_expert_matches_torch(system, tmp_path):
     net, _ = random_mlp(plant, tmp_path)
     path = export_onnx(net, plant.state_dim, tmp_path / "net.onnx")
     expert = build_expert("o", make_cfg(f"system={system}", "expert=[onnx]", f"expert.onnx.path={path}").expert.onnx, plant)
-    check_expert(expert, plant, False)
+    check_expert(expert, plant, True)  # a feed-forward graph converts to torch
     s = torch.randn(9, plant.state_dim)
     torch.testing.assert_close(expert(s), net(s).detach(), atol=1e-5, rtol=0)
 
@@ -116,7 +117,7 @@ def test_missing_and_corrupt_checkpoints_name_the_file(tmp_path):
     bad_onnx = tmp_path / "bad.onnx"
     bad_onnx.write_bytes(b"not an onnx file")
     with pytest.raises(ArtefactError, match="bad.onnx"):
-        OnnxController(bad_onnx)
+        onnx_expert(bad_onnx)
 
 
 def test_wrong_output_shape_is_refused(tmp_path):

@@ -1,7 +1,9 @@
-"""Experts: modules mapping states ``[B, n]`` to controls ``[B, m]`` (physical units, before clipping).
+"""Experts: modules mapping observations ``[B, k]`` (the state, unless a Gymnasium plant maps it) to controls
+``[B, m]`` (physical units, before clipping).
 
 Every expert is an ``nn.Module`` with a boolean ``differentiable`` attribute: attacks differentiate through the
-ones that are (all but ONNX, which runs in onnxruntime).
+ones that are (all but an ONNX graph that is not a feed-forward network, which runs in onnxruntime). Experts trained
+elsewhere (ONNX, Stable-Baselines3, TorchRL) are read by :mod:`cocktail.experts.imported`.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from omegaconf import DictConfig
 from torch import nn
 
 from cocktail.config import ZOO, ConfigError, require
+from cocktail.experts.imported import OnnxNetwork, OnnxRuntimeController, onnx_expert, sb3_expert, torchrl_expert
 from cocktail.io import ArtefactError
 from cocktail.nets import MLPController, linear_layer
 from cocktail.registry import Registry
@@ -38,20 +41,23 @@ class PolynomialController(nn.Module):
 
 
 class LinearController(nn.Module):
-    """``u = -K s``."""
+    """``u = -K (s - centre)``: ``centre`` is 0, or, where a Gymnasium plant observes ``h(s)``, ``h(0)``."""
 
     differentiable = True
 
-    def __init__(self, gain: torch.Tensor):
+    def __init__(self, gain: torch.Tensor, centre: torch.Tensor | None = None):
         super().__init__()
         self.register_buffer("gain", gain.to(torch.float32))
+        self.register_buffer("centre", torch.zeros(gain.shape[1]) if centre is None else centre.to(torch.float32))
+        self.register_buffer("offset", self.gain @ self.centre)  # a constant of the export, not a MatMul in it
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        return -state @ self.gain.T
+        return nn.functional.linear(state, -self.gain, self.offset)  # exports as one Gemm
 
     def layers(self) -> list[nn.Module]:
-        """One float64 Linear layer, ``-K``: the verifiers bound it like a network."""
-        return [linear_layer(-self.gain.double(), torch.zeros(self.gain.shape[0]))]
+        """One float64 Linear layer, ``-K`` with bias ``K centre``: the verifiers bound it like a network."""
+        K = self.gain.double()
+        return [linear_layer(-K, K @ self.centre.double())]
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -69,32 +75,13 @@ def lqr_controller(plant: ControlSystem, q, r) -> LinearController:
                                 f"u 0) has non-finite entries at {bad}: LQR needs a plant differentiable there")
     Q = np.diag(q) if len(q) else np.eye(plant.state_dim)
     R = np.diag(r) if len(r) else np.eye(plant.control_dim)
-    K = lqr_gain(A.double().numpy(), B.double().numpy(), Q, R)
-    return LinearController(torch.from_numpy(K))
-
-
-class OnnxController(nn.Module):
-    """Any ONNX file with input state ``[B, n]`` and output u ``[B, 1]``; runs in onnxruntime (no gradients)."""
-
-    differentiable = False
-
-    def __init__(self, path: str | Path):
-        super().__init__()
-        import onnxruntime
-
-        path = Path(path)
-        if not path.is_file():
-            raise ArtefactError(f"ONNX file not found: {path}")
-        try:
-            self.session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        except Exception as e:
-            raise ArtefactError(f"ONNX file {path} cannot be loaded: {e}") from e
-        self.input_name = self.session.get_inputs()[0].name
-        self.path = path
-
-    def forward(self, state: torch.Tensor) -> torch.Tensor:
-        (out,) = self.session.run(None, {self.input_name: state.detach().cpu().numpy().astype(np.float32)})
-        return torch.from_numpy(out).to(state.dtype).reshape(state.shape[0], -1)
+    K = torch.from_numpy(lqr_gain(A.double().numpy(), B.double().numpy(), Q, R))
+    if not plant.maps_observation:
+        return LinearController(K)
+    # controllers read o = h(s): the state gain through the pseudo-inverse of h's Jacobian at the origin, about h(0)
+    zero = torch.zeros(plant.state_dim, dtype=torch.float64)
+    C = torch.autograd.functional.jacobian(lambda s: plant.observe(s[None])[0], zero)
+    return LinearController(K @ torch.linalg.pinv(C), plant.observe(zero[None])[0])
 
 
 # kind -> builder(name, cfg, plant, run_dir) -> the expert module; extra["check"](cfg, key, system) refuses impossible
@@ -138,8 +125,13 @@ def _check_lqr(cfg: DictConfig, key: str, system) -> None:
 
 EXPERTS.register("mlp", lambda name, cfg, plant, run_dir: MLPController.load(_checkpoint(name, cfg, plant, run_dir)),
                  doc="a feed-forward network checkpoint (the zoo's DDPG actors)", check=_check_path)
-EXPERTS.register("onnx", lambda name, cfg, plant, run_dir: OnnxController(_checkpoint(name, cfg, plant, run_dir)),
-                 doc="any ONNX file, run in onnxruntime", check=_check_path)
+EXPERTS.register("onnx", lambda name, cfg, plant, run_dir: onnx_expert(_checkpoint(name, cfg, plant, run_dir)),
+                 doc="an ONNX file: a torch module if feed-forward, else run in onnxruntime", check=_check_path)
+EXPERTS.register("sb3", lambda name, cfg, plant, run_dir: sb3_expert(_checkpoint(name, cfg, plant, run_dir),
+                                                                      plant.obs_dim, plant.control_dim),
+                 doc="a Stable-Baselines3 .zip (any algorithm): its deterministic action", check=_check_path)
+EXPERTS.register("torchrl", lambda name, cfg, plant, run_dir: torchrl_expert(_checkpoint(name, cfg, plant, run_dir)),
+                 doc="a TorchRL actor saved with torch.save(actor, path)", check=_check_path)
 EXPERTS.register("polynomial", lambda name, cfg, plant, run_dir: PolynomialController(
     list(cfg.coefficients), [list(p) for p in cfg.powers], cfg.scale), doc="u = scale * sum_k c_k prod_j s_j^p_kj",
     check=_check_polynomial)
@@ -155,19 +147,23 @@ def build_expert(name: str, cfg: DictConfig, plant: ControlSystem, run_dir: Path
 
 
 def _check_shapes(name: str, expert: nn.Module, plant: ControlSystem) -> None:
+    k = plant.obs_dim
     expects = expert.spec.in_features if isinstance(expert, MLPController) else None
-    if isinstance(expert, OnnxController):
+    if isinstance(expert, OnnxRuntimeController):
         dims = expert.session.get_inputs()[0].shape
         expects = dims[-1] if isinstance(dims[-1], int) else None
-    if expects is not None and expects != plant.state_dim:
-        raise ArtefactError(f"expert {name!r} expects {expects} inputs, but plant {plant.cfg.name} has "
-                            f"{plant.state_dim} states")
-    probe = torch.zeros(2, plant.state_dim)
+    elif isinstance(expert, OnnxNetwork):
+        expects = next(x for x in expert.layers() if isinstance(x, nn.Linear)).in_features
+    seen = "observes" if k != plant.state_dim else "has"
+    if expects is not None and expects != k:
+        raise ArtefactError(f"expert {name!r} expects {expects} inputs, but plant {plant.cfg.name} {seen} {k} "
+                            f"{'values' if k != plant.state_dim else 'states'}")
+    probe = torch.zeros(2, k)
     with torch.no_grad():
         out = expert(probe)
     if out.shape != (2, plant.control_dim):
         raise ArtefactError(
-            f"expert {name!r} maps states [B, {plant.state_dim}] to {tuple(out.shape[1:])}, "
+            f"expert {name!r} maps inputs [B, {k}] to {tuple(out.shape[1:])}, "
             f"but {plant.cfg.name} needs controls [B, {plant.control_dim}]"
         )
 

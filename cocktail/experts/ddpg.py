@@ -74,7 +74,7 @@ def train_ddpg(
 
 def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
     held = HeldLog(logger)  # logged once the checkpoint covers it
-    n, m = plant.state_dim, plant.control_dim
+    n, m = plant.obs_dim, plant.control_dim
     actor_net = MLPController(
         MLPSpec(n, m, list(train.hidden), train.activation, output="tanh", out_scale=plant.u_high.tolist())
     )

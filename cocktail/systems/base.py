@@ -20,8 +20,10 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from cocktail.affine import NotEnclosable
 from cocktail.config import ConfigError, RewardConfig, SystemConfig, require, require_box
 from cocktail.keys import KEYS
+from cocktail.systems.gym import check_gym_plant, gym_step
 from cocktail.systems.ode import flow_enclosure, rk4_step
 
 # A state beyond this magnitude is treated as a numerical blow-up (unsafe).
@@ -48,9 +50,12 @@ def validate_system(system: SystemConfig | DictConfig) -> None:
     n = len(system.state_names)
     require(n > 0, "system.state_names", "a plant needs at least one state")
     # getattr: a plain dict config (no schema) may leave the optional keys out
-    ode, substeps = getattr(system, "ode", None), getattr(system, "substeps", SystemConfig.substeps)
-    require((getattr(system, "dynamics", None) is None) != (ode is None), "system.dynamics",
-            "give exactly one of system.dynamics (a discrete step) and system.ode (a continuous-time right-hand side)")
+    substeps = getattr(system, "substeps", SystemConfig.substeps)
+    kinds = [k for k in ("dynamics", "ode", "gym") if getattr(system, k, None) is not None]
+    require(len(kinds) == 1, "system.dynamics", "give exactly one of system.dynamics (a discrete step), system.ode "
+            f"(a continuous-time right-hand side) and system.gym (a Gymnasium env); got {kinds or 'none'}")
+    require(getattr(system, "observation", None) is None or kinds == ["gym"], "system.observation",
+            "only a Gymnasium plant (system.gym) observes other than its state; a torch plant's controllers read it")
     require(substeps > 0, "system.substeps", f"must be > 0, got {substeps}")
     require(system.tau > 0, "system.tau", f"must be > 0, got {system.tau}")
     require(system.horizon > 0, "system.horizon", f"must be > 0, got {system.horizon}")
@@ -77,7 +82,10 @@ def validate_system(system: SystemConfig | DictConfig) -> None:
         )
     require(len(system.disturbance) == n, "system.disturbance", f"expected {n} values")
     require(all(d >= 0 for d in system.disturbance), "system.disturbance", "half-widths must be >= 0")
-    if system.attack_scale is not None:
+    if getattr(system, "observation", None) is not None:  # attacks perturb observations, not states
+        require(system.attack_scale is not None, "system.attack_scale",
+                "must be given (one value per observed value) when system.observation maps states to observations")
+    elif system.attack_scale is not None:
         require(len(system.attack_scale) == n, "system.attack_scale", f"expected {n} values")
         require(
             all(math.isfinite(a) and a >= 0 for a in system.attack_scale),
@@ -92,10 +100,24 @@ def validate_system(system: SystemConfig | DictConfig) -> None:
         )
 
 
+def _observation_map(system) -> Callable[[torch.Tensor], torch.Tensor] | None:
+    path = getattr(system, "observation", None)
+    if path is None:
+        return None
+    try:
+        return get_method(path)
+    except Exception as e:  # Hydra wraps every import failure in its own error
+        cause = e.__cause__ or e
+        raise ConfigError(f"system.observation: cannot import {path!r}: {type(cause).__name__}: {cause}") from e
+
+
 def check_plant_function(system) -> None:
     """The plant's function imports, takes the documented arguments and returns a batch of states: a user plant's
     mistake is named in one line (the key, the function, what it did) before any stage runs (:func:`validate`)."""
     n, m = len(system.state_names), len(system.control.low)
+    if getattr(system, "gym", None) is not None:
+        check_gym_plant(system, _observation_map(system))
+        return
     key = "system.dynamics" if getattr(system, "dynamics", None) is not None else "system.ode"
     path = getattr(system, key.removeprefix("system."))
     hydra_log = logging.getLogger("hydra.utils")  # it would log the failure again, over several lines
@@ -177,16 +199,26 @@ class ControlSystem(EnvBase):
         self.reward_cfg = RewardConfig(**OmegaConf.to_container(reward)) if isinstance(reward, DictConfig) else (
             reward if reward is not None else RewardConfig())
         self.substeps = int(getattr(cfg, "substeps", SystemConfig.substeps))
+        # why no gradient flows and nothing is enclosed (a black box), or None for a torch plant
+        self.black_box: str | None = None
         if getattr(cfg, "ode", None) is not None:  # continuous time: RK4 simulates it, verification encloses the flow
             self.rhs: Callable[..., torch.Tensor] | None = get_method(cfg.ode)
             self.dynamics: Callable[..., torch.Tensor] = partial(rk4_step, self.rhs, substeps=self.substeps)
+        elif getattr(cfg, "gym", None) is not None:
+            self.rhs, self.dynamics = None, gym_step(cfg)
+            self.black_box = f"{cfg.name} is a Gymnasium env ({cfg.gym.id}): a black box, no gradients or enclosures"
         else:
             self.rhs, self.dynamics = None, get_method(cfg.dynamics)
+        observe = _observation_map(cfg)
+        self.maps_observation = observe is not None  # controllers read observe(state), not the state
+        self.observe: Callable[[torch.Tensor], torch.Tensor] = observe if observe is not None else _same
         self.params = {k: float(v) for k, v in cfg.params.items()}
         self.tau = float(cfg.tau)
         self.horizon = int(cfg.horizon)
         self.state_dim = len(cfg.state_names)
         self.control_dim = len(cfg.control.low)
+        # what controllers read: the state, or a Gymnasium plant's observation of it (system.observation)
+        self.obs_dim = int(self.observe(torch.zeros(1, self.state_dim)).shape[-1])
         for name, values in [
             ("safe_low", cfg.safe.low),
             ("safe_high", cfg.safe.high),
@@ -215,7 +247,7 @@ class ControlSystem(EnvBase):
         B, n, m = *self.batch_size, self.state_dim, self.control_dim
         u_spec = Bounded(low=self.u_low.expand(B, m), high=self.u_high.expand(B, m), shape=(B, m))
         self.observation_spec = Composite(
-            observation=Unbounded((B, n)),
+            observation=Unbounded((B, self.obs_dim)),
             state=Unbounded((B, n)),
             u=u_spec.clone(),
             safe=Categorical(2, shape=(B, 1), dtype=torch.bool),
@@ -241,6 +273,14 @@ class ControlSystem(EnvBase):
         inside = (state >= self.safe_low) & (state <= self.safe_high)
         return inside.all(-1, keepdim=True)
 
+    def observation_box(self, samples: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
+        """The box of what controllers read from X0: X0 itself, or the hull of the observations of seeded samples of
+        X0 where ``system.observation`` maps states (what the sampled Lipschitz bound samples)."""
+        if not self.maps_observation:
+            return self.init_low, self.init_high
+        obs = self.observe(sample_box(self.init_low, self.init_high, samples, torch.Generator().manual_seed(0)))
+        return obs.min(0).values, obs.max(0).values
+
     def clip_control(self, u: torch.Tensor) -> torch.Tensor:
         return clip_box(u, self.u_low, self.u_high)
 
@@ -257,6 +297,8 @@ class ControlSystem(EnvBase):
     def enclose_step(self, Z, u):
         """An affine form containing every disturbance-free successor of the states of ``Z`` under the controls of
         ``u`` (:mod:`cocktail.affine`): the dynamics on affine forms, or, for an ODE, its flow enclosure."""
+        if self.black_box is not None:
+            raise NotEnclosable(f"{self.black_box}: it cannot be evaluated on affine forms")
         if self.rhs is None:
             return self.dynamics(Z, u, self.tau, **self.params)
         return flow_enclosure(self.rhs, Z, u, self.tau, self.substeps, **self.params)
@@ -265,7 +307,14 @@ class ControlSystem(EnvBase):
         """Jacobians ``(A, B)`` of the disturbance-free step at ``(state, u)`` (default: the origin)."""
         state = torch.zeros(self.state_dim) if state is None else state
         u = torch.zeros(self.control_dim) if u is None else u
-        return torch.autograd.functional.jacobian(lambda s, a: self.next_state(s, a), (state, u))
+        if self.black_box is None:
+            return torch.autograd.functional.jacobian(lambda s, a: self.next_state(s, a), (state, u))
+        # a black box: central differences in float64, all 2 (n + m) perturbed points in one batched step
+        x, h = torch.cat([state, u]).double(), 1e-6
+        points = torch.cat([x + h * torch.eye(len(x)), x - h * torch.eye(len(x))])
+        nxt = self.next_state(points[:, :self.state_dim], points[:, self.state_dim:])
+        J = ((nxt[:len(x)] - nxt[len(x):]) / (2 * h)).T.float()
+        return J[:, :self.state_dim], J[:, self.state_dim:]
 
     def reward_fn(self, next_state: torch.Tensor, u: torch.Tensor, safe: torch.Tensor) -> torch.Tensor:
         r = self.reward_cfg
@@ -294,7 +343,7 @@ class ControlSystem(EnvBase):
         return TensorDict(
             {
                 KEYS.state: nxt,
-                KEYS.observation: nxt,  # the true state; attacks perturb a copy (never in place)
+                KEYS.observation: self.observe(nxt),  # attacks perturb a copy (never in place)
                 KEYS.u: u,
                 KEYS.safe: safe,
                 KEYS.step_count: step_count,
@@ -318,7 +367,7 @@ class ControlSystem(EnvBase):
         return TensorDict(
             {
                 KEYS.state: state,
-                KEYS.observation: state.clone(),
+                KEYS.observation: self.observe(state.clone()),
                 KEYS.u: torch.zeros((*self.batch_size, self.control_dim)),
                 KEYS.safe: self.in_safe_set(state),
                 KEYS.step_count: torch.zeros((*self.batch_size, 1), dtype=torch.int64),
@@ -332,6 +381,10 @@ class ControlSystem(EnvBase):
             self.rng.seed()
         else:
             self.rng.manual_seed(int(seed))
+
+
+def _same(state: torch.Tensor) -> torch.Tensor:
+    return state
 
 
 def make_plant(system: SystemConfig, reward: RewardConfig | None = None, batch_size: int = 1,

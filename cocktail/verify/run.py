@@ -20,7 +20,7 @@ from cocktail.io import ArtefactError, load_json, save_bytes, save_json, save_to
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
 from cocktail.machine import machine
-from cocktail.methods import artefact
+from cocktail.methods import artefact, skipped_on_purpose
 from cocktail.metrics import evaluation_states
 from cocktail.plots import grid_image, partition, png_bytes, reach_sets
 from cocktail.registry import Registry
@@ -57,7 +57,7 @@ class Job:
 VERIFIERS = Registry("verifier")
 
 
-@VERIFIERS.register("lipschitz", label="Lipschitz bounds")
+@VERIFIERS.register("lipschitz", label="Lipschitz bounds", input_box=True)
 def verify_lipschitz(layers, plant, v: DictConfig, job: Job) -> dict:
     """Spectral product, certified local bound and sampled lower bound over X0."""
     start = time.perf_counter()
@@ -70,7 +70,7 @@ def verify_lipschitz(layers, plant, v: DictConfig, job: Job) -> dict:
     }
 
 
-@VERIFIERS.register("bernstein", label="Bernstein approximation")
+@VERIFIERS.register("bernstein", label="Bernstein approximation", input_box=True)
 def verify_bernstein(layers, plant, v: DictConfig, job: Job) -> dict:
     """ReachNN's Bernstein polynomial approximation with a sound error bound."""
     b = v.bernstein
@@ -83,7 +83,7 @@ def verify_bernstein(layers, plant, v: DictConfig, job: Job) -> dict:
             "target": r.target, "reached_target": r.reached_target, "time_s": r.time_s}
 
 
-@VERIFIERS.register("reach", label="reachable sets")
+@VERIFIERS.register("reach", label="reachable sets", closed_loop=True)
 def verify_reach(layers, plant, v: DictConfig, job: Job) -> dict:
     """Zonotope reachability of the closed loop from an initial box, with splitting."""
     names = list(plant.cfg.state_names)
@@ -111,7 +111,7 @@ def verify_reach(layers, plant, v: DictConfig, job: Job) -> dict:
     return out
 
 
-@VERIFIERS.register("invariant", label="invariant sets")
+@VERIFIERS.register("invariant", label="invariant sets", closed_loop=True)
 def verify_invariant(layers, plant, v: DictConfig, job: Job) -> dict:
     """A grid union of cells of X that the closed loop maps into itself."""
     names = list(plant.cfg.state_names)
@@ -129,7 +129,7 @@ def verify_invariant(layers, plant, v: DictConfig, job: Job) -> dict:
             "iterations": r.iterations, "time_s": r.time_s, "certified": r.area_fraction > 0}
 
 
-@VERIFIERS.register("certified", label="certified safe rate")
+@VERIFIERS.register("certified", label="certified safe rate", closed_loop=True)
 def verify_certified(layers, plant, v: DictConfig, job: Job) -> dict:
     """The fraction of X0 proved safe for the whole horizon: cells of X0 by reachability with splitting, absorbed
     once inside the certified invariant set (where X is bounded) or a return box, unproved cells searched for a
@@ -181,6 +181,17 @@ def certified_rate(layers, plant, v: DictConfig, job: Job, attack: torch.Tensor 
             "partition_file": str(partition_file), "time_s": elapsed}, r
 
 
+def not_applicable(kind: str, plant: ControlSystem) -> str | None:
+    """Why verifier ``kind`` cannot run on this plant at all (None if it can): a closed-loop verifier needs the
+    plant's dynamics in torch, and a bound over X0 needs controllers that read X0's states."""
+    extra = VERIFIERS[kind].extra
+    if extra.get("closed_loop") and plant.black_box is not None:
+        return plant.black_box
+    if extra.get("input_box") and plant.maps_observation:
+        return f"{plant.cfg.name}'s controllers read observations (system.observation), not the states of X0"
+    return None
+
+
 def verify_layers(layers: list[nn.Module], plant: ControlSystem, v: DictConfig, job: Job) -> dict:
     """Run every verifier in ``v.kinds`` (``cfg.verifier``; in registry order) on one network.
 
@@ -190,6 +201,10 @@ def verify_layers(layers: list[nn.Module], plant: ControlSystem, v: DictConfig, 
     out = {}
     for kind in VERIFIERS:
         if kind not in v.kinds:
+            continue
+        reason = not_applicable(kind, plant)
+        if reason is not None:
+            out[kind] = {"not_verifiable": reason}
             continue
         try:
             out[kind] = VERIFIERS[kind].entry(layers, plant, v, job)
@@ -214,7 +229,8 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
                                 f"(looked for {', '.join(str(p) for p in targets.values())}); give a run dir with "
                                 "hydra.run.dir=... or a file with verifier.path=...")
         for m, path in missing.items():
-            log.info("verify: %s not found (%s); skipped", m, path)
+            if not skipped_on_purpose(run_dir, m):
+                log.info("verify: %s not found (%s); skipped", m, path)
             del targets[m]
     names = list(targets)
     # a second process pays where certification takes longer than starting one (about 5 s): a grid of 64 cells or more
