@@ -1,10 +1,15 @@
 """Independent re-simulation of a run's exported controllers on fresh initial states.
 
     python benchmarks/resimulate.py RUN_DIR [RUN_DIR ...] [--states 5000] [--seed 777]
+    python benchmarks/resimulate.py RUN_DIR --states 0     # Gymnasium plants: the run's own evaluation states
 
 Reads ``controllers/*.onnx`` (run in onnxruntime, not the torch modules) and the run's ``.hydra/config.yaml``, and
 closes the loop with a plain torch loop over the plant's dynamics function (not the TorchRL env): a check, by
-another path, that the numbers in results.json survive on states no stage has seen. Writes
+another path, that the numbers in results.json survive on states no stage has seen. A Gymnasium plant is
+re-simulated in the env itself: TorchRL's ``GymWrapper`` around a ``gymnasium.vector.SyncVectorEnv`` (no
+autoreset), each sub-env put in its initial state through its own API (MuJoCo ``set_state``, classic ``state``, or
+the env's ``set_state_vector``), its own observations fed to the controller, and X checked on the states read back
+(none of Cocktail's plant code is used). Writes
 ``RUN_DIR/resimulation.json`` and prints S_r / e per controller; with several run dirs, the mean ± std over them.
 """
 
@@ -22,9 +27,77 @@ from hydra.utils import get_method
 from omegaconf import OmegaConf
 
 
+def _set(env, s: np.ndarray) -> None:
+    if hasattr(env, "set_state_vector"):
+        env.set_state_vector(s)
+    elif hasattr(env, "set_state") and hasattr(env, "model"):  # MuJoCo
+        env.set_state(s[:env.model.nq], s[env.model.nq:])
+    else:
+        env.state = np.array(s, dtype=np.float64)
+
+
+def _get(env) -> np.ndarray:
+    if hasattr(env, "state_vector"):  # the user hook, and MujocoEnv's own (qpos, qvel)
+        return np.asarray(env.state_vector(), dtype=np.float64)
+    return np.asarray(env.state, dtype=np.float64)
+
+
+def _endless(make):
+    """The env without its own termination (X decides safety, as in Cocktail), so a vector env steps it on."""
+    import gymnasium
+
+    class Endless(gymnasium.Wrapper):
+        def step(self, action):
+            obs, reward, _, truncated, info = self.env.step(action)
+            return obs, reward, False, truncated, info
+
+    return lambda: Endless(make())
+
+
+def gym_loop(system, session, s0: torch.Tensor, chunk: int = 1000) -> tuple[torch.Tensor, torch.Tensor]:
+    """Safe flags and energies of ``session`` from ``s0`` in the Gymnasium env itself, through TorchRL's wrapper."""
+    import gymnasium
+    from gymnasium.vector import AutoresetMode
+    from torchrl.envs import GymWrapper
+
+    gym = system.gym
+    if ":" in gym.id:
+        module, _, name = gym.id.partition(":")
+        cls = getattr(__import__(module, fromlist=[name]), name)
+        make = lambda: cls(**gym.get("kwargs", {}))  # noqa: E731
+    else:
+        make = lambda: gymnasium.make(gym.id, **gym.get("kwargs", {}))  # noqa: E731
+    lo, hi = np.asarray(system.safe.low), np.asarray(system.safe.high)
+    safe, energy = [], []
+    for part in s0.split(chunk):
+        vec = gymnasium.vector.SyncVectorEnv([_endless(make)] * len(part), autoreset_mode=AutoresetMode.DISABLED)
+        env = GymWrapper(vec)
+        td = env.reset()
+        subs = [e.unwrapped for e in vec.envs]
+        for sub, s in zip(subs, part.double().numpy(), strict=True):
+            _set(sub, s)
+        obs = np.stack([sub._get_obs() if hasattr(sub, "_get_obs") else _get(sub) for sub in subs])
+        alive, e = np.ones(len(part), dtype=bool), np.zeros(len(part))
+        for _ in range(system.horizon):
+            u = session.run(None, {"state": obs.astype(np.float32)})[0]
+            td["action"] = torch.from_numpy(u).to(env.action_spec.dtype)
+            td = env.step(td)
+            obs = td["next", "observation"].double().numpy()
+            e += alive * np.abs(u).sum(-1)
+            states = np.stack([_get(sub) for sub in subs])
+            alive &= ((states >= lo) & (states <= hi)).all(-1) & np.isfinite(states).all(-1)
+            td = td["next"].clone()
+        vec.close()
+        safe.append(torch.from_numpy(alive))
+        energy.append(torch.from_numpy(e))
+    return torch.cat(safe), torch.cat(energy).float()
+
+
 def resimulate(run_dir: Path, n: int, seed: int) -> dict:
     cfg = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
     system = cfg.system
+    if system.get("gym") is not None:
+        return resimulate_gym(cfg, run_dir, n, seed)
     dynamics = get_method(system.dynamics)
     params = {k: float(v) for k, v in system.params.items()}
     tensor = lambda v: torch.tensor(list(v), dtype=torch.float32)  # noqa: E731
@@ -47,6 +120,22 @@ def resimulate(run_dir: Path, n: int, seed: int) -> dict:
         out[path.stem] = {"safe_rate": alive.float().mean().item(), "energy": e,
                           "energy_normalised": e / system.energy_unit if system.get("energy_unit") else None}
     return {"system": system.name, "seed": int(cfg.seed), "states": n, "state_seed": seed, "controllers": out}
+
+
+def resimulate_gym(cfg, run_dir: Path, n: int, seed: int) -> dict:
+    system = cfg.system
+    lo, hi = (torch.tensor(list(v), dtype=torch.float64) for v in (system.init.low, system.init.high))
+    s0 = lo + (hi - lo) * torch.rand((n, len(lo)), generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    if n == 0:  # --states 0: the run's own evaluation states, to compare with results.json number for number
+        s0 = torch.load(run_dir / "evaluation_states.pt", weights_only=False)["states"].double()
+    out = {}
+    for path in sorted((run_dir / "controllers").glob("*.onnx")):
+        session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        alive, energy = gym_loop(system, session, s0)
+        e = energy[alive].mean().item() if alive.any() else float("nan")
+        out[path.stem] = {"safe_rate": alive.float().mean().item(), "energy": e, "energy_normalised": None}
+    return {"system": system.name, "seed": int(cfg.seed), "states": len(s0), "state_seed": seed if n else "evaluation",
+            "controllers": out, "simulator": "the Gymnasium env itself (TorchRL GymWrapper over a SyncVectorEnv)"}
 
 
 def main() -> None:

@@ -55,9 +55,7 @@ class GymConfig:
 
     id: str = MISSING  # a registered id ("InvertedPendulum-v5"), or "package.module:Class" of an env of your own
     kwargs: dict[str, Any] = field(default_factory=dict)  # passed to gymnasium.make / the class
-    # How the plant's state is read from and set on the env; None: detected. "hook": the env's own
-    # state_vector() / set_state_vector(s) methods; "mujoco": qpos and qvel (set_state); "classic": unwrapped.state
-    state: Optional[str] = None
+    state: Optional[str] = None  # how the state is read and set: hook, mujoco or classic (systems/gym.py); None: detected
 
 
 @dataclass
@@ -66,8 +64,7 @@ class SystemConfig:
     ``s' = flow of ds/dt = ode(s, u, **params) over tau + w`` (u held over the period; RK4 with ``substeps`` steps
     in simulation, a sound enclosure of the exact flow in verification: ``cocktail/systems/ode.py``).
 
-    ``w`` is uniform in ``[-disturbance, disturbance]`` (per state dimension),
-    sampled fresh at every step.
+    ``w`` is uniform in ``[-disturbance, disturbance]`` (per state dimension), sampled fresh at every step.
     """
 
     name: str = MISSING
@@ -381,6 +378,13 @@ class EvalConfig:
 
 
 @dataclass
+class ReportConfig:
+    """What the report's figures re-simulate."""
+
+    region_cells: int = 50  # Fig. 4: cells per side of the 2-D slice of X0 each method is simulated from
+
+
+@dataclass
 class ExpertsStageConfig:
     retrain: bool = False  # stage=all: train the neural experts instead of loading the zoo
     # stage=experts: also write the trained experts (checkpoint + card) here, e.g. cocktail/zoo/<system> of a source
@@ -398,6 +402,7 @@ class Config:
     attack: dict[str, AttackConfig] = field(default_factory=dict)
     verifier: VerifierConfig = field(default_factory=VerifierConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    report: ReportConfig = field(default_factory=ReportConfig)
     experts: ExpertsStageConfig = field(default_factory=ExpertsStageConfig)
     mix: PPOConfig = field(default_factory=PPOConfig)
     mix_gradient: MixGradientConfig = field(default_factory=MixGradientConfig)

@@ -60,7 +60,7 @@ OWNERS = {"expert": Stage.experts, "experts": Stage.experts, "eval.num_validatio
           "eval.validation_seed": Stage.experts, "switch": Stage.switch, "mix": Stage.mix, "mix_gradient": Stage.mix,
           "distill": Stage.distill,
           "refine": Stage.refine, "direct": Stage.direct, "eval": Stage.evaluate, "attack": Stage.evaluate,
-          "verifier": Stage.verify}
+          "verifier": Stage.verify, "report": Stage.report}
 ORDER = list(Stage)[1:]  # plant ... report
 
 

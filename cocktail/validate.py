@@ -34,6 +34,7 @@ def validate(cfg: DictConfig) -> None:
     check_plant_function(cfg.system)
     require(cfg.num_threads > 0, "num_threads", "must be > 0")
     require(cfg.eval.num_initial_states > 0, "eval.num_initial_states", "must be > 0")
+    require(cfg.report.region_cells >= 2, "report.region_cells", "must be >= 2 (cells per side of Fig. 4's grid)")
     require(cfg.eval.num_validation_states > 0, "eval.num_validation_states", "must be > 0")
     require(cfg.eval.validation_seed != cfg.eval.seed, "eval.validation_seed",
             "must differ from eval.seed (selection must not see the evaluation states)")

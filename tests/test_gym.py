@@ -194,3 +194,17 @@ def test_user_env_example_runs_the_whole_pipeline_with_its_own_sb3_expert(tmp_pa
     assert "Gymnasium env" in verified["certified"]["not_verifiable"] and "spectral_product" in verified["lipschitz"]
     assert (run / "controllers" / "A_W.onnx").is_file()  # a mixture of an SB3 actor and the LQR exports
     assert "not found" not in (run / "main.log").read_text()  # what is skipped is skipped on purpose
+    # the exported ONNX files, re-simulated in the env itself (TorchRL's GymWrapper, the env's own state API and
+    # observations, none of Cocktail's plant code) from the evaluation states, give results.json's numbers
+    resim = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "resimulate.py"), str(run), "--states", "0"],
+                           cwd=EXAMPLE, env=env, capture_output=True, text=True, timeout=300)
+    assert resim.returncode == 0, resim.stderr[-2000:]
+    again = json.loads((run / "resimulation.json").read_text())["controllers"]
+    assert set(again) == {m.replace("expert:", "expert_") for m in results["methods"]}
+    for method, entry in results["methods"].items():
+        redone = again[method.replace("expert:", "expert_")]
+        assert redone["safe_rate"] == pytest.approx(entry["clean"]["safe_rate"], abs=1e-6), method
+        if entry["clean"]["energy"] is None:  # no safe trajectory: no energy
+            assert redone["energy"] != redone["energy"], method
+        else:
+            assert redone["energy"] == pytest.approx(entry["clean"]["energy"], rel=1e-3), method

@@ -11,6 +11,10 @@ from pathlib import Path
 import pytest
 from conftest import ROOT, SYSTEMS
 
+# threed_release differs from threed by its step function alone (tests/test_systems.py checks it): three runs cover
+# every path of the pipeline on torch plants; tests/test_gym.py runs it on a Gymnasium one
+SMOKE_SYSTEMS = [s for s in SYSTEMS if s != "threed_release"]
+
 from cocktail.methods import METHODS as REGISTRY
 from cocktail.verify.lipschitz import ROUND_UP
 
@@ -36,7 +40,7 @@ def smoke_run(system: str, tmp_path_factory) -> Path:
 
 
 @pytest.mark.slow  # an end-to-end run: `pytest -m 'not slow'` leaves it out
-@pytest.mark.parametrize("system", SYSTEMS)
+@pytest.mark.parametrize("system", SMOKE_SYSTEMS)
 def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
     run_dir = smoke_run(system, tmp_path_factory)
     results = json.loads((run_dir / "results.json").read_text())

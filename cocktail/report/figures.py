@@ -70,7 +70,8 @@ def run_figures(cfg, methods: dict, states: torch.Tensor) -> dict:
                                                           int(cfg.seed), cfg.system.name)
     regions = [n for n in methods if n.startswith("expert:")][:2] + [n for n in ("A_S", "A_W", "kappa_star")
                                                                       if n in methods]
-    figures["safe_regions"] = figure_safe_regions(cfg.system, cfg.reward, methods, regions, names, int(cfg.seed))
+    figures["safe_regions"] = figure_safe_regions(cfg.system, cfg.reward, methods, regions, names, int(cfg.seed),
+                                                  cells=int(cfg.report.region_cells))
     for name in ("kappa_star", "A_W"):
         if name in methods:
             figures[f"phase_{name}"] = figure_phase_portrait(plant, states, methods[name], name, names,

@@ -129,8 +129,8 @@ def load_layers(path: Path) -> list[nn.Module]:
 
 
 def check_input_size(layers: list[nn.Module], plant: ControlSystem, what: str) -> None:
-    """A network whose input size is not the plant's state dimension is refused with both numbers."""
+    """A network whose input size is not what the plant's controllers read is refused with both numbers."""
     first = next(layer for layer in layers if isinstance(layer, nn.Linear))
-    if first.in_features != plant.state_dim:
-        raise ArtefactError(f"{what} expects {first.in_features} inputs, but plant {plant.cfg.name} has "
-                            f"{plant.state_dim} states")
+    if first.in_features != plant.obs_dim:
+        reads = f"observes {plant.obs_dim} values" if plant.maps_observation else f"has {plant.state_dim} states"
+        raise ArtefactError(f"{what} expects {first.in_features} inputs, but plant {plant.cfg.name} {reads}")

@@ -5,6 +5,8 @@ experts:
 eval:
   num_initial_states: 100
   num_validation_states: 100
+report:
+  region_cells: 12   # Fig. 4 from 144 states, not 2,500
 mix:
   total_frames: 6400
   num_envs: 32
