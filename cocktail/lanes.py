@@ -73,6 +73,9 @@ def _die_with(parent: int) -> None:
 
 def _lane_main(target: Callable, args: tuple, label: str, log_file: Path, parent: int) -> None:
     _die_with(parent)
+    # SIGINT is how the main process asks the lane to stop (:meth:`SideLane.close`); Python leaves it ignored in a
+    # child started from a process that ignores it (a background shell job, nohup, pytest-xdist's workers)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     handler = logging.FileHandler(log_file)
     handler.setFormatter(logging.Formatter("[%(asctime)s][%(name)s][%(levelname)s] - (side lane) %(message)s"))
     logging.basicConfig(level=logging.INFO, handlers=[handler])
