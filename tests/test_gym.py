@@ -143,6 +143,7 @@ def test_a_torchrl_actor_and_an_onnx_graph_are_experts(tmp_path):
     ("system.gym.id=CartPole-v1", "Discrete action space"),
     ("system.observation=null system.attack_scale=null", "give system.observation"),
     ("system.gym.state=mujoco", "cannot be set to a state as 'mujoco'"),
+    ("system.tau=0.1", "system.tau: Pendulum-v1 steps 0.05 s at a time"),
 ])
 def test_bad_gym_plants_are_named_in_one_line(override, message):
     cfg = make_cfg("system=gym_pendulum", *override.split())

@@ -184,6 +184,9 @@ def check_gym_plant(system, observe) -> GymStep:
     require(space.shape == (m,), "system.control", f"{name}'s actions have shape {space.shape}, U has {m} values")
     require(step.state_dim == n, "system.state_names",
             f"{name}'s state ({step.access}) has {step.state_dim} values, state_names has {n}")
+    dt = getattr(step.base, "dt", None)  # MuJoCo and classic-control envs say how long one step is
+    require(dt is None or abs(float(dt) - float(system.tau)) < 1e-9, "system.tau",
+            f"{name} steps {dt} s at a time, system.tau says {system.tau}")
     states, controls = samples(system, 4)
     nxt, obs = zip(*(step.env_step(s, u) for s, u in zip(states, controls, strict=True)), strict=True)
     nxt, obs = np.stack(nxt), np.stack(obs)
