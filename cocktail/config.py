@@ -136,8 +136,8 @@ class DDPGConfig:
 
 @dataclass
 class ExpertConfig:
-    kind: str = MISSING  # a kind of cocktail.experts.EXPERTS: mlp | onnx | polynomial | lqr
-    # mlp / onnx: the checkpoint; ${cocktail.zoo:} is the package's shipped zoo.
+    kind: str = MISSING  # a kind of cocktail.experts.EXPERTS: mlp | onnx | sb3 | torchrl | polynomial | lqr
+    # mlp / onnx / sb3 / torchrl: the file; ${cocktail.zoo:} is the package's shipped zoo.
     path: Optional[str] = None
     # polynomial: u = scale * sum_k coefficients[k] * prod_j s_j ** powers[k][j]
     coefficients: list[float] = field(default_factory=list)

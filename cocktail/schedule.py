@@ -16,9 +16,9 @@ import time
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
-from cocktail.config import ConfigError, Stage, register, to_container
+from cocktail.config import AttackConfig, Config, ConfigError, ExpertConfig, Stage, SystemConfig, register, to_container
 from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, marker, side_evaluation
 from cocktail.experts import build_expert
 from cocktail.io import json_safe, load_json, save_json
@@ -55,6 +55,15 @@ def fingerprint(cfg: DictConfig) -> dict:
                       if not k.rstrip(".").startswith(ignored)})
 
 
+def schema_defaults(names: dict[str, list[str]]) -> dict:
+    """Every setting of the schema with its default, flattened as :func:`fingerprint`; ``names``: the experts and
+    attacks (group -> entries) whose own settings to include."""
+    tree = OmegaConf.to_container(OmegaConf.structured(Config(system=SystemConfig())))
+    for group, schema in (("expert", ExpertConfig), ("attack", AttackConfig)):
+        tree[group] = {name: OmegaConf.to_container(OmegaConf.structured(schema)) for name in names.get(group, [])}
+    return json_safe({k.rstrip("."): v for k, v in _flat(tree).items()})
+
+
 # The first stage whose artefacts a setting changes (the longest matching prefix); any other setting changes them all.
 OWNERS = {"expert": Stage.experts, "experts": Stage.experts, "eval.num_validation_states": Stage.experts,
           "eval.validation_seed": Stage.experts, "switch": Stage.switch, "mix": Stage.mix, "mix_gradient": Stage.mix,
@@ -83,8 +92,11 @@ def check_resumable(cfg: DictConfig, run_dir: Path) -> None:
     if not path.is_file():
         return
     before, now = load_json(path), fingerprint(cfg)
+    # a setting added to the schema since the run was made had its default then
+    new = schema_defaults({group: list(cfg[group]) for group in ("expert", "attack")})
     first = ("system.name", "seed")  # the differences a user most likely made by mistake, named first
-    keys = sorted((k for k in set(before) | set(now) if before.get(k) != now.get(k)),
+    keys = sorted((k for k in set(before) | set(now) if before.get(k) != now.get(k)
+                   and not (k not in before and k in new and new[k] == now.get(k))),
                   key=lambda k: (k not in first, first.index(k) if k in first else 0, k))
     requested = Stage(cfg.stage)
     if requested is not Stage.all:  # the stage's own settings and later ones may change

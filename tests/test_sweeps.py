@@ -115,6 +115,25 @@ def test_a_plant_with_an_unbounded_x_resumes(tmp_path):
     check_resumable(make_cfg("system=cartpole"), tmp_path)
 
 
+def test_a_run_made_before_a_setting_was_added_resumes_if_the_setting_keeps_its_default(tmp_path):
+    """A newer Cocktail adds settings (system.gym, report.region_cells): a run dir whose config.json lacks them was
+    made with their defaults, so it resumes; given another value, it is refused naming the setting."""
+    from cocktail.config import ConfigError
+    from cocktail.schedule import check_resumable, fingerprint
+
+    cfg = make_cfg("system=oscillator")
+    older = {k: v for k, v in fingerprint(cfg).items()
+             if k not in ("system.gym", "system.observation", "report.region_cells")}
+    save_json(older, tmp_path / "stages" / "config.json")
+    check_resumable(cfg, tmp_path)
+    with pytest.raises(ConfigError, match=r"report.region_cells \(None -> 7\)"):
+        check_resumable(make_cfg("system=oscillator", "report.region_cells=7"), tmp_path)
+    del older["attack.pgd.steps"]  # 5 in conf/attack/pgd.yaml, not the schema's 1: not a setting that was added
+    save_json(older, tmp_path / "stages" / "config.json")
+    with pytest.raises(ConfigError, match=r"attack.pgd.steps \(None -> 5\)"):
+        check_resumable(cfg, tmp_path)
+
+
 def test_resume_under_other_settings_is_refused_naming_them(tmp_path):
     from cocktail.config import ConfigError
     from cocktail.schedule import check_resumable
