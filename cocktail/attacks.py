@@ -92,7 +92,9 @@ class UniformNoise(Attack):
 
 class OutputDeviation(Attack):
     """FGSM (``steps=1``, from a small random start) or PGD (``steps=k``, random start in the box) on the
-    controller's own output deviation ``|kappa(s + delta) - kappa(s)|^2`` (the paper's FGSM attack)."""
+    controller's own output deviation ``|kappa(s + delta) - kappa(s)|^2`` (the paper's FGSM attack), before the clip
+    to U for every controller (a mixture's ``unclipped``): a clip inside a controller would zero its gradient where
+    it saturates and so shield it from the attack that the others, clipped by the plant, take."""
 
     def __init__(self, box, seed=0, steps: int = 1, start: float = 0.1):
         super().__init__(box, seed)
@@ -100,9 +102,10 @@ class OutputDeviation(Attack):
 
     def perturb(self, controller, state):
         differentiable = getattr(controller, "differentiable", True)
+        output = getattr(controller, "unclipped", controller)
         with torch.no_grad():
-            clean = controller(state)
-        objective = lambda x, reference: (controller(x) - reference).square().sum(-1)  # noqa: E731
+            clean = output(state)
+        objective = lambda x, reference: (output(x) - reference).square().sum(-1)  # noqa: E731
         fgsm, box = self.steps == 1, self.row_box(state)
         delta = self.uniform(state.shape, box * (self.start if fgsm else 1.0))
         alpha = box if fgsm else 2.5 * box / self.steps

@@ -26,9 +26,14 @@ def expert_controls(experts: nn.ModuleDict, observation: torch.Tensor) -> torch.
     return torch.stack([expert(observation) for expert in experts.values()], dim=-2)
 
 
+def blend(weights: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+    """``sum_i a_i * kappa_i(s)``: Eq. (5) before its clip."""
+    return (weights.unsqueeze(-1) * controls).sum(-2)
+
+
 def mix(weights: torch.Tensor, controls: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
     """The paper's Eq. (5): ``clip(sum_i a_i * kappa_i(s), U_inf, U_sup)``."""
-    return clip_box((weights.unsqueeze(-1) * controls).sum(-2), low, high)
+    return clip_box(blend(weights, controls), low, high)
 
 
 class MixingTransform(Transform):
@@ -140,3 +145,8 @@ class MixedController(nn.Module):
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         return mix(self.weights(state), expert_controls(self.experts, state), self.u_low, self.u_high)
+
+    def unclipped(self, state: torch.Tensor) -> torch.Tensor:
+        """The mixture before its clip to U, as the other controllers' outputs are (the plant clips those): what an
+        attack on the output differentiates, so that a saturated mixture does not hide its gradient."""
+        return blend(self.weights(state), expert_controls(self.experts, state))

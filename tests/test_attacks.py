@@ -92,6 +92,27 @@ def test_attacked_controller_reads_the_perturbed_state():
     torch.testing.assert_close(AttackedController(controller, attack)(states), expected.detach())
 
 
+@pytest.mark.parametrize("kind", ["fgsm", "pgd"])
+def test_a_saturated_mixture_takes_the_attack_its_expert_takes(kind):
+    """A_W's clip to U is inside the controller; an expert's is the plant's. The output attacks differentiate both
+    before the clip, so a one-hot mixture of a saturating expert is perturbed exactly as the expert alone is (with
+    the clip inside, its gradient is zero where it saturates and the attack does nothing)."""
+    from cocktail.mixing import MixedController
+    from cocktail.ppo import single_expert_policy
+
+    cfg, plant, _, states = setup()
+    expert = LinearController(torch.tensor([[200.0, 0.0]]))  # |u| > 20 = u_max wherever |s1| > 0.1
+    experts = nn.ModuleDict({"hard": expert})
+    mixture = MixedController(single_expert_policy(0, plant.obs_dim, 1, cfg.mix), experts, "weights", cfg.mix.bound,
+                              plant.u_low, plant.u_high)
+    assert (expert(states).abs() > plant.u_high).float().mean() > 0.9
+    torch.testing.assert_close(mixture(states), plant.clip_control(expert(states)))
+    alone = make_attack(cfg.attack[kind], 0.1, plant, seed=5).perturb(expert, states)
+    mixed = make_attack(cfg.attack[kind], 0.1, plant, seed=5).perturb(mixture, states)
+    torch.testing.assert_close(mixed, alone)
+    assert mixed.abs().mean() > 0.5 * 0.1 * plant.attack_scale.mean()  # a real perturbation, not the random start
+
+
 def test_unknown_attack_kind_is_refused():
     from cocktail.config import ConfigError
     from cocktail.validate import validate
