@@ -137,7 +137,7 @@ def verification_markdown(root: Path, skipped: list[str] = ()) -> str:
             entry = table.setdefault(v["system"], {}).setdefault(name, {"seeds": [], "verdicts": [], "tight": []})
             if v["seed"] not in entry["seeds"]:  # a run's extra verification files (certified/) add no seed
                 entry["seeds"].append(v["seed"])
-            if "reach" in res:
+            if "verdict" in res.get("reach", {}):  # not where the plant is not verifiable (a Gymnasium env)
                 entry["verdicts"].append(res["reach"]["verdict"])
                 entry["tight"].append(max(res["reach"]["tightness_final_width_over_simulated"]))
             for group, key, label, _ in VERIFY_FIELDS:
