@@ -121,3 +121,9 @@ def holds_a_semaphore_and_waits(started):
     with lock:
         started.touch()
         time.sleep(60)
+
+
+def pytest_collection_modifyitems(items):
+    """The end-to-end runs first: with ``-n 2`` the short tests then fill the gaps beside them instead of leaving
+    one worker alone with the last long run."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
