@@ -143,7 +143,7 @@ class GymStep:
         # one MjData per thread: mujoco.rollout splits the batch over them (its C threads, not Python's)
         threads = min(2, os.cpu_count() or 1)
         self.rollout = (rollout.Rollout(nthread=threads), model, [mujoco.MjData(model) for _ in range(threads)],
-                        template, spec)
+                        template)
         got = self._rollout_step(states, controls)
         want = np.stack([self.env_step(s, u)[0] for s, u in zip(states, controls, strict=True)])
         if not np.allclose(got, want, rtol=0, atol=tol):
@@ -151,7 +151,7 @@ class GymStep:
         return self.rollout is not None
 
     def _rollout_step(self, s: np.ndarray, u: np.ndarray) -> np.ndarray:
-        rollout, model, data, template, spec = self.rollout
+        rollout, model, data, template = self.rollout
         nq, nv = model.nq, model.nv
         initial = np.repeat(template[None], len(s), 0)
         initial[:, 0] = 0.0  # time
