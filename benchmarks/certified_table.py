@@ -14,6 +14,13 @@ from pathlib import Path
 import numpy as np
 
 
+def box_label(box: dict | None) -> str:
+    """A return box (safe forever) or a box safe for the certificate's horizon only (``returns`` false)."""
+    if not box:
+        return ""
+    return f"{'return box' if box.get('returns', True) else 'horizon box'} ({box['period']} steps)"
+
+
 def main(runs: list[Path]) -> None:
     print("| system | seed | controller | S_r empirical | evaluation states in certified cells | certified % of X0 "
           "| falsified % of X0 | time (s) | absorbing sets |")
@@ -27,8 +34,7 @@ def main(runs: list[Path]) -> None:
                 continue
             c = json.loads(path.read_text())["controllers"][name]["certified"]
             absorbing = [k for k, used in (("grid invariant", c.get("invariant_set") in ("grid", "used")),
-                                           (f"return box ({c['return_box']['period']} steps)" if c.get("return_box")
-                                            else "", bool(c.get("return_box")))) if used]
+                                           (box_label(c.get("return_box")), bool(c.get("return_box")))) if used]
             print(f"| {results['system']} | {results['seed']} | {name} | "
                   f"{100 * results['methods'][name]['clean']['safe_rate']:.1f} | "
                   f"{100 * c['evaluation_states_certified']:.1f} | {100 * c['certified_fraction_of_X0']:.1f} | "

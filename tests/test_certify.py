@@ -105,13 +105,30 @@ def test_a_return_box_is_returned_to_by_10000_simulated_trajectories(system):
         layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
     else:
         layers = as_layers(build_experts(cfg.expert, plant)["lqr"])
-    box = return_box(layers, plant)
-    assert box is not None
+    box = return_box(layers, plant, 400)
+    assert box is not None and box.returns
     sims = sample_trajectories(layers, plant, box.lo, box.hi, 3 * box.period, 10_000, seed=3)
     assert ((sims >= plant.safe_low.double()) & (sims <= plant.safe_high.double())).all()
     for k in (1, 2, 3):
         at = sims[:, k * box.period]
         assert ((at >= box.lo) & (at <= box.hi)).all(), k
+
+
+def test_a_box_that_does_not_return_holds_for_the_certificates_horizon_only():
+    """Where the sets do not come back to B within the certificate's steps (here 3), B is still an absorber for a
+    certificate of 3 steps if they stay in X that long: 10,000 re-simulated trajectories from B do."""
+    from cocktail.experts import build_experts
+    from cocktail.verify.certify import return_box
+    from cocktail.verify.reach import sample_trajectories
+
+    cfg = make_cfg("system=cartpole", "expert=[lqr]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = as_layers(build_experts(cfg.expert, plant)["lqr"])
+    box = return_box(layers, plant, 3)
+    assert box is not None and not box.returns and box.period == 3
+    sims = sample_trajectories(layers, plant, box.lo, box.hi, 3, 10_000, seed=3)
+    assert ((sims >= plant.safe_low.double()) & (sims <= plant.safe_high.double())).all()
+    assert not ((sims[:, -1] >= box.lo) & (sims[:, -1] <= box.hi)).all(-1).all()  # indeed not all back in B
 
 
 def attacked_paths(layers, plant, s, steps, attack, adversarial, generator):

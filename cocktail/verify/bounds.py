@@ -101,10 +101,13 @@ def relaxation(layer: nn.Module, l: torch.Tensor, u: torch.Tensor, parallel: boo
 
 
 def _backward(layers, pre_bounds, out_dim: int, batch: int, dtype, parallel: bool = False) -> LinearBounds:
-    eye = torch.eye(out_dim, dtype=dtype).expand(batch, out_dim, out_dim)
-    A_u, A_l = eye.clone(), eye.clone()
-    b_u = torch.zeros(batch, out_dim, dtype=dtype)
-    b_l = torch.zeros(batch, out_dim, dtype=dtype)
+    if isinstance(layers[-1], nn.Linear):  # start from its weights (not from I and one [K, m, m] product: a third
+        *layers, last = layers             # of the certified verifier's time on 2x64 networks)
+        A_u = A_l = last.weight.to(dtype).expand(batch, *last.weight.shape)
+        b_u = b_l = last.bias.to(dtype).expand(batch, out_dim)
+    else:
+        A_u = A_l = torch.eye(out_dim, dtype=dtype).expand(batch, out_dim, out_dim)
+        b_u = b_l = torch.zeros(batch, out_dim, dtype=dtype)
     act_index = len(pre_bounds)
     for layer in reversed(layers):
         if isinstance(layer, nn.Linear):
@@ -114,13 +117,12 @@ def _backward(layers, pre_bounds, out_dim: int, batch: int, dtype, parallel: boo
         else:
             act_index -= 1
             l, u = pre_bounds[act_index]
-            a_l, c_l, a_u, c_u = relaxation(layer, l, u, parallel)  # [K, h]
-            pos_u, neg_u = A_u.clamp_min(0), A_u.clamp_max(0)
-            pos_l, neg_l = A_l.clamp_min(0), A_l.clamp_max(0)
-            b_u = b_u + (pos_u @ c_u.unsqueeze(-1) + neg_u @ c_l.unsqueeze(-1)).squeeze(-1)
-            b_l = b_l + (pos_l @ c_l.unsqueeze(-1) + neg_l @ c_u.unsqueeze(-1)).squeeze(-1)
-            A_u = pos_u * a_u.unsqueeze(-2) + neg_u * a_l.unsqueeze(-2)
-            A_l = pos_l * a_l.unsqueeze(-2) + neg_l * a_u.unsqueeze(-2)
+            a_l, c_l, a_u, c_u = (x.unsqueeze(-2) for x in relaxation(layer, l, u, parallel))  # [K, 1, h]
+            # the upper bound takes each neuron's upper line where its coefficient is >= 0, its lower line elsewhere
+            up, down = A_u >= 0, A_l >= 0
+            b_u = b_u + (A_u * torch.where(up, c_u, c_l)).sum(-1)
+            b_l = b_l + (A_l * torch.where(down, c_l, c_u)).sum(-1)
+            A_u, A_l = A_u * torch.where(up, a_u, a_l), A_l * torch.where(down, a_l, a_u)
     return LinearBounds(A_l, b_l, A_u, b_u)
 
 

@@ -141,30 +141,34 @@ class InvariantResult:
 
 @dataclass
 class ReturnBox:
-    """A box B around where the closed loop comes to rest, proved to be a *return box*: from every state of B (every
-    disturbance), all trajectories stay in X for ``period`` steps and are back inside B at step ``period``. By
-    induction they then stay in X forever, so a reachable set that enters B is safe from then on. It needs no
-    bounded X, unlike the grid :func:`invariant_set` (cartpole's X is unbounded in both velocities), and a period
-    of several steps lets an oscillating, contracting loop qualify where no one-step invariant box exists."""
+    """A box B around where the closed loop comes to rest, from every state of which (every disturbance) all
+    trajectories provably stay in X for ``period`` steps. If ``returns``, they are also back inside B at step
+    ``period``: by induction they then stay in X forever (a *return box*). Otherwise B holds for ``period`` steps
+    only, which is all a certificate over at most that many steps needs: a set that enters B at step t must stay in
+    X for the remaining steps, fewer than ``period``. Either way it needs no bounded X, unlike the grid
+    :func:`invariant_set` (cartpole's X is unbounded in both velocities), and a period of several steps lets an
+    oscillating, contracting loop qualify where no one-step invariant box exists."""
 
     lo: torch.Tensor
     hi: torch.Tensor
     period: int
     time_s: float
+    returns: bool = True
 
     def covers(self, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
         """[K] whether each box [lo, hi] lies inside B."""
         return ((lo >= self.lo) & (hi <= self.hi)).all(-1)
 
 
-def return_box(layers, plant: ControlSystem, fractions=(0.5, 0.25, 0.125, 0.0625, 0.03125, 0.015625),
-               max_period: int = 400, cells: int = 3, max_generators: int = 40, samples: int = 1000,
-               seed: int = 0, attack: torch.Tensor | None = None) -> ReturnBox | None:
-    """The largest return box found: centred where simulated trajectories from X0 end up (the median of their last
-    states), with half-widths ``fraction`` x X0's half-widths, tried largest first; the period is the first step
-    (up to ``max_period``) at which every sub-box's set is back inside B, all earlier sets inside X. B is cut into
-    ``cells^n`` boxes for the proof (less wrapping); with ``attack``, proved under that observation attack. None if no
-    candidate is proved."""
+def return_box(layers, plant: ControlSystem, steps: int, fractions=(0.5, 0.25, 0.125, 0.0625, 0.03125, 0.015625),
+               cells: int = 3, max_generators: int = 40, samples: int = 1000, seed: int = 0,
+               attack: torch.Tensor | None = None) -> ReturnBox | None:
+    """The largest box B found that absorbs a certificate over ``steps`` steps (:class:`ReturnBox`): centred where
+    simulated trajectories from X0 end up (the median of their last states), with half-widths ``fraction`` x X0's
+    half-widths, tried largest first. Its sets are propagated until every sub-box's set is back inside B (a return
+    box, safe forever), or for ``steps`` steps inside X (safe for the certificate's horizon), or until one leaves X
+    (the next fraction is tried). B is cut into ``cells^n`` boxes for the proof (less wrapping); with ``attack``,
+    proved under that observation attack. None if no candidate is proved."""
     start = time.perf_counter()
     lo0, hi0 = exact_bounds(plant)["init"]
     sims = sample_trajectories(layers, plant, lo0, hi0, plant.horizon, samples, seed)
@@ -178,15 +182,12 @@ def return_box(layers, plant: ControlSystem, fractions=(0.5, 0.25, 0.125, 0.0625
             continue
         size = (b_hi - b_lo) / cells
         c_lo = b_lo + index * size
-        boxes, _ = propagate(layers, plant, c_lo, torch.minimum(c_lo + size, b_hi), max_period, max_generators,
-                             attack=attack)
-        lo, hi = torch.stack([b[0] for b in boxes[1:]]), torch.stack([b[1] for b in boxes[1:]])  # [T, K, n]
-        in_x = inside_X(plant, lo, hi).all(-1)  # [T]: every sub-box's set inside X at step t
-        back = ((lo >= b_lo) & (hi <= b_hi)).all(-1).all(-1)
-        # a frozen box (it left X) stays outside X, so in_x's running product is "in X up to step t"
-        returned = (torch.cumprod(in_x.long(), 0).bool() & back).nonzero()
-        if len(returned):
-            return ReturnBox(b_lo, b_hi, int(returned[0]) + 1, time.perf_counter() - start)
+        back = lambda lo, hi: bool(((lo >= b_lo) & (hi <= b_hi)).all())  # noqa: E731  every sub-box's set in B
+        # a frozen box (it left X) keeps its set outside X, so ``ok`` is "every set in X so far"
+        boxes, ok = propagate(layers, plant, c_lo, torch.minimum(c_lo + size, b_hi), steps, max_generators,
+                              attack=attack, until=lambda lo, hi, ok: not ok.all() or back(lo, hi))
+        if ok.all():
+            return ReturnBox(b_lo, b_hi, len(boxes) - 1, time.perf_counter() - start, back(*boxes[-1]))
     return None
 
 
@@ -256,9 +257,9 @@ def certified_safe_rate(layers, plant: ControlSystem, v, seed: int = 0, attack: 
     generators = v.reach.max_generators if attack is None or c.attack_generators is None else c.attack_generators
     bounded = bool(plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all())
     grid = invariant_set(layers, plant, v.invariant.cells, generators, attack=attack) if bounded else None
-    box = return_box(layers, plant, max_generators=generators, seed=seed, attack=attack)
-    absorbers = tuple(a for a in (grid, box) if a is not None)  # an empty grid covers nothing
     steps = plant.horizon if c.steps is None else c.steps
+    box = return_box(layers, plant, steps, max_generators=generators, seed=seed, attack=attack)
+    absorbers = tuple(a for a in (grid, box) if a is not None)  # an empty grid covers nothing
     r = certify(layers, plant, c.cells, steps, c.max_splits, c.max_boxes, generators, absorbers,
                 c.counterexamples, seed=seed, attack=attack, initial=initial)
     return r, grid, box

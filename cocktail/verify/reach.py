@@ -131,12 +131,13 @@ class ReachResult:
 
 
 @torch.no_grad()  # set computations need no autograd graph (about 40% faster)
-def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attack=None):
+def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attack=None, until=None):
     """Per-step boxes of every initial box; a box whose reachable set leaves X is frozen there (inconclusive).
     ``attack``: the observation perturbation's half-widths (:func:`closed_loop_step`).
 
     ``absorbed(lo, hi) -> [K] bool``: boxes for which it holds (inside a certified invariant set) are proved safe
-    from then on and are not propagated further.
+    from then on and are not propagated further. ``until(lo, hi, ok) -> bool``, asked after every step with every
+    box's current bounds: True ends the propagation there (fewer steps are returned).
     """
     Z = Affine.from_box(lo.double(), hi.double())
     cur_lo, cur_hi = Z.box()
@@ -160,6 +161,8 @@ def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attac
                 ok[active[~inside]] = False
                 Z, active = Z.select(inside), active[inside]
         boxes.append((cur_lo.clone(), cur_hi.clone()))
+        if until is not None and until(cur_lo, cur_hi, ok):
+            break
     return boxes, ok
 
 

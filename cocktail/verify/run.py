@@ -177,7 +177,7 @@ def certified_rate(layers, plant, v: DictConfig, job: Job, attack: torch.Tensor 
             "cells_per_dim": c.cells, "boxes": len(r.boxes_lo), "rounds": r.rounds,
             "invariant_set": "grid" if grid is not None and grid.area_fraction > 0 else "none",
             "return_box": None if box is None else {"low": box.lo.tolist(), "high": box.hi.tolist(),
-                                                    "period": box.period},
+                                                    "period": box.period, "returns": box.returns},
             "partition_file": str(partition_file), "time_s": elapsed}, r
 
 
