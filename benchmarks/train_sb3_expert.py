@@ -22,6 +22,7 @@ import gymnasium
 import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.monitor import Monitor
 
 from cocktail.config import ZOO, register
@@ -57,6 +58,7 @@ def main(argv: list[str] | None = None) -> None:
     out = args.out or ZOO / name / "sb3_sac.zip"
     env = gymnasium.make(env_id)
     model = SAC("MlpPolicy", env, seed=args.seed, verbose=0, policy_kwargs={"net_arch": list(args.hidden)})
+    model.set_logger(Logger(folder=None, output_formats=[]))  # SB3's default makes an empty /tmp/SB3-<time> per run
     start = time.perf_counter()
     model.learn(total_timesteps=args.steps)
     wall = time.perf_counter() - start

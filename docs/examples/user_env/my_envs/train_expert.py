@@ -7,6 +7,7 @@ import argparse
 from pathlib import Path
 
 from stable_baselines3 import TD3
+from stable_baselines3.common.logger import Logger
 
 from my_envs.segway import Segway
 
@@ -18,6 +19,7 @@ if __name__ == "__main__":
     args = p.parse_args()
     model = TD3("MlpPolicy", Segway(), seed=args.seed, learning_starts=min(1000, args.steps // 2),
                 policy_kwargs={"net_arch": [32, 32]}, verbose=0)
+    model.set_logger(Logger(folder=None, output_formats=[]))  # no log files (SB3 would make an empty /tmp/SB3-<time>)
     model.learn(total_timesteps=args.steps)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     model.save(args.out)
