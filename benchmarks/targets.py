@@ -3,7 +3,9 @@
     python benchmarks/targets.py outputs/sweep_default outputs/sweep_lqr
 
 Prints one markdown table per target: per system and expert pair, the value on each seed and whether it holds
-(S_r in points of %, e in the results' energy unit; "A >= B - 0.2" means S_r(A) >= S_r(B) - 0.2 pt).
+(S_r in points of %, e in the results' energy unit; "A >= B - 0.2" means S_r(A) >= S_r(B) - 0.2 pt). Where a run
+dir also holds ``resimulation.json`` (``benchmarks/resimulate.py``: the exported files on fresh states) and
+``verification.json``, the proof and mixture targets (issues 25, 26) are checked on those fresh-state figures.
 """
 
 from __future__ import annotations
@@ -73,6 +75,54 @@ def checks(r: dict) -> dict[str, tuple[str, bool]]:
     return out
 
 
+# issue 26's probe: a 2x64 tanh MLP trained through the closed loop, fresh states (S_r %, e)
+PROBE = {"oscillator": (98.60, 62.2), "threed": (87.60, 12.5), "cartpole": (100.00, 29.9)}
+
+
+def fresh_checks(r: dict, run: Path) -> dict[str, tuple[str, bool]]:
+    """Issues 25 and 26, on the exported controllers re-simulated on fresh states and on the run's certificates."""
+    fresh = {k: (100 * v["safe_rate"], v["energy"])
+             for k, v in json.loads((run / "resimulation.json").read_text())["controllers"].items()}
+    proofs = run / "verification.json"
+    proofs = json.loads(proofs.read_text())["controllers"] if proofs.is_file() else {}
+    system, out = r["system"], {}
+    k_sr, k_e = fresh["kappa_star"]
+    cert = proofs.get("kappa_star", {}).get("certified", {})
+    if "certified_fraction_of_X0" in cert:
+        share = 100 * cert["certified_fraction_of_X0"]
+        if system == "cartpole":
+            out["25: cartpole κ* certified >= 95, S_r >= 99.5, e <= 82"] = (
+                f"{share:.1f} / {k_sr:.2f} / {k_e:.1f}", share >= 95 and k_sr >= 99.5 - TOL and k_e <= 82)
+        else:
+            out["25: certified share >= κ*'s fresh S_r - 1.5"] = (f"{share:.2f} vs {k_sr:.2f}",
+                                                                  share >= k_sr - 1.5 - TOL)
+        attacked = cert.get("under_attack", {}).get("0.05")
+        if attacked is not None and system in ("oscillator", "threed_release", "cartpole"):
+            a = 100 * attacked["certified_fraction_of_X0"]
+            out["25: certified at eps 0.05 >= clean - 5"] = (f"{a:.1f} vs {share:.1f}", a >= share - 5 - TOL)
+    teacher = r["selected"].get("teacher", "A_W")
+    mixture = teacher == "A_W_grad" or r["selected"].get("A_W") == "ppo"
+    m_sr, m_e = fresh[teacher]
+    rivals = {k: v for k, v in fresh.items() if k.startswith("expert_") or k == "A_S"}
+    top = max(v[0] for v in rivals.values())
+    out["26: the teacher is a mixture, S_r >= max(A_S, best expert) - 0.2"] = (
+        f"{teacher} {m_sr:.2f} vs {top:.2f}", mixture and m_sr >= top - 0.2 - TOL)
+    close = {k: v for k, v in {**rivals, "A_W": fresh["A_W"]}.items() if k != teacher and abs(v[0] - m_sr) <= 0.5 + TOL}
+    out["26: e(teacher) <= e(candidates within 0.5 pt)"] = (
+        f"{m_e:.1f} vs " + (", ".join(f"{k} {v[1]:.1f}" for k, v in close.items()) or "none"),
+        all(m_e <= v[1] + 1e-9 for v in close.values()))
+    if "direct" in fresh and system in PROBE:
+        p_sr, p_e = PROBE[system]
+        d_sr, d_e = fresh["direct"]
+        out["26: direct within 0.3 pt and 10% e of the probe"] = (f"{d_sr:.2f} / {d_e:.1f} vs {p_sr} / {p_e}",
+                                                                   d_sr >= p_sr - 0.3 - TOL and d_e <= 1.1 * p_e)
+    goal = {"threed": (87.3, 13.5), "cartpole": (100.0, 40.0)}.get(system)
+    if goal is not None:
+        out[f"26: κ* >= {goal[0]} at e <= {goal[1]}"] = (f"{k_sr:.2f} / {k_e:.1f}",
+                                                         k_sr >= goal[0] - TOL and k_e <= goal[1])
+    return out
+
+
 def paper_checks(r: dict) -> dict[str, tuple[str, bool]]:
     """Issue 13's targets, for runs with the paper's expert pairs."""
     m = r["methods"]
@@ -101,7 +151,10 @@ def main(roots: list[Path]) -> None:
         for path in sorted(root.rglob("results.json")):
             r = json.loads(path.read_text())
             pair = ",".join(n.removeprefix("expert:") for n in r["methods"] if n.startswith("expert:"))
-            for name, (text, ok) in checks(r).items():
+            found = checks(r)
+            if (path.parent / "resimulation.json").is_file():
+                found.update(fresh_checks(r, path.parent))
+            for name, (text, ok) in found.items():
                 table[name][(r["system"], pair)].append((r["seed"], text, ok))
     for name, rows in table.items():
         print(f"\n**{name}**\n\n| system | experts | per seed (value: held?) | held on |\n|---|---|---|---|")
