@@ -239,8 +239,7 @@ class RefineConfig(ClosedLoopConfig):
     energy_start: float = 0.0  # the distilled student is already safe: no safety-only phase
     adversarial: float = 0.5
     teacher_weight: float = 0.1
-    # below the plain student's L: kappa* stays the smoother, more verifiable of the two (the paper's claim), while
-    # the refinement may trade some of the robust student's smoothness for energy
+    # below kappa_D's L: kappa* stays the smoother, more verifiable of the two (the paper's claim)
     lipschitz_budget: Optional[float] = 0.95
     # also refine a linear kappa* (no hidden layer, nothing for the verifier to relax; started at the plant's LQR), and
     # choose between the two on validation with the certified share among the criteria (cocktail/provable.py)
@@ -257,6 +256,7 @@ class DirectConfig(ClosedLoopConfig):
     iterations: int = 500
     hidden: list[int] = field(default_factory=lambda: [64, 64])
     activation: str = "tanh"
+    output: str = "linear"  # "tanh": u = u_max * tanh(net(s)), a DDPG actor's bounded output (clip has no gradient)
 
 
 @dataclass

@@ -332,7 +332,9 @@ def stage_direct(ctx: Context) -> dict:
     if plant is None:
         return {"skipped": why}
     with seeded(d.seed):
-        student = MLPController(MLPSpec(plant.obs_dim, plant.control_dim, list(d.hidden), d.activation))
+        u_max = torch.maximum(plant.u_low.abs(), plant.u_high.abs()).tolist()
+        student = MLPController(MLPSpec(plant.obs_dim, plant.control_dim, list(d.hidden), d.activation, d.output,
+                                        u_max if d.output == "tanh" else None))
     trained, card = train_closed_loop(student, plant, d, ctx.validation, "direct",
                                       attack_box=d.attack_frac * plant.attack_scale, logger=ctx.logger,
                                       checkpoint=out / "checkpoint.pt", resume=ctx.resume)

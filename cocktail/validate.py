@@ -49,6 +49,7 @@ def validate(cfg: DictConfig) -> None:
     for key in ("refine", "direct", "mix_gradient"):
         validate_closed_loop(cfg[key], key)
     require(cfg.direct.activation in ("relu", "tanh", "sigmoid"), "direct.activation", "must be relu, tanh or sigmoid")
+    require(cfg.direct.output in ("linear", "tanh"), "direct.output", "must be linear or tanh")
     require(all(h > 0 for h in cfg.direct.hidden), "direct.hidden", "layer widths must be > 0")
     for kind in cfg.verifier.kinds:
         VERIFIERS.check(kind, "verifier.kinds", ConfigError)

@@ -55,6 +55,26 @@ def test_the_energy_term_lowers_the_energy():
     assert with_energy["best"]["energy"] < without["best"]["energy"]
 
 
+def test_a_tanh_output_direct_is_bounded_by_u_max_and_exports_its_squashing(tmp_path):
+    """``direct.output=tanh``: u = u_max * tanh(net(s)); the saved controller keeps it, and its verifier layers end in
+    Tanh and the scale, computing the same function."""
+    from cocktail.methods import artefact
+    from cocktail.nets import as_layers
+    from cocktail.verify.bounds import forward
+
+    cfg = make_cfg("system=oscillator", *QUICK, "direct.iterations=20", "direct.output=tanh", "direct.hidden=[16]")
+    stage_direct(Context(cfg, tmp_path))
+    net = MLPController.load(artefact(tmp_path, "direct"))
+    u_max = make_plant(cfg.system).u_high.abs().max().item()
+    s = 1e3 * torch.randn(256, 2)
+    with torch.no_grad():
+        u = net(s)
+        assert (u.abs() <= u_max + 1e-5).all() and net.out_scale.tolist() == [u_max]
+        layers = as_layers(net)
+        assert isinstance(layers[-2], torch.nn.Tanh)
+        assert torch.allclose(forward(layers, s.double()), u.double(), atol=1e-5)
+
+
 def test_a_plant_without_gradients_skips_the_closed_loop_stages(tmp_path):
     cfg = make_cfg("system=oscillator", "system.dynamics=conftest.numpy_oscillator", *QUICK)
     with pytest.raises(NotDifferentiable, match="oscillator"):

@@ -23,6 +23,7 @@ def test_shipped_systems_validate(system):
         ("system.disturbance=[0.1]", "system.disturbance"),
         ("system.control.low=[30.0]", "system.control"),
         ("reward.punishment=5", "reward.punishment"),
+        ("direct.output=sigmoid", "direct.output"),
     ],
 )
 def test_impossible_values_name_the_key(override, key):
