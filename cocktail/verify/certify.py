@@ -96,7 +96,7 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
         if len(boxes):  # each one's first sample that leaves X, replayed and recorded
             first = left[boxes].long().argmax(-1)
             _, p, w = simulate_boxes(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth,
-                                     record=boxes * counterexamples + first, attack=attack)
+                                     record=boxes * counterexamples + first, attack=attack, only_recorded=True)
             paths.append(p)
             disturbances.append(w)
         parts.append((todo_lo[hopeless], todo_hi[hopeless], False, True))

@@ -239,11 +239,16 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
 
 
 def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: int, seed: int = 0,
-                   record: torch.Tensor | None = None, attack: torch.Tensor | None = None):
+                   record: torch.Tensor | None = None, attack: torch.Tensor | None = None, only_recorded: bool = False):
     """``per_box`` closed-loop trajectories from uniform random states of each box ([K, n]), disturbance sampled, all
     in one batch. Returns ``left`` [K, per_box] (whether each leaves X within ``steps``) and, for the samples
     ``record`` (flat indices ``box * per_box + sample``), their paths [R, steps + 1, n] and disturbances [R, steps, n]:
-    the same seed replays the same trajectories, so a counterexample found once is recorded by a second call.
+    the same seed replays the same trajectories, so a counterexample found once is recorded by a second call, which
+    with ``only_recorded`` steps those samples alone (its ``left`` then holds for them only).
+
+    A trajectory that has left X is no longer stepped (its verdict is settled; about half the certified verifier's
+    time on threed went to them), but every random number is still drawn for it, so the streams, and with them
+    every other trajectory, are those of a batch that steps everything.
 
     With ``attack`` (half-widths [n]) the controller reads ``s + delta``, every delta_i a random sign times attack_i
     (a corner of the box, where a bounded attack is strongest); the disturbances returned then hold
@@ -255,19 +260,22 @@ def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: in
     left = torch.zeros(len(s), dtype=torch.bool)
     safe_lo, safe_hi = exact_bounds(plant)["safe"]
     record = torch.zeros(0, dtype=torch.long) if record is None else record
+    recorded = torch.zeros(len(s), dtype=torch.bool)
+    recorded[record] = True
     path, disturbance = [s[record]], []
     width = n if attack is None else 2 * n
     with torch.no_grad():
         for _ in range(steps if len(s) else 0):
             w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * plant.disturbance.double()
-            if attack is None:
-                u = plant.clip_control(forward(layers, s))
-            else:
-                delta = torch.sign(torch.rand(s.shape, generator=g, dtype=s.dtype) - 0.5) * attack.double()
-                u = plant.clip_control(forward(layers, s + delta))
-                w = torch.cat([w, delta], -1)
-            s = torch.nan_to_num(plant.dynamics(s, u, plant.tau, **plant.params) + w[..., :n], nan=1e9)
-            left |= ~((s >= safe_lo) & (s <= safe_hi)).all(-1)
+            if attack is not None:
+                w = torch.cat([w, torch.sign(torch.rand(s.shape, generator=g, dtype=s.dtype) - 0.5) * attack.double()],
+                              -1)
+            live = (recorded if only_recorded else ~left | recorded).nonzero()[:, 0]
+            x, wx = s[live], w[live]
+            u = plant.clip_control(forward(layers, x if attack is None else x + wx[:, n:]))
+            x = torch.nan_to_num(plant.dynamics(x, u, plant.tau, **plant.params) + wx[:, :n], nan=1e9)
+            s[live] = x
+            left[live] |= ~((x >= safe_lo) & (x <= safe_hi)).all(-1)
             path.append(s[record])
             disturbance.append(w[record])
     disturbance = torch.stack(disturbance, 1) if disturbance else torch.zeros(len(record), 0, width,
