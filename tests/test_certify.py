@@ -214,18 +214,19 @@ def test_an_attacked_linear_loop_is_enclosed_exactly():
         torch.testing.assert_close(boxes[t + 1][1][0], Mt @ c + half, rtol=0, atol=1e-12)
 
 
-def test_the_certified_verifier_reports_each_attack_budget_from_the_clean_certified_boxes(tmp_path):
+def test_the_certified_verifier_tries_each_attack_budget_on_the_boxes_certified_under_the_one_below(tmp_path):
     from cocktail.experts import LinearController
     from cocktail.verify.run import verify_layers
 
     cfg = make_cfg("system=oscillator", "verifier=certified", "verifier.certified.cells=6",
-                   "verifier.certified.max_splits=2", "verifier.invariant.cells=16", "verifier.certified.eps=[0.05,0.1]")
+                   "verifier.certified.max_splits=2", "verifier.invariant.cells=16", "verifier.certified.eps=[0.1,0.05]")
     plant = ControlSystem(cfg.system, batch_size=1)
     layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
     out = verify_layers(layers, plant, cfg.verifier, job(cfg, plant, tmp_path))["certified"]
     small, large = out["under_attack"]["0.05"], out["under_attack"]["0.1"]
     assert 0 < large["certified_fraction_of_X0"] <= small["certified_fraction_of_X0"] <= out["certified_fraction_of_X0"]
-    assert small["falsified_fraction_of_X0"] >= out["falsified_fraction_of_X0"]
+    assert large["falsified_fraction_of_X0"] >= small["falsified_fraction_of_X0"] >= out["falsified_fraction_of_X0"]
+    assert small["tried"] == "the boxes certified without attack" and large["tried"] == "the boxes certified at eps 0.05"
     assert small["certified_fraction_of_X0"] + small["falsified_fraction_of_X0"] <= 1 + 1e-12
     assert (tmp_path / "certified_k_eps0.05.pt").is_file() and (tmp_path / "certified_k_eps0.1.png").is_file()
     # a controller certified nowhere without attack is certified nowhere under it, without another proof attempt

@@ -135,3 +135,14 @@ def test_verifying_nothing_is_an_error_and_a_second_verifier_keeps_the_firsts_re
     for name in ("kappa_D", "kappa_star"):
         assert set(merged["controllers"][name]) == {"lipschitz", "certified"}
         assert merged["controllers"][name]["lipschitz"] == first[name]["lipschitz"]
+
+
+def test_the_second_verify_process_gets_the_lighter_networks_until_the_loads_balance(tmp_path):
+    """The largest network alone in one process, the two small ones in the other (not every second name)."""
+    from cocktail.verify.run import balanced_half
+
+    paths = {}
+    for name, hidden in (("kappa_D", [25]), ("kappa_star", [25]), ("direct", [64, 64])):
+        paths[name] = MLPController(MLPSpec(3, 1, hidden)).save(tmp_path / f"{name}.pt")
+    assert sorted(balanced_half(paths)) == ["kappa_D", "kappa_star"]
+    assert balanced_half({n: paths[n] for n in ("kappa_D", "kappa_star")}) == ["kappa_star"]

@@ -137,24 +137,30 @@ def verify_certified(layers, plant, v: DictConfig, job: Job) -> dict:
     partition and the counterexamples go to ``certified_<name>.pt`` (``certified_<name>_eps<eps>.pt``; a 2-D plant's
     picture beside it)."""
     out, clean = certified_rate(layers, plant, v, job, None, "")
-    initial = (clean.boxes_lo[clean.certified], clean.boxes_hi[clean.certified])
     out["under_attack"] = {}
-    for eps in v.certified.eps:
-        if not clean.certified.any():  # an attacked set contains the clean one: nothing more can be proved
+    # each budget starts from the boxes certified under the one below it (clean first): a set attacked within eps
+    # contains the one attacked within any smaller budget, so no other box can be certified, and a counterexample
+    # found under the smaller budget is one under eps too
+    below, falsified, source = clean, clean.falsified_fraction, "the boxes certified without attack"
+    for eps in sorted(v.certified.eps):
+        if not below.certified.any():
             out["under_attack"][f"{eps:g}"] = {
-                "certified_fraction_of_X0": 0.0, "falsified_fraction_of_X0": clean.falsified_fraction,
-                "evaluation_states_certified": 0.0, "time_s": 0.0, "tried": "nothing: no box is certified without attack"}
+                "certified_fraction_of_X0": 0.0, "falsified_fraction_of_X0": falsified,
+                "evaluation_states_certified": 0.0, "time_s": 0.0, "tried": f"nothing: none of {source}"}
             continue
-        attacked, _ = certified_rate(layers, plant, v, job, eps * plant.attack_scale.double(), f"_eps{eps:g}", initial)
-        attacked["falsified_fraction_of_X0"] += clean.falsified_fraction  # a clean counterexample is attacked by 0
-        out["under_attack"][f"{eps:g}"] = {**attacked, "tried": "the boxes certified without attack"}
+        initial = (below.boxes_lo[below.certified], below.boxes_hi[below.certified])
+        attacked, below = certified_rate(layers, plant, v, job, eps * plant.attack_scale.double(), f"_eps{eps:g}",
+                                         initial)
+        falsified = attacked["falsified_fraction_of_X0"] = attacked["falsified_fraction_of_X0"] + falsified
+        out["under_attack"][f"{eps:g}"] = {**attacked, "tried": source}
+        source = f"the boxes certified at eps {eps:g}"
     return out
 
 
 def certified_rate(layers, plant, v: DictConfig, job: Job, attack: torch.Tensor | None, suffix: str,
                    initial: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[dict, CertifiedResult]:
     """One certified safe rate (clean, or under the observation attack with half-widths ``attack``, tried on the
-    ``initial`` boxes only: the clean run's certified ones), with the verifier's result."""
+    ``initial`` boxes only: those certified under no or a smaller attack), with the verifier's result."""
     c = v.certified
     steps = plant.horizon if c.steps is None else c.steps
     start = time.perf_counter()
@@ -235,7 +241,7 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
     names = list(targets)
     # a second process pays where certification takes longer than starting one (about 5 s): a grid of 64 cells or more
     costly = "certified" in cfg.verifier.kinds and cfg.verifier.certified.cells ** len(cfg.system.state_names) >= 64
-    side = names[1::2] if cfg.parallel and costly and lanes_available() and len(names) > 1 else []
+    side = balanced_half(targets) if cfg.parallel and costly and lanes_available() and len(names) > 1 else []
     part = run_dir / "verify" / "side_lane.json"
     part.unlink(missing_ok=True)
     lane = SideLane(verify_some, (cfg, run_dir, {n: targets[n] for n in side}, part), f"verify {', '.join(side)}",
@@ -260,6 +266,19 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
            "machine": machine()}
     save_json(out, path)
     return out
+
+
+def balanced_half(targets: dict[str, Path]) -> list[str]:
+    """The controllers for the second process: largest first, each to the lighter of the two, weighing a network by
+    its weights (a bound's cost grows with the widths' products: a 2x64 direct outweighs both 25-unit students)."""
+    cost = {n: sum(x.weight.numel() for x in load_layers(p) if isinstance(x, nn.Linear)) for n, p in targets.items()}
+    load, side = [0, 0], []
+    for name in sorted(cost, key=lambda n: -cost[n]):
+        lane = int(load[1] < load[0])
+        load[lane] += cost[name]
+        if lane:
+            side.append(name)
+    return side
 
 
 def verify_some(cfg: DictConfig, run_dir: Path, targets: dict[str, Path], out: Path | None = None) -> dict:
