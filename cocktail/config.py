@@ -256,7 +256,7 @@ class DirectConfig(ClosedLoopConfig):
     iterations: int = 500
     hidden: list[int] = field(default_factory=lambda: [64, 64])
     activation: str = "tanh"
-    output: str = "linear"  # "tanh": u = u_max * tanh(net(s)), a DDPG actor's bounded output (clip has no gradient)
+    output: str = "tanh"  # u = u_max * tanh(net(s)), a DDPG actor's bounded output (clip has no gradient); or linear
 
 
 @dataclass
