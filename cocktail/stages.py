@@ -7,6 +7,7 @@ Stages are the only code that reads the root config: they hand library code its 
 
 from __future__ import annotations
 
+import copy
 import logging
 import shutil
 import time
@@ -179,7 +180,8 @@ def _gradient_mixture(ctx: Context, policy: MixedController, start: str) -> dict
     except NotDifferentiable as e:
         log.info("mix: no A_W∇: %s", e)
         return {"skipped": str(e)}
-    policy.experts.requires_grad_(False)  # the experts are given: only the weights are learned
+    policy = copy.deepcopy(policy)  # the run's experts stay as they are: this copy's are frozen, its weights learned
+    policy.experts.requires_grad_(False)
     trained, card = train_closed_loop(policy, plant, g, ctx.validation, "mix_gradient", logger=ctx.logger,
                                       checkpoint=ctx.run_dir / "mix" / "gradient_checkpoint.pt", resume=ctx.resume)
     save_policy(trained.weights_net, "weights", ctx.cfg.mix, list(ctx.experts), artefact(ctx.run_dir, "A_W_grad"),
