@@ -161,3 +161,30 @@ def test_the_clip_enclosure_contains_the_clipped_values(centre, radius, low, hig
     # the enclosure as a function of the same symbols: c + G eps, within the remainder
     form = out.c[0, 0] + eps @ out.G[0, 0]
     assert ((y - form).abs() <= out.r[0, 0] + 1e-12).all()
+
+
+@pytest.mark.parametrize("attacked", [False, True])
+def test_the_counterexample_search_stops_stepping_what_left_x_and_changes_no_verdict(attacked):
+    """``simulate_boxes`` no longer steps a trajectory once it has left X; every random number is still drawn, so
+    each trajectory's verdict equals that of the same batch with every trajectory recorded (all stepped to the end),
+    and a replay of a few recorded samples alone gives their paths and disturbances (the paths to float rounding: a
+    smaller batch may round the network's products otherwise)."""
+    from cocktail.verify.reach import simulate_boxes
+
+    cfg = make_cfg("system=threed")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = random_net(0, 3, 16, 1, "relu")
+    lo = torch.rand(40, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64) - 0.5
+    hi = lo + 0.1
+    attack = 0.05 * plant.attack_scale.double() if attacked else None
+    left, _, _ = simulate_boxes(layers, plant, lo, hi, 60, 8, seed=3, attack=attack)
+    every = torch.arange(40 * 8)
+    _, paths, noise = simulate_boxes(layers, plant, lo, hi, 60, 8, seed=3, record=every, attack=attack)
+    safe_lo, safe_hi = plant.safe_low.double(), plant.safe_high.double()
+    assert 0 < left.sum() < left.numel()  # some leave X and some do not: both branches are exercised
+    assert torch.equal(left.reshape(-1), ~((paths >= safe_lo) & (paths <= safe_hi)).all(-1).all(-1))
+    few = torch.tensor([0, 17, 301])
+    _, again, again_noise = simulate_boxes(layers, plant, lo, hi, 60, 8, seed=3, record=few, attack=attack,
+                                           only_recorded=True)
+    assert torch.equal(again_noise, noise[few])
+    torch.testing.assert_close(again, paths[few], rtol=0, atol=1e-9)

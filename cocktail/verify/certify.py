@@ -68,6 +68,7 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
     start = time.perf_counter()
     n = plant.state_dim
     lo0, hi0 = exact_bounds(plant)["init"]
+    safe_lo, safe_hi = exact_bounds(plant)["safe"]
     size = (hi0 - lo0) / cells_per_dim
     index = torch.stack(torch.meshgrid(*[torch.arange(cells_per_dim)] * n, indexing="ij"), -1).reshape(-1, n)
     todo_lo = lo0 + index * size
@@ -97,9 +98,13 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
             first = left[boxes].long().argmax(-1)
             _, p, w = simulate_boxes(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth,
                                      record=boxes * counterexamples + first, attack=attack, only_recorded=True)
-            paths.append(p)
-            disturbances.append(w)
-        parts.append((todo_lo[hopeless], todo_hi[hopeless], False, True))
+            # the replay steps these samples in a smaller batch, whose float rounding may differ: a box is falsified
+            # only by a recorded path that does leave X (one that grazes X's boundary may not, and stays undecided)
+            shown = ~((p >= safe_lo) & (p <= safe_hi)).all(-1).all(-1)
+            falsified[boxes[~shown]] = False
+            paths.append(p[shown])
+            disturbances.append(w[shown])
+        parts.append((todo_lo[hopeless], todo_hi[hopeless], False, falsified[hopeless]))
         todo_lo, todo_hi = todo_lo[rest], todo_hi[rest]
         if last:
             parts.append((todo_lo, todo_hi, False, falsified[rest]))
