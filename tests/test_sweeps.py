@@ -177,13 +177,17 @@ def test_tensorboard_holds_one_point_per_step_after_a_resume_and_a_rerun(tmp_pat
     monkeypatch.setitem(schedule.STAGES, Stage.evaluate, fake_stage)
     cfg = make_cfg("system=oscillator")
     for _ in range(2):  # the second: a run killed before distill's marker was written, resumed
-        schedule.run_stages(Context(cfg, tmp_path, resume=True), [Stage.distill, Stage.evaluate], reuse=True)
+        ctx = Context(cfg, tmp_path, resume=True)
+        schedule.run_stages(ctx, [Stage.distill, Stage.evaluate], reuse=True)
+        ctx.logger.close()
         marker(tmp_path, Stage.distill).unlink()
         marker(tmp_path, Stage.evaluate).unlink()
     assert curves()[("distill", "distill/kappa_D/mse")] == [(0, 3.0), (200, 1.0)]
     value["v"] = 5.0
     schedule.drop_later_markers(tmp_path, Stage.distill)  # as stage=distill does
-    schedule.run_stages(Context(cfg, tmp_path), [Stage.distill], reuse=False)
+    ctx = Context(cfg, tmp_path)
+    schedule.run_stages(ctx, [Stage.distill], reuse=False)
+    ctx.logger.close()  # as the pipeline does at its end: an open writer may not have written its events yet
     assert curves() == {("distill", "distill/kappa_D/mse"): [(0, 5.0), (200, 3.0)]}  # evaluate's stale curve gone
 
 
