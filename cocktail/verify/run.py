@@ -223,8 +223,9 @@ def verify_layers(layers: list[nn.Module], plant: ControlSystem, v: DictConfig, 
 def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
     """The ``verify`` stage (also ``python -m cocktail.verify``): ``verifier.path``, or each of
     ``verifier.controllers`` from the run dir; reads the root config. With ``parallel=true`` (and two controllers or
-    more to certify on a grid of 64 cells or more) a second process verifies every other controller. The results join those already in the run dir's
-    ``verification.json`` (another verifier's are kept); verifying nothing is an error."""
+    more to certify on a grid of 64 cells or more) a second process verifies about half of them by network weight
+    (:func:`balanced_half`). The results join those already in the run dir's ``verification.json`` (another
+    verifier's are kept); verifying nothing is an error."""
     if cfg.verifier.path:
         targets = {Path(cfg.verifier.path).stem: Path(cfg.verifier.path)}
     else:
