@@ -54,3 +54,24 @@ def test_bernstein_error_bound_holds():
     assert err <= result.epsilon
     finer = approximate(layers, lo, hi, degree=4, target=result.epsilon / 4)
     assert finer.partitions > 1 and finer.epsilon <= result.epsilon / 4
+
+
+def test_crown_through_a_weight_every_box_shares_equals_the_plain_product():
+    """The hidden layer behind a shared weight is relaxed through the layer before it in one product per sign of
+    the weight; that must be exactly the plain backward step, W x (each box's slopes) then the layer before."""
+    from cocktail.verify.bounds import _backward, hidden_bounds, relaxation
+
+    for act in sorted(ACTS):
+        first, activation, second = random_net(3, 3, 32, 2, act)[:3]  # Linear(3, 32), act, Linear(32, 32)
+        g = torch.Generator().manual_seed(1)
+        lo = torch.randn(16, 3, generator=g, dtype=torch.float64)
+        hi = lo + torch.rand(16, 3, generator=g, dtype=torch.float64)
+        pre = hidden_bounds([first, activation], lo, hi)
+        b = _backward([first, activation, second], pre, 32, 16, torch.float64)
+        a_l, c_l, a_u, c_u = (x.unsqueeze(-2) for x in relaxation(activation, *pre[0]))
+        W, up = second.weight.double(), second.weight >= 0
+        for slope, offset, A, bias in ((torch.where(up, a_u, a_l), torch.where(up, c_u, c_l), b.A_u, b.b_u),
+                                       (torch.where(up, a_l, a_u), torch.where(up, c_l, c_u), b.A_l, b.b_l)):
+            torch.testing.assert_close(A, (W * slope) @ first.weight.double(), rtol=0, atol=1e-12)
+            plain = second.bias.double() + (W * offset).sum(-1) + (W * slope) @ first.bias.double()
+            torch.testing.assert_close(bias, plain, rtol=0, atol=1e-12)

@@ -101,14 +101,34 @@ def relaxation(layer: nn.Module, l: torch.Tensor, u: torch.Tensor, parallel: boo
 
 
 def _backward(layers, pre_bounds, out_dim: int, batch: int, dtype, parallel: bool = False) -> LinearBounds:
+    act_index = len(pre_bounds)
+    layers = list(layers)
     if isinstance(layers[-1], nn.Linear):  # start from its weights (not from I and one [K, m, m] product: a third
-        *layers, last = layers             # of the certified verifier's time on 2x64 networks)
-        A_u = A_l = last.weight.to(dtype).expand(batch, *last.weight.shape)
-        b_u = b_l = last.bias.to(dtype).expand(batch, out_dim)
+        last = layers.pop()                # of the certified verifier's time on 2x64 networks)
+        W, b = last.weight.to(dtype), last.bias.to(dtype)
+        A_u = A_l = W.expand(batch, *W.shape)
+        b_u = b_l = b.expand(batch, out_dim)
+        if (len(layers) > 1 and isinstance(layers[-1], ACTIVATIONS) and isinstance(layers[-2], nn.Linear)
+                and layers[-2].in_features < W.shape[0]):
+            # the activation behind a weight every box shares, with the linear layer before it in one product per
+            # sign, W+- @ (slope x W_prev) [K, m, d], never W x slope [K, m, h]: a hidden layer's pre-activation
+            # bounds of a 2x64 network otherwise build [K, 64, 64] per step
+            act, prev = layers.pop(), layers.pop()
+            act_index -= 1
+            a_l, c_l, a_u, c_u = relaxation(act, *pre_bounds[act_index], parallel)  # [K, h]
+            W_pos, W_neg = W.clamp(min=0), W.clamp(max=0)
+            W_prev, b_prev = prev.weight.to(dtype), prev.bias.to(dtype)
+
+            def through(up, down):  # the bounds with slope ``up`` where W >= 0 and ``down`` where W < 0
+                A = W_pos @ (up.unsqueeze(-1) * W_prev) + W_neg @ (down.unsqueeze(-1) * W_prev)
+                return A, (up * b_prev) @ W_pos.T + (down * b_prev) @ W_neg.T
+
+            (A_u, shift_u), (A_l, shift_l) = through(a_u, a_l), through(a_l, a_u)
+            b_u = b + c_u @ W_pos.T + c_l @ W_neg.T + shift_u
+            b_l = b + c_l @ W_pos.T + c_u @ W_neg.T + shift_l
     else:
         A_u = A_l = torch.eye(out_dim, dtype=dtype).expand(batch, out_dim, out_dim)
         b_u = b_l = torch.zeros(batch, out_dim, dtype=dtype)
-    act_index = len(pre_bounds)
     for layer in reversed(layers):
         if isinstance(layer, nn.Linear):
             b_u = b_u + A_u @ layer.bias
