@@ -235,3 +235,21 @@ def test_the_certified_verifier_tries_each_attack_budget_on_the_boxes_certified_
     assert out["certified_fraction_of_X0"] == 0
     assert all(a["certified_fraction_of_X0"] == 0 and a["tried"].startswith("nothing") and
                a["falsified_fraction_of_X0"] == out["falsified_fraction_of_X0"] for a in out["under_attack"].values())
+
+
+def test_a_box_whose_centre_fails_under_attack_is_not_split():
+    """Where the attack alone defeats the proof (a budget so large that no box's centre, a set of zero width, is
+    proved), halving the boxes cannot help: the verifier stops after one round instead of splitting for nothing, and
+    certifies nothing. Under a small budget the same boxes are split and certified as before."""
+    from cocktail.experts import LinearController
+    from cocktail.verify.certify import certify
+
+    cfg = make_cfg("system=oscillator")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    hopeless = certify(layers, plant, 4, plant.horizon, max_splits=3, counterexamples=0,
+                       attack=0.8 * plant.attack_scale.double())
+    assert hopeless.rounds == 1 and hopeless.certified_fraction == 0 and len(hopeless.boxes_lo) == 16
+    small = certify(layers, plant, 4, plant.horizon, max_splits=3, counterexamples=0,
+                    attack=0.01 * plant.attack_scale.double())
+    assert small.rounds > 1 and small.certified_fraction > 0

@@ -188,3 +188,19 @@ def test_the_counterexample_search_stops_stepping_what_left_x_and_changes_no_ver
                                            only_recorded=True)
     assert torch.equal(again_noise, noise[few])
     torch.testing.assert_close(again, paths[few], rtol=0, atol=1e-9)
+
+
+def test_a_float32_search_finds_what_the_float64_one_finds():
+    """The certified verifier searches for counterexamples in float32 (about twice as fast) and confirms each find by
+    a float64 replay: the two precisions agree on which trajectories leave X, bar a rare one grazing X's boundary."""
+    from cocktail.verify.reach import simulate_boxes
+
+    cfg = make_cfg("system=threed")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = random_net(0, 3, 16, 1, "relu")
+    lo = torch.rand(400, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64) - 0.5
+    hi = lo + 0.1
+    left64, _, _ = simulate_boxes(layers, plant, lo, hi, 60, 8, seed=3)
+    left32, _, _ = simulate_boxes(layers, plant, lo, hi, 60, 8, seed=3, dtype=torch.float32)
+    assert 0 < left64.sum() < left64.numel()  # some leave X and some do not
+    assert (left32 != left64).double().mean() <= 0.01

@@ -59,7 +59,9 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
 
     With ``attack`` (half-widths [n]) a box is certified only if no observation perturbation within the box at any
     step (and no disturbance) takes a trajectory out of X; the absorbers must then be proved under the same attack,
-    and the counterexamples are attacked trajectories (their disturbances hold ``[w, delta]``).
+    and the counterexamples are attacked trajectories (their disturbances hold ``[w, delta]``). A first-round box
+    whose centre alone is not proved under the attack is not split: the attack's width, not the box's, defeats the
+    proof there.
 
     ``initial`` (boxes lo, hi [K, n] inside X0) replaces the grid: only those boxes are tried (the rest of X0 counts
     as neither certified nor falsified). Under attack the clean run's certified boxes are a sound and much smaller
@@ -87,13 +89,25 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
                           attack)
         parts.append((todo_lo[ok], todo_hi[ok], True, False))
         todo_lo, todo_hi = todo_lo[~ok], todo_hi[~ok]
+        # the search in float32; each box it falsifies is confirmed below by a float64 replay of its sample
         left, _, _ = simulate_boxes(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth,
-                                    attack=attack)
+                                    attack=attack, dtype=torch.float32)
         hopeless = left.all(-1) & (counterexamples > 0)  # every sample leaves X: splitting would find little
-        rest = ~hopeless
+        stuck = torch.zeros_like(hopeless)
+        if attack is not None and depth == 0 and (~hopeless).any():
+            # a box whose centre alone is not proved under the attack: the attack's own width defeats the proof
+            # there, and halving the box (which only narrows the initial set) would not remove it. Asked in the
+            # first round only: it costs a round's propagation, and the halves of boxes whose centre was proved
+            # mostly have theirs proved too (90 % on threed's direct at eps 0.05)
+            centre = (todo_lo + todo_hi) / 2
+            _, centre_ok = propagate(layers, plant, centre[~hopeless], centre[~hopeless], steps, max_generators,
+                                     absorbed if absorbers else None, attack)
+            stuck[~hopeless] = ~centre_ok
+        rest = ~(hopeless | stuck)
         last = not rest.any() or depth == max_splits or 2 * int(rest.sum()) > max_boxes
-        falsified = hopeless | (left.any(-1) & last)  # boxes that leave the loop with their counterexample
-        boxes = torch.cat([hopeless.nonzero()[:, 0], (falsified & rest).nonzero()[:, 0]])
+        leaving = ~rest | last  # the boxes that leave the loop now, falsified if one of their samples left X
+        falsified = left.any(-1) & leaving
+        boxes = falsified.nonzero()[:, 0]
         if len(boxes):  # each one's first sample that leaves X, replayed and recorded
             first = left[boxes].long().argmax(-1)
             _, p, w = simulate_boxes(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth,
@@ -104,10 +118,9 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
             falsified[boxes[~shown]] = False
             paths.append(p[shown])
             disturbances.append(w[shown])
-        parts.append((todo_lo[hopeless], todo_hi[hopeless], False, falsified[hopeless]))
-        todo_lo, todo_hi = todo_lo[rest], todo_hi[rest]
+        parts.append((todo_lo[leaving], todo_hi[leaving], False, falsified[leaving]))
+        todo_lo, todo_hi = todo_lo[~leaving], todo_hi[~leaving]
         if last:
-            parts.append((todo_lo, todo_hi, False, falsified[rest]))
             break
         todo_lo, todo_hi = bisect_widest(todo_lo, todo_hi)
     boxes_lo, boxes_hi = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
@@ -117,7 +130,6 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
     volume = (boxes_hi - boxes_lo).prod(-1) / (hi0 - lo0).prod()
     return CertifiedResult(volume[certified].sum().item(), volume[falsified].sum().item(), boxes_lo, boxes_hi,
                            certified, falsified, rounds, time.perf_counter() - start,
-                           # per round: [hopeless..., last round's falsified rest...], the order of ``parts``
                            torch.cat(paths) if paths else torch.zeros(0, steps + 1, n, dtype=torch.float64),
                            torch.cat(disturbances) if paths else torch.zeros(0, steps, n if attack is None else 2 * n,
                                                                              dtype=torch.float64))

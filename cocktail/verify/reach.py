@@ -8,6 +8,7 @@ lower and upper line becomes a remainder), the plant's own dynamics function is 
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 
@@ -239,7 +240,8 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
 
 
 def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: int, seed: int = 0,
-                   record: torch.Tensor | None = None, attack: torch.Tensor | None = None, only_recorded: bool = False):
+                   record: torch.Tensor | None = None, attack: torch.Tensor | None = None, only_recorded: bool = False,
+                   dtype: torch.dtype = torch.float64):
     """``per_box`` closed-loop trajectories from uniform random states of each box ([K, n]), disturbance sampled, all
     in one batch. Returns ``left`` [K, per_box] (whether each leaves X within ``steps``) and, for the samples
     ``record`` (flat indices ``box * per_box + sample``), their paths [R, steps + 1, n] and disturbances [R, steps, n]:
@@ -252,7 +254,12 @@ def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: in
 
     With ``attack`` (half-widths [n]) the controller reads ``s + delta``, every delta_i a random sign times attack_i
     (a corner of the box, where a bounded attack is strongest); the disturbances returned then hold
-    ``[w, delta]`` [R, steps, 2n], so an attacked counterexample replays exactly too."""
+    ``[w, delta]`` [R, steps, 2n], so an attacked counterexample replays exactly too.
+
+    ``dtype=torch.float32`` steps the trajectories (not the random draws) in single precision, about twice as fast: a
+    search whose finds a float64 replay (``record``) must confirm, as the certified verifier's does."""
+    if dtype != torch.float64:
+        layers = [copy.deepcopy(layer).to(dtype) for layer in layers]
     g = torch.Generator().manual_seed(seed)
     n = lo.shape[-1]
     u01 = torch.rand((len(lo), per_box, n), generator=g, dtype=torch.float64)
@@ -271,10 +278,10 @@ def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: in
                 w = torch.cat([w, torch.sign(torch.rand(s.shape, generator=g, dtype=s.dtype) - 0.5) * attack.double()],
                               -1)
             live = (recorded if only_recorded else ~left | recorded).nonzero()[:, 0]
-            x, wx = s[live], w[live]
+            x, wx = s[live].to(dtype), w[live].to(dtype)
             u = plant.clip_control(forward(layers, x if attack is None else x + wx[:, n:]))
             x = torch.nan_to_num(plant.dynamics(x, u, plant.tau, **plant.params) + wx[:, :n], nan=1e9)
-            s[live] = x
+            s[live] = x.double()
             left[live] |= ~((x >= safe_lo) & (x <= safe_hi)).all(-1)
             path.append(s[record])
             disturbance.append(w[record])
