@@ -169,8 +169,11 @@ def test_zoo_cards_are_reproduced_by_the_evaluation_code(system, name):
     _, plant = plant_of(system)
     expert = build_expert(name, cfg.expert[name], plant)
     metrics = eval_scorer(cfg)(expert)
-    assert metrics["safe_rate"] == pytest.approx(card["evaluation"]["safe_rate"], abs=1e-6)
-    assert metrics["energy"] == pytest.approx(card["evaluation"]["energy"], rel=1e-4)
+    # float32 closed loops round differently on another CPU (the cards were made on an Intel Xeon; on an AMD EPYC,
+    # one of 500 threed states and up to 0.4 % of the energy moved), and a long horizon amplifies it: one state, 1 %
+    one_state = 1 / evaluated_on["num_initial_states"]
+    assert metrics["safe_rate"] == pytest.approx(card["evaluation"]["safe_rate"], abs=one_state + 1e-6)
+    assert metrics["energy"] == pytest.approx(card["evaluation"]["energy"], rel=1e-2)
     assert controller_spectral_product(expert) == pytest.approx(card["evaluation"]["lipschitz"], rel=1e-6)
 
 
