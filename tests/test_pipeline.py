@@ -19,6 +19,9 @@ from cocktail.methods import METHODS as REGISTRY
 from cocktail.verify.lipschitz import ROUND_UP
 
 METHODS = {"A_S", "A_W", "A_W_grad", "kappa_D", "kappa_star"}
+# the smoke runs here keep every default attack setting, with fewer gradient steps: PGD's and the closed-loop attack's
+# were 38 of cartpole's 75 s (the settings and their code paths are what these tests check, not their strength)
+SMOKE = ("budget=smoke", "attack.pgd.steps=2", "attack.safety.steps=1", "attack.safety.horizon=2")
 
 
 def cocktail(*args, cwd=ROOT):
@@ -33,7 +36,7 @@ def smoke_run(system: str, tmp_path_factory) -> Path:
     """One uninterrupted smoke run per system, shared by the tests of this module."""
     if system not in _smoke_runs:
         run_dir = tmp_path_factory.mktemp(f"smoke_{system}") / "run"
-        proc = cocktail(f"system={system}", "budget=smoke", f"hydra.run.dir={run_dir}")
+        proc = cocktail(f"system={system}", *SMOKE, f"hydra.run.dir={run_dir}")
         assert proc.returncode == 0, proc.stderr[-3000:]
         _smoke_runs[system] = run_dir
     return _smoke_runs[system]
@@ -99,7 +102,7 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
 
     if system == "oscillator":  # a re-run into the same run dir reuses every finished stage
         before = (run_dir / "results.json").stat().st_mtime_ns
-        again = cocktail(f"system={system}", "budget=smoke", f"hydra.run.dir={run_dir}")
+        again = cocktail(f"system={system}", *SMOKE, f"hydra.run.dir={run_dir}")
         assert again.returncode == 0, again.stderr[-3000:]
         reused = (again.stdout + again.stderr).count("finished in an earlier run, reused")
         assert reused == 10  # plant, switch, mix, distill, refine, direct, evaluate, export, verify, report
@@ -119,7 +122,7 @@ def test_sigkill_in_every_stage_then_resume_gives_the_uninterrupted_results(tmp_
     next stage (PPO, DAgger, refinement and evaluation are all cut mid-way), restarting the same command each time."""
     reference = smoke_run("oscillator", tmp_path_factory)
     run_dir = tmp_path / "run"
-    command = [sys.executable, "-m", "cocktail.main", "system=oscillator", "budget=smoke", f"hydra.run.dir={run_dir}"]
+    command = [sys.executable, "-m", "cocktail.main", "system=oscillator", *SMOKE, f"hydra.run.dir={run_dir}"]
     killed_in = []
     for after in ("switch", "mix", "distill", "refine", "direct"):
         proc = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -133,7 +136,7 @@ def test_sigkill_in_every_stage_then_resume_gives_the_uninterrupted_results(tmp_
             killed_in.append(after)
         proc.wait()
     assert len(killed_in) >= 4, killed_in  # the kills landed before the run could finish
-    final = cocktail("system=oscillator", "budget=smoke", f"hydra.run.dir={run_dir}")
+    final = cocktail("system=oscillator", *SMOKE, f"hydra.run.dir={run_dir}")
     assert final.returncode == 0, final.stderr[-3000:]
     assert results_without_timings(run_dir / "results.json") == results_without_timings(reference / "results.json")
 
@@ -162,7 +165,7 @@ def test_user_plant_whole_pipeline(tmp_path):
     example = ROOT / "docs" / "examples" / "user_plant"
     proc = subprocess.run(
         [sys.executable, "-m", "cocktail.main", "--config-dir", "conf", "system=pendulum", "expert=[lqr]",
-         "budget=smoke", f"hydra.run.dir={tmp_path}"],
+         *SMOKE, f"hydra.run.dir={tmp_path}"],
         cwd=example, env={**os.environ, "PYTHONPATH": str(example)}, capture_output=True, text=True,
         timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
