@@ -1,0 +1,71 @@
+"""Where the certified verifier's time goes, round by round, for one controller of a run.
+
+    python benchmarks/certify_rounds.py RUN [--controller direct] [--eps 0.05]
+
+Runs ``certified_safe_rate`` with the run's own config (clean, then under each ``--eps`` from the boxes certified
+below it, as the verify stage does) and prints, for every call of the zonotope propagation and of the counterexample
+search, how many boxes it took, how many it proved and its seconds; the share of X0 each round certifies follows from
+the counts (a round-k box is 1 / (cells^n 2^(k-1)) of X0). This is what docs/verification.md ("Cut again") used to
+see that the last two split rounds carry most of threed's time. Prints only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import time
+from pathlib import Path
+
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from cocktail.config import register
+from cocktail.systems import make_plant
+from cocktail.verify import certify
+from cocktail.verify.readers import load_layers
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def timed(name: str, f):
+    """``f`` (propagate or simulate_boxes, as certify calls them), printing its boxes, proved boxes and seconds."""
+    @functools.wraps(f)
+    def call(*args, **kwargs):
+        start = time.perf_counter()
+        out = f(*args, **kwargs)
+        proved = f", steps {len(out[0]) - 1}, proved {int(out[1].sum())}" if name == "propagate" else ""
+        print(f"  {name}: {len(args[2])} boxes{proved}, {time.perf_counter() - start:.1f} s", flush=True)
+        return out
+    return call
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--controller", default="direct")
+    parser.add_argument("--eps", type=float, nargs="*", default=[0.05])
+    args = parser.parse_args()
+    register()
+    torch.set_num_threads(1)
+    overrides = [o for o in OmegaConf.load(args.run / ".hydra" / "overrides.yaml")
+                 if not o.startswith(("stage=", "hydra.", "verifier"))]
+    with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=overrides)
+    plant = make_plant(cfg.system, cfg.reward)
+    layers = load_layers(args.run / "controllers" / f"{args.controller}.onnx")
+    certify.propagate = timed("propagate", certify.propagate)
+    certify.simulate_boxes = timed("simulate", certify.simulate_boxes)
+    initial = None
+    for eps in [None, *sorted(args.eps)]:
+        attack = None if eps is None else eps * plant.attack_scale.double()
+        start = time.perf_counter()
+        r, _, _ = certify.certified_safe_rate(layers, plant, cfg.verifier, cfg.seed, attack, initial)
+        print(f"{'clean' if eps is None else f'eps {eps:g}'}: certified {100 * r.certified_fraction:.2f} % of X0, "
+              f"falsified {100 * r.falsified_fraction:.2f} %, {r.rounds} rounds, "
+              f"{time.perf_counter() - start:.1f} s", flush=True)
+        initial = (r.boxes_lo[r.certified], r.boxes_hi[r.certified])
+
+
+if __name__ == "__main__":
+    main()
