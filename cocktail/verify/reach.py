@@ -256,8 +256,8 @@ def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: in
     (a corner of the box, where a bounded attack is strongest); the disturbances returned then hold
     ``[w, delta]`` [R, steps, 2n], so an attacked counterexample replays exactly too.
 
-    ``dtype=torch.float32`` steps the trajectories (not the random draws) in single precision, about twice as fast: a
-    search whose finds a float64 replay (``record``) must confirm, as the certified verifier's does."""
+    ``dtype=torch.float32`` steps the trajectories (not the random draws) in single precision, about twice as fast:
+    for a search whose finds a float64 replay (``record``) then confirms, as the certified verifier's are."""
     if dtype != torch.float64:
         layers = [copy.deepcopy(layer).to(dtype) for layer in layers]
     g = torch.Generator().manual_seed(seed)
