@@ -17,15 +17,11 @@ import time
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from cocktail.config import register
 from cocktail.systems import make_plant
 from cocktail.verify import certify
 from cocktail.verify.readers import load_layers
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def timed(name: str, f):
@@ -46,12 +42,8 @@ def main() -> None:
     parser.add_argument("--controller", default="direct")
     parser.add_argument("--eps", type=float, nargs="*", default=[0.05])
     args = parser.parse_args()
-    register()
     torch.set_num_threads(1)
-    overrides = [o for o in OmegaConf.load(args.run / ".hydra" / "overrides.yaml")
-                 if not o.startswith(("stage=", "hydra.", "verifier"))]
-    with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose("config", overrides=overrides)
+    cfg = OmegaConf.load(args.run / ".hydra" / "config.yaml")  # the run's own, as composed when it ran
     plant = make_plant(cfg.system, cfg.reward)
     layers = load_layers(args.run / "controllers" / f"{args.controller}.onnx")
     certify.propagate = timed("propagate", certify.propagate)
