@@ -372,9 +372,9 @@ class EvalConfig:
     seed: int = 12345  # the evaluation set is shared by every method and run seed; read by the evaluate stage alone
     num_validation_states: int = 500
     validation_seed: int = 2024  # another draw from X0: PPO iterates, students, refinement are selected on it
-    # candidates whose validation safe rates differ by at most this many states count as equally safe, and the one
-    # with less energy wins (cocktail.metrics.choose: every selection, mix, refine, direct and PPO's iterates)
-    same_safety_states: int = 1
+    # as safe as the safest unless a sign test on the validation states where one of the two fails rejects at this
+    # level; the least energy of those wins (cocktail.metrics.choose, every selection); 1.0: validation S_r alone
+    same_safety_level: float = 0.05
 
 
 @dataclass

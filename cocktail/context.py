@@ -125,16 +125,16 @@ class Context:
     @property
     def validation(self) -> Scorer:
         """The validation states: every model selection (PPO iterates, students, refinement) is made on them."""
-        return self._scorer(validation_states)
+        return self._scorer(validation_states, self.cfg.eval.same_safety_level)
 
     @property
     def evaluation(self) -> Scorer:
         """The reported evaluation set: read by the evaluate and report stages only."""
         return self._scorer(evaluation_states)
 
-    def _scorer(self, states_of) -> Scorer:
+    def _scorer(self, states_of, same_safety_level: float | None = None) -> Scorer:
         if states_of not in self._scorers:
             cfg = self.cfg
             self._scorers[states_of] = Scorer(cfg.system, cfg.reward, states_of(self.plant(), cfg.eval), seed=cfg.seed,
-                                              same_safety_states=cfg.eval.same_safety_states)
+                                              same_safety_level=same_safety_level)
         return self._scorers[states_of]

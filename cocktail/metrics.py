@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
@@ -62,15 +63,16 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 
 def choose(candidates: dict[str, dict]) -> str:
-    """The one model-selection rule. Candidates whose validation safe rate is within the slack of the best one's
-    (``slack`` in their metrics: ``eval.same_safety_states`` validation states, as a rate) count as equally safe, and
-    among them the one with the least energy wins; ties keep the earlier candidate, NaN energy (nothing safe) loses.
-    So a 9x-energy expert no longer wins by one or two validation states out of 500.
+    """The one model-selection rule: among the candidates :func:`equally_safe` with the safest one, the one with the
+    least energy wins; ties keep the earlier candidate, NaN energy (nothing safe) loses. So a 9x-energy expert no
+    longer wins by two or three validation states out of 500 that nothing shows are more than chance.
 
     Example:
-        >>> choose({"a": {"safe_rate": 0.99, "energy": 600.0, "slack": 0.004},
-        ...         "b": {"safe_rate": 0.988, "energy": 65.0, "slack": 0.004},
-        ...         "c": {"safe_rate": 0.98, "energy": 10.0, "slack": 0.004}})
+        >>> choose({"a": {"safe_rate": 0.99, "energy": 600.0}, "b": {"safe_rate": 0.988, "energy": 65.0}})
+        'a'
+        >>> a = {"safe_rate": 0.99, "energy": 600.0, "safe_states": "ff", "same_safety_level": 0.05}
+        >>> b = {"safe_rate": 0.988, "energy": 65.0, "safe_states": "fc", "same_safety_level": 0.05}
+        >>> choose({"a": a, "b": b})  # a is safe on 2 states b is not, b on none: a sign test's p = 1/4
         'b'
     """
     order = {name: i for i, name in enumerate(candidates)}
@@ -80,16 +82,52 @@ def choose(candidates: dict[str, dict]) -> str:
 
 
 def equally_safe(candidates: dict[str, dict]) -> list[str]:
-    """The candidates whose safe rate is within the slack of the best one's (in their order)."""
-    best = max(m["safe_rate"] for m in candidates.values())
-    slack = max(m.get("slack", 0.0) for m in candidates.values())
-    return [n for n, m in candidates.items() if m["safe_rate"] >= best - slack - 1e-9]
+    """The candidates (in their order) that the validation states do not show to be less safe than the safest one.
+
+    Validation scores are paired: every candidate runs from the same states under the same disturbance, and their
+    metrics carry which states stayed safe (``safe_states``, :func:`pack_flags`). On the states where exactly one of
+    the two is safe, the safest candidate wins ``b`` and the other ``d``; the other counts as equally safe unless a
+    one-sided exact sign test rejects, ``P(Binomial(b + d, 1/2) >= b) <= same_safety_level``. Metrics without the
+    flags (hand-made, or from the reported evaluation) are compared by safe rate alone.
+    """
+    best = max(candidates.values(), key=lambda m: m["safe_rate"])
+    return [name for name, m in candidates.items() if not _shown_less_safe(m, best)]
+
+
+def _shown_less_safe(m: dict, best: dict) -> bool:
+    if "safe_states" not in m or "safe_states" not in best:
+        return m["safe_rate"] < best["safe_rate"] - 1e-9
+    ours, theirs = _unpack(m["safe_states"]), _unpack(best["safe_states"])
+    if len(ours) != len(theirs):
+        raise ValueError("safe_states of different lengths: the candidates were not scored on the same states")
+    b, d = int((theirs & ~ours).sum()), int((ours & ~theirs).sum())
+    return b > d and sign_test(b, d) <= best["same_safety_level"]
+
+
+def sign_test(wins: int, losses: int) -> float:
+    """One-sided exact sign test: ``P(Binomial(wins + losses, 1/2) >= wins)``.
+
+    Example:
+        >>> sign_test(3, 0), sign_test(5, 0), sign_test(8, 3)
+        (0.125, 0.03125, 0.11328125)
+    """
+    n = wins + losses
+    return sum(math.comb(n, k) for k in range(wins, n + 1)) / 2**n
+
+
+def pack_flags(flags: torch.Tensor) -> str:
+    """Boolean flags ``[B]`` as a hex string, 8 per byte (what a JSON card can hold of 500 states: 125 characters)."""
+    return np.packbits(flags.detach().cpu().numpy().astype(bool)).tobytes().hex()
+
+
+def _unpack(hexed: str) -> np.ndarray:
+    return np.unpackbits(np.frombuffer(bytes.fromhex(hexed), dtype=np.uint8)).astype(bool)
 
 
 class Selection:
-    """:func:`choose` over candidates offered one at a time (a trainer's iterates), keeping only those that can still
-    be chosen (within the slack of the best so far) with their payload (weights). Its :attr:`kept` is what a
-    checkpoint saves.
+    """:func:`choose` over candidates offered one at a time (a trainer's iterates), with their payload (weights). Every
+    candidate is kept, as the paired test is not transitive: one shown less safe than today's best may be equally
+    safe with a later best. Its :attr:`kept` is what a checkpoint saves.
 
     Example:
         >>> sel = Selection()
@@ -107,8 +145,6 @@ class Selection:
         """Add a candidate; returns whether the chosen one changed (its payload is then the one to save)."""
         before = self.chosen[0] if self.kept else None
         self.kept[name] = (metrics, payload)
-        same = equally_safe({n: m for n, (m, _) in self.kept.items()})  # the others can never be chosen again
-        self.kept = {n: self.kept[n] for n in same}
         return self.chosen[0] != before
 
     @property
@@ -119,11 +155,12 @@ class Selection:
 
 class Scorer:
     """S_r with its Wilson interval, e (mean over safe trajectories of sum_t |u(t)|_1) and the mean return of a
-    controller from ``states``; the disturbance is drawn with ``seed`` afresh for every controller."""
+    controller from ``states``; the disturbance is drawn with ``seed`` afresh for every controller. With
+    ``same_safety_level`` (the validation states) every summary also carries which states stayed safe and that level,
+    for :func:`choose`'s paired test."""
 
-    def __init__(self, system, reward, states: torch.Tensor, seed: int = 0, same_safety_states: int = 0):
-        self.states, self.seed = states, int(seed)
-        self.slack = same_safety_states / len(states)  # :func:`choose`'s slack, carried by every metrics dict
+    def __init__(self, system, reward, states: torch.Tensor, seed: int = 0, same_safety_level: float | None = None):
+        self.states, self.seed, self.level = states, int(seed), same_safety_level
         self.system, self.reward = system, reward
         self.energy_unit = system.energy_unit
         self._block_plants: dict[int, ControlSystem] = {}
@@ -145,7 +182,8 @@ class Scorer:
     def summary(self, per_traj: dict[str, torch.Tensor]) -> dict:
         out = summarize(per_traj)
         out["safe_rate_ci95"] = list(wilson_interval(int(per_traj["safe"].sum()), len(per_traj["safe"])))
-        out["slack"] = self.slack
+        if self.level is not None:
+            out["safe_states"], out["same_safety_level"] = pack_flags(per_traj["safe"]), float(self.level)
         if self.energy_unit:
             out["energy_normalised"] = out["energy"] / self.energy_unit
         return out

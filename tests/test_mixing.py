@@ -124,6 +124,7 @@ def test_a_w_is_never_below_its_special_cases_on_validation(tmp_path):
     """Warm-started at the best single expert and selected among the PPO iterates and the special cases."""
     import json
 
+    from cocktail.metrics import equally_safe
     from cocktail.schedule import run
 
     overrides = ["system=oscillator", "expert=[ddpg_a,lqr]", "budget=smoke", "verifier=none"]
@@ -132,10 +133,10 @@ def test_a_w_is_never_below_its_special_cases_on_validation(tmp_path):
     card = json.loads((tmp_path / "mix" / "card.json").read_text())
     assert set(card["candidates"]) == {"expert:ddpg_a", "expert:lqr", "A_S", "ppo"}
     chosen = card["candidates"][card["selected"]]
-    best = max(m["safe_rate"] for m in card["candidates"].values())
-    assert chosen["safe_rate"] >= best - chosen["slack"]  # equally safe: within eval.same_safety_states of the best
-    for name, metrics in card["candidates"].items():  # and the least energy of those
-        assert metrics["safe_rate"] < best - chosen["slack"] or chosen["energy"] <= metrics["energy"], name
+    same = equally_safe(card["candidates"])
+    assert card["selected"] in same  # not shown less safe than the safest (the paired sign test)
+    for name in same:  # and the least energy of those
+        assert chosen["energy"] <= card["candidates"][name]["energy"], name
     # the saved A_W is the selected policy: re-scored on validation it reproduces the card
     from cocktail.experts import build_experts
     from cocktail.metrics import Scorer, validation_states

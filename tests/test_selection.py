@@ -65,25 +65,47 @@ def test_expert_snapshot_selection_never_touches_the_evaluation_states(tmp_path,
 
 
 def test_one_rule_picks_the_least_energy_among_the_equally_safe_and_the_iterates_agree():
-    """The issue's case: a 9x-energy expert one validation state safer than A_S is not chosen; the incremental
-    Selection (a trainer's iterates) returns what choose() returns over all of them, and keeps no hopeless one."""
+    """The issue's case: a 9x-energy expert three validation states safer than A_S is not chosen, as a paired sign
+    test cannot tell them apart (p = 1/8); five states apart it can (p = 1/32) and safety wins. The incremental
+    Selection (a trainer's iterates) returns what choose() returns over all of them."""
     import random
 
-    from cocktail.metrics import Selection, choose
+    import torch
 
-    slack = 1 / 500
-    assert choose({"ddpg_a": {"safe_rate": 0.988, "energy": 599.0, "slack": slack},
-                   "A_S": {"safe_rate": 0.986, "energy": 64.5, "slack": slack}}) == "A_S"
-    assert choose({"ddpg_a": {"safe_rate": 0.988, "energy": 599.0, "slack": slack},
-                   "A_S": {"safe_rate": 0.980, "energy": 64.5, "slack": slack}}) == "ddpg_a"  # 4 states: safer wins
+    from cocktail.metrics import Selection, choose, pack_flags, sign_test
+
+    def scored(safe: list[bool], energy: float, level: float = 0.05) -> dict:
+        flags = torch.tensor(safe)
+        return {"safe_rate": flags.float().mean().item(), "energy": energy, "safe_states": pack_flags(flags),
+                "same_safety_level": level}
+
+    base = [True] * 480 + [False] * 20
+    three, five = [False] * 3 + base[3:], [False] * 5 + base[5:]
+    assert choose({"ddpg_a": scored(base, 599.0), "A_S": scored(three, 64.5)}) == "A_S"
+    assert choose({"ddpg_a": scored(base, 599.0), "A_S": scored(five, 64.5)}) == "ddpg_a"
+    assert choose({"ddpg_a": scored(base, 599.0, 1.0), "A_S": scored(three, 64.5, 1.0)}) == "ddpg_a"  # S_r alone
+    # paired: the same 5-state gap is no evidence when the two also disagree on 20 other states (p(15, 10) = 0.21)
+    swapped = [not x if 100 <= i < 110 or 480 <= i < 490 else x for i, x in enumerate(five)]
+    assert sum(swapped) == sum(five) and choose({"a": scored(base, 9.0), "b": scored(swapped, 1.0)}) == "b"
+    assert sign_test(3, 0) == 1 / 8 and sign_test(0, 4) == 1.0 and sign_test(0, 0) == 1.0
     assert choose({"a": {"safe_rate": 1.0, "energy": float("nan")}, "b": {"safe_rate": 1.0, "energy": 3.0}}) == "b"
     rng = random.Random(0)
-    for _ in range(200):
-        offered = {f"it {i}": {"safe_rate": rng.choice([0.97, 0.98, 0.982, 0.984, 0.99]), "energy": rng.uniform(1, 9),
-                               "slack": slack} for i in range(12)}
+    for _ in range(100):
+        offered = {f"it {i}": scored([rng.random() < 0.97 for _ in range(200)], rng.uniform(1, 9)) for i in range(12)}
         sel = Selection()
         for name, m in offered.items():
             sel.offer(name, m, name)
         assert sel.chosen[0] == choose(offered) == sel.chosen[2]
-        best = max(m["safe_rate"] for m in offered.values())
-        assert all(m["safe_rate"] >= best - slack - 1e-9 for m, _ in sel.kept.values())
+
+
+def test_paired_flags_of_other_states_are_refused():
+    import pytest
+    import torch
+
+    from cocktail.metrics import choose, pack_flags
+
+    a = {"safe_rate": 1.0, "energy": 1.0, "safe_states": pack_flags(torch.ones(16, dtype=torch.bool)),
+         "same_safety_level": 0.05}
+    b = {**a, "safe_states": pack_flags(torch.ones(24, dtype=torch.bool))}
+    with pytest.raises(ValueError, match="same states"):
+        choose({"a": a, "b": b})
