@@ -244,7 +244,7 @@ class RefineConfig(ClosedLoopConfig):
     # also refine a linear kappa* (no hidden layer, nothing for the verifier to relax; started at the plant's LQR), and
     # choose between the two on validation with the certified share among the criteria (cocktail/provable.py)
     linear: bool = False
-    # validation S_r (and certified share) within which two kappa* candidates count as equal (0.3 points)
+    # certified shares of the validation states within which two equally safe kappa* candidates count as equal
     certified_tolerance: float = 0.003
 
 

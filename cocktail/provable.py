@@ -6,8 +6,8 @@ slowly contracting mode never wins that width back (docs/verification.md, "Certi
 no unstable neuron, so its sets contract with the closed loop, provided the loop is asymptotically stable. The refine
 stage therefore refines a linear kappa* (started at the plant's LQR, :func:`linear_start`) beside the distilled
 network, and :func:`most_provable` chooses between them on the validation states: among
-the candidates whose safe rate is within ``tolerance`` of the best, the one certified from more validation states
-(by more than ``tolerance``), else the safer, then the one with less energy.
+the candidates the one selection rule counts as equally safe, the one certified from more validation states (by more
+than ``tolerance``), else the one with less energy.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import torch
 from torch import nn
 
 from cocktail.experts import lqr_controller
-from cocktail.metrics import choose
+from cocktail.metrics import choose, equally_safe
 from cocktail.nets import MLPController, MLPSpec, as_layers
 from cocktail.systems import ControlSystem
 from cocktail.verify.certify import certified_safe_rate
@@ -41,16 +41,10 @@ def certified_share(controller: nn.Module, plant: ControlSystem, v, states: torc
     return r.contains(states).double().mean().item()
 
 
-def eligible(candidates: dict[str, dict], tolerance: float) -> list[str]:
-    """The candidates whose validation safe rate is within ``tolerance`` of the best one's."""
-    best = max(m["safe_rate"] for m in candidates.values())
-    return [name for name, m in candidates.items() if m["safe_rate"] >= best - tolerance]
-
-
 def most_provable(candidates: dict[str, dict], tolerance: float) -> str:
-    """Among the :func:`eligible` candidates (metrics with ``certified``, the certified share), those certified from
-    within ``tolerance`` of the most certified one; among them, the one selection rule
-    (:func:`cocktail.metrics.choose`: as safe within the slack, then the least energy)."""
-    names = eligible(candidates, tolerance)
+    """Among the candidates :func:`~cocktail.metrics.equally_safe` with the safest (metrics with ``certified``, the
+    certified share), those certified from within ``tolerance`` of the most certified one; among them, the one
+    selection rule (:func:`cocktail.metrics.choose`: as safe, then the least energy)."""
+    names = equally_safe(candidates)
     top = max(candidates[n].get("certified", 0.0) for n in names)
     return choose({n: candidates[n] for n in names if candidates[n].get("certified", 0.0) >= top - tolerance})

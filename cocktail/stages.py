@@ -32,12 +32,12 @@ from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
 from cocktail.machine import machine
 from cocktail.methods import METHODS, artefact, load_methods, selections, teacher_path
-from cocktail.metrics import choose
+from cocktail.metrics import choose, equally_safe
 from cocktail.mixing import MixedController
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.plots import maps, png_bytes, slice_grid
 from cocktail.ppo import POLICY_KIND, load_policy, save_policy, single_expert_policy, train_policy
-from cocktail.provable import certified_share, eligible, linear_start, most_provable
+from cocktail.provable import certified_share, linear_start, most_provable
 from cocktail.report.figures import run_figures
 from cocktail.report.tables import write_report
 from cocktail.systems import ControlSystem
@@ -300,7 +300,7 @@ def stage_refine(ctx: Context) -> dict:
                              "budget": budget, "end": controller_spectral_product(refined[name])}
         cards[name] = card
     candidates = {name: dict(card["best"]) for name, card in cards.items()}
-    if len(eligible(candidates, r.certified_tolerance)) > 1:  # the proof decides only between equally safe ones
+    if len(equally_safe(candidates)) > 1:  # the proof decides only between equally safe ones
         for name in candidates:
             candidates[name]["certified"] = certified_share(refined[name], plant, cfg.verifier,
                                                             ctx.validation.states, int(cfg.seed))

@@ -103,17 +103,24 @@ def test_closed_loop_gradients_are_finite_on_every_plant():
 
 
 def test_most_provable_prefers_the_certified_candidate_only_among_the_equally_safe():
-    from cocktail.provable import eligible, most_provable
+    import torch
 
-    net = {"safe_rate": 1.0, "energy": 50.0, "certified": 0.0}
-    lin = {"safe_rate": 0.999, "energy": 70.0, "certified": 0.95}
+    from cocktail.metrics import equally_safe, pack_flags
+    from cocktail.provable import most_provable
+
+    def scored(unsafe: int, energy: float, certified: float) -> dict:
+        flags = torch.arange(1000) >= unsafe
+        return {"safe_rate": flags.float().mean().item(), "energy": energy, "certified": certified,
+                "safe_states": pack_flags(flags), "same_safety_level": 0.05}
+
+    net, lin = scored(0, 50.0, 0.0), scored(1, 70.0, 0.95)
     assert most_provable({"network": net, "linear": lin}, 0.003) == "linear"  # as safe, far more certified
-    assert most_provable({"network": net, "linear": {**lin, "safe_rate": 0.99}}, 0.003) == "network"  # less safe
-    assert eligible({"network": net, "linear": {**lin, "safe_rate": 0.99}}, 0.003) == ["network"]
-    # certified shares within the tolerance: the one selection rule (safe rate, then energy) decides
+    less_safe = scored(10, 70.0, 0.95)  # 10 states fewer, none more: a sign test's p = 2^-10
+    assert most_provable({"network": net, "linear": less_safe}, 0.003) == "network"
+    assert equally_safe({"network": net, "linear": less_safe}) == ["network"]
+    # certified shares within the tolerance: the one selection rule (as safe, then energy) decides
     assert most_provable({"network": net, "linear": {**lin, "certified": 0.002}}, 0.003) == "network"
-    assert most_provable({"network": {**net, "energy": 80.0}, "linear": {**lin, "certified": 0.002,
-                                                                          "safe_rate": 1.0}}, 0.003) == "linear"
+    assert most_provable({"network": {**net, "energy": 80.0}, "linear": {**lin, "certified": 0.002}}, 0.003) == "linear"
 
 
 def test_the_linear_candidate_starts_at_the_plants_lqr_and_is_certified_on_cartpole():

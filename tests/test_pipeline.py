@@ -80,11 +80,11 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
         card = json.loads((run_dir / "refine" / "card.json").read_text())
         assert set(card["candidates"]) == {"network", "linear"}
         assert card["selected"].endswith((", network", ", linear"))
-        from cocktail.provable import eligible
+        from cocktail.metrics import equally_safe
 
         validation = {n: c["validation"] for n, c in card["candidates"].items()}
         certified = [n for n, v in validation.items() if "certified" in v]  # only where the proof had to decide
-        assert certified == (list(validation) if len(eligible(validation, 0.003)) > 1 else [])
+        assert certified == (list(validation) if len(equally_safe(validation)) > 1 else [])
     assert "S_r certified (%)" in (run_dir / "results.md").read_text()
     assert "certified under attack @0.05" in (run_dir / "results.md").read_text()
 
