@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import II, MISSING, DictConfig, OmegaConf
 
 
 class ConfigError(ValueError):
@@ -204,7 +204,7 @@ class DistillConfig:
     dagger_steps: int = 5_000
     batch_size: int = 256
     lr: float = 3e-3
-    seed: int = 0
+    seed: int = II("seed")  # the run's seed
 
 
 @dataclass
@@ -230,7 +230,7 @@ class ClosedLoopConfig:
     lipschitz_weight: float = 1.0
     grad_clip: float = 1.0
     eval_every: int = 25  # iterations between validations (the starting controller is candidate 0)
-    seed: int = 0
+    seed: int = II("seed")  # the run's seed, so that seeds 0-2 show the training's own spread
 
 
 @dataclass
