@@ -114,7 +114,7 @@ VERIFY_FIELDS = [
     ("certified", "certified_fraction_of_X0", "certified fraction of X0", ".3f"),
     ("certified", "evaluation_states_certified", "evaluation states certified", ".3f"),
     ("certified", "falsified_fraction_of_X0", "falsified fraction of X0", ".3f"),
-    ("certified", "time_s", "certified time (s)", ".1f"),
+    ("certified", "total_time_s", "certified time, attack budgets included (s)", ".1f"),
 ]
 
 

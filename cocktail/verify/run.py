@@ -154,6 +154,7 @@ def verify_certified(layers, plant, v: DictConfig, job: Job) -> dict:
         falsified = attacked["falsified_fraction_of_X0"] = attacked["falsified_fraction_of_X0"] + falsified
         out["under_attack"][f"{eps:g}"] = {**attacked, "tried": source}
         source = f"the boxes certified at eps {eps:g}"
+    out["total_time_s"] = out["time_s"] + sum(a["time_s"] for a in out["under_attack"].values())
     return out
 
 
@@ -295,7 +296,7 @@ def verify_some(cfg: DictConfig, run_dir: Path, targets: dict[str, Path], out: P
         layers = load_layers(path)
         check_input_size(layers, plant, f"controller {path}")
         results[name] = verify_layers(layers, plant, cfg.verifier, Job(name, run_dir / "figures", int(cfg.seed), states))
-        log.info("verify %s: %s", name, {k: v.get("time_s") for k, v in results[name].items()})
+        log.info("verify %s: %s", name, {k: v.get("total_time_s", v.get("time_s")) for k, v in results[name].items()})
     if out is not None:
         save_json(results, out)
     return results
