@@ -62,10 +62,16 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+# among the equally safe, energies within this share of the least count as equal, and the safest of those wins: a
+# 4-state lead is not given up for 0.2 % of energy (A_W∇ on the oscillator, ddpg_a + lqr, seed 2)
+ENERGY_TIE = 0.05
+
+
 def choose(candidates: dict[str, dict]) -> str:
-    """The one model-selection rule: among the candidates :func:`equally_safe` with the safest one, the one with the
-    least energy wins; ties keep the earlier candidate, NaN energy (nothing safe) loses. So a 9x-energy expert no
-    longer wins by two or three validation states out of 500 that nothing shows are more than chance.
+    """The one model-selection rule: among the candidates :func:`equally_safe` with the safest one, those whose energy
+    is within :data:`ENERGY_TIE` of the least; of these the safest, then the least energy, then the earlier
+    candidate wins. NaN energy (nothing safe) loses. So a 9x-energy expert no longer wins by two or three validation
+    states out of 500 that nothing shows are more than chance, and nothing safer is given up for a trifle of energy.
 
     Example:
         >>> choose({"a": {"safe_rate": 0.99, "energy": 600.0}, "b": {"safe_rate": 0.988, "energy": 65.0}})
@@ -74,11 +80,17 @@ def choose(candidates: dict[str, dict]) -> str:
         >>> b = {"safe_rate": 0.988, "energy": 65.0, "safe_states": "fc", "same_safety_level": 0.05}
         >>> choose({"a": a, "b": b})  # a is safe on 2 states b is not, b on none: a sign test's p = 1/4
         'b'
+        >>> choose({"a": {**a, "energy": 66.0}, "b": b})  # 1.5 % more energy: as cheap, and a is the safer
+        'a'
     """
     order = {name: i for i, name in enumerate(candidates)}
     same = equally_safe(candidates)
-    return min(same, key=lambda n: (math.isnan(candidates[n]["energy"]), 0.0 if math.isnan(candidates[n]["energy"])
-                                    else candidates[n]["energy"], order[n]))
+    energy = {n: candidates[n]["energy"] for n in same}
+    finite = [e for e in energy.values() if not math.isnan(e)]
+    if not finite:
+        return same[0]
+    cheap = [n for n in same if not math.isnan(energy[n]) and energy[n] <= (1 + ENERGY_TIE) * min(finite)]
+    return min(cheap, key=lambda n: (-candidates[n]["safe_rate"], energy[n], order[n]))
 
 
 def equally_safe(candidates: dict[str, dict]) -> list[str]:

@@ -84,6 +84,10 @@ def test_one_rule_picks_the_least_energy_among_the_equally_safe_and_the_iterates
     assert choose({"ddpg_a": scored(base, 599.0), "A_S": scored(three, 64.5)}) == "A_S"
     assert choose({"ddpg_a": scored(base, 599.0), "A_S": scored(five, 64.5)}) == "ddpg_a"
     assert choose({"ddpg_a": scored(base, 599.0, 1.0), "A_S": scored(three, 64.5, 1.0)}) == "ddpg_a"  # S_r alone
+    # equally safe and as cheap (within 5 % of energy): the safer wins, not 0.2 % of energy (A_W∇, ddpg_a + lqr, seed 2)
+    four = [False] * 4 + base[4:]
+    assert choose({"start": scored(four, 63.6), "iteration 200": scored(base, 63.7)}) == "iteration 200"
+    assert choose({"start": scored(four, 63.6), "iteration 200": scored(base, 70.0)}) == "start"
     # paired: the same 5-state gap is no evidence when the two also disagree on 20 other states (p(15, 10) = 0.21)
     swapped = [not x if 100 <= i < 110 or 480 <= i < 490 else x for i, x in enumerate(five)]
     assert sum(swapped) == sum(five) and choose({"a": scored(base, 9.0), "b": scored(swapped, 1.0)}) == "b"
