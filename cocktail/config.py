@@ -373,7 +373,7 @@ class EvalConfig:
     num_validation_states: int = 500
     validation_seed: int = 2024  # another draw from X0: PPO iterates, students, refinement are selected on it
     # as safe as the safest unless a sign test on the validation states where one of the two fails rejects at this
-    # level; the least energy of those wins (cocktail.metrics.choose, every selection); 1.0: validation S_r alone
+    # level; of those, within 5 % of the least energy, the safest wins (metrics.choose); 1.0: validation S_r first
     same_safety_level: float = 0.05
 
 
