@@ -9,8 +9,6 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-import torch
-
 UMASK = os.umask(0)  # read once (os.umask can only be read by setting it), and set back at once
 os.umask(UMASK)
 
@@ -37,6 +35,8 @@ def _atomic(path: Path, write) -> Path:
 
 
 def save_torch(obj: Any, path: str | Path) -> Path:
+    import torch  # here: the command line's error handling imports this module, and needs no torch
+
     return _atomic(Path(path), lambda f: torch.save(obj, f))
 
 
@@ -62,6 +62,8 @@ def save_bytes(data: bytes, path: str | Path) -> Path:
 
 def load_torch(path: str | Path, *, kind: str | None = None) -> dict:
     """Load a checkpoint written by :func:`save_torch`; ``kind`` must match its ``"kind"`` entry."""
+    import torch
+
     path = Path(path)
     if not path.is_file():
         raise ArtefactError(f"checkpoint not found: {path}")

@@ -12,13 +12,14 @@ from omegaconf import DictConfig
 
 from cocktail.cli import check_group_options, plain_errors
 from cocktail.config import register
-from cocktail.schedule import run
 
 register()
 
 
 @hydra.main(version_base="1.3", config_path="../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
+    from cocktail.schedule import run  # here, not above: --help and --cfg print without importing torch (5 s)
+
     with plain_errors("cocktail.main"):
         run(cfg, Path(HydraConfig.get().runtime.output_dir))
 

@@ -35,11 +35,8 @@ from cocktail.methods import METHODS, artefact, load_methods, selections, teache
 from cocktail.metrics import choose, equally_safe
 from cocktail.mixing import MixedController
 from cocktail.nets import MLPController, MLPSpec
-from cocktail.plots import maps, png_bytes, slice_grid
 from cocktail.ppo import POLICY_KIND, load_policy, save_policy, single_expert_policy, train_policy
 from cocktail.provable import certified_share, linear_start, most_provable
-from cocktail.report.figures import run_figures
-from cocktail.report.tables import write_report
 from cocktail.systems import ControlSystem
 from cocktail.verify.lipschitz import controller_spectral_product
 from cocktail.verify.run import verify_controllers
@@ -192,6 +189,8 @@ def _gradient_mixture(ctx: Context, policy: MixedController, start: str) -> dict
 
 def _weight_figure(ctx: Context, a_w: MixedController, winner: str) -> None:
     """The learned weights over a 2-D slice of X0 (the other dimensions at X0's centre), one map per expert."""
+    from cocktail.plots import maps, png_bytes, slice_grid  # here: matplotlib's import (1 s) for the stages that draw
+
     plant, names = ctx.plant(), list(ctx.cfg.system.state_names)
     grid, extent = slice_grid(plant.init_low, plant.init_high)
     with torch.no_grad():
@@ -422,6 +421,9 @@ def stage_verify(ctx: Context) -> dict:
 
 def stage_report(ctx: Context) -> dict:
     """results.md and the figures, from results.json and the run's controllers."""
+    from cocktail.report.figures import run_figures
+    from cocktail.report.tables import write_report
+
     methods = load_methods(ctx.experts, ctx.plant(), ctx.run_dir)
     figures = run_figures(ctx.cfg, methods, ctx.evaluation.states)
     path = write_report(load_json(ctx.run_dir / "results.json"), figures, ctx.run_dir, ctx.logger)

@@ -184,7 +184,8 @@ def test_experts_stage_trains_into_the_run_dir_and_resumes(tmp_path):
 
     overrides = ["system=oscillator", "stage=experts", "expert=[ddpg_b,lqr]", "budget=smoke", "eval.num_initial_states=20",
                  "expert.ddpg_b.train.total_frames=2048", "expert.ddpg_b.train.init_random_frames=1024",
-                 "expert.ddpg_b.train.frames_per_batch=512", "expert.ddpg_b.train.updates_per_batch=4"]
+                 "expert.ddpg_b.train.frames_per_batch=512", "expert.ddpg_b.train.updates_per_batch=4",
+                 "verifier=none", "parallel=false"]  # the run that resumes needs neither
     out = run(make_cfg(*overrides), tmp_path)["experts"]
     assert set(out) == {"ddpg_b"} and (tmp_path / "experts" / "ddpg_b.pt").is_file()
     cfg = make_cfg(*overrides)

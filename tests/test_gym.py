@@ -183,7 +183,8 @@ def test_user_env_example_runs_the_whole_pipeline_with_its_own_sb3_expert(tmp_pa
     assert train.returncode == 0, train.stderr[-2000:]
     run = tmp_path / "run"
     proc = subprocess.run([sys.executable, "-m", "cocktail.main", "--config-dir", "conf", "system=segway",
-                           f"expert.td3.path={zip_path}", "budget=smoke", f"hydra.run.dir={run}"],
+                           f"expert.td3.path={zip_path}", "budget=smoke", "parallel=false",
+                           f"hydra.run.dir={run}"],
                           cwd=EXAMPLE, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     results = json.loads((run / "results.json").read_text())

@@ -22,6 +22,9 @@ METHODS = {"A_S", "A_W", "A_W_grad", "kappa_D", "kappa_star"}
 # the smoke runs here keep every default attack setting, with fewer gradient steps: PGD's and the closed-loop attack's
 # were 38 of cartpole's 75 s (the settings and their code paths are what these tests check, not their strength)
 SMOKE = ("budget=smoke", "attack.pgd.steps=2", "attack.safety.steps=1", "attack.safety.horizon=2")
+# one process each (a side lane's start, torch's import, is most of its cost here); the fault injection below runs
+# with the side lane, and tests/test_sweeps.py checks that it changes no result
+SERIAL = (*SMOKE, "parallel=false")
 
 
 def cocktail(*args, cwd=ROOT):
@@ -36,7 +39,7 @@ def smoke_run(system: str, tmp_path_factory) -> Path:
     """One uninterrupted smoke run per system, shared by the tests of this module."""
     if system not in _smoke_runs:
         run_dir = tmp_path_factory.mktemp(f"smoke_{system}") / "run"
-        proc = cocktail(f"system={system}", *SMOKE, f"hydra.run.dir={run_dir}")
+        proc = cocktail(f"system={system}", *SERIAL, f"hydra.run.dir={run_dir}")
         assert proc.returncode == 0, proc.stderr[-3000:]
         _smoke_runs[system] = run_dir
     return _smoke_runs[system]
@@ -104,7 +107,7 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
 
     if system == "oscillator":  # a re-run into the same run dir reuses every finished stage
         before = (run_dir / "results.json").stat().st_mtime_ns
-        again = cocktail(f"system={system}", *SMOKE, f"hydra.run.dir={run_dir}")
+        again = cocktail(f"system={system}", *SERIAL, f"hydra.run.dir={run_dir}")
         assert again.returncode == 0, again.stderr[-3000:]
         reused = (again.stdout + again.stderr).count("finished in an earlier run, reused")
         assert reused == 10  # plant, switch, mix, distill, refine, direct, evaluate, export, verify, report
@@ -167,7 +170,7 @@ def test_user_plant_whole_pipeline(tmp_path):
     example = ROOT / "docs" / "examples" / "user_plant"
     proc = subprocess.run(
         [sys.executable, "-m", "cocktail.main", "--config-dir", "conf", "system=pendulum", "expert=[lqr]",
-         *SMOKE, f"hydra.run.dir={tmp_path}"],
+         *SERIAL, f"hydra.run.dir={tmp_path}"],
         cwd=example, env={**os.environ, "PYTHONPATH": str(example)}, capture_output=True, text=True,
         timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]

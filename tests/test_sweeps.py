@@ -37,6 +37,7 @@ def tiny(run_dir, *extra):
     cfg = make_cfg("system=oscillator", "budget=smoke", "eval.num_initial_states=40", "attack=[fgsm]",
                    "attack.fgsm.eps=[0.1]", "distill.steps=100", "mix.total_frames=3200", "switch.total_frames=3200",
                    "verifier=none",  # results.json does not depend on verification
+                   "parallel=false",  # a side lane costs a second process's start (torch's import): asked for below
                    *extra)
     run(cfg, run_dir)
     return json.loads((run_dir / "results.json").read_text())
@@ -45,7 +46,7 @@ def tiny(run_dir, *extra):
 @pytest.mark.slow  # an end-to-end run: `pytest -m 'not slow'` leaves it out
 def test_same_config_and_seed_give_the_same_results(tmp_path):
     """Also with A_S and direct in a second process (parallel=true, the default) against one process."""
-    a, b = tiny(tmp_path / "a"), tiny(tmp_path / "b", "parallel=false")
+    a, b = tiny(tmp_path / "a", "parallel=true"), tiny(tmp_path / "b")
     lane_log = (tmp_path / "a" / "main.log").read_text()  # the side lane's own lines
     assert "(side lane) switch:" in lane_log and "(side lane) direct:" in lane_log
     assert (tmp_path / "a" / "evaluate" / "side_lane.json").is_file()  # and half the methods were evaluated there

@@ -9,7 +9,6 @@ from pathlib import Path
 from cocktail.io import ArtefactError, load_json, save_bytes
 from cocktail.methods import label as _label
 from cocktail.methods import order as _order
-from cocktail.plots import png_bytes
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +86,8 @@ def markdown(results: dict, tables: tuple[str, ...] = ("I", "II", "attacks"), ce
 
 def write_report(results: dict, figures: dict, run_dir: Path, logger=None) -> Path:
     """results.md and figures/*.png into the run dir (and the figures into TensorBoard)."""
+    from cocktail.plots import png_bytes  # here: the tables alone need no matplotlib
+
     text = markdown(results, certified=certified_rates(run_dir), certified_attacked=attacked_rates(run_dir)) + (
         "\n## Figures\n") + "".join(
         f"\n![{k}](figures/{k}.png)\n" for k in figures)
