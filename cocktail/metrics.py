@@ -128,12 +128,21 @@ def sign_test(wins: int, losses: int) -> float:
 
 
 def pack_flags(flags: torch.Tensor) -> str:
-    """Boolean flags ``[B]`` as a hex string, 8 per byte (what a JSON card can hold of 500 states: 125 characters)."""
-    return np.packbits(flags.detach().cpu().numpy().astype(bool)).tobytes().hex()
+    """Boolean flags ``[B]`` as ``"B:hex"``, 8 per byte (what a JSON card can hold of 500 states: 129 characters);
+    the count tells state sets apart whose sizes round up to the same number of bytes.
+
+    Example:
+        >>> pack_flags(torch.tensor([True] * 6 + [False] * 4))
+        '10:fc00'
+    """
+    return f"{len(flags)}:" + np.packbits(flags.detach().cpu().numpy().astype(bool)).tobytes().hex()
 
 
-def _unpack(hexed: str) -> np.ndarray:
-    return np.unpackbits(np.frombuffer(bytes.fromhex(hexed), dtype=np.uint8)).astype(bool)
+def _unpack(packed: str) -> np.ndarray:
+    """The flags of :func:`pack_flags` (a bare hex string, without the count, is read as whole bytes)."""
+    count, _, hexed = packed.rpartition(":")
+    flags = np.unpackbits(np.frombuffer(bytes.fromhex(hexed), dtype=np.uint8)).astype(bool)
+    return flags[:int(count)] if count else flags
 
 
 class Selection:

@@ -110,6 +110,7 @@ def test_paired_flags_of_other_states_are_refused():
 
     a = {"safe_rate": 1.0, "energy": 1.0, "safe_states": pack_flags(torch.ones(16, dtype=torch.bool)),
          "same_safety_level": 0.05}
-    b = {**a, "safe_states": pack_flags(torch.ones(24, dtype=torch.bool))}
-    with pytest.raises(ValueError, match="same states"):
-        choose({"a": a, "b": b})
+    for other in (24, 13):  # 13 flags fill the same two bytes as 16: the count tells them apart
+        b = {**a, "safe_states": pack_flags(torch.ones(other, dtype=torch.bool))}
+        with pytest.raises(ValueError, match="same states"):
+            choose({"a": a, "b": b})
