@@ -49,18 +49,20 @@ class Affine:
         """Turn the remainder of a vector form into fresh generators (one per component)."""
         return Affine(self.c, torch.cat([self.G, torch.diag_embed(self.r)], dim=-1), torch.zeros_like(self.r))
 
-    def reduce(self, max_generators: int) -> "Affine":
-        """Girard's order reduction: keep the largest generators, enclose the rest in a box."""
+    def reduce(self, max_generators: int, pinned: int = 0) -> "Affine":
+        """Girard's order reduction: keep the largest generators, enclose the rest in a box. The first ``pinned``
+        generators are always kept, in place (so a symbol, such as an initial state's, keeps its meaning)."""
         p, n = self.G.shape[-1], self.c.shape[-1]
         if p <= max_generators:
             return self
-        keep = max_generators - n
-        norms = self.G.abs().sum(-2) - self.G.abs().amax(-2)  # Girard's ranking: ||g||_1 - ||g||_inf
+        keep = max_generators - n - pinned
+        rest = self.G[..., pinned:]
+        norms = rest.abs().sum(-2) - rest.abs().amax(-2)  # Girard's ranking: ||g||_1 - ||g||_inf
         order = norms.argsort(dim=-1, descending=True)
-        idx = order.unsqueeze(-2).expand_as(self.G)
-        G = self.G.gather(-1, idx)
+        G = rest.gather(-1, order.unsqueeze(-2).expand_as(rest))
         boxed = G[..., keep:].abs().sum(-1)
-        return Affine(self.c, torch.cat([G[..., :keep], torch.diag_embed(boxed)], dim=-1), self.r)
+        return Affine(self.c, torch.cat([self.G[..., :pinned], G[..., :keep], torch.diag_embed(boxed)], dim=-1),
+                      self.r)
 
     def unbind(self, dim: int = -1) -> tuple["Affine", ...]:
         if dim not in (-1, self.c.ndim - 1):

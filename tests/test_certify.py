@@ -224,7 +224,8 @@ def test_the_certified_verifier_tries_each_attack_budget_on_the_boxes_certified_
     layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
     out = verify_layers(layers, plant, cfg.verifier, job(cfg, plant, tmp_path))["certified"]
     small, large = out["under_attack"]["0.05"], out["under_attack"]["0.1"]
-    assert 0 < large["certified_fraction_of_X0"] <= small["certified_fraction_of_X0"] <= out["certified_fraction_of_X0"]
+    shares = [large["certified_fraction_of_X0"], small["certified_fraction_of_X0"], out["certified_fraction_of_X0"]]
+    assert 0 < shares[0] and shares == pytest.approx(sorted(shares), abs=1e-12)  # volumes summed in other orders
     assert large["falsified_fraction_of_X0"] >= small["falsified_fraction_of_X0"] >= out["falsified_fraction_of_X0"]
     assert small["tried"] == "the boxes certified without attack" and large["tried"] == "the boxes certified at eps 0.05"
     assert small["certified_fraction_of_X0"] + small["falsified_fraction_of_X0"] <= 1 + 1e-12
@@ -253,3 +254,34 @@ def test_a_box_whose_centre_fails_under_attack_is_not_split():
     small = certify(layers, plant, 4, plant.horizon, max_splits=3, counterexamples=0,
                     attack=0.01 * plant.attack_scale.double())
     assert small.rounds > 1 and small.certified_fraction > 0
+
+
+def test_a_failing_box_is_halved_along_the_initial_dimension_that_reaches_furthest_out_of_X():
+    """On a linear loop the set at step t is M^t (c + G e) exactly, so the influence of initial dimension i where the
+    set leaves X is the sum of |(M^t G)_{j i}| over the coordinates j out of X: what ``propagate`` reports, and what
+    the bisection then halves (a box that is proved reports none)."""
+    from cocktail.experts import LinearController
+    from cocktail.verify.reach import bisect_widest, inside_X, propagate
+
+    cfg = make_cfg("system=oscillator", "system.dynamics=conftest.double_integrator", "system.disturbance=[0.0,0.0]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    K = torch.tensor([[-0.5, -1.25]], dtype=torch.float64)
+    layers = as_layers(LinearController(-K))
+    tau, steps = float(cfg.system.tau), 40
+    M = torch.tensor([[1.0, tau], [0.0, 1.0]], dtype=torch.float64) + torch.tensor([[tau**2 / 2], [tau]],
+                                                                                  dtype=torch.float64) @ K
+    # the first box leaves X at once, by its position: its wider velocity has had one step to move it; the second
+    # rests near the origin
+    lo = torch.tensor([[1.7, 1.0], [-0.01, -0.01]], dtype=torch.float64)
+    hi = torch.tensor([[1.95, 2.0], [0.01, 0.01]], dtype=torch.float64)
+    influence = torch.zeros_like(lo)
+    boxes, ok = propagate(layers, plant, lo, hi, steps, max_generators=200, influence=influence)
+    assert ok.tolist() == [False, True] and influence[1].eq(0).all()
+    t = next(t for t, (b_lo, b_hi) in enumerate(boxes) if not inside_X(plant, b_lo[:1], b_hi[:1]).item())
+    b_lo, b_hi = boxes[t][0][0], boxes[t][1][0]
+    out = (b_lo < plant.safe_low.double()) | (b_hi > plant.safe_high.double())
+    reach = (torch.linalg.matrix_power(M, t) @ torch.diag((hi - lo)[0] / 2)).abs()
+    torch.testing.assert_close(influence[0], reach[out].sum(0), rtol=1e-9, atol=1e-12)
+    halves_lo, halves_hi = bisect_widest(lo[:1], hi[:1], influence[:1])
+    halved = ((halves_hi - halves_lo)[0] < (hi - lo)[0] - 1e-12).nonzero().item()
+    assert halved == influence[0].argmax().item() and halved != (hi - lo)[0].argmax().item()

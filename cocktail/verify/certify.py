@@ -85,8 +85,10 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
     rounds = 0
     for depth in range(max_splits + 1):
         rounds = depth + 1
+        influence = torch.zeros_like(todo_lo)
         _, ok = propagate(layers, plant, todo_lo, todo_hi, steps, max_generators, absorbed if absorbers else None,
-                          attack)
+                          attack, influence=influence)
+        influence = influence[~ok]
         parts.append((todo_lo[ok], todo_hi[ok], True, False))
         todo_lo, todo_hi = todo_lo[~ok], todo_hi[~ok]
         # the search in float32; each box it falsifies is confirmed below by a float64 replay of its sample
@@ -119,10 +121,10 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
             paths.append(p[shown])
             disturbances.append(w[shown])
         parts.append((todo_lo[leaving], todo_hi[leaving], False, falsified[leaving]))
-        todo_lo, todo_hi = todo_lo[~leaving], todo_hi[~leaving]
+        todo_lo, todo_hi, influence = todo_lo[~leaving], todo_hi[~leaving], influence[~leaving]
         if last:
             break
-        todo_lo, todo_hi = bisect_widest(todo_lo, todo_hi)
+        todo_lo, todo_hi = bisect_widest(todo_lo, todo_hi, influence)
     boxes_lo, boxes_hi = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
     flag = lambda v, k: v if isinstance(v, torch.Tensor) else torch.full((k,), v, dtype=torch.bool)  # noqa: E731
     certified = torch.cat([flag(p[2], len(p[0])) for p in parts])

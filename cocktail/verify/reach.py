@@ -70,7 +70,7 @@ def clip_enclosure(u: Affine, u_low: torch.Tensor, u_high: torch.Tensor) -> Affi
 
 
 def closed_loop_step(layers, plant: ControlSystem, Z: Affine, max_generators: int,
-                     attack: torch.Tensor | None = None) -> Affine:
+                     attack: torch.Tensor | None = None, pinned: int = 0) -> Affine:
     """A zonotope containing every successor of every state of Z (every disturbance). With ``attack`` (half-widths
     [n]), the controller reads the state perturbed by any delta with |delta_i| <= attack_i, chosen anew at every
     step, while the plant moves the true state. Each attacked component is a fresh symbol of the form, not an
@@ -85,7 +85,7 @@ def closed_loop_step(layers, plant: ControlSystem, Z: Affine, max_generators: in
     u = controller_enclosure(layers, observed, *exact_bounds(plant)["control"])
     nxt = plant.enclose_step(Z, u)
     nxt = Affine(nxt.c, nxt.G, nxt.r + plant.disturbance.double())
-    return nxt.absorb_remainder().reduce(max_generators)
+    return nxt.absorb_remainder().reduce(max_generators, pinned)
 
 
 def inside_X(plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
@@ -132,14 +132,19 @@ class ReachResult:
 
 
 @torch.no_grad()  # set computations need no autograd graph (about 40% faster)
-def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attack=None, until=None):
+def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attack=None, until=None, influence=None):
     """Per-step boxes of every initial box; a box whose reachable set leaves X is frozen there (inconclusive).
     ``attack``: the observation perturbation's half-widths (:func:`closed_loop_step`).
 
     ``absorbed(lo, hi) -> [K] bool``: boxes for which it holds (inside a certified invariant set) are proved safe
     from then on and are not propagated further. ``until(lo, hi, ok) -> bool``, asked after every step with every
     box's current bounds: True ends the propagation there (fewer steps are returned).
+
+    ``influence`` ([K, n], zeros, filled here): for each box whose set leaves X, how far each initial dimension's
+    half-width reaches along the coordinates that leave X at that step (the initial state's symbols are kept through
+    the order reduction for this), which says along which dimension halving the box narrows the set where it fails.
     """
+    pinned = 0 if influence is None else lo.shape[-1]
     Z = Affine.from_box(lo.double(), hi.double())
     cur_lo, cur_hi = Z.box()
     boxes = [(cur_lo.clone(), cur_hi.clone())]
@@ -151,7 +156,7 @@ def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attac
             Z, active = Z.select(keep), active[keep]
         if active.numel():
             try:
-                Z = closed_loop_step(layers, plant, Z, max_generators, attack)
+                Z = closed_loop_step(layers, plant, Z, max_generators, attack, pinned)
             except ValueError:  # the enclosure grew so wide that an operation became undefined (1/[-a, b])
                 ok[active] = False
                 active = active[:0]
@@ -160,6 +165,10 @@ def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attac
                 cur_lo[active], cur_hi[active] = b_lo, b_hi
                 inside = inside_X(plant, b_lo, b_hi)
                 ok[active[~inside]] = False
+                if influence is not None and not inside.all():
+                    safe_lo, safe_hi = exact_bounds(plant)["safe"]
+                    out = ((b_lo < safe_lo) | (b_hi > safe_hi))[~inside].unsqueeze(-1)  # [K', n coordinates, 1]
+                    influence[active[~inside]] = (Z.G[~inside][..., :pinned].abs() * out).sum(-2)
                 Z, active = Z.select(inside), active[inside]
         boxes.append((cur_lo.clone(), cur_hi.clone()))
         if until is not None and until(cur_lo, cur_hi, ok):
@@ -167,10 +176,13 @@ def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attac
     return boxes, ok
 
 
-def bisect_widest(lo, hi):
-    """Halve each box along its widest dimension (relative to the initial box's widths)."""
+def bisect_widest(lo, hi, influence=None):
+    """Halve each box along its widest dimension, or where ``influence`` ([K, n], :func:`propagate`) is known (a
+    nonzero row), along the dimension of the largest influence."""
     width = hi - lo
     dim = width.argmax(-1)
+    if influence is not None:
+        dim = torch.where(influence.any(-1), influence.argmax(-1), dim)
     mid = (lo + hi).gather(-1, dim.unsqueeze(-1)) / 2
     hi_left, lo_right = hi.clone(), lo.clone()
     hi_left.scatter_(-1, dim.unsqueeze(-1), mid)
