@@ -3,6 +3,9 @@
 verifier:
   certified:   # 8^n cells of X0: the 16^n default is too many boxes in 3-D
     cells: 8
+    # the last split rounds of the 2x64 tanh direct, under attack, took 80-120 s each for 0.3-0.4 points: at most
+    # 8,000 boxes a round cuts the verify stage to 170 s at no loss to kappa* (docs/verification.md, "Halving where")
+    max_boxes: 8000
   reach:
     init: {low: [-0.11, 0.205, 0.1], high: [-0.105, 0.21, 0.11]}
     steps: 15
