@@ -55,7 +55,7 @@ class Affine:
         p, n = self.G.shape[-1], self.c.shape[-1]
         if p <= max_generators:
             return self
-        keep = max_generators - n - pinned
+        keep = max(max_generators - n - pinned, 0)  # the pinned ones stay even where they alone exceed the budget
         rest = self.G[..., pinned:]
         norms = rest.abs().sum(-2) - rest.abs().amax(-2)  # Girard's ranking: ||g||_1 - ||g||_inf
         order = norms.argsort(dim=-1, descending=True)

@@ -261,7 +261,7 @@ def test_a_failing_box_is_halved_along_the_initial_dimension_that_reaches_furthe
     set leaves X is the sum of |(M^t G)_{j i}| over the coordinates j out of X: what ``propagate`` reports, and what
     the bisection then halves (a box that is proved reports none)."""
     from cocktail.experts import LinearController
-    from cocktail.verify.reach import bisect_widest, inside_X, propagate
+    from cocktail.verify.reach import bisect, inside_X, propagate
 
     cfg = make_cfg("system=oscillator", "system.dynamics=conftest.double_integrator", "system.disturbance=[0.0,0.0]")
     plant = ControlSystem(cfg.system, batch_size=1)
@@ -282,6 +282,6 @@ def test_a_failing_box_is_halved_along_the_initial_dimension_that_reaches_furthe
     out = (b_lo < plant.safe_low.double()) | (b_hi > plant.safe_high.double())
     reach = (torch.linalg.matrix_power(M, t) @ torch.diag((hi - lo)[0] / 2)).abs()
     torch.testing.assert_close(influence[0], reach[out].sum(0), rtol=1e-9, atol=1e-12)
-    halves_lo, halves_hi = bisect_widest(lo[:1], hi[:1], influence[:1])
+    halves_lo, halves_hi = bisect(lo[:1], hi[:1], influence[:1])
     halved = ((halves_hi - halves_lo)[0] < (hi - lo)[0] - 1e-12).nonzero().item()
     assert halved == influence[0].argmax().item() and halved != (hi - lo)[0].argmax().item()

@@ -11,7 +11,7 @@ import torch
 from cocktail.affine import Affine
 from cocktail.systems import ControlSystem
 from cocktail.verify.reach import (
-    bisect_widest,
+    bisect,
     closed_loop_step,
     exact_bounds,
     inside_X,
@@ -124,7 +124,7 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
         todo_lo, todo_hi, influence = todo_lo[~leaving], todo_hi[~leaving], influence[~leaving]
         if last:
             break
-        todo_lo, todo_hi = bisect_widest(todo_lo, todo_hi, influence)
+        todo_lo, todo_hi = bisect(todo_lo, todo_hi, influence)
     boxes_lo, boxes_hi = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
     flag = lambda v, k: v if isinstance(v, torch.Tensor) else torch.full((k,), v, dtype=torch.bool)  # noqa: E731
     certified = torch.cat([flag(p[2], len(p[0])) for p in parts])

@@ -176,7 +176,7 @@ def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attac
     return boxes, ok
 
 
-def bisect_widest(lo, hi, influence=None):
+def bisect(lo, hi, influence=None):
     """Halve each box along its widest dimension, or where ``influence`` ([K, n], :func:`propagate`) is known (a
     nonzero row), along the dimension of the largest influence."""
     width = hi - lo
@@ -230,7 +230,7 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
             split |= ((f_lo < sim_lo - slack) | (f_hi > sim_hi + slack)).any(-1)
         if not split.any() or len(leaf_lo) + split.sum() > max_boxes:
             break
-        child_lo, child_hi = bisect_widest(leaf_lo[split], leaf_hi[split])
+        child_lo, child_hi = bisect(leaf_lo[split], leaf_hi[split])
         child_boxes, child_ok = propagate_leaves(child_lo, child_hi)
         leaf_lo, leaf_hi = torch.cat([leaf_lo[~split], child_lo]), torch.cat([leaf_hi[~split], child_hi])
         boxes = [(torch.cat([b[0][~split], c[0]]), torch.cat([b[1][~split], c[1]])) for b, c in zip(boxes, child_boxes)]
