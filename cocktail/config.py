@@ -370,7 +370,7 @@ class EvalConfig:
 
     num_initial_states: int = 500
     seed: int = 12345  # the evaluation set is shared by every method and run seed; read by the evaluate stage alone
-    num_validation_states: int = 500
+    num_validation_states: int = 2000  # a paired test on 500 passes 0.8-point gaps as equal (docs/results.md)
     validation_seed: int = 2024  # another draw from X0: PPO iterates, students, refinement are selected on it
     # as safe as the safest unless a sign test on the validation states where one of the two fails rejects at this
     # level; of those, within 5 % of the least energy, the safest wins (metrics.choose); 1.0: validation S_r first
