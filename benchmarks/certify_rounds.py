@@ -2,10 +2,10 @@
 
     python benchmarks/certify_rounds.py RUN [--controller direct] [--eps 0.05]
 
-Runs ``certified_safe_rate`` with the run's own config (clean, then under each ``--eps`` from the boxes certified
-below it, as the verify stage does) and prints, for every call of the zonotope propagation and of the counterexample
-search, how many boxes it took, how many it proved and its seconds; the share of X0 each round certifies follows from
-the counts (a round-k box is 1 / (cells^n 2^(k-1)) of X0). This is what docs/verification.md ("Cut again") used to
+Runs the verify stage's proofs (``prove_budgets``) with the run's own config (clean, then under each ``--eps``
+from the boxes certified below it), every part of X0 in one process, and prints, for every call of the zonotope
+propagation and of the counterexample search, how many boxes it took, how many it proved and its seconds; the share
+of X0 each round certifies follows from the counts (a round-k box is 1 / (cells^n 2^(k-1)) of X0). This is what docs/verification.md ("Cut again") used to
 see that the last two split rounds carry most of threed's time. Prints only.
 """
 
@@ -22,6 +22,7 @@ from omegaconf import OmegaConf
 from cocktail.systems import make_plant
 from cocktail.verify import certify
 from cocktail.verify.readers import load_layers
+from cocktail.verify.run import prove_budgets
 
 
 def timed(name: str, f):
@@ -48,16 +49,14 @@ def main() -> None:
     layers = load_layers(args.run / "controllers" / f"{args.controller}.onnx")
     certify.propagate = timed("propagate", certify.propagate)
     certify.simulate_boxes = timed("simulate", certify.simulate_boxes)
-    initial = None
-    for eps in [None, *sorted(args.eps)]:
-        attack = None if eps is None else eps * plant.attack_scale.double()
-        start = time.perf_counter()
-        r, _, _ = certify.certified_safe_rate(layers, plant, cfg.verifier, cfg.seed, attack, initial)
+    cfg.verifier.certified.eps = args.eps
+    start = time.perf_counter()
+    proofs = prove_budgets(layers, plant, cfg.verifier, cfg.seed)  # every part of X0 in this one process
+    print(f"{time.perf_counter() - start:.1f} s in all", flush=True)
+    for eps, proof in zip([None, *sorted(args.eps)], proofs):
+        r = proof.result
         print(f"{'clean' if eps is None else f'eps {eps:g}'}: certified {100 * r.certified_fraction:.2f} % of X0, "
-              f"falsified {100 * r.falsified_fraction:.2f} %, {r.rounds} rounds, "
-              f"{time.perf_counter() - start:.1f} s", flush=True)
-        initial = (r.boxes_lo[r.certified], r.boxes_hi[r.certified])
-
+              f"falsified {100 * r.falsified_fraction:.2f} %, {r.rounds} rounds, {r.time_s + proof.absorbers_s:.1f} s")
 
 if __name__ == "__main__":
     main()

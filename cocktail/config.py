@@ -1,11 +1,9 @@
 """Structured configs: the schema every YAML under ``conf/`` is merged into.
 
-Hydra merges each YAML into these dataclasses, so an unknown key (a typo) or a
-value of the wrong type is refused at composition time by OmegaConf. Values
-that are well-typed but impossible (a negative sampling period, an empty safe
-set, an initial set outside the safe set, an unknown choice) are refused by
-:func:`cocktail.validate.validate`, which names the offending key. This module
-is the ground floor: it imports no other ``cocktail`` module.
+Hydra merges each YAML into these dataclasses, so an unknown key (a typo) or a value of the wrong type is refused
+at composition time by OmegaConf. Values that are well-typed but impossible (a negative sampling period, an empty
+safe set, an initial set outside the safe set, an unknown choice) are refused by :func:`cocktail.validate.validate`,
+which names the offending key. This module is the ground floor: it imports no other ``cocktail`` module.
 """
 
 from __future__ import annotations
@@ -36,10 +34,9 @@ class Box:
 class RewardConfig:
     """The paper's reward: ``punishment`` outside X, else ``h(|u|)``.
 
-    ``h(u) = alive - control_weight * |u|_1 / max|u_max| - state_weight * mean_j((s_j/halfwidth_j)^2)``
-    (the mean over the dimensions where X is bounded)
-    is decreasing in ``|u|``; ``state_weight`` is 0 for mixing (the paper's h
-    depends on u only) and is one of the hyper-parameters the DDPG experts vary.
+    ``h(u) = alive - control_weight * |u|_1 / max|u_max| - state_weight * mean_j((s_j/halfwidth_j)^2)`` (the mean
+    over the dimensions where X is bounded) is decreasing in ``|u|``; ``state_weight`` is 0 for mixing (the paper's
+    h depends on u only) and is one of the hyper-parameters the DDPG experts vary.
     """
 
     punishment: float = -100.0
@@ -336,7 +333,10 @@ class CertifiedConfig:
     cells: int = 16  # grid cells per dimension of X0 before splitting
     # rounds of halving the cells not yet proved (the undecided ones and those holding the safe region's boundary)
     max_splits: int = 10
-    max_boxes: int = 20_000  # cap on the boxes propagated in one round
+    max_boxes: int = 20_000  # cap on the boxes propagated in one round (shared evenly by the parts)
+    # X0's cells are dealt into this many parts, each proved on its own: with parallel=true a second process proves
+    # half of them; the results are the same either way
+    parts: int = 2
     steps: Optional[int] = None  # None: the plant's horizon T
     # simulated trajectories per unproved box and round, looking for one that leaves X (a box all of whose
     # trajectories leave X is falsified and not split again)

@@ -37,8 +37,7 @@ def linear_start(plant: ControlSystem) -> MLPController:
 def certified_share(controller: nn.Module, plant: ControlSystem, v, states: torch.Tensor, seed: int) -> float:
     """The share of ``states`` inside cells of X0 the certified verifier (``v`` is ``cfg.verifier``) proves safe for
     the whole horizon, absorbed by the grid invariant set (bounded X) or a return box as in the verify stage."""
-    r, _, _ = certified_safe_rate(as_layers(controller), plant, v, seed)
-    return r.contains(states).double().mean().item()
+    return certified_safe_rate(as_layers(controller), plant, v, seed).contains(states).double().mean().item()
 
 
 def most_provable(candidates: dict[str, dict], tolerance: float) -> str:

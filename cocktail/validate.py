@@ -61,6 +61,7 @@ def validate(cfg: DictConfig) -> None:
     require(c.cells > 0 and c.max_boxes > 0 and c.max_splits >= 0 and c.counterexamples >= 0,
             "verifier.certified", "cells and max_boxes must be > 0, max_splits and counterexamples >= 0")
     require(all(e >= 0 for e in c.eps), "verifier.certified.eps", "attack budgets must be >= 0")
+    require(1 <= c.parts <= c.cells ** n, "verifier.certified.parts", f"must be in [1, cells^n = {c.cells ** n}]")
     require(c.attack_generators is None or c.attack_generators >= n, "verifier.certified.attack_generators",
             f"must be null or >= the state dimension ({n})")
     require(0 < cfg.verifier.reach.init_frac <= 1, "verifier.reach.init_frac", "must be in (0, 1]")

@@ -285,3 +285,28 @@ def test_a_failing_box_is_halved_along_the_initial_dimension_that_reaches_furthe
     halves_lo, halves_hi = bisect(lo[:1], hi[:1], influence[:1])
     halved = ((halves_hi - halves_lo)[0] < (hi - lo)[0] - 1e-12).nonzero().item()
     assert halved == influence[0].argmax().item() and halved != (hi - lo)[0].argmax().item()
+
+
+def test_each_part_of_X0_is_proved_alone_and_the_parts_share_the_grid_and_the_box_budget():
+    """A part's result depends on its own cells only (so the side lane can prove it); the parts cover the grid's
+    cells exactly once, and together they certify what their boxes certify."""
+    from cocktail.experts import LinearController
+    from cocktail.verify.certify import certified_parts, grid_parts
+
+    cfg = make_cfg("system=oscillator", "verifier.certified.cells=6", "verifier.certified.max_splits=3",
+                   "verifier.invariant.cells=8", "verifier.certified.parts=3")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    whole = certified_parts(layers, plant, cfg.verifier)
+    alone = certified_parts(layers, plant, cfg.verifier, which=[2])
+    assert whole.parts == [0, 1, 2] and alone.parts == [2]
+    for key in ("boxes_lo", "boxes_hi", "certified", "falsified"):
+        assert torch.equal(getattr(alone.results[0], key), getattr(whole.results[2], key))
+    cells = grid_parts(plant, 6, 3)
+    assert [len(lo) for lo, _ in cells] == [12, 12, 12]
+    assert len(torch.cat([lo for lo, _ in cells]).unique(dim=0)) == 36
+    r = whole.result
+    volume = (r.boxes_hi - r.boxes_lo).prod(-1) / (plant.init_high - plant.init_low).double().prod()
+    assert r.certified_fraction == pytest.approx(volume[r.certified].sum().item())
+    assert 0.5 < r.certified_fraction and volume.sum().item() == pytest.approx(1.0)
+    assert r.rounds == max(p.rounds for p in whole.results) > 1

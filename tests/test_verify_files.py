@@ -128,21 +128,39 @@ def test_verifying_nothing_is_an_error_and_a_second_verifier_keeps_the_firsts_re
     assert set(first) == {"kappa_D", "kappa_star"} and set(first["kappa_D"]) == {"lipschitz"}
     second = make_cfg("system=oscillator", "verifier=certified", "verifier.certified.cells=8",
                       "verifier.certified.max_splits=0", "verifier.certified.eps=[]", "verifier.invariant.cells=8",
-                      "parallel=true")  # the two controllers split between two processes
+                      "parallel=true")  # half of X0's cells proved in a second process
     merged = verify_controllers(second, tmp_path)
-    assert (tmp_path / "verify" / "side_lane.json").is_file()  # the second process verified its share
+    assert (tmp_path / "verify" / "side_lane" / "kappa_D.pt").is_file()  # the second process proved its share
     assert merged["kinds"] == ["certified", "lipschitz"]
     for name in ("kappa_D", "kappa_star"):
         assert set(merged["controllers"][name]) == {"lipschitz", "certified"}
         assert merged["controllers"][name]["lipschitz"] == first[name]["lipschitz"]
 
 
-def test_the_second_verify_process_gets_the_lighter_networks_until_the_loads_balance(tmp_path):
-    """The largest network alone in one process, the two small ones in the other (not every second name)."""
-    from cocktail.verify.run import balanced_half
+def test_the_parts_of_X0_proved_in_two_processes_give_the_results_of_one(tmp_path):
+    """parallel=true: the side lane proves every other part of X0 (clean and under attack); the verify stage's
+    results and partition files are those of one process, box for box."""
+    from cocktail.io import load_torch
 
-    paths = {}
-    for name, hidden in (("kappa_D", [25]), ("kappa_star", [25]), ("direct", [64, 64])):
-        paths[name] = MLPController(MLPSpec(3, 1, hidden)).save(tmp_path / f"{name}.pt")
-    assert sorted(balanced_half(paths)) == ["kappa_D", "kappa_star"]
-    assert balanced_half({n: paths[n] for n in ("kappa_D", "kappa_star")}) == ["kappa_star"]
+    settings = ("system=oscillator", "verifier=certified", "verifier.certified.cells=8", "verifier.certified.max_splits=3",
+                "verifier.invariant.cells=8", "verifier.certified.eps=[0.05]")
+    linear = MLPController(MLPSpec(2, 1, []))  # u = -2 x - 3 v: certified from part of X0, clean and attacked
+    with torch.no_grad():
+        linear.net[0].weight.copy_(torch.tensor([[-2.0, -3.0]]))
+        linear.net[0].bias.zero_()
+    files = {}
+    for run, parallel in (("one", "false"), ("two", "true")):
+        cfg = make_cfg(*settings, f"parallel={parallel}")
+        linear.save(tmp_path / run / "distill" / "kappa_star.pt")
+        out = verify_controllers(cfg, tmp_path / run)["controllers"]["kappa_star"]["certified"]
+        files[run] = [load_torch(out["partition_file"]), load_torch(out["under_attack"]["0.05"]["partition_file"])]
+        for entry in (out, out["under_attack"]["0.05"]):
+            entry.pop("partition_file"), entry.pop("time_s")
+        out.pop("total_time_s")
+        files[run].append(out)
+    assert (tmp_path / "two" / "verify" / "side_lane" / "kappa_star.pt").is_file()  # the second process's parts
+    assert not (tmp_path / "one" / "verify" / "side_lane").exists()
+    assert files["one"][2] == files["two"][2] and 0 < files["one"][2]["under_attack"]["0.05"]["certified_fraction_of_X0"]
+    for one, two in zip(files["one"][:2], files["two"][:2]):
+        for key in ("boxes_low", "boxes_high", "certified", "falsified", "counterexample_paths"):
+            assert torch.equal(one[key], two[key]), key

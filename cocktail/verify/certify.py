@@ -4,7 +4,7 @@ or falsified by a replayable trajectory), grid invariant sets and return boxes (
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import torch
 
@@ -42,6 +42,21 @@ class CertifiedResult:
         inside = ((s >= self.boxes_lo) & (s <= self.boxes_hi)).all(-1)  # [N, K]
         return (inside & self.certified).any(-1)
 
+    @classmethod
+    def empty(cls, n: int, steps: int, attacked: bool) -> CertifiedResult:
+        """Nothing tried: no box, no counterexample."""
+        none, boxes = torch.zeros(0, dtype=torch.bool), torch.zeros(0, n, dtype=torch.float64)
+        return cls(0.0, 0.0, boxes, boxes, none, none, 0, 0.0, torch.zeros(0, steps + 1, n, dtype=torch.float64),
+                   torch.zeros(0, steps, 2 * n if attacked else n, dtype=torch.float64))
+
+    @classmethod
+    def join(cls, parts: list[CertifiedResult]) -> CertifiedResult:
+        """The result over the union of disjoint parts of X0, each proved on its own (:func:`certified_parts`)."""
+        cat = lambda key: torch.cat([getattr(r, key) for r in parts])  # noqa: E731
+        return cls(sum(r.certified_fraction for r in parts), sum(r.falsified_fraction for r in parts),
+                   cat("boxes_lo"), cat("boxes_hi"), cat("certified"), cat("falsified"), max(r.rounds for r in parts),
+                   sum(r.time_s for r in parts), cat("counterexample_paths"), cat("counterexample_disturbances"))
+
 
 def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_splits: int = 4,
             max_boxes: int = 20_000, max_generators: int = 40, absorbers: tuple = (),
@@ -71,12 +86,10 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
     n = plant.state_dim
     lo0, hi0 = exact_bounds(plant)["init"]
     safe_lo, safe_hi = exact_bounds(plant)["safe"]
-    size = (hi0 - lo0) / cells_per_dim
-    index = torch.stack(torch.meshgrid(*[torch.arange(cells_per_dim)] * n, indexing="ij"), -1).reshape(-1, n)
-    todo_lo = lo0 + index * size
-    todo_hi = torch.minimum(todo_lo + size, hi0)
-    if initial is not None:
-        todo_lo, todo_hi = initial[0].double(), initial[1].double()
+    todo_lo, todo_hi = grid_parts(plant, cells_per_dim, 1)[0] if initial is None else (initial[0].double(),
+                                                                                         initial[1].double())
+    if not len(todo_lo):  # nothing to try (a part none of whose boxes was certified under a smaller budget)
+        return CertifiedResult.empty(n, steps, attack is not None)
 
     def absorbed(lo, hi):
         return torch.stack([a.covers(lo, hi) for a in absorbers]).any(0)
@@ -267,18 +280,84 @@ def _all_kept(grid: torch.Tensor, first: torch.Tensor, last: torch.Tensor) -> to
     return total >= count - 0.5
 
 
-def certified_safe_rate(layers, plant: ControlSystem, v, seed: int = 0, attack: torch.Tensor | None = None,
-                        initial: tuple[torch.Tensor, torch.Tensor] | None = None):
-    """The certified verifier as ``v`` (``cfg.verifier``) configures it: the grid invariant set (where X is bounded)
-    and a return box as absorbers, then :func:`certify` over ``v.certified``'s grid, for its steps (None: the
-    horizon). Returns the result, the grid invariant set (None where X is unbounded) and the return box (or None)."""
+def grid_parts(plant: ControlSystem, cells_per_dim: int, parts: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """X0 cut into ``cells_per_dim^n`` equal boxes (lo, hi [K, n]), dealt by their flat index into ``parts`` parts:
+    neighbouring cells go to different parts, so the costly ones (along the safe region's boundary) are shared
+    about evenly."""
+    n = plant.state_dim
+    lo0, hi0 = exact_bounds(plant)["init"]
+    size = (hi0 - lo0) / cells_per_dim
+    index = torch.stack(torch.meshgrid(*[torch.arange(cells_per_dim)] * n, indexing="ij"), -1).reshape(-1, n)
+    lo = lo0 + index * size
+    hi = torch.minimum(lo + size, hi0)
+    return [(lo[k::parts], hi[k::parts]) for k in range(parts)]
+
+
+@dataclass
+class PartsProof:
+    """The certified verifier's results on some parts of X0 (:func:`certified_parts`), and what it proved first."""
+
+    parts: list[int]  # which parts of X0
+    results: list[CertifiedResult]  # one per part
+    # {"invariant_set": "grid" or "none", "return_box": its low, high, period, returns, or None}; None: nothing tried
+    absorbers: dict | None
+    absorbers_s: float  # the seconds spent proving them
+
+    def as_dict(self) -> dict:
+        """Tensors, numbers and strings only (what ``torch.load(weights_only=True)`` reads back)."""
+        return {"parts": self.parts, "results": [asdict(r) for r in self.results], "absorbers": self.absorbers,
+                "absorbers_s": self.absorbers_s}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PartsProof:
+        return cls(d["parts"], [CertifiedResult(**r) for r in d["results"]], d["absorbers"], d["absorbers_s"])
+
+    @classmethod
+    def join(cls, proofs: list[PartsProof]) -> PartsProof:
+        """The proofs of disjoint sets of parts (made in one process or two) as one, its parts in order."""
+        order = sorted((k, r) for p in proofs for k, r in zip(p.parts, p.results))
+        absorbers = next((p.absorbers for p in proofs if p.absorbers is not None), None)
+        return cls([k for k, _ in order], [r for _, r in order], absorbers, sum(p.absorbers_s for p in proofs))
+
+    @property
+    def result(self) -> CertifiedResult:
+        """The parts' results as one (:meth:`CertifiedResult.join`)."""
+        return CertifiedResult.join(self.results)
+
+
+def certified_parts(layers, plant: ControlSystem, v, seed: int = 0, attack: torch.Tensor | None = None,
+                    which=None, initial: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> PartsProof:
+    """The certified verifier as ``v`` (``cfg.verifier``) configures it on the parts ``which`` (default: all) of
+    X0's grid dealt into ``v.certified.parts`` parts (:func:`grid_parts`), or on ``initial`` (one (lo, hi) per part
+    asked for: the boxes certified under a smaller budget). First the grid invariant set (where X is bounded) and a
+    return box, once for all the parts; then :func:`certify` on each part alone, for ``v.certified.steps`` (None: the
+    horizon) and with its share of ``max_boxes``. A part's result depends on nothing outside it, so the parts can be
+    proved in two processes (the verify stage's side lane) with the results of one."""
     c = v.certified
+    which = list(range(c.parts)) if which is None else list(which)
+    if initial is None:
+        cells = grid_parts(plant, c.cells, c.parts)
+        initial = [cells[k] for k in which]
+    steps = plant.horizon if c.steps is None else c.steps
+    if not any(len(lo) for lo, _ in initial):  # nothing to try: no absorber needed
+        return PartsProof(which, [CertifiedResult.empty(plant.state_dim, steps, attack is not None) for _ in initial],
+                          None, 0.0)
+    start = time.perf_counter()
     generators = v.reach.max_generators if attack is None or c.attack_generators is None else c.attack_generators
     bounded = bool(plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all())
     grid = invariant_set(layers, plant, v.invariant.cells, generators, attack=attack) if bounded else None
-    steps = plant.horizon if c.steps is None else c.steps
     box = return_box(layers, plant, steps, max_generators=generators, seed=seed, attack=attack)
     absorbers = tuple(a for a in (grid, box) if a is not None)  # an empty grid covers nothing
-    r = certify(layers, plant, c.cells, steps, c.max_splits, c.max_boxes, generators, absorbers,
-                c.counterexamples, seed=seed, attack=attack, initial=initial)
-    return r, grid, box
+    summary = {"invariant_set": "grid" if grid is not None and grid.area_fraction > 0 else "none",
+               "return_box": None if box is None else {"low": box.lo.tolist(), "high": box.hi.tolist(),
+                                                       "period": box.period, "returns": box.returns}}
+    absorbers_s = time.perf_counter() - start
+    results = [certify(layers, plant, c.cells, steps, c.max_splits, -(-c.max_boxes // c.parts), generators,
+                       absorbers, c.counterexamples, seed=seed, attack=attack, initial=part) for part in initial]
+    return PartsProof(which, results, summary, absorbers_s)
+
+
+def certified_safe_rate(layers, plant: ControlSystem, v, seed: int = 0,
+                        attack: torch.Tensor | None = None) -> CertifiedResult:
+    """The certified verifier on all of X0 (:func:`certified_parts`, joined), as the verify stage runs it."""
+    return certified_parts(layers, plant, v, seed, attack).result

@@ -6,9 +6,12 @@
 from __future__ import annotations
 
 import logging
+import shutil
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
+from typing import Callable
 
 import torch
 from omegaconf import DictConfig
@@ -16,7 +19,7 @@ from torch import nn
 
 from cocktail.affine import NotEnclosable
 from cocktail.config import ConfigError, register
-from cocktail.io import ArtefactError, load_json, save_bytes, save_json, save_torch
+from cocktail.io import ArtefactError, load_json, load_torch, save_bytes, save_json, save_torch
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
 from cocktail.machine import machine
@@ -26,7 +29,7 @@ from cocktail.plots import grid_image, partition, png_bytes, reach_sets
 from cocktail.registry import Registry
 from cocktail.systems import ControlSystem, make_plant
 from cocktail.verify.bernstein import approximate
-from cocktail.verify.certify import CertifiedResult, certified_safe_rate, invariant_set
+from cocktail.verify.certify import PartsProof, certified_parts, invariant_set
 from cocktail.verify.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
 from cocktail.verify.reach import Target, exact_bounds, reach
 from cocktail.verify.readers import check_input_size, load_layers
@@ -51,6 +54,8 @@ class Job:
     out_dir: Path  # where its figures and files go
     seed: int  # of its sampling (falsification, tightness)
     states: torch.Tensor  # the evaluation states, counted by the certified safe rate
+    parts: tuple[int, ...] | None = None  # the parts of X0 the certified verifier proves here (None: all of them)
+    others: Callable[[], list[PartsProof]] | None = None  # the rest of them, proved by the side lane, per budget
 
 
 # name -> verifier(layers, plant, v, job) -> its figures for verification.json; ``v`` is ``cfg.verifier``
@@ -135,40 +140,53 @@ def verify_certified(layers, plant, v: DictConfig, job: Job) -> dict:
     once inside the certified invariant set (where X is bounded) or a return box, unproved cells searched for a
     counterexample; then the same under each observation attack budget of ``certified.eps`` (``under_attack``). The
     partition and the counterexamples go to ``certified_<name>.pt`` (``certified_<name>_eps<eps>.pt``; a 2-D plant's
-    picture beside it)."""
-    out, clean = certified_rate(layers, plant, v, job, None, "")
+    picture beside it). X0's parts (``certified.parts``) are proved here, or ``job.parts`` of them here and the rest
+    by the side lane (``job.others``); their results are joined before anything is reported."""
+    budgets = [None, *sorted(v.certified.eps)]
+    proofs = prove_budgets(layers, plant, v, job.seed, job.parts)
+    if job.others is not None:
+        proofs = [PartsProof.join([mine, theirs]) for mine, theirs in zip(proofs, job.others())]
+    out = certified_rate(plant, v, job, None, proofs[0])
     out["under_attack"] = {}
-    # each budget starts from the boxes certified under the one below it (clean first): a set attacked within eps
-    # contains the one attacked within any smaller budget, so no other box can be certified, and a counterexample
-    # found under the smaller budget is one under eps too
-    below, falsified, source = clean, clean.falsified_fraction, "the boxes certified without attack"
-    for eps in sorted(v.certified.eps):
-        if not below.certified.any():
+    below, falsified, source = proofs[0], out["falsified_fraction_of_X0"], "the boxes certified without attack"
+    for eps, proof in zip(budgets[1:], proofs[1:]):
+        if not any(r.certified.any() for r in below.results):
             out["under_attack"][f"{eps:g}"] = {
                 "certified_fraction_of_X0": 0.0, "falsified_fraction_of_X0": falsified,
                 "evaluation_states_certified": 0.0, "time_s": 0.0, "tried": f"nothing: none of {source}"}
             continue
-        initial = (below.boxes_lo[below.certified], below.boxes_hi[below.certified])
-        attacked, below = certified_rate(layers, plant, v, job, eps * plant.attack_scale.double(), f"_eps{eps:g}",
-                                         initial)
+        attacked = certified_rate(plant, v, job, eps, proof)
+        # a counterexample found under a smaller budget is one under eps too
         falsified = attacked["falsified_fraction_of_X0"] = attacked["falsified_fraction_of_X0"] + falsified
         out["under_attack"][f"{eps:g}"] = {**attacked, "tried": source}
-        source = f"the boxes certified at eps {eps:g}"
+        below, source = proof, f"the boxes certified at eps {eps:g}"
     out["total_time_s"] = out["time_s"] + sum(a["time_s"] for a in out["under_attack"].values())
     return out
 
 
-def certified_rate(layers, plant, v: DictConfig, job: Job, attack: torch.Tensor | None, suffix: str,
-                   initial: tuple[torch.Tensor, torch.Tensor] | None = None) -> tuple[dict, CertifiedResult]:
-    """One certified safe rate (clean, or under the observation attack with half-widths ``attack``, tried on the
-    ``initial`` boxes only: those certified under no or a smaller attack), with the verifier's result."""
-    c = v.certified
+def prove_budgets(layers, plant, v: DictConfig, seed: int, which=None) -> list[PartsProof]:
+    """The certified verifier on the parts ``which`` of X0 (default: all), clean, then under each budget of
+    ``v.certified.eps`` in increasing order. Each budget tries only the boxes of each part certified under the one
+    below it: a set attacked within eps contains the one attacked within any smaller budget, so no other box can be
+    certified under eps."""
+    proofs = [certified_parts(layers, plant, v, seed, None, which)]
+    for eps in sorted(v.certified.eps):
+        initial = [(r.boxes_lo[r.certified], r.boxes_hi[r.certified]) for r in proofs[-1].results]
+        proofs.append(certified_parts(layers, plant, v, seed, eps * plant.attack_scale.double(), which, initial))
+    return proofs
+
+
+def certified_rate(plant, v: DictConfig, job: Job, eps: float | None, proof: PartsProof) -> dict:
+    """One certified safe rate (clean, or under the observation attack of budget ``eps``) from the proofs of X0's
+    parts, joined; its partition and counterexamples are written for the user to load. ``time_s`` is the proof's
+    seconds summed over the parts (in one process or two)."""
+    c, suffix = v.certified, "" if eps is None else f"_eps{eps:g}"
+    attack = None if eps is None else eps * plant.attack_scale.double()
     steps = plant.horizon if c.steps is None else c.steps
     start = time.perf_counter()
-    r, grid, box = certified_safe_rate(layers, plant, v, job.seed, attack, initial)
+    r = proof.result
     certified_states = r.contains(job.states).double().mean().item()
-    elapsed = time.perf_counter() - start  # the figure and the file below are not part of the verification
-    # the partition and one replayable counterexample per falsified box (path and disturbance), for the user to load
+    elapsed = time.perf_counter() - start + proof.absorbers_s + r.time_s  # the files below are not the proof's
     partition_file = save_torch({"boxes_low": r.boxes_lo, "boxes_high": r.boxes_hi, "certified": r.certified,
                                  "falsified": r.falsified, "counterexample_paths": r.counterexample_paths,
                                  "counterexample_disturbances": r.counterexample_disturbances,
@@ -181,11 +199,9 @@ def certified_rate(layers, plant, v: DictConfig, job: Job, attack: torch.Tensor 
         save_bytes(png_bytes(fig), job.out_dir / f"certified_{job.name}{suffix}.png")
     return {"certified_fraction_of_X0": r.certified_fraction, "falsified_fraction_of_X0": r.falsified_fraction,
             "evaluation_states_certified": certified_states, "steps": steps,
-            "cells_per_dim": c.cells, "boxes": len(r.boxes_lo), "rounds": r.rounds,
-            "invariant_set": "grid" if grid is not None and grid.area_fraction > 0 else "none",
-            "return_box": None if box is None else {"low": box.lo.tolist(), "high": box.hi.tolist(),
-                                                    "period": box.period, "returns": box.returns},
-            "partition_file": str(partition_file), "time_s": elapsed}, r
+            "cells_per_dim": c.cells, "parts": c.parts, "boxes": len(r.boxes_lo), "rounds": r.rounds,
+            **(proof.absorbers or {"invariant_set": "none", "return_box": None}),
+            "partition_file": str(partition_file), "time_s": elapsed}
 
 
 def not_applicable(kind: str, plant: ControlSystem) -> str | None:
@@ -223,9 +239,9 @@ def verify_layers(layers: list[nn.Module], plant: ControlSystem, v: DictConfig, 
 
 def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
     """The ``verify`` stage (also ``python -m cocktail.verify``): ``verifier.path``, or each of
-    ``verifier.controllers`` from the run dir; reads the root config. With ``parallel=true`` (and two controllers or
-    more to certify on a grid of 64 cells or more) a second process verifies about half of them by network weight
-    (:func:`balanced_half`). The results join those already in the run dir's ``verification.json`` (another
+    ``verifier.controllers`` from the run dir; reads the root config. With ``parallel=true`` (and a certified safe
+    rate on a grid of 64 cells or more) a second process proves every other part of X0 for each controller
+    (:func:`prove_share`). The results join those already in the run dir's ``verification.json`` (another
     verifier's are kept); verifying nothing is an error."""
     if cfg.verifier.path:
         targets = {Path(cfg.verifier.path).stem: Path(cfg.verifier.path)}
@@ -240,19 +256,19 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
             if not skipped_on_purpose(run_dir, m):
                 log.info("verify: %s not found (%s); skipped", m, path)
             del targets[m]
-    names = list(targets)
+    plant = make_plant(cfg.system, cfg.reward)
+    c = cfg.verifier.certified
     # a second process pays where certification takes longer than starting one (about 5 s): a grid of 64 cells or more
-    costly = "certified" in cfg.verifier.kinds and cfg.verifier.certified.cells ** len(cfg.system.state_names) >= 64
-    side = balanced_half(targets) if cfg.parallel and costly and lanes_available() and len(names) > 1 else []
-    part = run_dir / "verify" / "side_lane.json"
-    part.unlink(missing_ok=True)
-    lane = SideLane(verify_some, (cfg, run_dir, {n: targets[n] for n in side}, part), f"verify {', '.join(side)}",
-                    run_dir / "main.log") if side else None
+    costly = "certified" in cfg.verifier.kinds and not_applicable("certified", plant) is None and c.parts > 1 and \
+        c.cells ** plant.state_dim >= 64
+    share = run_dir / "verify" / "side_lane"
+    lane = None
+    if cfg.parallel and costly and lanes_available():
+        shutil.rmtree(share, ignore_errors=True)  # an interrupted run's
+        lane = SideLane(prove_share, (cfg, targets, share), f"verify: every other part of X0 for {', '.join(targets)}",
+                        run_dir / "main.log")
     try:
-        results = verify_some(cfg, run_dir, {n: targets[n] for n in names if n not in side})
-        if lane is not None:
-            lane.wait_for(part, "verify")
-            results.update(load_json(part))
+        results = verify_some(cfg, plant, run_dir, targets, lane, share)
     finally:
         if lane is not None:
             lane.close()
@@ -264,39 +280,54 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
     kinds = sorted(set(before.get("kinds", [])) | set(cfg.verifier.kinds)) if "controllers" in before else list(
         cfg.verifier.kinds)
     out = {"system": cfg.system.name, "seed": int(cfg.seed), "kinds": kinds,
-           "controllers": {n: results[n] for n in sorted(results, key=lambda n: (n not in names, n))},
+           "controllers": {n: results[n] for n in sorted(results, key=lambda n: (n not in targets, n))},
            "machine": machine()}
     save_json(out, path)
     return out
 
 
-def balanced_half(targets: dict[str, Path]) -> list[str]:
-    """The controllers for the second process: largest first, each to the lighter of the two, weighing a network by
-    its weights (a bound's cost grows with the widths' products: a 2x64 direct outweighs both 25-unit students)."""
-    cost = {n: sum(x.weight.numel() for x in load_layers(p) if isinstance(x, nn.Linear)) for n, p in targets.items()}
-    load, side = [0, 0], []
-    for name in sorted(cost, key=lambda n: -cost[n]):
-        lane = int(load[1] < load[0])
-        load[lane] += cost[name]
-        if lane:
-            side.append(name)
-    return side
-
-
-def verify_some(cfg: DictConfig, run_dir: Path, targets: dict[str, Path], out: Path | None = None) -> dict:
-    """Every verifier of ``cfg.verifier.kinds`` on each controller file of ``targets`` (name -> path); with ``out``
-    (the side lane's share) the results also go there."""
-    if out is not None:  # a new process: the config's resolvers and the thread count, as in the main one
-        register()
-        torch.set_num_threads(cfg.num_threads)
-    plant = make_plant(cfg.system, cfg.reward)
+def verify_some(cfg: DictConfig, plant: ControlSystem, run_dir: Path, targets: dict[str, Path],
+                lane: SideLane | None = None, share: Path | None = None) -> dict:
+    """Every verifier of ``cfg.verifier.kinds`` on each controller file of ``targets`` (name -> path); with a side
+    ``lane`` proving every other part of X0 into ``share`` (:func:`prove_share`), the parts of the others here."""
     states = evaluation_states(plant, cfg.eval)
     results = {}
     for name, path in targets.items():
         layers = load_layers(path)
         check_input_size(layers, plant, f"controller {path}")
-        results[name] = verify_layers(layers, plant, cfg.verifier, Job(name, run_dir / "figures", int(cfg.seed), states))
+        parts, others = None, None
+        if lane is not None:
+            parts, others = tuple(range(0, cfg.verifier.certified.parts, 2)), partial(their_share, lane, share, name)
+        job = Job(name, run_dir / "figures", int(cfg.seed), states, parts, others)
+        results[name] = verify_layers(layers, plant, cfg.verifier, job)
         log.info("verify %s: %s", name, {k: v.get("total_time_s", v.get("time_s")) for k, v in results[name].items()})
-    if out is not None:
-        save_json(results, out)
     return results
+
+
+SHARE_KIND = "cocktail.certified_share"  # the side lane's file of proofs
+
+
+def prove_share(cfg: DictConfig, targets: dict[str, Path], share: Path) -> None:
+    """The side lane of the verify stage: for each controller in turn, the certified verifier on parts 1, 3, ... of
+    X0 (clean and under each budget), written to ``share/<name>.pt`` as soon as it is done."""
+    register()  # a new process: the config's resolvers and the thread count, as in the main one
+    torch.set_num_threads(cfg.num_threads)
+    plant = make_plant(cfg.system, cfg.reward)
+    which = range(1, cfg.verifier.certified.parts, 2)
+    for name, path in targets.items():
+        try:
+            proofs = {"proofs": [p.as_dict() for p in prove_budgets(load_layers(path), plant, cfg.verifier,
+                                                                      int(cfg.seed), which)]}
+        except NotEnclosable as e:  # the main process meets it too, and reports it
+            proofs = {"not_verifiable": str(e)}
+        save_torch({"kind": SHARE_KIND, **proofs}, share / f"{name}.pt")
+
+
+def their_share(lane: SideLane, share: Path, name: str) -> list[PartsProof]:
+    """The side lane's proofs of ``name`` (:func:`prove_share`), once it has written them."""
+    path = share / f"{name}.pt"
+    lane.wait_for(path, f"the second process's parts of {name}'s certified safe rate")
+    saved = load_torch(path, kind=SHARE_KIND)
+    if "not_verifiable" in saved:
+        raise NotEnclosable(saved["not_verifiable"])
+    return [PartsProof.from_dict(d) for d in saved["proofs"]]
