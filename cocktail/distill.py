@@ -14,10 +14,12 @@ at most 1, so the product of spectral norms is bounded by construction) as an op
 
 from __future__ import annotations
 
+import copy
 import json
 import logging
 import time
 from pathlib import Path
+from typing import Callable
 
 import torch
 from omegaconf import DictConfig
@@ -29,7 +31,7 @@ from torchrl.record.loggers import Logger
 from cocktail.checkpoint import atomic_dir, seeded
 from cocktail.io import ArtefactError
 from cocktail.keys import KEYS
-from cocktail.metrics import as_policy
+from cocktail.metrics import Selection, as_policy
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.progress import progress_bar
 from cocktail.registry import Registry
@@ -93,16 +95,21 @@ def labelled_visits(behaviour: nn.Module, teacher: nn.Module, d: DictConfig, pla
 
 
 def dagger(student: MLPController, teacher: nn.Module, buffer: ReplayBuffer, d: DictConfig, loss: str,
-           rollout_plant: ControlSystem, tag: str, logger: Logger | None = None,
-           progress: bool = True) -> tuple[MLPController, ReplayBuffer, dict]:
+           rollout_plant: ControlSystem, tag: str, logger: Logger | None = None, progress: bool = True,
+           select: Callable[[nn.Module], dict] | None = None) -> tuple[MLPController, ReplayBuffer, dict]:
     """On-policy distillation: ``d.dagger_rounds`` times, roll the current student out, label every visited state
     with the teacher, aggregate into the replay buffer and refit for ``d.dagger_steps`` more steps.
 
     ``buffer`` (round 0, the teacher's own visits) is copied, not changed; the returned buffer holds every round's
-    samples with their ``round``. ``rollout_plant`` is batched over ``d.num_rollouts``.
+    samples with their ``round``. ``rollout_plant`` is batched over ``d.num_rollouts``. With ``select`` (metrics on
+    the validation states) the student of every round, the first fit's included, is a candidate, and the one selection
+    rule (:func:`cocktail.metrics.choose`) picks the one returned; without it, the last round's.
     """
+    candidates = Selection()
+    if select is not None:
+        candidates.offer("round 0", select(student), copy.deepcopy(student.state_dict()))
     if d.dagger_rounds == 0:
-        return student, buffer, {"rounds": []}
+        return student, buffer, {"rounds": [], **({"selected": "round 0"} if select is not None else {})}
     capacity = len(buffer) + d.dagger_rounds * (2 if d.noisy_rollouts else 1) * d.num_rollouts * rollout_plant.horizon
     aggregated = ReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=d.batch_size)
     base = buffer[:]
@@ -117,7 +124,14 @@ def dagger(student: MLPController, teacher: nn.Module, buffer: ReplayBuffer, d: 
         student, stats = train_student(aggregated, d, rollout_plant, loss, f"{tag} DAgger {r}", logger, progress,
                                        start=student, steps=d.dagger_steps)
         rounds.append({"round": r, "new_pairs": len(visits), "pairs": len(aggregated), **stats})
-    return student, aggregated, {"rounds": rounds}
+        if select is not None:
+            rounds[-1]["validation"] = metrics = select(student)
+            candidates.offer(f"round {r}", metrics, copy.deepcopy(student.state_dict()))
+    if select is None:
+        return student, aggregated, {"rounds": rounds}
+    selected, _, weights = candidates.chosen
+    student.load_state_dict(weights)
+    return student, aggregated, {"rounds": rounds, "selected": selected}
 
 
 def save_buffer(buffer: ReplayBuffer, path: Path) -> None:

@@ -241,8 +241,10 @@ def stage_distill(ctx: Context) -> dict:
             log.info("%s: reused from %s", method, out)
             continue
         student, stats = train_student(buffer, d, ctx.plant(), loss, method, ctx.logger)
+        # every round's student is a candidate on validation: a refit on the student's own visits can also lose
         student, aggregated, stats["dagger"] = dagger(student, teacher, buffer, d, loss,
-                                                      ctx.plant(d.num_rollouts, seed=d.seed), method, ctx.logger)
+                                                      ctx.plant(d.num_rollouts, seed=d.seed), method, ctx.logger,
+                                                      select=ctx.validation)
         if d.dagger_rounds:
             save_buffer(aggregated, out / f"buffer_{method}")
         metrics = ctx.validation(student)

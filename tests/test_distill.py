@@ -66,6 +66,26 @@ def test_tiny_run_fits_a_known_teacher():
     assert err < 0.05 * scale, (err, scale)
 
 
+def test_dagger_hands_back_the_round_the_validation_selects():
+    """Every DAgger round's student is a candidate: here validation finds each round less safe than the one before
+    (a paired test would call these 10 states chance, so the scores carry no flags), and the first fit comes back,
+    its weights unchanged by the refits; without a scorer the last round's student is returned."""
+    from cocktail.distill import dagger
+
+    cfg = make_cfg("distill.steps=100", "distill.dagger_rounds=2", "distill.dagger_steps=50", "distill.num_rollouts=8",
+                   "distill.hidden=[8]")
+    plant = make_plant(cfg.system, batch_size=cfg.distill.num_rollouts)
+    first, _ = train_student(teacher_buffer(), cfg.distill, plant, "mse", "d", progress=False)
+    start = {k: v.clone() for k, v in first.state_dict().items()}
+    scores = iter([0.9, 0.8, 0.7])
+    picked, _, stats = dagger(first, TEACHER, teacher_buffer(), cfg.distill, "mse", plant, "d", progress=False,
+                              select=lambda student: {"safe_rate": next(scores), "energy": 1.0})
+    assert stats["selected"] == "round 0" and [r["validation"]["safe_rate"] for r in stats["rounds"]] == [0.8, 0.7]
+    assert all(torch.equal(picked.state_dict()[k], v) for k, v in start.items())
+    last, _, stats = dagger(first, TEACHER, teacher_buffer(), cfg.distill, "mse", plant, "d", progress=False)
+    assert "selected" not in stats and not torch.equal(last.net[0].weight, start["net.0.weight"])
+
+
 def test_robust_distillation_lowers_the_lipschitz_constant():
     base = ["distill.steps=3000", "distill.hidden=[32]", "distill.delta=[0.3,0.3]"]
     plant = make_plant(make_cfg().system)
