@@ -13,6 +13,7 @@ controller, then mean ± sample std over the runs of each system.
 from __future__ import annotations
 
 import json
+import math
 import sys
 from collections import defaultdict
 from datetime import datetime
@@ -59,7 +60,7 @@ def main(runs: list[Path]) -> None:
             attacked = [c.get("under_attack", {}).get(eps, {}).get("certified_fraction_of_X0") for eps in ("0.05", "0.1")]
             shares = [100 * c["certified_fraction_of_X0"], *(None if a is None else 100 * a for a in attacked)]
             seconds = c["time_s"] + sum(a.get("time_s", 0) for a in c.get("under_attack", {}).values())
-            s_r, e = 100 * fresh[name]["safe_rate"], fresh[name]["energy"]
+            s_r, e = 100 * fresh[name]["safe_rate"], fresh[name]["energy"] or math.nan  # null: nothing safe
             cells = " / ".join("-" if v is None else f"{v:.2f}" for v in shares)
             clock = " | ".join("-" if v is None else f"{v:.0f}" for v in (verify_s, total_s))
             print(f"| {results['system']} | {results['seed']} | {name} | {s_r:.2f} / {e:.1f} | {cells} | "

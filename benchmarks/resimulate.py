@@ -16,7 +16,6 @@ the env's ``set_state_vector``), its own observations fed to the controller, and
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 from pathlib import Path
 
@@ -25,6 +24,9 @@ import onnxruntime
 import torch
 from hydra.utils import get_method
 from omegaconf import OmegaConf
+
+from cocktail.io import save_json
+from cocktail.metrics import wilson_interval
 
 
 def _set(env, s: np.ndarray) -> None:
@@ -148,10 +150,12 @@ def main() -> None:
     results = []
     for run in args.runs:
         r = resimulate(run, args.states, args.seed)
-        (run / "resimulation.json").write_text(json.dumps(r, indent=2) + "\n")
+        save_json(r, run / "resimulation.json")
         results.append(r)
     names = sorted({k for r in results for k in r["controllers"]})
-    print(f"| controller | S_r % ({args.states} fresh states, {len(results)} runs) | e |\n|---|---|---|")
+    # one run: S_r's 95 % Wilson interval over the states (5,000 states still leave about +-1 point at 85 %)
+    spread = "95 % interval" if len(results) == 1 else "mean ± std over the runs"
+    print(f"| controller | S_r % ({args.states} fresh states, {len(results)} runs; {spread}) | e |\n|---|---|---|")
     for name in names:
         rows = [r["controllers"][name] for r in results if name in r["controllers"]]
         ek = "energy_normalised" if rows[0]["energy_normalised"] is not None else "energy"
@@ -159,7 +163,12 @@ def main() -> None:
         def cell(key, scale=1.0):
             v = [scale * x[key] for x in rows if x[key] is not None]
             return f"{statistics.mean(v):.2f}" + (f" ± {statistics.stdev(v):.2f}" if len(v) > 1 else "")
-        print(f"| {name} | {cell('safe_rate', 100)} | {cell(ek)} |")
+        rate = cell("safe_rate", 100)
+        if len(rows) == 1:
+            n = results[0]["states"]
+            lo, hi = wilson_interval(round(rows[0]["safe_rate"] * n), n)
+            rate += f" [{100 * lo:.2f}, {100 * hi:.2f}]"
+        print(f"| {name} | {rate} | {cell(ek)} |")
 
 
 if __name__ == "__main__":

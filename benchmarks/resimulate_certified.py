@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import itertools
-import json
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +24,8 @@ import onnxruntime
 import torch
 from hydra.utils import get_method
 from omegaconf import OmegaConf
+
+from cocktail.io import save_json
 
 
 def starts(lo: torch.Tensor, hi: torch.Tensor, interior: int, g: torch.Generator) -> torch.Tensor:
@@ -86,7 +87,7 @@ def main() -> None:
         cfg = OmegaConf.load(run / ".hydra" / "config.yaml")
         rows = [resimulate_partition(p, run, cfg, args.interior, args.seed)
                 for p in sorted((run / "figures").glob("certified_*.pt"))]
-        (run / "certified_resimulation.json").write_text(json.dumps(rows, indent=2) + "\n")
+        save_json(rows, run / "certified_resimulation.json")
         for r in rows:
             checks = "; ".join(f"{k}: {v['left_X']} of {v['trajectories']} left X" for k, v in r.items()
                                if isinstance(v, dict))

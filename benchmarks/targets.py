@@ -11,6 +11,7 @@ dir also holds ``resimulation.json`` (``benchmarks/resimulate.py``: the exported
 from __future__ import annotations
 
 import json
+import math
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -81,7 +82,7 @@ PROBE = {"oscillator": (98.60, 62.2), "threed": (87.60, 12.5), "cartpole": (100.
 
 def fresh_checks(r: dict, run: Path) -> dict[str, tuple[str, bool]]:
     """Issues 25 and 26, on the exported controllers re-simulated on fresh states and on the run's certificates."""
-    fresh = {k: (100 * v["safe_rate"], v["energy"])
+    fresh = {k: (100 * v["safe_rate"], math.nan if v["energy"] is None else v["energy"])  # null: nothing safe
              for k, v in json.loads((run / "resimulation.json").read_text())["controllers"].items()}
     proofs = run / "verification.json"
     proofs = json.loads(proofs.read_text())["controllers"] if proofs.is_file() else {}

@@ -207,6 +207,6 @@ def test_user_env_example_runs_the_whole_pipeline_with_its_own_sb3_expert(tmp_pa
         redone = again[method.replace("expert:", "expert_")]
         assert redone["safe_rate"] == pytest.approx(entry["clean"]["safe_rate"], abs=1e-6), method
         if entry["clean"]["energy"] is None:  # no safe trajectory: no energy
-            assert redone["energy"] != redone["energy"], method
+            assert redone["energy"] is None, method  # null in standard JSON
         else:
             assert redone["energy"] == pytest.approx(entry["clean"]["energy"], rel=1e-3), method
