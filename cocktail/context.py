@@ -30,11 +30,6 @@ def marker(run_dir: Path, stage: Stage) -> Path:
     return run_dir / "stages" / f"{stage.value}.json"
 
 
-def side_evaluation(run_dir: Path) -> Path:
-    """The side lane's share of the evaluation (entries of results.json)."""
-    return run_dir / "evaluate" / "side_lane.json"
-
-
 class StageLog:
     """A stage's TensorBoard run, ``tensorboard/<stage>/``, in which no (tag, step) is ever recorded twice: a resumed
     stage that redoes work (a distillation has no checkpoint; a killed run's evaluation starts again) would otherwise

@@ -2,16 +2,22 @@
 
 from __future__ import annotations
 
+import logging
+import shutil
 import time
+from pathlib import Path
 
 import torch
 from torch import nn
 
 from cocktail.attacks import make_attack, runnable
+from cocktail.io import save_json
 from cocktail.machine import machine
 from cocktail.metrics import Scorer
 from cocktail.progress import progress_bar
 from cocktail.verify.lipschitz import lipschitz_entry
+
+log = logging.getLogger("cocktail")
 
 
 def attack_settings(attacks) -> list[tuple[str, object, float]]:
@@ -65,3 +71,52 @@ def evaluate_methods(methods: dict[str, nn.Module], scorer: Scorer, attacks, see
 
 def evaluation_set_record(states: torch.Tensor, eval_cfg) -> dict:
     return {"kind": "cocktail.evaluation_states", "states": states, "eval": dict(eval_cfg)}
+
+
+class EvaluationShare:
+    """How the two processes share the evaluate stage: each takes the next method no one has claimed (an exclusive
+    create of ``evaluate/claims/<method>``, holding who took it) and writes its entry of results.json to
+    ``evaluate/methods/<method>.json``. So the two finish together, whatever each was busy with when it started."""
+
+    def __init__(self, run_dir: Path):
+        self.claims, self.entries = run_dir / "evaluate" / "claims", run_dir / "evaluate" / "methods"
+
+    def clear(self) -> None:
+        """Forget an interrupted run's claims and entries: they must not be read as this one's."""
+        shutil.rmtree(self.claims, ignore_errors=True)
+        shutil.rmtree(self.entries, ignore_errors=True)
+
+    def claim(self, method: str, who: str) -> bool:
+        """Whether ``who`` gets ``method`` (no one had it)."""
+        self.claims.mkdir(parents=True, exist_ok=True)
+        try:
+            with open(self.claims / _file_name(method), "x") as f:
+                f.write(who)
+        except FileExistsError:
+            return False
+        return True
+
+    def entry(self, method: str) -> Path:
+        return self.entries / f"{_file_name(method)}.json"
+
+    def by(self, method: str) -> str | None:
+        """Who claimed ``method`` (None: no one yet)."""
+        path = self.claims / _file_name(method)
+        return path.read_text() if path.is_file() else None
+
+
+def _file_name(method: str) -> str:
+    return method.replace(":", "_")  # expert:lqr -> expert_lqr, as the exported controllers
+
+SIDE = "side lane"  # who claims the methods the second process evaluates
+
+
+def evaluate_claimed(methods: dict[str, nn.Module], share: EvaluationShare, scorer: Scorer, attacks, seed: int,
+                     who: str, logger=None) -> None:
+    """:func:`evaluate_methods` on each of ``methods``, in order, that ``who`` can still claim; each entry to its own
+    file of ``share``."""
+    for name, controller in methods.items():
+        if share.claim(name, who):
+            out = evaluate_methods({name: controller}, scorer, attacks, seed, logger=logger, progress=False)
+            save_json(out["methods"][name], share.entry(name))
+            log.info("evaluate: %s (%.0f s)", name, out["wall_time_s"])

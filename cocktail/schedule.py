@@ -19,7 +19,8 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from cocktail.config import AttackConfig, Config, ConfigError, ExpertConfig, Stage, SystemConfig, register, to_container
-from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, marker, side_evaluation
+from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, marker
+from cocktail.evaluate import EvaluationShare
 from cocktail.experts import build_expert
 from cocktail.io import json_safe, load_json, save_json
 from cocktail.lanes import SideLane
@@ -173,8 +174,9 @@ def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage]
             if ctx.lane is None:
                 evaluates = Stage.evaluate in stages and not (reuse and marker(ctx.run_dir, Stage.evaluate).is_file())
                 if evaluates:
-                    side_evaluation(ctx.run_dir).unlink(missing_ok=True)  # an interrupted run's partial result
-                label = ", ".join(s.value for s in side) + (", then evaluate (all but kappa*)" if evaluates else "")
+                    EvaluationShare(ctx.run_dir).clear()  # an interrupted run's
+                label = ", ".join(s.value for s in side) + (", then evaluate (every method but kappa* it claims)"
+                                                            if evaluates else "")
                 ctx.lane = SideLane(side_lane, (ctx.cfg, ctx.run_dir, list(side), evaluates), label,
                                     ctx.run_dir / "main.log")
                 ctx.lane_stages, ctx.lane_evaluates = tuple(side), evaluates

@@ -22,9 +22,9 @@ from torch import nn
 from cocktail.checkpoint import seeded
 from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
 from cocktail.config import ZOO, Stage, register
-from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, side_evaluation
+from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context
 from cocktail.distill import collect_teacher_data, dagger, load_buffer, save_buffer, train_student
-from cocktail.evaluate import evaluate_methods, evaluation_set_record
+from cocktail.evaluate import SIDE, EvaluationShare, evaluate_claimed, evaluate_methods, evaluation_set_record
 from cocktail.experts.ddpg import expert_reward, save_expert, snapshot_score, train_card, train_ddpg
 from cocktail.export import export_controller
 from cocktail.io import ArtefactError, load_json, load_torch, save_bytes, save_json, save_torch
@@ -348,49 +348,48 @@ def stage_direct(ctx: Context) -> dict:
 
 
 def stage_evaluate(ctx: Context) -> dict:
-    """Every method, clean and under every attack, into ``results.json``. With
-    ``parallel=true`` the side lane has evaluated every method but kappa* while ``refine`` ran, or, in a resumed run,
-    takes every other method now (each method's evaluation is seeded on its own: the split changes no number)."""
+    """Every method, clean and under every attack, into ``results.json``. With ``parallel=true`` the side lane has
+    been evaluating every method but kappa* while ``refine`` ran (in a resumed run, one is started now); this process
+    evaluates kappa*, then both take the methods no one has taken yet (:class:`EvaluationShare`). Each method's
+    evaluation is seeded on its own: the split changes no number."""
     ctx.wait_for(*SIDE_LANE)
     cfg, start = ctx.cfg, time.perf_counter()
     save_torch(evaluation_set_record(ctx.evaluation.states, cfg.eval), ctx.run_dir / "evaluation_states.pt")
     methods = load_methods(ctx.experts, ctx.plant(), ctx.run_dir)
-    names, part, lane = list(methods), side_evaluation(ctx.run_dir), None
-    if ctx.lane is not None and ctx.lane_evaluates:
-        ctx.lane.wait_for(part, "evaluate")
-        side = list(load_json(part))
-    else:
-        part.unlink(missing_ok=True)  # a partial result of an interrupted run must not be read as this one's
-        side = names[1::2] if cfg.parallel and lanes_available() else []
-        if side:
-            lane = SideLane(evaluate_some, (cfg, ctx.run_dir, side), f"evaluate {', '.join(side)}",
-                            ctx.run_dir / "main.log")
-    if not set(side) <= set(names):
-        raise ArtefactError(f"{part} evaluates {sorted(set(side) - set(names))}, which this run does not have")
+    share, lane = EvaluationShare(ctx.run_dir), ctx.lane if ctx.lane_evaluates else None
+    started = None
+    if lane is None:
+        share.clear()
+        if cfg.parallel and lanes_available() and len(methods) > 1:
+            lane = started = SideLane(evaluate_some, (cfg, ctx.run_dir, list(methods)), "evaluate (the methods it "
+                                      "claims first)", ctx.run_dir / "main.log")
+    later = EARLY_EVALUATION["changed_later"]  # first: the side lane leaves them to this process
+    order = [n for n in methods if n in later] + [n for n in methods if n not in later]
     try:
-        out = evaluate_methods({n: m for n, m in methods.items() if n not in side}, ctx.evaluation, cfg.attack,
-                               seed=int(cfg.seed), logger=ctx.logger)
-        if lane is not None:
-            lane.wait_for(part, "evaluate")
+        evaluate_claimed({n: methods[n] for n in order}, share, ctx.evaluation, cfg.attack, int(cfg.seed),
+                         "main process", ctx.logger)
+        for name in methods:
+            if lane is not None:
+                lane.wait_for(share.entry(name), f"evaluate {name}")
     finally:
-        if lane is not None:
-            lane.close()
-    every = {**out["methods"], **(load_json(part) if side else {})}
-    out["methods"] = {name: every[name] for name in names}
+        if started is not None:
+            started.close()
+    out = evaluate_methods({}, ctx.evaluation, cfg.attack, seed=int(cfg.seed))  # the settings' labels
+    out["methods"] = {name: load_json(share.entry(name)) for name in methods}
     out["wall_time_s"] = time.perf_counter() - start
     results = {"system": cfg.system.name, "seed": int(cfg.seed),
                "eval": {"num_initial_states": int(cfg.eval.num_initial_states), "seed": int(cfg.eval.seed)},
                "energy_unit": cfg.system.energy_unit,
                "selected": selections(ctx.run_dir), **out}
     save_json(results, ctx.run_dir / "results.json")
-    log.info("evaluate: %d methods x %d settings in %.0f s", len(out["methods"]), 1 + len(out["attacks"]),
-             out["wall_time_s"])
+    log.info("evaluate: %d methods x %d settings in %.0f s (%d of them in the side lane)", len(out["methods"]),
+             1 + len(out["attacks"]), out["wall_time_s"], sum(share.by(n) == SIDE for n in methods))
     return {"wall_time_s": out["wall_time_s"]}
 
 
 def evaluate_some(cfg: DictConfig, run_dir: Path, names: list[str] | None = None, ctx: Context | None = None) -> None:
-    """The side lane's share of ``evaluate``: the methods ``names`` (None: every method but kappa*), their entries of
-    results.json into ``evaluate/side_lane.json``."""
+    """The side lane's share of ``evaluate``: of the methods ``names`` (None: every method but kappa*), those it
+    claims before the main process does (:class:`EvaluationShare`)."""
     if ctx is None:
         register()  # the config's resolvers (``${cocktail.zoo:}``), which a new process has not registered yet
         torch.set_num_threads(cfg.num_threads)
@@ -398,8 +397,8 @@ def evaluate_some(cfg: DictConfig, run_dir: Path, names: list[str] | None = None
         ctx.log_for(Stage.evaluate, afresh=False)
     methods = load_methods(ctx.experts, ctx.plant(), run_dir, report_missing=False)  # the main process reports them
     names = [n for n in methods if n not in EARLY_EVALUATION["changed_later"]] if names is None else names
-    save_json(evaluate_methods({n: methods[n] for n in names}, ctx.evaluation, cfg.attack, seed=int(cfg.seed),
-                               logger=ctx.logger, progress=False)["methods"], side_evaluation(run_dir))
+    evaluate_claimed({n: methods[n] for n in names}, EvaluationShare(run_dir), ctx.evaluation, cfg.attack,
+                     int(cfg.seed), SIDE, ctx.logger)
 
 
 def stage_export(ctx: Context) -> dict:

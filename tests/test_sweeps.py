@@ -49,8 +49,10 @@ def test_same_config_and_seed_give_the_same_results(tmp_path):
     a, b = tiny(tmp_path / "a", "parallel=true"), tiny(tmp_path / "b")
     lane_log = (tmp_path / "a" / "main.log").read_text()  # the side lane's own lines
     assert "(side lane) switch:" in lane_log and "(side lane) direct:" in lane_log
-    assert (tmp_path / "a" / "evaluate" / "side_lane.json").is_file()  # and half the methods were evaluated there
-    assert not (tmp_path / "b" / "evaluate").exists()
+    claims = {f.name: f.read_text() for f in (tmp_path / "a" / "evaluate" / "claims").iterdir()}
+    assert claims["kappa_star"] == "main process" and "side lane" in claims.values()  # methods evaluated there
+    assert set((tmp_path / "b" / "evaluate" / "claims").iterdir()) and "side lane" not in {
+        f.read_text() for f in (tmp_path / "b" / "evaluate" / "claims").iterdir()}
     for r in (a, b):
         r.pop("wall_time_s")
         r.pop("machine")
