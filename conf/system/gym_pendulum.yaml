@@ -13,4 +13,7 @@ safe: {low: [-1.0, -8.0], high: [1.0, 8.0]}
 init: {low: [-0.6, -1.0], high: [0.6, 1.0]}
 control: {low: [-2.0], high: [2.0]}
 disturbance: [0.0, 0.0]
-attack_scale: [0.23, 0.84, 8.0]   # half the range of cos, sin and theta_dot over X
+# the attack perturbs the observed angle (half the range of cos and sin over X), not the rate: as cartpole's and
+# inverted_pendulum's. X's rate bound, 8 rad/s, is the env's own speed clip, so half of it (the scale before)
+# made eps 0.1 an error of 0.8 rad/s that no controller survived, and robust distillation cost kappa* 1 point
+attack_scale: [0.23, 0.84, 0.0]
