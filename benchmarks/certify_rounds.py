@@ -19,6 +19,7 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
+from cocktail.config import CertifiedConfig
 from cocktail.systems import make_plant
 from cocktail.verify import certify
 from cocktail.verify.readers import load_layers
@@ -45,6 +46,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     cfg = OmegaConf.load(args.run / ".hydra" / "config.yaml")  # the run's own, as composed when it ran
+    # a setting added to the schema since the run was made takes its default
+    cfg.verifier.certified = OmegaConf.merge(OmegaConf.structured(CertifiedConfig), cfg.verifier.certified)
     plant = make_plant(cfg.system, cfg.reward)
     layers = load_layers(args.run / "controllers" / f"{args.controller}.onnx")
     certify.propagate = timed("propagate", certify.propagate)
