@@ -108,6 +108,7 @@ class EvaluationShare:
 def _file_name(method: str) -> str:
     return method.replace(":", "_")  # expert:lqr -> expert_lqr, as the exported controllers
 
+
 SIDE = "side lane"  # who claims the methods the second process evaluates
 
 

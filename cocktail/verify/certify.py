@@ -143,11 +143,11 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
     certified = torch.cat([flag(p[2], len(p[0])) for p in parts])
     falsified = torch.cat([flag(p[3], len(p[0])) for p in parts])
     volume = (boxes_hi - boxes_lo).prod(-1) / (hi0 - lo0).prod()
+    none = CertifiedResult.empty(n, steps, attack is not None)  # the shapes of no counterexample
     return CertifiedResult(volume[certified].sum().item(), volume[falsified].sum().item(), boxes_lo, boxes_hi,
                            certified, falsified, rounds, time.perf_counter() - start,
-                           torch.cat(paths) if paths else torch.zeros(0, steps + 1, n, dtype=torch.float64),
-                           torch.cat(disturbances) if paths else torch.zeros(0, steps, n if attack is None else 2 * n,
-                                                                             dtype=torch.float64))
+                           torch.cat(paths) if paths else none.counterexample_paths,
+                           torch.cat(disturbances) if paths else none.counterexample_disturbances)
 
 
 @dataclass
