@@ -86,7 +86,9 @@ def test_a_plant_without_gradients_skips_the_closed_loop_stages(tmp_path):
 @pytest.mark.parametrize("override, key", [("distill.dagger_rounds=-1", "distill.dagger_rounds"),
                                            ("distill.robust=fgsm", "distill.robust"),
                                            ("refine.adversarial=2", "refine.adversarial"),
-                                           ("refine.lipschitz_budget=0", "refine.lipschitz_budget")])
+                                           ("refine.lipschitz_budget=0", "refine.lipschitz_budget"),
+                                           ("verifier.certified.parts=0", "verifier.certified.parts"),
+                                           ("verifier.certified.parts=1000", "verifier.certified.parts")])
 def test_bad_values_are_refused_naming_the_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
         validate(make_cfg(override))
