@@ -175,15 +175,20 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
             excess = nn.functional.relu(differentiable_spectral_product(controller) / lipschitz_budget - 1)
             loss = loss + train.lipschitz_weight * excess.square()
             terms["lipschitz_excess"] = excess.item()
-        if not torch.isfinite(loss):  # a diverging step is dropped, never applied
-            skipped += 1
-            log.warning("%s: non-finite loss at iteration %d; step skipped", tag, it)
-            continue
+        # a diverging step is dropped, never applied: a non-finite loss, or a gradient that overflows (backpropagated
+        # through a long unstable loop, cartpole's paper mixture: its norm grows to inf, and clipping makes it NaN)
         optim.zero_grad()
-        loss.backward()
-        nn.utils.clip_grad_norm_(trainable, train.grad_clip)
-        optim.step()
-        scheduler.step()
+        norm = torch.tensor(float("nan"))
+        if torch.isfinite(loss):
+            loss.backward()
+            norm = nn.utils.clip_grad_norm_(trainable, train.grad_clip)
+        if torch.isfinite(norm):
+            optim.step()
+            scheduler.step()
+        else:
+            skipped += 1
+            log.warning("%s: non-finite %s at iteration %d; step skipped", tag,
+                        "gradient" if torch.isfinite(loss) else "loss", it)
         if logger is not None and it % 10 == 0:
             for k, v in {"loss": loss.item(), **terms}.items():
                 held.log_scalar(f"{tag}/{k}", v, step=it)

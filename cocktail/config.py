@@ -82,13 +82,10 @@ class SystemConfig:
     control: Box = field(default_factory=Box)  # U
     disturbance: list[float] = MISSING
     params: dict[str, float] = field(default_factory=dict)
-    # Per-dimension scale of observation attacks (eps is a fraction of it; one per observed value);
-    # None means the half-width of X.
+    # per-dimension scale of observation attacks (eps is a fraction of it; one per observed value); None: X's half-width
     attack_scale: Optional[list[float]] = None
-    # Energy is also reported divided by this unit (the paper's cartpole table uses 30 N).
-    energy_unit: Optional[float] = None
-    # The validation S_r the paper_a / paper_b experts are trained to (conf/expert/paper_*.yaml): the paper's Table I
-    # expert safe rates where this plant can reach them.
+    energy_unit: Optional[float] = None  # energy is also reported divided by this unit (the paper's cartpole: 30 N)
+    # the validation S_r paper_a / paper_b are trained to (conf/expert/paper_*.yaml): Table I's, where reachable
     paper_experts: Optional[list[float]] = None
 
 
@@ -303,12 +300,10 @@ class ReachConfig:
     max_splits: int = 6  # rounds of bisecting the inconclusive initial sub-boxes
     max_generators: int = 40  # zonotope order reduction
     samples: int = 10_000  # simulated trajectories (falsification and tightness)
-    # reach-avoid: besides staying in X for all steps, reach this box (empty: no target) at the last step
-    # (target_when: final) or at some step (any)
+    # reach-avoid: also reach this box (empty: no target) at the last step (target_when: final) or at any step (any)
     target: Box = field(default_factory=lambda: Box(low=[], high=[]))
     target_when: str = "final"
-    # also split the initial box where the last reachable set grows past this multiple of the simulated hull's width
-    # (None: split only where the property is undecided)
+    # also split where the last reachable set is wider than this multiple of the simulated hull's (None: undecided only)
     tightness: Optional[float] = None
 
 
@@ -387,8 +382,7 @@ class ReportConfig:
 @dataclass
 class ExpertsStageConfig:
     retrain: bool = False  # stage=all: train the neural experts instead of loading the zoo
-    # stage=experts: also write the trained experts (checkpoint + card) here, e.g. cocktail/zoo/<system> of a source
-    # checkout to update the shipped zoo; None writes them to the run dir only
+    # stage=experts: also write the trained experts here (cocktail/zoo/<system> of a checkout: the zoo); None: not
     install_dir: Optional[str] = None
     # a cap on every DDPG expert's train.total_frames (budget=smoke sets it; None: each expert's own budget)
     max_frames: Optional[int] = None

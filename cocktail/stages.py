@@ -132,7 +132,7 @@ def stage_mix(ctx: Context) -> dict:
     candidates = {name: ctx.validation(policy) for name, (policy, _) in cases.items()}
     init_weights = None
     if train.warm_start:
-        best_single = _best(candidates, list(candidates))
+        best_single = choose(candidates)
         init_weights = [1.0 if n == best_single else 0.0 for n in candidates]
         log.info("mix: warm start from %s (%s)", best_single, _fmt(candidates[best_single]))
     ppo, stats = _mixing(ctx, "weights", init_weights)
@@ -142,7 +142,7 @@ def stage_mix(ctx: Context) -> dict:
         cases["A_S"] = (load_policy(path, ctx.experts, ctx.plant()), path)
         candidates["A_S"] = ctx.validation(cases["A_S"][0])
     candidates["ppo"], cases["ppo"] = stats["best"], (ppo, None)
-    winner = _best(candidates, list(candidates))
+    winner = choose(candidates)  # ties keep the earlier name
     if winner != "ppo":  # a special case is better on validation: it is A_W
         policy, source = cases[winner]
         if source is not None:
@@ -201,10 +201,6 @@ def _weight_figure(ctx: Context, a_w: MixedController, winner: str) -> None:
     if ctx.logger is not None:
         ctx.logger.experiment.add_figure("mix/weights_over_X0", fig, close=False)
     save_bytes(png_bytes(fig), ctx.run_dir / "figures" / "mix_weights.png")
-
-
-def _best(candidates: dict[str, dict], names: list[str]) -> str:
-    return choose({name: candidates[name] for name in names})  # ties keep the earlier name
 
 
 def stage_switch(ctx: Context) -> dict:

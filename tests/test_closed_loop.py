@@ -46,6 +46,38 @@ def test_refinement_never_returns_something_worse_than_its_start():
                                                       strict=True))
 
 
+class OverflowingGradient(torch.autograd.Function):
+    """The identity whose gradient overflows on every step whose input is not all zero: what backpropagation
+    through a long unstable loop gives (cartpole's paper mixture), a finite loss with an infinite gradient."""
+
+    @staticmethod
+    def forward(ctx, x):
+        return x.clone()
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad * float("inf")
+
+
+def test_a_step_whose_gradient_overflows_is_dropped_and_training_goes_on_validating():
+    cfg, plant, select, start = setup("direct.iterations=40")
+    net = start
+
+    class Blowup(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.net = net
+
+        def forward(self, s):
+            return OverflowingGradient.apply(self.net(s))
+
+    trained, card = train_closed_loop(Blowup(), plant, cfg.direct, select, "direct", progress=False)
+    assert card["skipped_steps"] == 40
+    assert [h["iteration"] for h in card["history"]] == [0, 20, 40]  # validated on time, though nothing was applied
+    assert all(torch.equal(a, b) for a, b in zip(trained.net.state_dict().values(), net.state_dict().values(),
+                                                  strict=True))  # no NaN reached the weights
+
+
 def test_the_energy_term_lowers_the_energy():
     longer = ["direct.iterations=120", "direct.eval_every=40"]
     cfg, plant, select, start = setup(*longer)
