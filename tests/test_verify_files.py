@@ -116,6 +116,30 @@ def test_every_exported_network_or_linear_expert_file_verifies(system, tmp_path)
         load_layers(tmp_path / "controllers" / "expert_polynomial_threed.pt")
 
 
+def test_a_corrupt_or_wrongly_shaped_file_is_refused_before_a_second_process_starts(tmp_path, monkeypatch):
+    """With parallel=true and a grid worth splitting, every file is read and checked first: the user sees the error
+    naming the file, and no proof (in either process) has begun."""
+    import cocktail.verify.run as run
+
+    def no_lane(*args, **kwargs):
+        raise AssertionError("a second process was started for a file that cannot be verified")
+
+    monkeypatch.setattr(run, "SideLane", no_lane)
+    monkeypatch.setattr(run, "lanes_available", lambda: True)
+    bad = tmp_path / "bad.onnx"
+    bad.write_text("not an onnx file")
+    cfg = make_cfg("system=oscillator", "verifier=certified", "parallel=true", f"verifier.path={bad}")
+    with pytest.raises(ArtefactError, match="bad.onnx cannot be read"):
+        verify_controllers(cfg, tmp_path)
+    plant = ControlSystem(make_cfg("system=threed").system, batch_size=1)
+    export_controller("three", MLPController(MLPSpec(3, 1, [4])), make_cfg("system=threed"), plant, tmp_path)
+    cfg = make_cfg("system=oscillator", "verifier=certified", "parallel=true",
+                   f"verifier.path={tmp_path / 'controllers' / 'three.onnx'}")
+    with pytest.raises(ArtefactError, match="expects 3 inputs, but plant oscillator has 2 states"):
+        verify_controllers(cfg, tmp_path)
+    assert not (tmp_path / "verify").exists() and not (tmp_path / "verification.json").exists()
+
+
 def test_verifying_nothing_is_an_error_and_a_second_verifier_keeps_the_firsts_results(tmp_path):
     cfg = make_cfg("system=oscillator", "verifier=lipschitz", "parallel=false")
     with pytest.raises(ArtefactError, match="nothing to verify"):

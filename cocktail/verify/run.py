@@ -257,6 +257,9 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
                 log.info("verify: %s not found (%s); skipped", m, path)
             del targets[m]
     plant = make_plant(cfg.system, cfg.reward)
+    layers = {name: load_layers(path) for name, path in targets.items()}  # a bad file is refused before any work
+    for name, path in targets.items():
+        check_input_size(layers[name], plant, f"controller {path}")
     c = cfg.verifier.certified
     # a second process pays where certification takes longer than starting one (about 5 s): a grid of 64 cells or more
     costly = "certified" in cfg.verifier.kinds and not_applicable("certified", plant) is None and c.parts > 1 and \
@@ -268,7 +271,7 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
         lane = SideLane(prove_share, (cfg, targets, share), f"verify: every other part of X0 for {', '.join(targets)}",
                         run_dir / "main.log")
     try:
-        results = verify_some(cfg, plant, run_dir, targets, lane, share)
+        results = verify_some(cfg, plant, run_dir, layers, lane, share)
     finally:
         if lane is not None:
             lane.close()
@@ -286,15 +289,13 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
     return out
 
 
-def verify_some(cfg: DictConfig, plant: ControlSystem, run_dir: Path, targets: dict[str, Path],
+def verify_some(cfg: DictConfig, plant: ControlSystem, run_dir: Path, controllers: dict[str, list],
                 lane: SideLane | None = None, share: Path | None = None) -> dict:
-    """Every verifier of ``cfg.verifier.kinds`` on each controller file of ``targets`` (name -> path); with a side
+    """Every verifier of ``cfg.verifier.kinds`` on each controller of ``controllers`` (name -> layers); with a side
     ``lane`` proving every other part of X0 into ``share`` (:func:`prove_share`), the parts of the others here."""
     states = evaluation_states(plant, cfg.eval)
     results = {}
-    for name, path in targets.items():
-        layers = load_layers(path)
-        check_input_size(layers, plant, f"controller {path}")
+    for name, layers in controllers.items():
         parts, others = None, None
         if lane is not None:
             parts, others = tuple(range(0, cfg.verifier.certified.parts, 2)), partial(their_share, lane, share, name)
