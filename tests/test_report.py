@@ -76,3 +76,16 @@ def test_the_certified_safe_rate_joins_table_one_where_a_run_has_it(tmp_path):
     save_json(fake_results(0, 0.8, 10.0, 3.0), tmp_path / "plain" / "results.json")
     md, _ = aggregate_markdown_csv(aggregate(tmp_path / "plain")[0])
     assert "S_r certified" not in md
+
+
+def test_the_report_command_names_a_missing_or_wrong_path(tmp_path, monkeypatch):
+    import pytest
+
+    from cocktail.report.aggregate import main
+
+    for path, message in ((tmp_path / "nope", "no such directory"), (tmp_path / "f.json", "not a directory")):
+        if path.suffix:
+            path.write_text("{}")
+        monkeypatch.setattr("sys.argv", ["python -m cocktail.report", str(path)])
+        with pytest.raises(SystemExit, match=f"{path}: {message}"):
+            main()

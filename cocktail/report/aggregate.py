@@ -158,9 +158,12 @@ def verification_markdown(root: Path, skipped: list[str] = ()) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(
+        prog="python -m cocktail.report",
         description="Aggregate every results.json under PATH (a run or multirun dir) into summary.md / summary.csv")
     parser.add_argument("path", type=Path)
     args = parser.parse_args()
+    if not args.path.is_dir():
+        raise SystemExit(f"{args.path}: {'not a directory' if args.path.exists() else 'no such directory'}")
     table, skipped = aggregate(args.path)
     if not table:
         raise SystemExit(f"no readable results.json under {args.path}" + (f" (skipped {skipped})" if skipped else ""))
