@@ -146,6 +146,11 @@ def main() -> None:
     parser.add_argument("--states", type=int, default=5000)
     parser.add_argument("--seed", type=int, default=777)
     args = parser.parse_args()
+    for run in args.runs:  # every run dir checked before any is simulated
+        if not (run / ".hydra" / "config.yaml").is_file():
+            parser.error(f"{run} is not a run dir of cocktail.main: it has no .hydra/config.yaml")
+        if not any((run / "controllers").glob("*.onnx")):
+            parser.error(f"{run} has no exported controllers (controllers/*.onnx): run stage=export into it first")
     torch.set_num_threads(1)
     results = []
     for run in args.runs:

@@ -89,3 +89,19 @@ def test_the_report_command_names_a_missing_or_wrong_path(tmp_path, monkeypatch)
         monkeypatch.setattr("sys.argv", ["python -m cocktail.report", str(path)])
         with pytest.raises(SystemExit, match=f"{path}: {message}"):
             main()
+
+
+def test_the_resimulation_refuses_a_dir_that_is_no_run_or_holds_no_export(tmp_path):
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    (tmp_path / "run" / ".hydra").mkdir(parents=True)
+    (tmp_path / "run" / ".hydra" / "config.yaml").write_text("{}")
+    for run, message in ((tmp_path / "nope", "is not a run dir of cocktail.main"),
+                         (tmp_path / "run", "has no exported controllers")):
+        proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "resimulate.py"), str(run)],
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == 2 and f"{run} {message}" in proc.stderr, proc.stderr[-1000:]
+        assert not (run / "resimulation.json").exists()
