@@ -47,8 +47,8 @@ def test_refinement_never_returns_something_worse_than_its_start():
 
 
 class OverflowingGradient(torch.autograd.Function):
-    """The identity whose gradient overflows on every step whose input is not all zero: what backpropagation
-    through a long unstable loop gives (cartpole's paper mixture), a finite loss with an infinite gradient."""
+    """The identity whose gradient is never finite (inf, or NaN where it is 0): what backpropagation through a long
+    unstable loop gives (cartpole's paper mixture), a finite loss with an overflowing gradient."""
 
     @staticmethod
     def forward(ctx, x):
@@ -61,20 +61,19 @@ class OverflowingGradient(torch.autograd.Function):
 
 def test_a_step_whose_gradient_overflows_is_dropped_and_training_goes_on_validating():
     cfg, plant, select, start = setup("direct.iterations=40")
-    net = start
 
     class Blowup(torch.nn.Module):
-        def __init__(self):
+        def __init__(self, net):
             super().__init__()
             self.net = net
 
         def forward(self, s):
             return OverflowingGradient.apply(self.net(s))
 
-    trained, card = train_closed_loop(Blowup(), plant, cfg.direct, select, "direct", progress=False)
+    trained, card = train_closed_loop(Blowup(start), plant, cfg.direct, select, "direct", progress=False)
     assert card["skipped_steps"] == 40
     assert [h["iteration"] for h in card["history"]] == [0, 20, 40]  # validated on time, though nothing was applied
-    assert all(torch.equal(a, b) for a, b in zip(trained.net.state_dict().values(), net.state_dict().values(),
+    assert all(torch.equal(a, b) for a, b in zip(trained.net.state_dict().values(), start.state_dict().values(),
                                                   strict=True))  # no NaN reached the weights
 
 

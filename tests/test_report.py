@@ -1,4 +1,6 @@
 
+import pytest
+
 from cocktail.io import save_json
 from cocktail.report.aggregate import aggregate, aggregate_markdown_csv
 from cocktail.report.tables import markdown
@@ -79,8 +81,6 @@ def test_the_certified_safe_rate_joins_table_one_where_a_run_has_it(tmp_path):
 
 
 def test_the_report_command_names_a_missing_or_wrong_path(tmp_path, monkeypatch):
-    import pytest
-
     from cocktail.report.aggregate import main
 
     for path, message in ((tmp_path / "nope", "no such directory"), (tmp_path / "f.json", "not a directory")):
