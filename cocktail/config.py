@@ -65,8 +65,7 @@ class SystemConfig:
     """
 
     name: str = MISSING
-    # exactly one of: a discrete step f(state, u, tau, **params) -> next state, or an ODE right-hand side
-    # f(state, u, **params) -> ds/dt (dotted paths)
+    # exactly one (dotted paths): a step f(state, u, tau, **params) -> next state, or an ODE f(state, u, **p) -> ds/dt
     dynamics: Optional[str] = None
     ode: Optional[str] = None
     gym: Optional[GymConfig] = None  # or a Gymnasium env: a black box (no gradients, no formal verification)
@@ -153,9 +152,8 @@ class PPOConfig:
     activation: str = "tanh"
     bound: float = 2.0  # A_B: each weight in [-A_B, A_B] (the authors' release uses 2)
     init_weight: float = 0.25  # the weight every expert starts with (without warm_start)
-    # A_W only: start PPO at the best single expert on validation (weight 1 on it, 0 on the others) instead of
-    # init_weight everywhere. Either way A_W is the best on validation among the PPO iterates, every single expert
-    # and A_S, so the mixture cannot end below the special cases it contains (the paper's Proposition 1)
+    # A_W only: start PPO at the best single expert on validation (weight 1 on it) instead of init_weight everywhere.
+    # Either way A_W is the best on validation among the PPO iterates, every expert and A_S (the paper's Proposition 1)
     warm_start: bool = False
     init_std: float = 0.5  # pre-tanh std of the initial Gaussian policy
     total_frames: int = 640_000
@@ -192,8 +190,7 @@ class DistillConfig:
     num_rollouts: int = 500  # initial states of the teacher's rollouts
     noisy_rollouts: bool = True  # as many again with observation noise in the Delta-box
     steps: int = 20_000
-    # On-policy distillation (DAgger): rounds of rolling the student out, labelling its visits with A_W,
-    # aggregating and refitting for dagger_steps; 0 is the paper's one-shot distillation
+    # DAgger: rounds of rolling the student out, labelling its visits with A_W and refitting; 0: the paper's one-shot
     dagger_rounds: int = 2
     dagger_steps: int = 5_000
     batch_size: int = 256
@@ -228,6 +225,17 @@ class ClosedLoopConfig:
 
 
 @dataclass
+class LinearCandidateConfig:
+    """refine's linear kappa* (no hidden layer: nothing for the verifier to relax; started at the plant's LQR), trained
+    with refine's settings but these and chosen with its certified share among the criteria (cocktail/provable.py)."""
+
+    enabled: bool = False
+    iterations: int = 300
+    energy_weight: float = 10.0
+    attack_frac: float = 0.05  # FGSM at the certificate's budget (docs/verification.md: 3 N-steps less than at 0.1)
+
+
+@dataclass
 class RefineConfig(ClosedLoopConfig):
     lr: float = 1e-2  # seed 0, validation: oscillator e 86.7 -> 63.4, threed 88.0 -> 88.4%, cartpole 1.90 -> 1.74
     energy_start: float = 0.0  # the distilled student is already safe: no safety-only phase
@@ -235,9 +243,7 @@ class RefineConfig(ClosedLoopConfig):
     teacher_weight: float = 0.1
     # below kappa_D's L: kappa* stays the smoother, more verifiable of the two (the paper's claim)
     lipschitz_budget: Optional[float] = 0.95
-    # also refine a linear kappa* (no hidden layer, nothing for the verifier to relax; started at the plant's LQR), and
-    # choose between the two on validation with the certified share among the criteria (cocktail/provable.py)
-    linear: bool = False
+    linear: LinearCandidateConfig = field(default_factory=LinearCandidateConfig)
     # certified shares of the validation states within which two equally safe kappa* candidates count as equal
     certified_tolerance: float = 0.003
 

@@ -267,9 +267,9 @@ def _differentiable_plant(ctx: Context, stage: str) -> tuple[ControlSystem | Non
 
 def stage_refine(ctx: Context) -> dict:
     """Fine-tune kappa* through the differentiable closed loop; it replaces the distilled kappa* only if it is
-    chosen on validation (:func:`cocktail.metrics.choose`). With ``refine.linear`` a linear kappa* (from the plant's
-    LQR) is refined beside it, and the two are chosen between with the certified share of the validation states among the
-    criteria (:mod:`cocktail.provable`)."""
+    chosen on validation (:func:`cocktail.metrics.choose`). With ``refine.linear.enabled`` a linear kappa* (from the
+    plant's LQR) is refined beside it, and the two are chosen between with the certified share of the validation states
+    among the criteria (:mod:`cocktail.provable`)."""
     cfg, r, out = ctx.cfg, ctx.cfg.refine, ctx.run_dir / "refine"
     if not r.enabled:
         return {"skipped": "refine.enabled=false"}
@@ -279,19 +279,20 @@ def stage_refine(ctx: Context) -> dict:
     if plant is None:
         return {"skipped": why}
     distilled_path = ctx.run_dir / METHODS["kappa_star"].extra["path"]
-    starts = {"network": MLPController.load(distilled_path)}
+    runs = {"network": (MLPController.load(distilled_path), r)}  # candidate -> (start, training settings)
     teacher = load_policy(teacher_path(ctx.run_dir), ctx.experts, plant)
     states = load_buffer(ctx.run_dir / "distill" / "buffer", cfg.distill.batch_size)[:]["state"]
-    if r.linear:
-        starts["linear"] = linear_start(plant)
+    if r.linear.enabled:  # refine's settings, but those the linear candidate sets itself
+        own = {k: v for k, v in r.linear.items() if k != "enabled"}
+        runs["linear"] = (linear_start(plant), OmegaConf.merge(OmegaConf.to_container(r, resolve=True), own))
     plain = MLPController.load(artefact(ctx.run_dir, "kappa_D"))
     budget = r.lipschitz_budget * controller_spectral_product(plain) if r.lipschitz_budget else None
     refined, cards = {}, {}
-    for name, start in starts.items():
+    for name, (start, train) in runs.items():
         tag, checkpoint = ("refine", "checkpoint.pt") if name == "network" else (f"refine_{name}", f"{name}.pt")
         refined[name], card = train_closed_loop(
-            start, plant, r, ctx.validation, tag, teacher=teacher, teacher_states=states,
-            attack_box=r.attack_frac * plant.attack_scale, lipschitz_budget=budget, logger=ctx.logger,
+            start, plant, train, ctx.validation, tag, teacher=teacher, teacher_states=states,
+            attack_box=train.attack_frac * plant.attack_scale, lipschitz_budget=budget, logger=ctx.logger,
             checkpoint=out / checkpoint, resume=ctx.resume)
         card["lipschitz"] = {"kappa_D": controller_spectral_product(plain), "start": controller_spectral_product(start),
                              "budget": budget, "end": controller_spectral_product(refined[name])}
@@ -307,7 +308,7 @@ def stage_refine(ctx: Context) -> dict:
     target = ctx.run_dir / METHODS["kappa_star"].extra["refined"]
     accepted = chosen != "network" or card["selected"] != "start"
     card["selected"] = ("distilled" if not accepted else f"refined ({card['selected']})") + (
-        f", {chosen}" if r.linear else "")
+        f", {chosen}" if r.linear.enabled else "")
     card["wall_time_s"] = sum(c["wall_time_s"] for c in cards.values())
     if accepted:
         refined[chosen].save(target, card={"method": "kappa_star", "refined_from": str(distilled_path), **card})

@@ -81,7 +81,7 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
         assert 0 <= c["under_attack"]["0.05"]["certified_fraction_of_X0"] <= c["certified_fraction_of_X0"] <= 1
         # the stage's time for the certified verifier counts its attack budgets too (they can cost more than the proof)
         assert c["total_time_s"] == pytest.approx(c["time_s"] + sum(a["time_s"] for a in c["under_attack"].values()))
-    if system == "cartpole":  # refine.linear: both candidates on validation, chosen with their certified shares
+    if system == "cartpole":  # refine.linear.enabled: both candidates on validation, chosen with their certified shares
         card = json.loads((run_dir / "refine" / "card.json").read_text())
         assert set(card["candidates"]) == {"network", "linear"}
         assert card["selected"].endswith((", network", ", linear"))

@@ -28,8 +28,8 @@ def forbid_evaluation_states(monkeypatch):
 
 def test_training_stages_never_touch_the_evaluation_states(tmp_path, monkeypatch):
     # refine with both candidates: its choice by certified share must be made on validation states too
-    overrides = ["system=oscillator", "budget=smoke", "verifier=none", "refine.linear=true", "refine.iterations=4",
-                 "refine.eval_every=2", "refine.certified_tolerance=1.0"]
+    overrides = ["system=oscillator", "budget=smoke", "verifier=none", "refine.linear.enabled=true", "refine.iterations=4",
+                 "refine.linear.iterations=4", "refine.eval_every=2", "refine.certified_tolerance=1.0"]
     forbid_evaluation_states(monkeypatch)
     for stage in TRAINING_STAGES:
         run(make_cfg(*overrides, f"stage={stage}"), tmp_path)

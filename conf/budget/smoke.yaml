@@ -46,6 +46,8 @@ refine:
   iterations: 10
   batch_size: 128
   eval_every: 5
+  linear:
+    iterations: 10
 direct:
   iterations: 10
   batch_size: 128

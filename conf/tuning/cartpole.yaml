@@ -24,7 +24,8 @@ refine:
   energy_weight: 3.0
   # the ReLU kappa* is as safe as A_W but certified from none of X0 (its loop, like A_W's, lets the cart drift: no
   # return box); a linear kappa* from the plant's LQR is certified from all of it (docs/verification.md)
-  linear: true
+  linear:
+    enabled: true
 # The 2x64 tanh direct baseline, seed 0, validation: 250 iterations at lr 3e-3 100 % / 85 N-steps; 500 at lr 1e-2 with
 # energy weight 3 / 10 / 30: 100 % / 41.1 / 34.3 / 32.5 (docs/results.md, "An honest direct on cartpole")
 direct:
