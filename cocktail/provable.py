@@ -13,6 +13,7 @@ than ``tolerance``), else the one with less energy.
 from __future__ import annotations
 
 import torch
+from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from cocktail.experts import lqr_controller
@@ -32,6 +33,12 @@ def linear_start(plant: ControlSystem) -> MLPController:
         net.net[0].weight.copy_(-gain)
         net.net[0].bias.zero_()
     return net
+
+
+def linear_settings(refine: DictConfig) -> DictConfig:
+    """The linear candidate's training settings: ``refine``'s, but those ``refine.linear`` sets itself."""
+    own = {k: v for k, v in refine.linear.items() if k != "enabled"}
+    return OmegaConf.merge(OmegaConf.to_container(refine, resolve=True), own)
 
 
 def certified_share(controller: nn.Module, plant: ControlSystem, v, states: torch.Tensor, seed: int) -> float:

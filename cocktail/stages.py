@@ -36,7 +36,7 @@ from cocktail.metrics import choose, equally_safe
 from cocktail.mixing import MixedController
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.ppo import POLICY_KIND, load_policy, save_policy, single_expert_policy, train_policy
-from cocktail.provable import certified_share, linear_start, most_provable
+from cocktail.provable import certified_share, linear_settings, linear_start, most_provable
 from cocktail.systems import ControlSystem
 from cocktail.verify.lipschitz import controller_spectral_product
 from cocktail.verify.run import verify_controllers
@@ -282,9 +282,8 @@ def stage_refine(ctx: Context) -> dict:
     runs = {"network": (MLPController.load(distilled_path), r)}  # candidate -> (start, training settings)
     teacher = load_policy(teacher_path(ctx.run_dir), ctx.experts, plant)
     states = load_buffer(ctx.run_dir / "distill" / "buffer", cfg.distill.batch_size)[:]["state"]
-    if r.linear.enabled:  # refine's settings, but those the linear candidate sets itself
-        own = {k: v for k, v in r.linear.items() if k != "enabled"}
-        runs["linear"] = (linear_start(plant), OmegaConf.merge(OmegaConf.to_container(r, resolve=True), own))
+    if r.linear.enabled:
+        runs["linear"] = (linear_start(plant), linear_settings(r))
     plain = MLPController.load(artefact(ctx.run_dir, "kappa_D"))
     budget = r.lipschitz_budget * controller_spectral_product(plain) if r.lipschitz_budget else None
     refined, cards = {}, {}

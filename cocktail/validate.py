@@ -48,6 +48,9 @@ def validate(cfg: DictConfig) -> None:
     validate_distill(cfg.distill, len(cfg.system.state_names))
     for key in ("refine", "direct", "mix_gradient"):
         validate_closed_loop(cfg[key], key)
+    require(cfg.refine.linear.iterations > 0, "refine.linear.iterations", "must be > 0")
+    for name in ("energy_weight", "attack_frac"):
+        require(cfg.refine.linear[name] >= 0, f"refine.linear.{name}", "must be >= 0")
     require(cfg.direct.activation in ("relu", "tanh", "sigmoid"), "direct.activation", "must be relu, tanh or sigmoid")
     require(cfg.direct.output in ("linear", "tanh"), "direct.output", "must be linear or tanh")
     require(all(h > 0 for h in cfg.direct.hidden), "direct.hidden", "layer widths must be > 0")

@@ -24,6 +24,8 @@ def test_shipped_systems_validate(system):
         ("system.control.low=[30.0]", "system.control"),
         ("reward.punishment=5", "reward.punishment"),
         ("direct.output=sigmoid", "direct.output"),
+        ("refine.linear.iterations=0", "refine.linear.iterations"),
+        ("refine.linear.attack_frac=-0.1", "refine.linear.attack_frac"),
     ],
 )
 def test_impossible_values_name_the_key(override, key):
@@ -56,3 +58,14 @@ def test_plant_stage_runs(tmp_path):
     out = run(make_cfg("system=oscillator", "stage=plant", "eval.num_initial_states=50"), tmp_path)
     assert 0.0 <= out["plant"]["safe_rate"] <= 1.0
     assert any(tmp_path.joinpath("tensorboard").iterdir())
+
+
+def test_the_linear_candidate_trains_with_refines_settings_but_those_it_sets_itself():
+    from cocktail.provable import linear_settings
+
+    cfg = make_cfg("system=cartpole", "seed=3", "refine.lr=0.02", "refine.iterations=11", "refine.linear.iterations=7")
+    settings = linear_settings(cfg.refine)
+    assert settings.iterations == 7 and cfg.refine.iterations == 11  # its own, and refine's left alone
+    assert settings.lr == 0.02 and settings.teacher_weight == cfg.refine.teacher_weight  # refine's where it sets none
+    assert settings.energy_weight == cfg.refine.linear.energy_weight != cfg.refine.energy_weight
+    assert settings.seed == 3  # the run's seed, resolved
