@@ -84,23 +84,24 @@ class ClosedLoop:
         which is what lets a reachable-set proof end in a return box."""
         plant, s = self.plant, s0
         alive = torch.ones(len(s0), dtype=torch.bool)
-        penalty = torch.zeros(len(s0))
-        energy = torch.zeros(len(s0))
-        settle = torch.zeros(len(s0))
-        for t in range(noise.shape[0]):
+        steps = []  # (next state, control, alive before the step) per step
+        for t in range(noise.shape[0]):  # only what the next step needs is computed in the loop
             obs = s if delta is None else s + delta[t]
             u = plant.clip_control(controller(obs))
             nxt = plant.next_state(s, u, noise[t])
-            live = alive.float()
-            penalty = penalty + live * torch.nan_to_num(self.penalty(nxt), nan=0.0, posinf=0.0)
-            energy = energy + live * u.abs().sum(-1) / plant.u_scale
-            if t >= self.settle_from:
-                away = ((nxt - self.init_centre) / self.init_half).square().mean(-1)
-                settle = settle + live * torch.nan_to_num(away, nan=0.0, posinf=0.0) / (noise.shape[0] - self.settle_from)
-            inside = plant.in_safe_set(nxt)[..., 0] & torch.isfinite(nxt).all(-1)
-            alive = alive & inside
+            steps.append((nxt, u, alive))
+            alive = alive & plant.in_safe_set(nxt)[..., 0] & torch.isfinite(nxt).all(-1)
             # a trajectory that left X is frozen (detached): it no longer contributes and cannot blow up
             s = torch.where(alive.unsqueeze(-1), nxt, torch.nan_to_num(s.detach()))
+        # the terms over the whole horizon at once: a few large ops, not many small ones per step (on cartpole 9-22 %
+        # less time per iteration, docs/verification.md)
+        nxt, u, live = (torch.stack(x) for x in zip(*steps))
+        live = live.float()
+        penalty = (live * torch.nan_to_num(self.penalty(nxt), nan=0.0, posinf=0.0)).sum(0)
+        energy = (live * u.abs().sum(-1)).sum(0) / plant.u_scale
+        late = slice(self.settle_from, None)
+        away = ((nxt[late] - self.init_centre) / self.init_half).square().mean(-1)
+        settle = (live[late] * torch.nan_to_num(away, nan=0.0, posinf=0.0)).sum(0) / max(len(away), 1)
         return penalty, energy, settle
 
 

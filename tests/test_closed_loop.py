@@ -184,3 +184,31 @@ def test_the_settling_term_is_larger_for_a_loop_that_does_not_come_to_rest():
     _, _, rests = loop.rollout(lqr_controller(plant, [], []), s0, noise)
     _, _, drifts = loop.rollout(lambda s: s @ drifting.T - 4.83, s0, noise)
     assert (rests >= 0).all() and rests.mean() < 0.5 * drifts.mean(), (rests.mean(), drifts.mean())
+
+
+def test_the_rollouts_terms_are_those_of_the_trajectory_step_by_step_until_it_leaves_X():
+    """The rollout sums its terms over the whole horizon at once; stepping the plant one state at a time gives the
+    same penalty and energy, counting each trajectory up to and including the step that leaves X and nothing after."""
+    from cocktail.closed_loop import ClosedLoop
+
+    cfg = make_cfg("system=cartpole")
+    plant = make_plant(cfg.system, cfg.reward)
+    loop = ClosedLoop(plant, 0.1, 20.0)
+    g = torch.Generator().manual_seed(0)
+    s0, noise = torch.rand(32, 4, generator=g) * 0.4 - 0.2, (torch.rand(plant.horizon, 32, 4, generator=g) - 0.5) * 0.01
+    gain = torch.tensor([[1.0, 2.0, 30.0, 5.0]])  # some trajectories stay in X, some leave it early
+    penalty, energy, _ = loop.rollout(lambda s: s @ gain.T, s0, noise)
+    expected_penalty, expected_energy, exits = torch.zeros(32), torch.zeros(32), torch.full((32,), -1)
+    for i in range(32):
+        s = s0[i : i + 1]
+        for t in range(plant.horizon):
+            u = plant.clip_control(s @ gain.T)
+            s = plant.next_state(s, u, noise[t, i : i + 1])
+            expected_penalty[i] += loop.penalty(s)[0]
+            expected_energy[i] += u.abs().sum() / plant.u_scale
+            if not plant.in_safe_set(s).all():
+                exits[i] = t
+                break
+    assert (exits >= 0).any() and (exits < 0).any(), exits  # both kinds are tested
+    torch.testing.assert_close(penalty, expected_penalty, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(energy, expected_energy, rtol=1e-5, atol=1e-6)
