@@ -11,8 +11,8 @@ verifier:
     # round, kappa_D and direct in neither), and it doubled the 2x64 tanh direct's 107 s
     max_splits: 0
     # the slow cart mode keeps every attack symbol for ~200 steps: 40 generators box them and certify nothing at
-    # eps 0.05, 200 certify all of X0 (docs/verification.md)
-    attack_generators: 200
+    # eps 0.05, 200 certify all of X0; 400 keep 92 % of it at eps 0.1 against 86 %, for 7 s more (docs/verification.md)
+    attack_generators: 400
   reach:
     steps: 20
   bernstein:
