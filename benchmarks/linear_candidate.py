@@ -4,7 +4,7 @@
 
 The arguments are the pipeline's Hydra overrides. The candidate starts at the plant's LQR and is refined as the
 refine stage does (``refine`` with ``refine.linear.*`` over it), without the teacher term, which needs a run's A_W
-(on cartpole, seed 0, it moved the energy by 0.01 N-steps). Everything is measured on the validation states: the
+(on cartpole, seed 0, it moved the energy by 0.02 N-steps). Everything is measured on the validation states: the
 certified shares are those of the validation states inside cells the certified verifier proves, clean and under
 the observation attack of budget ``--eps`` (x ``system.attack_scale``). Prints one JSON line.
 """

@@ -17,6 +17,7 @@ from cocktail.config import ConfigError, RewardConfig, require, require_box
 from cocktail.distill import LOSSES as DISTILL_LOSSES
 from cocktail.experts import EXPERTS
 from cocktail.ppo import LOSSES as PPO_LOSSES
+from cocktail.provable import linear_settings
 from cocktail.systems import check_plant_function, validate_system
 from cocktail.verify.run import VERIFIERS
 
@@ -48,9 +49,8 @@ def validate(cfg: DictConfig) -> None:
     validate_distill(cfg.distill, len(cfg.system.state_names))
     for key in ("refine", "direct", "mix_gradient"):
         validate_closed_loop(cfg[key], key)
-    require(cfg.refine.linear.iterations > 0, "refine.linear.iterations", "must be > 0")
-    for name in ("energy_weight", "attack_frac"):
-        require(cfg.refine.linear[name] >= 0, f"refine.linear.{name}", "must be >= 0")
+    # the linear candidate's own settings over refine's (already checked), by the same rules
+    validate_closed_loop(linear_settings(cfg.refine), "refine.linear")
     require(cfg.direct.activation in ("relu", "tanh", "sigmoid"), "direct.activation", "must be relu, tanh or sigmoid")
     require(cfg.direct.output in ("linear", "tanh"), "direct.output", "must be linear or tanh")
     require(all(h > 0 for h in cfg.direct.hidden), "direct.hidden", "layer widths must be > 0")
