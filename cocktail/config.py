@@ -226,11 +226,11 @@ class ClosedLoopConfig:
 
 @dataclass
 class LinearCandidateConfig:
-    """refine's linear kappa* (no hidden layer: nothing for the verifier to relax; started at the plant's LQR), trained
-    with refine's settings but these and chosen with its certified share among the criteria (cocktail/provable.py)."""
+    """refine's linear kappa* (no hidden layer, started at the plant's LQR): refine's settings but these (provable.py)."""
 
     enabled: bool = False
-    iterations: int = 300
+    iterations: int = 150
+    lr: float = 1.0  # an Adam step moves each weight by up to lr, and the LQR's gains reach 35 (docs/verification.md)
     energy_weight: float = 10.0
     attack_frac: float = 0.05  # FGSM at the certificate's budget (docs/verification.md: 3 N-steps less than at 0.1)
 

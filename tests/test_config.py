@@ -26,6 +26,7 @@ def test_shipped_systems_validate(system):
         ("direct.output=sigmoid", "direct.output"),
         ("refine.linear.iterations=0", "refine.linear.iterations"),
         ("refine.linear.attack_frac=-0.1", "refine.linear.attack_frac"),
+        ("refine.linear.lr=0", "refine.linear.lr"),
     ],
 )
 def test_impossible_values_name_the_key(override, key):
@@ -63,9 +64,10 @@ def test_plant_stage_runs(tmp_path):
 def test_the_linear_candidate_trains_with_refines_settings_but_those_it_sets_itself():
     from cocktail.provable import linear_settings
 
-    cfg = make_cfg("system=cartpole", "seed=3", "refine.lr=0.02", "refine.iterations=11", "refine.linear.iterations=7")
+    cfg = make_cfg("system=cartpole", "seed=3", "refine.margin=0.2", "refine.iterations=11", "refine.linear.iterations=7")
     settings = linear_settings(cfg.refine)
     assert settings.iterations == 7 and cfg.refine.iterations == 11  # its own, and refine's left alone
-    assert settings.lr == 0.02 and settings.teacher_weight == cfg.refine.teacher_weight  # refine's where it sets none
+    assert settings.margin == 0.2 and settings.teacher_weight == cfg.refine.teacher_weight  # refine's where it sets none
     assert settings.energy_weight == cfg.refine.linear.energy_weight != cfg.refine.energy_weight
+    assert settings.lr == cfg.refine.linear.lr != cfg.refine.lr
     assert settings.seed == 3  # the run's seed, resolved
