@@ -226,11 +226,11 @@ class ClosedLoopConfig:
 
 @dataclass
 class LinearCandidateConfig:
-    """refine's linear kappa* (no hidden layer, started at the plant's LQR): refine's settings but these (provable.py)."""
+    """refine's linear kappa*, started at the plant's LQR: refine's settings but these (cocktail/provable.py)."""
 
     enabled: bool = False
     iterations: int = 150
-    lr: float = 1.0  # an Adam step moves each weight by up to lr, and the LQR's gains reach 35 (docs/verification.md)
+    lr: float = 1.0  # an Adam step moves each weight by up to lr, and the LQR's weights reach 34 (docs/verification.md)
     energy_weight: float = 10.0
     attack_frac: float = 0.05  # FGSM at the certificate's budget (docs/verification.md: 3 N-steps less than at 0.1)
 
