@@ -62,8 +62,10 @@ def check_differentiable(plant: ControlSystem) -> None:
 class ClosedLoop:
     """The differentiable closed loop of ``plant``: rollouts, the safety penalty, the energy."""
 
-    def __init__(self, plant: ControlSystem, margin: float, sharpness: float, settle_from: float = 0.75):
+    def __init__(self, plant: ControlSystem, margin: float, sharpness: float, settle_from: float = 0.75,
+                 truncate: int | None = None):
         self.plant, self.margin, self.sharpness = plant, float(margin), float(sharpness)
+        self.truncate = truncate  # backpropagate through at most this many steps (None: the whole horizon)
         half = (plant.safe_high - plant.safe_low) / 2
         self.bounded = half.isfinite()
         self.halfwidth = torch.where(self.bounded, half, 1.0)
@@ -86,6 +88,8 @@ class ClosedLoop:
         alive = torch.ones(len(s0), dtype=torch.bool)
         steps = []  # (next state, control, alive before the step) per step
         for t in range(noise.shape[0]):  # only what the next step needs is computed in the loop
+            if self.truncate and t and t % self.truncate == 0:
+                s = s.detach()  # truncated backpropagation: later losses no longer reach the earlier steps
             obs = s if delta is None else s + delta[t]
             u = plant.clip_control(controller(obs))
             nxt = plant.next_state(s, u, noise[t])
@@ -130,7 +134,7 @@ def train_closed_loop(
 def _train(controller, plant, train, select, tag, teacher, teacher_states, attack_box, lipschitz_budget, logger,
            checkpoint, progress):
     held = HeldLog(logger)  # logged once the checkpoint covers it
-    loop = ClosedLoop(plant, train.margin, train.sharpness)
+    loop = ClosedLoop(plant, train.margin, train.sharpness, truncate=train.truncate)
     controller = copy.deepcopy(controller).train()
     trainable = [p for p in controller.parameters() if p.requires_grad]  # a mixture's experts are frozen
     optim = torch.optim.Adam(trainable, lr=train.lr)

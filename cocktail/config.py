@@ -220,6 +220,7 @@ class ClosedLoopConfig:
     lipschitz_budget: Optional[float] = None  # refine: soft cap on L, as a multiple of kappa_D's L
     lipschitz_weight: float = 1.0
     grad_clip: float = 1.0
+    truncate: Optional[int] = None  # backpropagate through at most this many steps (None: all; docs/results.md)
     eval_every: int = 25  # iterations between validations (the starting controller is candidate 0)
     seed: int = II("seed")  # the run's seed, so that seeds 0-2 show the training's own spread
 
@@ -413,8 +414,7 @@ class Config:
     stage: Stage = Stage.all
     seed: int = 0
     num_threads: int = 1
-    # stage=all: A_S and the direct baseline in a second process, alongside mix -> distill -> refine (Linux, 2+ cores;
-    # the same results: cocktail/lanes.py). Sweeps that already run one job per core can set it false
+    # stage=all: a second process beside mix -> distill -> refine, same results (cocktail/lanes.py); sweeps: false
     parallel: bool = True
     fresh: bool = False  # stage=all into an existing run dir: discard its finished stages instead of resuming
 

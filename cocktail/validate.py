@@ -122,8 +122,8 @@ def validate_closed_loop(c, key: str) -> None:
         require(c[name] >= 0, f"{key}.{name}", "must be >= 0")
     for name in ("energy_start", "adversarial", "margin"):
         require(0 <= c[name] <= 1, f"{key}.{name}", "is a fraction, in [0, 1]")
-    if c.lipschitz_budget is not None:
-        require(c.lipschitz_budget > 0, f"{key}.lipschitz_budget", "must be > 0 (or null for none)")
+    for name in ("lipschitz_budget", "truncate"):
+        require(c[name] is None or c[name] > 0, f"{key}.{name}", "must be > 0 (or null for none)")
 
 
 def validate_ppo(t, key: str) -> None:

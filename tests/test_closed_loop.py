@@ -212,3 +212,34 @@ def test_the_rollouts_terms_are_those_of_the_trajectory_step_by_step_until_it_le
     assert (exits >= 0).any() and (exits < 0).any(), exits  # both kinds are tested
     torch.testing.assert_close(penalty, expected_penalty, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(energy, expected_energy, rtol=1e-5, atol=1e-6)
+
+
+def test_a_truncated_rollout_backpropagates_through_at_most_truncate_steps():
+    """With ``truncate=k`` the losses after step k no longer reach the initial state: its gradient is that of the
+    first k steps alone, while the losses themselves are those of the whole horizon."""
+    from cocktail.closed_loop import ClosedLoop
+
+    cfg = make_cfg("system=cartpole")
+    plant = make_plant(cfg.system, cfg.reward)
+    g = torch.Generator().manual_seed(0)
+    s0, noise = torch.rand(16, 4, generator=g) * 0.4 - 0.2, torch.zeros(plant.horizon, 16, 4)
+    gain = torch.tensor([[1.0, 2.0, 30.0, 5.0]])
+    controller = lambda s: s @ gain.T  # noqa: E731
+
+    def grad(loop, steps):
+        s = s0.clone().requires_grad_()
+        penalty, energy, _ = loop.rollout(controller, s, noise[:steps])
+        (penalty + energy).sum().backward()
+        return penalty.detach(), s.grad
+
+    full_penalty, full = grad(ClosedLoop(plant, 0.1, 20.0), plant.horizon)
+    truncated_penalty, truncated = grad(ClosedLoop(plant, 0.1, 20.0, truncate=10), plant.horizon)
+    _, first_ten = grad(ClosedLoop(plant, 0.1, 20.0), 10)
+    torch.testing.assert_close(truncated_penalty, full_penalty)
+    torch.testing.assert_close(truncated, first_ten)
+    assert not torch.allclose(full, first_ten)  # the later steps do matter without truncation
+
+
+def test_truncate_must_be_positive():
+    with pytest.raises(ConfigError, match="mix_gradient.truncate"):
+        validate(make_cfg("system=cartpole", "mix_gradient.truncate=0"))
