@@ -1,6 +1,6 @@
 """How far the verifier's attacked sets are from the attacked trajectories, from single initial states.
 
-    python benchmarks/attacked_spread.py RUN [--controller kappa_star] [--eps 0.05] [--starts 5]
+    python benchmarks/attacked_spread.py RUN [--controller kappa_star | --controller FILE] [--eps 0.05] [--starts 5]
 
 From ``--starts`` initial states whose clean trajectory stays in X (sampled in X0), the observation attack of the
 certified verifier (``|delta_i| <= eps * attack_scale_i``, fresh at every step) is propagated three ways:
@@ -77,7 +77,8 @@ def main(run: Path, controller: str, eps: float, starts: int) -> None:
     with initialize_config_dir(str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("config", overrides=[f"system={system}"])
     plant = make_plant(cfg.system, cfg.reward)
-    layers = load_layers(run / "controllers" / f"{controller}.onnx")
+    path = Path(controller)  # a file (ONNX or checkpoint), or the name of one of the run's exported controllers
+    layers = load_layers(path if path.suffix else run / "controllers" / f"{controller}.onnx")
     attack = eps * plant.attack_scale.double()
     lo0, hi0 = exact_bounds(plant)["init"]
     safe_lo, safe_hi = exact_bounds(plant)["safe"]

@@ -100,6 +100,7 @@ class ClosedLoop:
         # the terms over the whole horizon at once: a few large ops, not many small ones per step (on cartpole 9-22 %
         # less time per iteration, docs/verification.md)
         nxt, u, live = (torch.stack(x) for x in zip(*steps))
+        self.visited = nxt.detach()[live]  # the states the trajectories reached inside X, for relu_instability
         live = live.float()
         penalty = (live * torch.nan_to_num(self.penalty(nxt), nan=0.0, posinf=0.0)).sum(0)
         energy = (live * u.abs().sum(-1)).sum(0) / plant.u_scale
@@ -141,7 +142,21 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=train.iterations, eta_min=0.1 * train.lr)
     g = torch.Generator().manual_seed(train.seed)
     horizon, n = plant.horizon, plant.state_dim
-    start_metrics = select(controller.eval())
+    stability = train.stability_weight > 0 and hasattr(controller, "net")  # a network with ReLUs to keep stable
+    radius = train.stability_frac * plant.attack_scale
+    probe = getattr(select, "states", None)  # the validation states, whose trajectories the selection measures
+
+    def score(controller: nn.Module) -> dict:
+        """The validation metrics; with the stability term, also the ReLUs' instability along the trajectories from
+        the validation states, which :func:`~cocktail.metrics.choose` weighs among equally safe, as cheap iterates."""
+        metrics = select(controller.eval())
+        if stability and probe is not None:
+            with torch.no_grad():
+                loop.rollout(controller, probe, torch.zeros(horizon, *probe.shape))
+                metrics["relu_instability"] = relu_instability(controller.net, loop.visited, radius).item()
+        return metrics
+
+    start_metrics = score(controller)
     selection = Selection()
     selection.offer("start", start_metrics, copy.deepcopy(controller.state_dict()))
     history = [{"iteration": 0, **start_metrics}]
@@ -176,6 +191,11 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
             fit = nn.functional.mse_loss(controller(teacher_states[idx]), teacher_u[idx]) / plant.u_scale**2
             loss = loss + train.teacher_weight * fit
             terms["teacher_mse"] = fit.item()
+        if stability:
+            states = loop.visited[torch.randint(len(loop.visited), (train.batch_size,), generator=g)]
+            unstable = relu_instability(controller.net, states, radius)
+            loss = loss + train.stability_weight * unstable
+            terms["relu_instability"] = unstable.item()
         if lipschitz_budget is not None:
             excess = nn.functional.relu(differentiable_spectral_product(controller) / lipschitz_budget - 1)
             loss = loss + train.lipschitz_weight * excess.square()
@@ -198,7 +218,7 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
             for k, v in {"loss": loss.item(), **terms}.items():
                 held.log_scalar(f"{tag}/{k}", v, step=it)
         if (it + 1) % train.eval_every == 0 or it + 1 == train.iterations:
-            metrics = select(controller.eval())
+            metrics = score(controller)
             history.append({"iteration": it + 1, **metrics})
             if logger is not None:
                 for k, v in metrics.items():
@@ -216,6 +236,24 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     card = {"selected": selected, "best": best, "history": history, "skipped_steps": skipped,
             "wall_time_s": time.perf_counter() - start, "iterations": int(train.iterations)}
     return controller.eval(), card
+
+
+def relu_instability(net: nn.Sequential, states: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:
+    """How far the ReLUs' hyperplanes cut the boxes ``states +- radius`` (interval bounds through ``net``): for each
+    neuron ``min(u, -l)`` where it is unstable (``l < 0 < u``), over its half-range ``(u - l) / 2``, so in [0, 1];
+    the mean over neurons and boxes. A ReLU stable over every box an attacked trajectory visits costs the
+    verifier's enclosure no gap there (docs/verification.md)."""
+    lo, hi = states - radius, states + radius
+    shares = []
+    for layer in net:
+        if isinstance(layer, nn.Linear):
+            c, r = layer((lo + hi) / 2), ((hi - lo) / 2) @ layer.weight.abs().T
+            lo, hi = c - r, c + r
+        else:
+            if isinstance(layer, nn.ReLU):
+                shares.append(nn.functional.relu(torch.minimum(hi, -lo)) / ((hi - lo) / 2).clamp_min(1e-12))
+            lo, hi = layer(lo), layer(hi)  # monotone activations
+    return torch.cat(shares, -1).mean() if shares else torch.zeros(())
 
 
 def closed_loop_fgsm(loop: ClosedLoop, controller: nn.Module, s0: torch.Tensor, noise: torch.Tensor,

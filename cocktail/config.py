@@ -214,10 +214,10 @@ class ClosedLoopConfig:
     adversarial: float = 0.0  # fraction of iterations on closed-loop FGSM observations
     attack_frac: float = 0.1  # their budget, as a fraction of system.attack_scale
     teacher_weight: float = 0.0  # weight of MSE(student, A_W) / u_max^2 on the distillation buffer's states
-    # weight of the settling term: the mean squared distance from X0's centre (in X0's half-widths) over the last
-    # quarter of the horizon; a loop that comes to rest contracts, so its reachable sets can end in a return box
-    settle_weight: float = 0.0
+    settle_weight: float = 0.0  # of the settling term (cocktail.closed_loop.ClosedLoop.rollout: why it helps a proof)
     lipschitz_budget: Optional[float] = None  # refine: soft cap on L, as a multiple of kappa_D's L
+    stability_weight: float = 0.0  # of relu_instability (cocktail.closed_loop): a kappa* provable under attack
+    stability_frac: float = 0.1  # the half-width of its boxes, as a fraction of system.attack_scale
     lipschitz_weight: float = 1.0
     grad_clip: float = 1.0
     truncate: Optional[int] = None  # backpropagate through at most this many steps (None: all; docs/results.md)

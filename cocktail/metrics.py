@@ -70,8 +70,9 @@ ENERGY_TIE = 0.05
 def choose(candidates: dict[str, dict]) -> str:
     """The one model-selection rule: among the candidates :func:`equally_safe` with the safest one, those whose energy
     is within :data:`ENERGY_TIE` of the least; of these the safest, then the least energy, then the earlier
-    candidate wins. NaN energy (nothing safe) loses. So a 9x-energy expert no longer wins by two or three validation
-    states out of 500 that nothing shows are more than chance, and nothing safer is given up for a trifle of energy.
+    candidate wins (where the candidates carry ``relu_instability``, the most stable ReLUs come first). NaN energy
+    (nothing safe) loses. So a 9x-energy expert no longer wins by two or three validation states out of 500 that
+    nothing shows are more than chance, and nothing safer is given up for a trifle of energy.
 
     Example:
         >>> choose({"a": {"safe_rate": 0.99, "energy": 600.0}, "b": {"safe_rate": 0.988, "energy": 65.0}})
@@ -90,7 +91,9 @@ def choose(candidates: dict[str, dict]) -> str:
     if not finite:
         return same[0]
     cheap = [n for n in same if not math.isnan(energy[n]) and energy[n] <= (1 + ENERGY_TIE) * min(finite)]
-    return min(cheap, key=lambda n: (-candidates[n]["safe_rate"], energy[n], order[n]))
+    # a trainer asked for stable ReLUs (refine.stability_weight) measures them: then the most stable of these wins
+    return min(cheap, key=lambda n: (candidates[n].get("relu_instability", 0.0), -candidates[n]["safe_rate"],
+                                     energy[n], order[n]))
 
 
 def equally_safe(candidates: dict[str, dict]) -> list[str]:

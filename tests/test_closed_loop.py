@@ -243,3 +243,53 @@ def test_a_truncated_rollout_backpropagates_through_at_most_truncate_steps():
 def test_truncate_must_be_positive():
     with pytest.raises(ConfigError, match="mix_gradient.truncate"):
         validate(make_cfg("system=cartpole", "mix_gradient.truncate=0"))
+
+
+def test_relu_instability_is_how_far_each_hyperplane_cuts_the_boxes():
+    """One ReLU, s -> relu(s - b), on boxes [s - 0.1, s + 0.1]: a hyperplane through the box's centre cuts it by its
+    half-range (1), one a quarter-width off centre by half of it, one outside the box not at all."""
+    from torch import nn
+
+    from cocktail.closed_loop import relu_instability
+
+    net = nn.Sequential(nn.Linear(1, 3), nn.ReLU(), nn.Linear(3, 1))
+    with torch.no_grad():
+        net[0].weight.fill_(1.0)
+        net[0].bias.copy_(torch.tensor([0.0, -0.05, -0.5]))
+    shares = [relu_instability(net, torch.zeros(1, 1), torch.tensor([0.1])).item()]
+    torch.testing.assert_close(shares[0], (1.0 + 0.5 + 0.0) / 3)
+    with torch.no_grad():
+        net[0].bias.fill_(-0.5)  # every hyperplane outside the box: stable, nothing to penalise
+    assert relu_instability(net, torch.zeros(1, 1), torch.tensor([0.1])).item() == 0.0
+
+
+def test_the_stability_term_makes_the_relus_stable_along_the_trajectories():
+    """Trained with the term, a ReLU controller's hyperplanes cut less of the boxes around its own validation
+    trajectories than trained without it (the same start, seed and budget); its validation cards carry the measure."""
+    from cocktail.closed_loop import ClosedLoop, relu_instability
+
+    cfg, plant, select, start = setup("direct.stability_weight=10", "direct.stability_frac=0.5")
+    radius = 0.5 * plant.attack_scale
+
+    def along_trajectories(controller):
+        loop = ClosedLoop(plant, 0.1, 20.0)
+        with torch.no_grad():
+            loop.rollout(controller, select.states, torch.zeros(plant.horizon, *select.states.shape))
+            return relu_instability(controller.net, loop.visited, radius).item()
+
+    plain, plain_card = train_closed_loop(start, plant, setup()[0].direct, select, "direct", progress=False)
+    stable, card = train_closed_loop(start, plant, cfg.direct, select, "direct", progress=False)
+    assert "relu_instability" not in plain_card["best"] and "relu_instability" in card["best"]
+    assert along_trajectories(stable) < 0.85 * along_trajectories(plain), (along_trajectories(stable),
+                                                                           along_trajectories(plain))
+    torch.testing.assert_close(card["best"]["relu_instability"], along_trajectories(stable))
+
+
+def test_among_equally_safe_and_as_cheap_candidates_the_most_stable_relus_win():
+    from cocktail.metrics import choose
+
+    a = {"safe_rate": 1.0, "energy": 12.0, "relu_instability": 0.04, "safe_states": "8:ff", "same_safety_level": 0.05}
+    b = {**a, "safe_rate": 0.875, "energy": 12.1, "relu_instability": 0.01, "safe_states": "8:fe"}  # one state less
+    assert choose({"a": a, "b": b}) == "b"
+    assert choose({"a": {**a, "relu_instability": 0.0}, "b": b}) == "a"
+    assert choose({"a": a, "b": {**b, "energy": 20.0}}) == "a"  # not as cheap: energy still comes first
