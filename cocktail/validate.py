@@ -116,9 +116,10 @@ def validate_distill(d, n: int) -> None:
 
 
 def validate_closed_loop(c, key: str) -> None:
-    for name in ("iterations", "batch_size", "eval_every", "lr", "sharpness", "grad_clip"):
+    for name in ("iterations", "batch_size", "eval_every", "lr", "sharpness", "grad_clip", "stability_frac"):
         require(c[name] > 0, f"{key}.{name}", "must be > 0")
-    for name in ("energy_weight", "teacher_weight", "lipschitz_weight", "attack_frac", "settle_weight"):
+    for name in ("energy_weight", "teacher_weight", "lipschitz_weight", "attack_frac", "settle_weight",
+                 "stability_weight"):
         require(c[name] >= 0, f"{key}.{name}", "must be >= 0")
     for name in ("energy_start", "adversarial", "margin"):
         require(0 <= c[name] <= 1, f"{key}.{name}", "is a fraction, in [0, 1]")

@@ -240,9 +240,11 @@ def test_a_truncated_rollout_backpropagates_through_at_most_truncate_steps():
     assert not torch.allclose(full, first_ten)  # the later steps do matter without truncation
 
 
-def test_truncate_must_be_positive():
-    with pytest.raises(ConfigError, match="mix_gradient.truncate"):
-        validate(make_cfg("system=cartpole", "mix_gradient.truncate=0"))
+@pytest.mark.parametrize("setting", ["mix_gradient.truncate=0", "refine.stability_weight=-1",
+                                     "direct.stability_frac=0"])
+def test_closed_loop_settings_out_of_range_are_refused_by_name(setting):
+    with pytest.raises(ConfigError, match=setting.split("=")[0].replace(".", r"\.")):
+        validate(make_cfg("system=cartpole", setting))
 
 
 def test_relu_instability_is_how_far_each_hyperplane_cuts_the_boxes():
