@@ -79,7 +79,7 @@ def main() -> None:
     parser.add_argument("run", type=Path)
     parser.add_argument("overrides", nargs="*", help="Hydra overrides of mix_gradient (and nothing earlier)")
     parser.add_argument("--start", choices=["stage", "fitted_switch"], default="stage")
-    args = parser.parse_args()
+    args = parser.parse_intermixed_args()  # the overrides may come before or after --start
     register()
     torch.set_num_threads(1)
     made_with = [o for o in OmegaConf.load(args.run / ".hydra" / "overrides.yaml")

@@ -142,7 +142,9 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=train.iterations, eta_min=0.1 * train.lr)
     g = torch.Generator().manual_seed(train.seed)
     horizon, n = plant.horizon, plant.state_dim
-    stability = train.stability_weight > 0 and hasattr(controller, "net")  # a network with ReLUs to keep stable
+    stability = train.stability_weight > 0 and any(isinstance(m, nn.ReLU) for m in getattr(controller, "net", ()))
+    if train.stability_weight > 0 and not stability:
+        log.warning("%s: stability_weight has no effect: the controller is not a network with ReLU layers", tag)
     radius = train.stability_frac * plant.attack_scale
     probe = getattr(select, "states", None)  # the validation states, whose trajectories the selection measures
 
