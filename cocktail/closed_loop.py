@@ -34,6 +34,7 @@ from cocktail.checkpoint import Checkpoint, HeldLog, seeded
 from cocktail.metrics import Selection
 from cocktail.progress import progress_bar
 from cocktail.systems import ControlSystem, sample_box
+from cocktail.verify.bounds import ibp
 from cocktail.verify.lipschitz import differentiable_spectral_product
 
 log = logging.getLogger(__name__)
@@ -245,16 +246,10 @@ def relu_instability(net: nn.Sequential, states: torch.Tensor, radius: torch.Ten
     neuron ``min(u, -l)`` where it is unstable (``l < 0 < u``), over its half-range ``(u - l) / 2``, so in [0, 1];
     the mean over neurons and boxes. A ReLU stable over every box an attacked trajectory visits costs the
     verifier's enclosure no gap there (docs/verification.md)."""
-    lo, hi = states - radius, states + radius
-    shares = []
-    for layer in net:
-        if isinstance(layer, nn.Linear):
-            c, r = layer((lo + hi) / 2), ((hi - lo) / 2) @ layer.weight.abs().T
-            lo, hi = c - r, c + r
-        else:
-            if isinstance(layer, nn.ReLU):
-                shares.append(nn.functional.relu(torch.minimum(hi, -lo)) / ((hi - lo) / 2).clamp_min(1e-12))
-            lo, hi = layer(lo), layer(hi)  # monotone activations
+    pre = []
+    ibp(list(net), states - radius, states + radius, pre_activation=pre)
+    shares = [nn.functional.relu(torch.minimum(hi, -lo)) / ((hi - lo) / 2).clamp_min(1e-12)
+              for layer, lo, hi in pre if isinstance(layer, nn.ReLU)]
     return torch.cat(shares, -1).mean() if shares else torch.zeros(())
 
 

@@ -23,8 +23,10 @@ def forward(layers: list[nn.Module], x: torch.Tensor) -> torch.Tensor:
     return x
 
 
-def ibp(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Interval bound propagation: elementwise bounds of the output over the boxes ``[lo, hi]`` ([K, n])."""
+def ibp(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor,
+        pre_activation: list | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Interval bound propagation: elementwise bounds of the output over the boxes ``[lo, hi]`` ([K, n]).
+    ``pre_activation``, if given, receives ``(layer, lo, hi)`` at the input of every activation layer."""
     for layer in layers:
         if isinstance(layer, nn.Linear):
             c, r = (lo + hi) / 2, (hi - lo) / 2
@@ -32,6 +34,8 @@ def ibp(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor) -> tuple[to
             r = r @ layer.weight.abs().T
             lo, hi = c - r, c + r
         else:  # monotone activations
+            if pre_activation is not None:
+                pre_activation.append((layer, lo, hi))
             lo, hi = layer(lo), layer(hi)
     return lo, hi
 
