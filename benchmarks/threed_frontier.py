@@ -1,0 +1,225 @@
+"""How safe can any controller be on threed? A bracket on the best possible S_r over given initial states.
+
+    python benchmarks/threed_frontier.py [--states 5000] [--seed 777] [--warm RUN/controllers/direct.onnx]
+        [--save FILE.pt]
+
+On threed (x+ = x + tau (y + z^2 / 2), y+ = y + tau z, z+ = z + tau u, |u| <= 10, X = X0 = [-0.5, 0.5]^3, no
+disturbance, 100 steps), an initial state is *saveable* when some control sequence keeps the trajectory in X for the
+whole horizon. The share of saveable states bounds the S_r of every controller, feedback or not, from above. This
+script brackets it per state:
+
+- **Lower bound (a safe sequence found).** Open-loop shooting: Adam on the 100 controls of every state at once (as
+  ``10 tanh(v)``), started from a controller's own controls (``--warm``) or zero. Then, for the states still unsafe
+  but not proved unsaveable, sequential linear programming over an *inner* approximation of the safe set: the
+  quadratic ``z^2`` of x's step is replaced by its tangent at the current trajectory (a lower bound of ``z^2``, so
+  ``x >= -0.5`` of the linear model implies it of the plant) and by the secant over a trust region
+  ``|z - z_ref| <= delta`` (an upper bound, so ``x <= 0.5`` implies it too). Every sequence the LP finds is safe on
+  the plant by construction; each is also simulated on the plant's own ``dynamics`` and counted only if it is safe.
+- **Upper bound (proved unsaveable).** A linear relaxation of the same constraints: ``w_j`` stands in for
+  ``z_j^2`` between the tangents at 21 points of [-0.5, 0.5] and the secant 0.25 (valid while |z| <= 0.5, which
+  X requires). Every safe sequence of the plant is feasible for it, so an infeasible LP (HiGHS) proves the state
+  unsaveable.
+
+The states are drawn as ``benchmarks/resimulate.py`` draws them (uniform in X0, ``torch.Generator`` seed), so the
+bracket is on exactly the states of its tables. ``--save`` writes the found safe sequences (states, controls, safe
+flags) for use as a teacher.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import onnxruntime
+import torch
+from scipy.optimize import linprog
+
+from cocktail.io import save_torch
+from cocktail.systems.threed import dynamics
+
+TAU, U_MAX, HALF = 0.05, 10.0, 0.5
+
+
+def initial_states(n: int, seed: int) -> torch.Tensor:
+    """Uniform in X0, drawn exactly as benchmarks/resimulate.py draws its fresh states."""
+    g = torch.Generator().manual_seed(seed)
+    return -HALF + 2 * HALF * torch.rand((n, 3), generator=g)
+
+
+def rollout(s0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """The states s_1..s_T ``[B, T, 3]`` of the open-loop sequences ``u`` ``[B, T]`` on the plant's own dynamics."""
+    s, out = s0, []
+    for t in range(u.shape[1]):
+        s = dynamics(s, u[:, t:t + 1], TAU)
+        out.append(s)
+    return torch.stack(out, 1)
+
+
+def safe(s0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    return (rollout(s0, u).abs() <= HALF).all(-1).all(-1)
+
+
+def controller_controls(path: str, s0: torch.Tensor, horizon: int) -> torch.Tensor:
+    """The controls ``[B, horizon]`` an exported controller applies along its own closed loop from ``s0``."""
+    session = onnxruntime.InferenceSession(path, providers=["CPUExecutionProvider"])
+    s, us = s0, []
+    for _ in range(horizon):
+        u = torch.from_numpy(session.run(None, {"state": s.float().numpy()})[0]).to(s.dtype).clamp(-U_MAX, U_MAX)
+        us.append(u[:, 0])
+        s = dynamics(s, u, TAU)
+    return torch.stack(us, 1)
+
+
+def shoot(s0: torch.Tensor, u0: torch.Tensor, iterations: int, lr: float = 0.05, margin: float = 0.01):
+    """Adam on every state's sequence at once; returns the best sequences and which are safe."""
+    v = torch.atanh((u0 / U_MAX).clamp(-0.999, 0.999)).clone().requires_grad_()
+    opt = torch.optim.Adam([v], lr=lr)
+    best, ok = u0.clone(), safe(s0, u0)
+    for it in range(iterations):
+        s = rollout(s0, U_MAX * torch.tanh(v))
+        loss = torch.relu(s.abs() - (HALF - margin)).square().sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if (it + 1) % 100 == 0 or it + 1 == iterations:
+            with torch.no_grad():
+                u = U_MAX * torch.tanh(v)
+                new = safe(s0, u) & ~ok
+                best[new], ok = u[new], ok | new
+    return best, ok
+
+
+class Chain:
+    """The affine maps from the controls to z_k, y_k and x_k without its z^2 term (k = 0..T), ``[T+1, T]``."""
+
+    def __init__(self, horizon: int):
+        self.T = T = horizon
+        self.z, self.y, self.x = (np.zeros((T + 1, T)) for _ in range(3))
+        for k in range(T):
+            self.x[k + 1] = self.x[k] + TAU * self.y[k]
+            self.y[k + 1] = self.y[k] + TAU * self.z[k]
+            self.z[k + 1] = self.z[k]
+            self.z[k + 1, k] += TAU
+        self.prefix = np.tril(np.ones((T, T)))  # row k-1 sums the terms j = 0..k-1: x_k's z^2 terms
+
+    def constants(self, s: np.ndarray):
+        """z_k, y_k, x_k (without z^2) under zero controls from ``s``."""
+        T, (x, y, z) = self.T, s
+        zc, yc, xc = np.full(T + 1, z), np.zeros(T + 1), np.zeros(T + 1)
+        yc[0], xc[0] = y, x
+        for k in range(T):
+            xc[k + 1] = xc[k] + TAU * yc[k]
+            yc[k + 1] = yc[k] + TAU * zc[k]
+        return xc, yc, zc
+
+    def linear_rows(self, s):
+        """|z_k| <= 0.5 and |y_k| <= 0.5, k = 1..T, as A u <= b."""
+        xc, yc, zc = self.constants(s)
+        a = np.vstack([self.z[1:], -self.z[1:], self.y[1:], -self.y[1:]])
+        b = np.concatenate([HALF - zc[1:], HALF + zc[1:], HALF - yc[1:], HALF + yc[1:]])
+        return a, b
+
+    def unsaveable(self, s: np.ndarray, tangents: int = 21) -> bool:
+        """The relaxation's LP is infeasible: no control sequence keeps ``s`` in X (a proof)."""
+        T = self.T
+        xc, _, zc = self.constants(s)
+        a_lin, b_lin = self.linear_rows(s)
+        nw = T - 1  # w_1..w_{T-1}; z_0 is known, so its square is a constant
+        sums = 0.5 * TAU * self.prefix[:, 1:]  # x_k's coefficient on w_j
+        x_const = xc[1:] + 0.5 * TAU * zc[0] ** 2
+        rows = [np.hstack([a_lin, np.zeros((len(a_lin), nw))]),
+                np.hstack([self.x[1:], sums]), np.hstack([-self.x[1:], -sums])]
+        b = [b_lin, HALF - x_const, HALF + x_const]
+        for p in np.linspace(-HALF, HALF, tangents):  # w_j >= 2 p z_j - p^2
+            rows.append(np.hstack([2 * p * self.z[1:T], -np.eye(nw)]))
+            b.append(p * p - 2 * p * zc[1:T])
+        bounds = [(-U_MAX, U_MAX)] * T + [(0.0, HALF ** 2)] * nw
+        r = linprog(np.zeros(T + nw), A_ub=np.vstack(rows), b_ub=np.concatenate(b), bounds=bounds, method="highs")
+        if r.status not in (0, 2):
+            raise RuntimeError(f"HiGHS gave status {r.status} ({r.message}) for the state {s}")
+        return r.status == 2
+
+    def inner_lp(self, s: np.ndarray, u: np.ndarray, iterations: int = 30, delta: float = 0.1):
+        """Sequential LP over an inner approximation of the safe sequences around ``u``: a sequence with zero slack is
+        safe on the plant. Returns it, or None."""
+        T = self.T
+        xc, _, zc = self.constants(s)
+        a_lin, b_lin = self.linear_rows(s)
+        for _ in range(iterations):
+            ref = zc[:T] + self.z[:T] @ u  # z_0..z_{T-1} of the current sequence
+            slope = 2 * ref[:, None] * self.z[:T]  # tangent of z^2 at ref: 2 ref z - ref^2 <= z^2
+            offset = 2 * ref * zc[:T] - ref ** 2
+            slope[0], offset[0] = 0.0, zc[0] ** 2  # z_0 is fixed: its square is exact
+            gap = np.full(T, delta ** 2)  # secant over |z - ref| <= delta lies delta^2 above the tangent
+            gap[0] = 0.0
+            x_u = self.x[1:] + 0.5 * TAU * self.prefix @ slope
+            x_c = xc[1:] + 0.5 * TAU * self.prefix @ offset
+            x_gap = 0.5 * TAU * self.prefix @ gap
+            trust = self.z[1:T]
+            a = np.vstack([a_lin, x_u, -x_u, trust, -trust])
+            b = np.concatenate([b_lin, HALF - x_c - x_gap, HALF + x_c,
+                                delta + ref[1:] - zc[1:T], delta - ref[1:] + zc[1:T]])
+            slack = np.ones((len(a), 1))
+            slack[len(a_lin) + 2 * T:] = 0.0  # the trust region is hard; the safety rows get the slack
+            cost = np.zeros(T + 1)
+            cost[-1] = 1.0
+            r = linprog(cost, A_ub=np.hstack([a, -slack]), b_ub=b, bounds=[(-U_MAX, U_MAX)] * T + [(0, None)],
+                        method="highs")
+            if r.status != 0:
+                return None
+            u = r.x[:T]
+            if r.x[-1] <= 1e-9:
+                return u
+            delta = max(0.7 * delta, 0.01)
+        return None
+
+
+def bracket(s0: torch.Tensor, u0: torch.Tensor, iterations: int) -> dict:
+    t0 = time.perf_counter()
+    u, ok = shoot(s0, u0, iterations)
+    shot = ok.clone()
+    chain, proved = Chain(u0.shape[1]), torch.zeros(len(s0), dtype=torch.bool)
+    for i in torch.nonzero(~ok).flatten().tolist():
+        s = s0[i].double().numpy()
+        if chain.unsaveable(s):
+            proved[i] = True
+            continue
+        found = chain.inner_lp(s, u[i].double().numpy())
+        if found is not None:
+            cand = torch.from_numpy(found).to(u.dtype)[None]
+            if safe(s0[i:i + 1], cand).item():  # counted only if the plant itself keeps it in X
+                u[i], ok[i] = cand[0], True
+    n = len(s0)
+    return {"states": n, "warm_start_safe": safe(s0, u0).float().mean().item(),
+            "shooting_safe": shot.float().mean().item(), "found_safe": ok.float().mean().item(),
+            "proved_unsaveable": proved.float().mean().item(), "undecided": (~ok & ~proved).float().mean().item(),
+            "upper_bound": 1 - proved.float().mean().item(), "seconds": time.perf_counter() - t0,
+            "controls": u, "safe": ok}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--states", type=int, default=5000)
+    parser.add_argument("--seed", type=int, default=777)
+    parser.add_argument("--warm", help="an exported controller (ONNX) whose closed-loop controls start the shooting")
+    parser.add_argument("--horizon", type=int, default=100, help="threed's is 100; longer asks what stays saveable")
+    parser.add_argument("--iterations", type=int, default=1000)
+    parser.add_argument("--save", help="write the states, the found sequences and their safe flags here (torch)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    s0 = initial_states(args.states, args.seed).double()
+    u0 = (controller_controls(args.warm, s0, args.horizon) if args.warm
+          else torch.zeros(len(s0), args.horizon, dtype=s0.dtype))
+    r = bracket(s0, u0, args.iterations)
+    if args.save:
+        save_torch({"states": s0, "controls": r["controls"], "safe": r["safe"]}, args.save)
+    pct = lambda k: f"{100 * r[k]:.2f}"  # noqa: E731
+    print(f"| states (seed {args.seed}, {args.horizon} steps) | warm start | shooting | safe sequence found (lower bound) | "
+          f"proved unsaveable | undecided | upper bound | time (s) |\n|---|---|---|---|---|---|---|---|\n"
+          f"| {r['states']} | {pct('warm_start_safe')} | {pct('shooting_safe')} | **{pct('found_safe')}** | "
+          f"{pct('proved_unsaveable')} | {pct('undecided')} | **{pct('upper_bound')}** | {r['seconds']:.0f} |")
+
+
+if __name__ == "__main__":
+    main()
