@@ -1,7 +1,7 @@
 """How safe can any controller be on threed? A bracket on the best possible S_r over given initial states.
 
-    python benchmarks/threed_frontier.py [--states 5000] [--seed 777] [--warm RUN/controllers/direct.onnx]
-        [--save FILE.pt]
+    python benchmarks/threed_frontier.py [--states 5000] [--seed 777] [--warm RUN/controllers/direct.onnx] [--margin 0]
+        [--horizon 100] [--save FILE.pt]
 
 On threed (x+ = x + tau (y + z^2 / 2), y+ = y + tau z, z+ = z + tau u, |u| <= 10, X = X0 = [-0.5, 0.5]^3, no
 disturbance, 100 steps), an initial state is *saveable* when some control sequence keeps the trajectory in X for the
@@ -21,13 +21,15 @@ script brackets it per state:
   unsaveable.
 
 The states are drawn as ``benchmarks/resimulate.py`` draws them (uniform in X0, ``torch.Generator`` seed), so the
-bracket is on exactly the states of its tables. ``--save`` writes the found safe sequences (states, controls, safe
-flags) for use as a teacher.
+bracket is on exactly the states of its tables. ``--save`` writes the states, the sequences found, and which are safe
+and which proved unsaveable. ``--margin m`` asks the same of X shrunk to ``(1 - m)`` of its half-width (the states
+still start anywhere in X0): how much of X0 a controller with a robustness margin can keep.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
 
 import numpy as np
@@ -56,8 +58,9 @@ def rollout(s0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     return torch.stack(out, 1)
 
 
-def safe(s0: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-    return (rollout(s0, u).abs() <= HALF).all(-1).all(-1)
+def safe(s0: torch.Tensor, u: torch.Tensor, bound: float = HALF) -> torch.Tensor:
+    """Whether every state s_1..s_T stays within ``bound`` of the origin (X: 0.5) in every coordinate."""
+    return (rollout(s0, u).abs() <= bound).all(-1).all(-1)
 
 
 def controller_controls(path: str, s0: torch.Tensor, horizon: int) -> torch.Tensor:
@@ -71,21 +74,22 @@ def controller_controls(path: str, s0: torch.Tensor, horizon: int) -> torch.Tens
     return torch.stack(us, 1)
 
 
-def shoot(s0: torch.Tensor, u0: torch.Tensor, iterations: int, lr: float = 0.05, margin: float = 0.01):
+def shoot(s0: torch.Tensor, u0: torch.Tensor, iterations: int, bound: float = HALF, lr: float = 0.05,
+          margin: float = 0.01):
     """Adam on every state's sequence at once; returns the best sequences and which are safe."""
     v = torch.atanh((u0 / U_MAX).clamp(-0.999, 0.999)).clone().requires_grad_()
     opt = torch.optim.Adam([v], lr=lr)
-    best, ok = u0.clone(), safe(s0, u0)
+    best, ok = u0.clone(), safe(s0, u0, bound)
     for it in range(iterations):
         s = rollout(s0, U_MAX * torch.tanh(v))
-        loss = torch.relu(s.abs() - (HALF - margin)).square().sum()
+        loss = torch.relu(s.abs() - (bound - margin)).square().sum()
         opt.zero_grad()
         loss.backward()
         opt.step()
         if (it + 1) % 100 == 0 or it + 1 == iterations:
             with torch.no_grad():
                 u = U_MAX * torch.tanh(v)
-                new = safe(s0, u) & ~ok
+                new = safe(s0, u, bound) & ~ok
                 best[new], ok = u[new], ok | new
     return best, ok
 
@@ -93,8 +97,9 @@ def shoot(s0: torch.Tensor, u0: torch.Tensor, iterations: int, lr: float = 0.05,
 class Chain:
     """The affine maps from the controls to z_k, y_k and x_k without its z^2 term (k = 0..T), ``[T+1, T]``."""
 
-    def __init__(self, horizon: int):
+    def __init__(self, horizon: int, bound: float = HALF):
         self.T = T = horizon
+        self.bound = bound  # the half-width the states must stay within (X's, or X shrunk by a margin)
         self.z, self.y, self.x = (np.zeros((T + 1, T)) for _ in range(3))
         for k in range(T):
             self.x[k + 1] = self.x[k] + TAU * self.y[k]
@@ -117,7 +122,8 @@ class Chain:
         """|z_k| <= 0.5 and |y_k| <= 0.5, k = 1..T, as A u <= b."""
         xc, yc, zc = self.constants(s)
         a = np.vstack([self.z[1:], -self.z[1:], self.y[1:], -self.y[1:]])
-        b = np.concatenate([HALF - zc[1:], HALF + zc[1:], HALF - yc[1:], HALF + yc[1:]])
+        h = self.bound
+        b = np.concatenate([h - zc[1:], h + zc[1:], h - yc[1:], h + yc[1:]])
         return a, b
 
     def unsaveable(self, s: np.ndarray, tangents: int = 21) -> bool:
@@ -130,11 +136,12 @@ class Chain:
         x_const = xc[1:] + 0.5 * TAU * zc[0] ** 2
         rows = [np.hstack([a_lin, np.zeros((len(a_lin), nw))]),
                 np.hstack([self.x[1:], sums]), np.hstack([-self.x[1:], -sums])]
-        b = [b_lin, HALF - x_const, HALF + x_const]
-        for p in np.linspace(-HALF, HALF, tangents):  # w_j >= 2 p z_j - p^2
+        h = self.bound
+        b = [b_lin, h - x_const, h + x_const]
+        for p in np.linspace(-h, h, tangents):  # w_j >= 2 p z_j - p^2
             rows.append(np.hstack([2 * p * self.z[1:T], -np.eye(nw)]))
             b.append(p * p - 2 * p * zc[1:T])
-        bounds = [(-U_MAX, U_MAX)] * T + [(0.0, HALF ** 2)] * nw
+        bounds = [(-U_MAX, U_MAX)] * T + [(0.0, h ** 2)] * nw
         r = linprog(np.zeros(T + nw), A_ub=np.vstack(rows), b_ub=np.concatenate(b), bounds=bounds, method="highs")
         if r.status not in (0, 2):
             raise RuntimeError(f"HiGHS gave status {r.status} ({r.message}) for the state {s}")
@@ -158,7 +165,7 @@ class Chain:
             x_gap = 0.5 * TAU * self.prefix @ gap
             trust = self.z[1:T]
             a = np.vstack([a_lin, x_u, -x_u, trust, -trust])
-            b = np.concatenate([b_lin, HALF - x_c - x_gap, HALF + x_c,
+            b = np.concatenate([b_lin, self.bound - x_c - x_gap, self.bound + x_c,
                                 delta + ref[1:] - zc[1:T], delta - ref[1:] + zc[1:T]])
             slack = np.ones((len(a), 1))
             slack[len(a_lin) + 2 * T:] = 0.0  # the trust region is hard; the safety rows get the slack
@@ -175,11 +182,11 @@ class Chain:
         return None
 
 
-def bracket(s0: torch.Tensor, u0: torch.Tensor, iterations: int) -> dict:
+def bracket(s0: torch.Tensor, u0: torch.Tensor, iterations: int, bound: float = HALF) -> dict:
     t0 = time.perf_counter()
-    u, ok = shoot(s0, u0, iterations)
+    u, ok = shoot(s0, u0, iterations, bound)
     shot = ok.clone()
-    chain, proved = Chain(u0.shape[1]), torch.zeros(len(s0), dtype=torch.bool)
+    chain, proved = Chain(u0.shape[1], bound), torch.zeros(len(s0), dtype=torch.bool)
     for i in torch.nonzero(~ok).flatten().tolist():
         s = s0[i].double().numpy()
         if chain.unsaveable(s):
@@ -188,14 +195,16 @@ def bracket(s0: torch.Tensor, u0: torch.Tensor, iterations: int) -> dict:
         found = chain.inner_lp(s, u[i].double().numpy())
         if found is not None:
             cand = torch.from_numpy(found).to(u.dtype)[None]
-            if safe(s0[i:i + 1], cand).item():  # counted only if the plant itself keeps it in X
+            if safe(s0[i:i + 1], cand, bound).item():  # counted only if the plant itself keeps it in X
                 u[i], ok[i] = cand[0], True
-    n = len(s0)
-    return {"states": n, "warm_start_safe": safe(s0, u0).float().mean().item(),
+    n, warm = len(s0), safe(s0, u0, bound)
+    rescued = ok & ~warm  # how close to X's edge the sequences the warm start did not have must go
+    peak = rollout(s0[rescued], u[rescued]).abs().amax((1, 2)) / HALF if rescued.any() else torch.full((1,), math.nan)
+    return {"states": n, "warm_start_safe": warm.float().mean().item(), "rescued_peak": peak.median().item(),
             "shooting_safe": shot.float().mean().item(), "found_safe": ok.float().mean().item(),
             "proved_unsaveable": proved.float().mean().item(), "undecided": (~ok & ~proved).float().mean().item(),
             "upper_bound": 1 - proved.float().mean().item(), "seconds": time.perf_counter() - t0,
-            "controls": u, "safe": ok}
+            "controls": u, "safe": ok, "unsaveable": proved}
 
 
 def main() -> None:
@@ -204,6 +213,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=777)
     parser.add_argument("--warm", help="an exported controller (ONNX) whose closed-loop controls start the shooting")
     parser.add_argument("--horizon", type=int, default=100, help="threed's is 100; longer asks what stays saveable")
+    parser.add_argument("--margin", type=float, default=0.0,
+                        help="keep the states within (1 - margin) of X's half-width: how much a robustness margin costs")
     parser.add_argument("--iterations", type=int, default=1000)
     parser.add_argument("--save", help="write the states, the found sequences and their safe flags here (torch)")
     args = parser.parse_args()
@@ -211,14 +222,16 @@ def main() -> None:
     s0 = initial_states(args.states, args.seed).double()
     u0 = (controller_controls(args.warm, s0, args.horizon) if args.warm
           else torch.zeros(len(s0), args.horizon, dtype=s0.dtype))
-    r = bracket(s0, u0, args.iterations)
+    r = bracket(s0, u0, args.iterations, HALF * (1 - args.margin))
     if args.save:
-        save_torch({"states": s0, "controls": r["controls"], "safe": r["safe"]}, args.save)
+        save_torch({k: r[k] for k in ("controls", "safe", "unsaveable")} | {"states": s0}, args.save)
     pct = lambda k: f"{100 * r[k]:.2f}"  # noqa: E731
-    print(f"| states (seed {args.seed}, {args.horizon} steps) | warm start | shooting | safe sequence found (lower bound) | "
-          f"proved unsaveable | undecided | upper bound | time (s) |\n|---|---|---|---|---|---|---|---|\n"
+    print(f"| states (seed {args.seed}, {args.horizon} steps, margin {args.margin}) | warm start | shooting | safe sequence found (lower bound) | "
+          f"proved unsaveable | undecided | upper bound | peak |s| / 0.5 of the sequences the warm start lost (median) | "
+          f"time (s) |\n|---|---|---|---|---|---|---|---|---|\n"
           f"| {r['states']} | {pct('warm_start_safe')} | {pct('shooting_safe')} | **{pct('found_safe')}** | "
-          f"{pct('proved_unsaveable')} | {pct('undecided')} | **{pct('upper_bound')}** | {r['seconds']:.0f} |")
+          f"{pct('proved_unsaveable')} | {pct('undecided')} | **{pct('upper_bound')}** | {r['rescued_peak']:.4f} | "
+          f"{r['seconds']:.0f} |")
 
 
 if __name__ == "__main__":

@@ -39,6 +39,7 @@ from cocktail.ppo import POLICY_KIND, load_policy, save_policy, single_expert_po
 from cocktail.provable import certified_share, linear_settings, linear_start, most_provable
 from cocktail.systems import ControlSystem
 from cocktail.verify.lipschitz import controller_spectral_product
+from cocktail.verify.reach import saveable_bound
 from cocktail.verify.run import verify_controllers
 
 log = logging.getLogger("cocktail")
@@ -376,7 +377,8 @@ def stage_evaluate(ctx: Context) -> dict:
     results = {"system": cfg.system.name, "seed": int(cfg.seed),
                "eval": {"num_initial_states": int(cfg.eval.num_initial_states), "seed": int(cfg.eval.seed)},
                "energy_unit": cfg.system.energy_unit,
-               "selected": selections(ctx.run_dir), **out}
+               "selected": selections(ctx.run_dir), **out,
+               "saveable": saveable_bound(ctx.plant(), ctx.evaluation.states)}  # the S_r no controller can beat
     save_json(results, ctx.run_dir / "results.json")
     log.info("evaluate: %d methods x %d settings in %.0f s (%d of them in the side lane)", len(out["methods"]),
              1 + len(out["attacks"]), out["wall_time_s"], sum(share.by(n) == SIDE for n in methods))

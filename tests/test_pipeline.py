@@ -55,9 +55,10 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
     assert len(experts) == 2 and METHODS <= set(results["methods"])
     attacks = [f"{a}@{e}" for a in ("noise", "fgsm", "pgd", "safety") for e in ("0.1", "0.15")]
     assert results["attacks"] == attacks
+    bound = results["saveable"]["safe_rate"]  # the proof's bound on any controller, so on every method, attacked too
     for name, entry in results["methods"].items():
         for setting in ["clean", *attacks]:
-            assert 0.0 <= entry[setting]["safe_rate"] <= 1.0
+            assert 0.0 <= entry[setting]["safe_rate"] <= bound + 1e-6  # S_r is a float32 mean
             assert entry[setting]["energy"] is None or entry[setting]["energy"] >= 0
         mixture = name in REGISTRY and REGISTRY[name].extra["kind"] == "mixture"  # A_S, A_W, A_W∇
         assert (entry["lipschitz"]["spectral_product"] is None) == (mixture or "polynomial" in name)

@@ -204,3 +204,43 @@ def test_a_float32_search_finds_what_the_float64_one_finds():
     left32, _, _ = simulate_boxes(layers, plant, lo, hi, 60, 8, seed=3, dtype=torch.float32)
     assert 0 < left64.sum() < left64.numel()  # some leave X and some do not
     assert (left32 != left64).double().mean() <= 0.01
+
+
+@pytest.mark.parametrize("system", ["oscillator", "threed", "threed_release", "cartpole"])
+def test_a_state_proved_unsaveable_is_saved_by_no_controller(system):
+    """unsaveable is a proof: no state it names is kept in X by the zoo's expert or by any constant control, and on
+    the plants whose X0 has hopeless corners it does name some (the check is not empty)."""
+    from cocktail.config import ZOO
+    from cocktail.nets import MLPController
+    from cocktail.systems import sample_box
+    from cocktail.verify.reach import saveable_bound, unsaveable
+
+    cfg = make_cfg(f"system={system}")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    s0 = sample_box(plant.init_low, plant.init_high, 2000, torch.Generator().manual_seed(0))
+    proved = unsaveable(plant, s0)
+    controllers = [lambda s, c=c: torch.full((len(s), plant.control_dim), c) for c in (0.0, 1.0, -1.0)]
+    if (ZOO / system / "ddpg_a.pt").is_file():
+        controllers.append(MLPController.load(ZOO / system / "ddpg_a.pt").eval())
+    saved = torch.zeros(len(s0), dtype=torch.bool)
+    with torch.no_grad():
+        for controller in controllers:
+            s, alive = s0, torch.ones(len(s0), dtype=torch.bool)
+            for _ in range(plant.horizon):
+                s = plant.next_state(s, plant.clip_control(controller(s)))
+                alive &= plant.in_safe_set(s)[..., 0]
+            saved |= alive
+    assert saved.any() and not (proved & saved).any()
+    if system in ("oscillator", "threed"):
+        assert proved.any()
+    bound = saveable_bound(plant, s0)
+    assert bound["proved_unsaveable"] == int(proved.sum()) and bound["safe_rate"] >= saved.float().mean().item()
+
+
+def test_unsaveable_knows_threed_s_hopeless_corner():
+    """On threed, x grows by tau (y + z^2 / 2): from x = y = z = 0.5 it leaves X at the first step, whatever u."""
+    from cocktail.verify.reach import unsaveable
+
+    plant = ControlSystem(make_cfg("system=threed").system, batch_size=1)
+    states = torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.5, 0.5], [-0.5, -0.5, -0.5], [0.45, 0.5, 0.3]])
+    assert unsaveable(plant, states).tolist() == [False, True, True, True]

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from cocktail.affine import Affine
+from cocktail.affine import Affine, NotEnclosable
 from cocktail.systems import ControlSystem
 from cocktail.verify.bounds import crown, forward
 
@@ -86,6 +86,49 @@ def closed_loop_step(layers, plant: ControlSystem, Z: Affine, max_generators: in
     nxt = plant.enclose_step(Z, u)
     nxt = Affine(nxt.c, nxt.G, nxt.r + plant.disturbance.double())
     return nxt.absorb_remainder().reduce(max_generators, pinned)
+
+
+def unsaveable(plant: ControlSystem, states: torch.Tensor, steps: int | None = None) -> torch.Tensor:
+    """Which initial ``states`` ``[B, n]`` no control sequence in U keeps in X for ``steps`` (default: the horizon),
+    for any disturbance: a proof, so no controller can save them.
+
+    Interval reachability of the plant over all of U and the disturbance box, intersected with X at every step: the
+    box holds every state still in X that any controls can reach, and once it is empty, none is left. Sound but not
+    tight: on threed it proves 9.4 % of X0 unsaveable where an LP relaxation proves 12.4 % and 87.3-87.6 % is
+    saveable (``benchmarks/threed_frontier.py``); an undecided state counts as saveable.
+
+    Examples:
+        >>> unsaveable(plant, torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.5, 0.5]]))  # threed  # doctest: +SKIP
+        tensor([False,  True])
+    """
+    bounds = exact_bounds(plant)
+    (safe_lo, safe_hi), (u_lo, u_hi) = bounds["safe"], bounds["control"]
+    n, w = plant.state_dim, plant.disturbance.double()
+    lo = hi = states.double()
+    u_lo, u_hi = u_lo.expand(len(lo), -1), u_hi.expand(len(lo), -1)
+    dead = torch.zeros(len(lo), dtype=torch.bool)
+    for _ in range(plant.horizon if steps is None else steps):
+        joint = Affine.from_box(torch.cat([lo, u_lo], -1), torch.cat([hi, u_hi], -1))  # the state's and u's symbols
+        s, u = (Affine(joint.c[:, part], joint.G[:, part], joint.r[:, part]) for part in (slice(None, n), slice(n, None)))
+        l, h = plant.enclose_step(s, u).box()
+        l, h = torch.maximum(l - w, safe_lo), torch.minimum(h + w, safe_hi)
+        dead |= (l > h).any(-1)  # a NaN (an unbounded box) compares False: never a proof
+        l, h = torch.where(dead[:, None], safe_lo, l), torch.where(dead[:, None], safe_hi, h)  # kept finite
+        if torch.equal(l, lo) and torch.equal(h, hi):
+            break  # a fixed point (threed: every box is X by step 40): no later step proves more
+        lo, hi = l, h
+    return dead
+
+
+def saveable_bound(plant: ControlSystem, states: torch.Tensor) -> dict | None:
+    """The highest S_r any controller can have from ``states``: the share not proved :func:`unsaveable`. None for a
+    plant that cannot be evaluated on affine forms (a Gymnasium env)."""
+    try:
+        dead = unsaveable(plant, states)
+    except NotEnclosable:
+        return None
+    proved = int(dead.sum())
+    return {"safe_rate": (len(dead) - proved) / len(dead), "proved_unsaveable": proved, "states": len(dead)}
 
 
 def inside_X(plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
