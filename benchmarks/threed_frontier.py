@@ -38,7 +38,7 @@ import torch
 from scipy.optimize import linprog
 
 from cocktail.io import save_torch
-from cocktail.systems.threed import dynamics
+from cocktail.systems.threed import Chain, dynamics
 
 TAU, U_MAX, HALF = 0.05, 10.0, 0.5
 
@@ -94,65 +94,24 @@ def shoot(s0: torch.Tensor, u0: torch.Tensor, iterations: int, bound: float = HA
     return best, ok
 
 
-class Chain:
-    """The affine maps from the controls to z_k, y_k and x_k without its z^2 term (k = 0..T), ``[T+1, T]``."""
+class Frontier(Chain):
+    """threed's chain (:class:`cocktail.systems.threed.Chain`) within ``[-bound, bound]^3``: its proof of
+    unsaveability, and an inner LP that finds safe sequences."""
 
     def __init__(self, horizon: int, bound: float = HALF):
-        self.T = T = horizon
+        super().__init__(horizon, TAU)
         self.bound = bound  # the half-width the states must stay within (X's, or X shrunk by a margin)
-        self.z, self.y, self.x = (np.zeros((T + 1, T)) for _ in range(3))
-        for k in range(T):
-            self.x[k + 1] = self.x[k] + TAU * self.y[k]
-            self.y[k + 1] = self.y[k] + TAU * self.z[k]
-            self.z[k + 1] = self.z[k]
-            self.z[k + 1, k] += TAU
-        self.prefix = np.tril(np.ones((T, T)))  # row k-1 sums the terms j = 0..k-1: x_k's z^2 terms
+        self.lo, self.hi = np.full(3, -bound), np.full(3, bound)
 
-    def constants(self, s: np.ndarray):
-        """z_k, y_k, x_k (without z^2) under zero controls from ``s``."""
-        T, (x, y, z) = self.T, s
-        zc, yc, xc = np.full(T + 1, z), np.zeros(T + 1), np.zeros(T + 1)
-        yc[0], xc[0] = y, x
-        for k in range(T):
-            xc[k + 1] = xc[k] + TAU * yc[k]
-            yc[k + 1] = yc[k] + TAU * zc[k]
-        return xc, yc, zc
-
-    def linear_rows(self, s):
-        """|z_k| <= 0.5 and |y_k| <= 0.5, k = 1..T, as A u <= b."""
-        xc, yc, zc = self.constants(s)
-        a = np.vstack([self.z[1:], -self.z[1:], self.y[1:], -self.y[1:]])
-        h = self.bound
-        b = np.concatenate([h - zc[1:], h + zc[1:], h - yc[1:], h + yc[1:]])
-        return a, b
-
-    def unsaveable(self, s: np.ndarray, tangents: int = 21) -> bool:
-        """The relaxation's LP is infeasible: no control sequence keeps ``s`` in X (a proof)."""
-        T = self.T
-        xc, _, zc = self.constants(s)
-        a_lin, b_lin = self.linear_rows(s)
-        nw = T - 1  # w_1..w_{T-1}; z_0 is known, so its square is a constant
-        sums = 0.5 * TAU * self.prefix[:, 1:]  # x_k's coefficient on w_j
-        x_const = xc[1:] + 0.5 * TAU * zc[0] ** 2
-        rows = [np.hstack([a_lin, np.zeros((len(a_lin), nw))]),
-                np.hstack([self.x[1:], sums]), np.hstack([-self.x[1:], -sums])]
-        h = self.bound
-        b = [b_lin, h - x_const, h + x_const]
-        for p in np.linspace(-h, h, tangents):  # w_j >= 2 p z_j - p^2
-            rows.append(np.hstack([2 * p * self.z[1:T], -np.eye(nw)]))
-            b.append(p * p - 2 * p * zc[1:T])
-        bounds = [(-U_MAX, U_MAX)] * T + [(0.0, h ** 2)] * nw
-        r = linprog(np.zeros(T + nw), A_ub=np.vstack(rows), b_ub=np.concatenate(b), bounds=bounds, method="highs")
-        if r.status not in (0, 2):
-            raise RuntimeError(f"HiGHS gave status {r.status} ({r.message}) for the state {s}")
-        return r.status == 2
+    def unsaveable(self, s: np.ndarray) -> bool:
+        return self.infeasible(s, self.lo, self.hi, -U_MAX, U_MAX, tangents=21)
 
     def inner_lp(self, s: np.ndarray, u: np.ndarray, iterations: int = 30, delta: float = 0.1):
         """Sequential LP over an inner approximation of the safe sequences around ``u``: a sequence with zero slack is
         safe on the plant. Returns it, or None."""
         T = self.T
         xc, _, zc = self.constants(s)
-        a_lin, b_lin = self.linear_rows(s)
+        a_lin, b_lin = self.box_rows(s, self.lo, self.hi)
         for _ in range(iterations):
             ref = zc[:T] + self.z[:T] @ u  # z_0..z_{T-1} of the current sequence
             slope = 2 * ref[:, None] * self.z[:T]  # tangent of z^2 at ref: 2 ref z - ref^2 <= z^2
@@ -186,7 +145,7 @@ def bracket(s0: torch.Tensor, u0: torch.Tensor, iterations: int, bound: float = 
     t0 = time.perf_counter()
     u, ok = shoot(s0, u0, iterations, bound)
     shot = ok.clone()
-    chain, proved = Chain(u0.shape[1], bound), torch.zeros(len(s0), dtype=torch.bool)
+    chain, proved = Frontier(u0.shape[1], bound), torch.zeros(len(s0), dtype=torch.bool)
     for i in torch.nonzero(~ok).flatten().tolist():
         s = s0[i].double().numpy()
         if chain.unsaveable(s):

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Callable
 
 import torch
+from hydra.utils import get_method
 from torch import nn
 from torchrl.record.loggers import Logger
 
@@ -36,6 +37,7 @@ from cocktail.progress import progress_bar
 from cocktail.systems import ControlSystem, sample_box
 from cocktail.verify.bounds import ibp
 from cocktail.verify.lipschitz import differentiable_spectral_product
+from cocktail.verify.reach import unsaveable
 
 log = logging.getLogger(__name__)
 CHECKPOINT_KIND = "cocktail.closed_loop_checkpoint"
@@ -148,6 +150,12 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
         log.warning("%s: stability_weight has no effect: the controller is not a network with ReLU layers", tag)
     radius = train.stability_frac * plant.attack_scale
     probe = getattr(select, "states", None)  # the validation states, whose trajectories the selection measures
+    pool = None  # saveable_only: the training states come from X0 less its proved-unsaveable states
+    if train.saveable_only:
+        drawn = sample_box(plant.init_low, plant.init_high, train.saveable_pool, g)
+        with torch.no_grad():
+            pool = saveable_states(plant, controller.eval(), drawn)
+        log.info("%s: training on %d of %d states of X0, the rest proved unsaveable", tag, len(pool), len(drawn))
 
     def score(controller: nn.Module) -> dict:
         """The validation metrics; with the stability term, also the ReLUs' instability along the trajectories from
@@ -180,7 +188,8 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     for it in progress_bar(range(done, train.iterations), desc=tag, show=progress, initial=done,
                            total=train.iterations):
         controller.train()
-        s0 = sample_box(plant.init_low, plant.init_high, train.batch_size, g)
+        s0 = (sample_box(plant.init_low, plant.init_high, train.batch_size, g) if pool is None
+              else pool[torch.randint(len(pool), (train.batch_size,), generator=g)])
         w = (2 * torch.rand((horizon, train.batch_size, n), generator=g) - 1) * plant.disturbance
         delta = None
         if attack_box is not None and torch.rand((), generator=g) < train.adversarial:
@@ -239,6 +248,22 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     card = {"selected": selected, "best": best, "history": history, "skipped_steps": skipped,
             "wall_time_s": time.perf_counter() - start, "iterations": int(train.iterations)}
     return controller.eval(), card
+
+
+def saveable_states(plant: ControlSystem, controller: nn.Module, states: torch.Tensor) -> torch.Tensor:
+    """``states`` less those proved unsaveable: first by intervals (:func:`cocktail.verify.reach.unsaveable`), then,
+    where the plant has one (``system.unsaveable``), by its own tighter proof, asked only of the states ``controller``
+    does not save either (a state it keeps in X is saveable: no proof needed, and each proof is an LP)."""
+    dead = unsaveable(plant, states)
+    if plant.cfg.get("unsaveable"):
+        with torch.no_grad():
+            s, saved = states, torch.ones(len(states), dtype=torch.bool)
+            for _ in range(plant.horizon):
+                s = plant.next_state(s, plant.clip_control(controller(s)))
+                saved &= plant.in_safe_set(s)[..., 0] & torch.isfinite(s).all(-1)
+        ask = ~dead & ~saved
+        dead[ask] = get_method(plant.cfg.unsaveable)(plant, states[ask])
+    return states[~dead]
 
 
 def relu_instability(net: nn.Sequential, states: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:

@@ -59,18 +59,15 @@ class GymConfig:
 class SystemConfig:
     """A plant: ``s' = dynamics(s, clip(u, control), tau, **params) + w``, or, for a continuous-time plant,
     ``s' = flow of ds/dt = ode(s, u, **params) over tau + w`` (u held over the period; RK4 with ``substeps`` steps
-    in simulation, a sound enclosure of the exact flow in verification: ``cocktail/systems/ode.py``).
-
-    ``w`` is uniform in ``[-disturbance, disturbance]`` (per state dimension), sampled fresh at every step.
-    """
+    in simulation, a sound enclosure of the exact flow in verification: ``cocktail/systems/ode.py``). ``w`` is
+    uniform in ``[-disturbance, disturbance]`` (per state dimension), sampled fresh at every step."""
 
     name: str = MISSING
     # exactly one (dotted paths): a step f(state, u, tau, **params) -> next state, or an ODE f(state, u, **p) -> ds/dt
     dynamics: Optional[str] = None
     ode: Optional[str] = None
     gym: Optional[GymConfig] = None  # or a Gymnasium env: a black box (no gradients, no formal verification)
-    # Gymnasium plants whose observation is not their state: a torch function state [B, n] -> observation [B, k]
-    # (dotted path). Controllers read the observation, attacks perturb it; X, X0 and the disturbance stay in states.
+    # a Gymnasium plant's observation if not its state (dotted path: state [B, n] -> obs [B, k]); X stays in states
     observation: Optional[str] = None
     substeps: int = 10  # ode: integration substeps per control period
     state_names: list[str] = MISSING
@@ -84,8 +81,9 @@ class SystemConfig:
     # per-dimension scale of observation attacks (eps is a fraction of it; one per observed value); None: X's half-width
     attack_scale: Optional[list[float]] = None
     energy_unit: Optional[float] = None  # energy is also reported divided by this unit (the paper's cartpole: 30 N)
-    # the validation S_r paper_a / paper_b are trained to (conf/expert/paper_*.yaml): Table I's, where reachable
-    paper_experts: Optional[list[float]] = None
+    paper_experts: Optional[list[float]] = None  # paper_a / paper_b's validation S_r (Table I's, where reachable)
+    # a plant's own proof of unsaveable states, tighter than intervals (dotted path: f(plant, states [B, n]) -> [B])
+    unsaveable: Optional[str] = None
 
 
 @dataclass
@@ -221,6 +219,8 @@ class ClosedLoopConfig:
     lipschitz_weight: float = 1.0
     grad_clip: float = 1.0
     truncate: Optional[int] = None  # backpropagate through at most this many steps (None: all; docs/results.md)
+    saveable_only: bool = False  # train on a pool of X0's states less those proved unsaveable (docs/results.md)
+    saveable_pool: int = 20000  # its size, drawn once; the proofs cost most where the starting controller fails
     eval_every: int = 25  # iterations between validations (the starting controller is candidate 0)
     seed: int = II("seed")  # the run's seed, so that seeds 0-2 show the training's own spread
 

@@ -116,7 +116,8 @@ def validate_distill(d, n: int) -> None:
 
 
 def validate_closed_loop(c, key: str) -> None:
-    for name in ("iterations", "batch_size", "eval_every", "lr", "sharpness", "grad_clip", "stability_frac"):
+    for name in ("iterations", "batch_size", "eval_every", "lr", "sharpness", "grad_clip", "stability_frac",
+                 "saveable_pool"):
         require(c[name] > 0, f"{key}.{name}", "must be > 0")
     for name in ("energy_weight", "teacher_weight", "lipschitz_weight", "attack_frac", "settle_weight",
                  "stability_weight"):

@@ -295,3 +295,48 @@ def test_among_equally_safe_and_as_cheap_candidates_the_most_stable_relus_win():
     assert choose({"a": a, "b": b}) == "b"
     assert choose({"a": {**a, "relu_instability": 0.0}, "b": b}) == "a"
     assert choose({"a": a, "b": {**b, "energy": 20.0}}) == "a"  # not as cheap: energy still comes first
+
+
+def test_saveable_states_drop_only_proved_states_and_ask_the_plants_proof_only_where_the_controller_fails(monkeypatch):
+    """threed has its own LP proof (system.unsaveable): saveable_states keeps every state the controller saves, drops
+    every state intervals prove, asks the LP only of the others, and the LP drops more than intervals do."""
+    import cocktail.systems.threed as threed
+    from cocktail.closed_loop import saveable_states
+    from cocktail.config import ZOO
+    from cocktail.systems import sample_box
+    from cocktail.verify.reach import unsaveable
+
+    plant = make_plant(make_cfg("system=threed").system)
+    expert = MLPController.load(ZOO / "threed" / "ddpg_a.pt").eval()
+    states = sample_box(plant.init_low, plant.init_high, 300, torch.Generator().manual_seed(0))
+    asked = []
+    lp = threed.unsaveable
+    monkeypatch.setattr(threed, "unsaveable", lambda p, s: asked.append(len(s)) or lp(p, s))
+    kept = saveable_states(plant, expert, states)
+    with torch.no_grad():
+        s, saved = states, torch.ones(len(states), dtype=torch.bool)
+        for _ in range(plant.horizon):
+            s = plant.next_state(s, plant.clip_control(expert(s)))
+            saved &= plant.in_safe_set(s)[..., 0]
+    intervals = unsaveable(plant, states)
+    as_rows = lambda t: {tuple(r) for r in t.tolist()}  # noqa: E731
+    assert as_rows(states[saved]) <= as_rows(kept)  # a saved state is never dropped
+    assert not as_rows(states[intervals]) & as_rows(kept)
+    assert asked == [int((~intervals & ~saved).sum())]  # the LP saw only what neither settled
+    assert len(kept) < int((~intervals).sum())  # and it proved more than intervals
+
+
+def test_saveable_only_trains_on_the_pool(monkeypatch):
+    """With saveable_only, every training batch is drawn from saveable_states' pool, not from X0."""
+    import cocktail.closed_loop as closed_loop
+
+    cfg, plant, select, start = setup("direct.iterations=3", "direct.saveable_only=true", "direct.saveable_pool=64")
+    the_state = torch.tensor([[0.1, -0.2]])
+    monkeypatch.setattr(closed_loop, "saveable_states", lambda p, c, s: the_state)
+    seen = []
+    rollout = closed_loop.ClosedLoop.rollout
+    monkeypatch.setattr(closed_loop.ClosedLoop, "rollout",
+                        lambda self, c, s0, *a, **k: seen.append(s0.clone()) or rollout(self, c, s0, *a, **k))
+    train_closed_loop(start, plant, cfg.direct, select, "direct", progress=False)
+    training = [s for s in seen if len(s) == cfg.direct.batch_size]
+    assert len(training) == 3 and all((s == the_state).all() for s in training)

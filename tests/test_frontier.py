@@ -18,7 +18,7 @@ HORIZON = 30  # short, so that each LP takes milliseconds
 
 def test_the_chain_reproduces_the_plant_without_its_square():
     """x_k, y_k, z_k of the affine maps plus x's z^2 terms are the plant's own states."""
-    chain = frontier.Chain(HORIZON)
+    chain = frontier.Frontier(HORIZON)
     g = torch.Generator().manual_seed(0)
     s0 = frontier.initial_states(4, 1).double()
     u = 20 * torch.rand((4, HORIZON), generator=g, dtype=torch.float64) - 10
@@ -35,7 +35,7 @@ def test_the_chain_reproduces_the_plant_without_its_square():
 def test_a_proof_of_unsaveability_never_meets_a_safe_sequence_and_the_inner_lp_finds_safe_ones():
     s0 = frontier.initial_states(150, 3).double()
     u, ok = frontier.shoot(s0, torch.zeros(len(s0), HORIZON, dtype=s0.dtype), iterations=300)
-    chain = frontier.Chain(HORIZON)
+    chain = frontier.Frontier(HORIZON)
     proved = np.array([chain.unsaveable(s.numpy()) for s in s0])
     assert proved.any() and ok.any()  # neither check is empty
     assert not (proved & ok.numpy()).any()  # a proof never contradicts a witness
@@ -53,4 +53,4 @@ def test_a_proof_of_unsaveability_never_meets_a_safe_sequence_and_the_inner_lp_f
                                                ((0.45, 0.5, 0.3), True), ((-0.5, -0.5, -0.5), True)])
 def test_known_states(state, unsaveable):
     """The origin rests under zero control; from x = 0.5 moving outwards, x leaves X at the first step whatever u."""
-    assert frontier.Chain(HORIZON).unsaveable(np.array(state)) is unsaveable
+    assert frontier.Frontier(HORIZON).unsaveable(np.array(state)) is unsaveable

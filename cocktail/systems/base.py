@@ -111,6 +111,19 @@ def _observation_map(system) -> Callable[[torch.Tensor], torch.Tensor] | None:
         raise ConfigError(f"system.observation: cannot import {path!r}: {type(cause).__name__}: {cause}") from e
 
 
+def import_function(path: str, key: str):
+    """The function at the dotted ``path`` of config key ``key``, or a ConfigError naming both and why."""
+    hydra_log = logging.getLogger("hydra.utils")  # it would log the failure again, over several lines
+    hydra_log.disabled, was = True, hydra_log.disabled
+    try:
+        return get_method(path)
+    except Exception as e:  # Hydra wraps every import failure (a missing module, a misspelt name) in its own error
+        cause = e.__cause__ or e
+        raise ConfigError(f"{key}: cannot import {path!r}: {type(cause).__name__}: {str(cause).splitlines()[0]}") from e
+    finally:
+        hydra_log.disabled = was
+
+
 def check_plant_function(system) -> None:
     """The plant's function imports, takes the documented arguments and returns a batch of states: a user plant's
     mistake is named in one line (the key, the function, what it did) before any stage runs (:func:`validate`)."""
@@ -120,15 +133,9 @@ def check_plant_function(system) -> None:
         return
     key = "system.dynamics" if getattr(system, "dynamics", None) is not None else "system.ode"
     path = getattr(system, key.removeprefix("system."))
-    hydra_log = logging.getLogger("hydra.utils")  # it would log the failure again, over several lines
-    hydra_log.disabled, was = True, hydra_log.disabled
-    try:
-        fn = get_method(path)
-    except Exception as e:  # Hydra wraps every import failure (a missing module, a misspelt name) in its own error
-        cause = e.__cause__ or e
-        raise ConfigError(f"{key}: cannot import {path!r}: {type(cause).__name__}: {str(cause).splitlines()[0]}") from e
-    finally:
-        hydra_log.disabled = was
+    fn = import_function(path, key)
+    if getattr(system, "unsaveable", None):
+        import_function(system.unsaveable, "system.unsaveable")
     s, u = torch.zeros(2, n), torch.zeros(2, m)
     params = dict(system.params or {})
     call = f"{path}(state [2, {n}], u [2, {m}]{', tau' if key == 'system.dynamics' else ''}, **system.params)"

@@ -4,6 +4,7 @@ defaults:
 
 name: threed
 dynamics: cocktail.systems.threed.dynamics
+unsaveable: cocktail.systems.threed.unsaveable   # an LP per state: tighter than intervals (docs/results.md)
 state_names: [x, y, z]
 tau: 0.05
 horizon: 100
