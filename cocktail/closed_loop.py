@@ -150,11 +150,12 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
         log.warning("%s: stability_weight has no effect: the controller is not a network with ReLU layers", tag)
     radius = train.stability_frac * plant.attack_scale
     probe = getattr(select, "states", None)  # the validation states, whose trajectories the selection measures
-    pool = None  # saveable_only: the training states come from X0 less its proved-unsaveable states
+    pool, pool_s = None, time.perf_counter()  # saveable_only: training states from X0 less its proved-unsaveable ones
     if train.saveable_only:
         drawn = sample_box(plant.init_low, plant.init_high, train.saveable_pool, g)
         with torch.no_grad():
             pool = saveable_states(plant, controller.eval(), drawn)
+        pool_s = time.perf_counter() - pool_s
         log.info("%s: training on %d of %d states of X0, the rest proved unsaveable", tag, len(pool), len(drawn))
 
     def score(controller: nn.Module) -> dict:
@@ -246,7 +247,8 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     selected, best, best_state = selection.chosen
     controller.load_state_dict(best_state)
     card = {"selected": selected, "best": best, "history": history, "skipped_steps": skipped,
-            "wall_time_s": time.perf_counter() - start, "iterations": int(train.iterations)}
+            "wall_time_s": time.perf_counter() - start, "iterations": int(train.iterations),
+            **({"saveable_pool": len(pool), "saveable_pool_s": pool_s} if pool is not None else {})}
     return controller.eval(), card
 
 

@@ -220,7 +220,7 @@ class ClosedLoopConfig:
     grad_clip: float = 1.0
     truncate: Optional[int] = None  # backpropagate through at most this many steps (None: all; docs/results.md)
     saveable_only: bool = False  # train on a pool of X0's states less those proved unsaveable (docs/results.md)
-    saveable_pool: int = 20000  # its size, drawn once; the proofs cost most where the starting controller fails
+    saveable_pool: int = 8192  # its size, drawn once (threed: as good as 20,000); proofs cost most where start fails
     eval_every: int = 25  # iterations between validations (the starting controller is candidate 0)
     seed: int = II("seed")  # the run's seed, so that seeds 0-2 show the training's own spread
 

@@ -46,6 +46,7 @@ refine:
   iterations: 10
   batch_size: 128
   eval_every: 5
+  saveable_pool: 256   # threed's refinement proves its pool's states (an LP each where kappa_D fails)
   linear:
     iterations: 10
 direct:
