@@ -156,6 +156,9 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
         with torch.no_grad():
             pool = saveable_states(plant, controller.eval(), drawn)
         pool_s = time.perf_counter() - pool_s
+        if not len(pool):
+            raise ValueError(f"{tag}: all {len(drawn)} states of the saveable_only pool are proved unsaveable: no "
+                             "controller can keep any of them in X, so there is nothing to train on")
         log.info("%s: training on %d of %d states of X0, the rest proved unsaveable", tag, len(pool), len(drawn))
 
     def score(controller: nn.Module) -> dict:

@@ -340,3 +340,12 @@ def test_saveable_only_trains_on_the_pool(monkeypatch):
     train_closed_loop(start, plant, cfg.direct, select, "direct", progress=False)
     training = [s for s in seen if len(s) == cfg.direct.batch_size]
     assert len(training) == 3 and all((s == the_state).all() for s in training)
+
+
+def test_a_pool_with_no_saveable_state_is_refused(monkeypatch):
+    import cocktail.closed_loop as closed_loop
+
+    cfg, plant, select, start = setup("direct.iterations=2", "direct.saveable_only=true", "direct.saveable_pool=16")
+    monkeypatch.setattr(closed_loop, "saveable_states", lambda p, c, s: s[:0])
+    with pytest.raises(ValueError, match="all 16 states of the saveable_only pool are proved unsaveable"):
+        train_closed_loop(start, plant, cfg.direct, select, "direct", progress=False)
