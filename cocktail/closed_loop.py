@@ -104,6 +104,7 @@ class ClosedLoop:
         # less time per iteration, docs/verification.md)
         nxt, u, live = (torch.stack(x) for x in zip(*steps))
         self.visited = nxt.detach()[live]  # the states the trajectories reached inside X, for relu_instability
+        self.safe = alive  # which trajectories stayed in X for the whole horizon
         live = live.float()
         penalty = (live * torch.nan_to_num(self.penalty(nxt), nan=0.0, posinf=0.0)).sum(0)
         energy = (live * u.abs().sum(-1)).sum(0) / plant.u_scale
@@ -150,12 +151,12 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
         log.warning("%s: stability_weight has no effect: the controller is not a network with ReLU layers", tag)
     radius = train.stability_frac * plant.attack_scale
     probe = getattr(select, "states", None)  # the validation states, whose trajectories the selection measures
-    pool, pool_s = None, time.perf_counter()  # saveable_only: training states from X0 less its proved-unsaveable ones
+    pool = None  # saveable_only: the training states come from X0 less its proved-unsaveable states
     if train.saveable_only:
+        pool_start = time.perf_counter()
         drawn = sample_box(plant.init_low, plant.init_high, train.saveable_pool, g)
-        with torch.no_grad():
-            pool = saveable_states(plant, controller.eval(), drawn)
-        pool_s = time.perf_counter() - pool_s
+        pool = saveable_states(plant, controller.eval(), drawn)
+        pool_s = time.perf_counter() - pool_start
         if not len(pool):
             raise ValueError(f"{tag}: all {len(drawn)} states of the saveable_only pool are proved unsaveable: no "
                              "controller can keep any of them in X, so there is nothing to train on")
@@ -261,12 +262,10 @@ def saveable_states(plant: ControlSystem, controller: nn.Module, states: torch.T
     does not save either (a state it keeps in X is saveable: no proof needed, and each proof is an LP)."""
     dead = unsaveable(plant, states)
     if plant.cfg.get("unsaveable"):
+        loop = ClosedLoop(plant, margin=0.0, sharpness=1.0)  # only its safe flags are read
         with torch.no_grad():
-            s, saved = states, torch.ones(len(states), dtype=torch.bool)
-            for _ in range(plant.horizon):
-                s = plant.next_state(s, plant.clip_control(controller(s)))
-                saved &= plant.in_safe_set(s)[..., 0] & torch.isfinite(s).all(-1)
-        ask = ~dead & ~saved
+            loop.rollout(controller, states, torch.zeros(plant.horizon, *states.shape))
+        ask = ~dead & ~loop.safe
         dead[ask] = get_method(plant.cfg.unsaveable)(plant, states[ask])
     return states[~dead]
 

@@ -102,13 +102,7 @@ def validate_system(system: SystemConfig | DictConfig) -> None:
 
 def _observation_map(system) -> Callable[[torch.Tensor], torch.Tensor] | None:
     path = getattr(system, "observation", None)
-    if path is None:
-        return None
-    try:
-        return get_method(path)
-    except Exception as e:  # Hydra wraps every import failure in its own error
-        cause = e.__cause__ or e
-        raise ConfigError(f"system.observation: cannot import {path!r}: {type(cause).__name__}: {cause}") from e
+    return None if path is None else import_function(path, "system.observation")
 
 
 def import_function(path: str, key: str):
