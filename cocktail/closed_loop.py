@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Callable
 
 import torch
-from hydra.utils import get_method
 from torch import nn
 from torchrl.record.loggers import Logger
 
@@ -37,7 +36,7 @@ from cocktail.progress import progress_bar
 from cocktail.systems import ControlSystem, sample_box
 from cocktail.verify.bounds import ibp
 from cocktail.verify.lipschitz import differentiable_spectral_product
-from cocktail.verify.reach import unsaveable
+from cocktail.verify.reach import proved_unsaveable
 
 log = logging.getLogger(__name__)
 CHECKPOINT_KIND = "cocktail.closed_loop_checkpoint"
@@ -119,13 +118,15 @@ def train_closed_loop(
     teacher: nn.Module | None = None, teacher_states: torch.Tensor | None = None,
     attack_box: torch.Tensor | None = None, lipschitz_budget: float | None = None,
     logger: Logger | None = None, checkpoint: Path | None = None, resume: bool = False, progress: bool = True,
+    witnesses: tuple[nn.Module, ...] = (),
 ) -> tuple[nn.Module, dict]:
     """Fine-tune (or train from scratch) ``controller`` through the closed loop of ``plant``; see the module doc.
 
     ``train`` is a :class:`~cocktail.config.ClosedLoopConfig`. ``teacher`` / ``teacher_states``: keep the controller's
     output near the teacher's on those states (weight ``train.teacher_weight``). ``attack_box``: the per-dimension
     bound of the closed-loop FGSM observation perturbation. ``lipschitz_budget``: a soft cap on the spectral
-    product. ``select``: metrics on the validation states; the starting controller is candidate 0.
+    product. ``select``: metrics on the validation states; the starting controller is candidate 0. ``witnesses``:
+    controllers whose safe trajectories spare ``saveable_only``'s proofs (time only: :func:`saveable_states`).
     Returns the selected controller and a card (``selected`` is ``"start"`` or ``"iteration N"``). The training
     state is saved to ``checkpoint`` at every validation; with ``resume`` an interrupted run continues from it.
     """
@@ -133,11 +134,11 @@ def train_closed_loop(
         Checkpoint(checkpoint, CHECKPOINT_KIND).clear()
     with seeded(train.seed):
         return _train(controller, plant, train, select, tag, teacher, teacher_states, attack_box, lipschitz_budget,
-                      logger, checkpoint, progress)
+                      logger, checkpoint, progress, witnesses)
 
 
 def _train(controller, plant, train, select, tag, teacher, teacher_states, attack_box, lipschitz_budget, logger,
-           checkpoint, progress):
+           checkpoint, progress, witnesses):
     held = HeldLog(logger)  # logged once the checkpoint covers it
     loop = ClosedLoop(plant, train.margin, train.sharpness, truncate=train.truncate)
     controller = copy.deepcopy(controller).train()
@@ -155,7 +156,7 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     if train.saveable_only:
         pool_start = time.perf_counter()
         drawn = sample_box(plant.init_low, plant.init_high, train.saveable_pool, g)
-        pool = saveable_states(plant, controller.eval(), drawn)
+        pool = saveable_states(plant, drawn, controller.eval(), *witnesses)
         pool_s = time.perf_counter() - pool_start
         if not len(pool):
             raise ValueError(f"{tag}: all {len(drawn)} states of the saveable_only pool are proved unsaveable: no "
@@ -256,18 +257,23 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     return controller.eval(), card
 
 
-def saveable_states(plant: ControlSystem, controller: nn.Module, states: torch.Tensor) -> torch.Tensor:
-    """``states`` less those proved unsaveable: first by intervals (:func:`cocktail.verify.reach.unsaveable`), then,
-    where the plant has one (``system.unsaveable``), by its own tighter proof, asked only of the states ``controller``
-    does not save either (a state it keeps in X is saveable: no proof needed, and each proof is an LP)."""
-    dead = unsaveable(plant, states)
-    if plant.cfg.get("unsaveable"):
-        loop = ClosedLoop(plant, margin=0.0, sharpness=1.0)  # only its safe flags are read
-        with torch.no_grad():
-            loop.rollout(controller, states, torch.zeros(plant.horizon, *states.shape))
-        ask = ~dead & ~loop.safe
-        dead[ask] = get_method(plant.cfg.unsaveable)(plant, states[ask])
-    return states[~dead]
+def saved_by(plant: ControlSystem, *controllers: nn.Module) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``states -> [B]``: which of them one of ``controllers`` keeps in X without disturbance (a witness that they
+    can be saved, for :func:`cocktail.verify.reach.proved_unsaveable`)."""
+    def saved(states: torch.Tensor) -> torch.Tensor:
+        loop, flags = ClosedLoop(plant, margin=0.0, sharpness=1.0), torch.zeros(len(states), dtype=torch.bool)
+        for controller in controllers:
+            with torch.no_grad():
+                loop.rollout(controller, states, torch.zeros(plant.horizon, *states.shape))
+            flags |= loop.safe
+        return flags
+    return saved
+
+
+def saveable_states(plant: ControlSystem, states: torch.Tensor, *witnesses: nn.Module) -> torch.Tensor:
+    """``states`` less those proved unsaveable (:func:`cocktail.verify.reach.proved_unsaveable`), the plant's own
+    proof asked only of the states none of the ``witnesses`` (controllers) saves."""
+    return states[~proved_unsaveable(plant, states, saved_by(plant, *witnesses))]
 
 
 def relu_instability(net: nn.Sequential, states: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:

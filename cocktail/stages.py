@@ -20,7 +20,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
 from cocktail.checkpoint import seeded
-from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
+from cocktail.closed_loop import NotDifferentiable, check_differentiable, saved_by, train_closed_loop
 from cocktail.config import ZOO, Stage, register
 from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context
 from cocktail.distill import collect_teacher_data, dagger, load_buffer, save_buffer, train_student
@@ -293,7 +293,7 @@ def stage_refine(ctx: Context) -> dict:
         refined[name], card = train_closed_loop(
             start, plant, train, ctx.validation, tag, teacher=teacher, teacher_states=states,
             attack_box=train.attack_frac * plant.attack_scale, lipschitz_budget=budget, logger=ctx.logger,
-            checkpoint=out / checkpoint, resume=ctx.resume)
+            checkpoint=out / checkpoint, resume=ctx.resume, witnesses=(teacher, *ctx.experts.values()))
         card["lipschitz"] = {"kappa_D": controller_spectral_product(plain), "start": controller_spectral_product(start),
                              "budget": budget, "end": controller_spectral_product(refined[name])}
         cards[name] = card
@@ -335,9 +335,9 @@ def stage_direct(ctx: Context) -> dict:
         u_max = torch.maximum(plant.u_low.abs(), plant.u_high.abs()).tolist()
         student = MLPController(MLPSpec(plant.obs_dim, plant.control_dim, list(d.hidden), d.activation, d.output,
                                         u_max if d.output == "tanh" else None))
-    trained, card = train_closed_loop(student, plant, d, ctx.validation, "direct",
-                                      attack_box=d.attack_frac * plant.attack_scale, logger=ctx.logger,
-                                      checkpoint=out / "checkpoint.pt", resume=ctx.resume)
+    trained, card = train_closed_loop(  # the experts spare saveable_only's LPs; direct's training never sees them
+        student, plant, d, ctx.validation, "direct", attack_box=d.attack_frac * plant.attack_scale, logger=ctx.logger,
+        checkpoint=out / "checkpoint.pt", resume=ctx.resume, witnesses=tuple(ctx.experts.values()))
     trained.save(artefact(ctx.run_dir, "direct"), card={"method": "direct", **card})
     save_json({**card, "direct": OmegaConf.to_container(d, resolve=True), "machine": machine()}, out / "card.json")
     log.info("direct: %s (%.0f s)", _fmt(card["best"]), card["wall_time_s"])
@@ -376,13 +376,18 @@ def stage_evaluate(ctx: Context) -> dict:
     out["wall_time_s"] = time.perf_counter() - start
     results = {"system": cfg.system.name, "seed": int(cfg.seed),
                "eval": {"num_initial_states": int(cfg.eval.num_initial_states), "seed": int(cfg.eval.seed)},
-               "energy_unit": cfg.system.energy_unit,
-               "selected": selections(ctx.run_dir), **out,
-               "saveable": saveable_bound(ctx.plant(), ctx.evaluation.states)}  # the S_r no controller can beat
+               "energy_unit": cfg.system.energy_unit, "selected": selections(ctx.run_dir), **out,
+               "saveable": _saveable(ctx, methods)}
     save_json(results, ctx.run_dir / "results.json")
     log.info("evaluate: %d methods x %d settings in %.0f s (%d of them in the side lane)", len(out["methods"]),
              1 + len(out["attacks"]), out["wall_time_s"], sum(share.by(n) == SIDE for n in methods))
     return {"wall_time_s": out["wall_time_s"]}
+
+
+def _saveable(ctx: Context, methods: dict[str, nn.Module]) -> dict | None:
+    """The S_r no controller beats on the evaluation states; a state a method saves needs no LP (saveable_bound)."""
+    plant = ctx.plant()
+    return saveable_bound(plant, ctx.evaluation.states, saved_by(plant, *methods.values()))
 
 
 def evaluate_some(cfg: DictConfig, run_dir: Path, names: list[str] | None = None, ctx: Context | None = None) -> None:

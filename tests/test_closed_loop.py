@@ -312,7 +312,7 @@ def test_saveable_states_drop_only_proved_states_and_ask_the_plants_proof_only_w
     asked = []
     lp = threed.unsaveable
     monkeypatch.setattr(threed, "unsaveable", lambda p, s: asked.append(len(s)) or lp(p, s))
-    kept = saveable_states(plant, expert, states)
+    kept = saveable_states(plant, states, expert)
     with torch.no_grad():
         s, saved = states, torch.ones(len(states), dtype=torch.bool)
         for _ in range(plant.horizon):
@@ -332,7 +332,7 @@ def test_saveable_only_trains_on_the_pool(monkeypatch):
 
     cfg, plant, select, start = setup("direct.iterations=3", "direct.saveable_only=true", "direct.saveable_pool=64")
     the_state = torch.tensor([[0.1, -0.2]])
-    monkeypatch.setattr(closed_loop, "saveable_states", lambda p, c, s: the_state)
+    monkeypatch.setattr(closed_loop, "saveable_states", lambda p, s, *w: the_state)
     seen = []
     rollout = closed_loop.ClosedLoop.rollout
     monkeypatch.setattr(closed_loop.ClosedLoop, "rollout",
@@ -346,6 +346,6 @@ def test_a_pool_with_no_saveable_state_is_refused(monkeypatch):
     import cocktail.closed_loop as closed_loop
 
     cfg, plant, select, start = setup("direct.iterations=2", "direct.saveable_only=true", "direct.saveable_pool=16")
-    monkeypatch.setattr(closed_loop, "saveable_states", lambda p, c, s: s[:0])
+    monkeypatch.setattr(closed_loop, "saveable_states", lambda p, s, *w: s[:0])
     with pytest.raises(ValueError, match="all 16 states of the saveable_only pool are proved unsaveable"):
         train_closed_loop(start, plant, cfg.direct, select, "direct", progress=False)

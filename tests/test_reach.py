@@ -233,8 +233,26 @@ def test_a_state_proved_unsaveable_is_saved_by_no_controller(system):
     assert saved.any() and not (proved & saved).any()
     if system in ("oscillator", "threed"):
         assert proved.any()
-    bound = saveable_bound(plant, s0)
-    assert bound["proved_unsaveable"] == int(proved.sum()) and bound["safe_rate"] >= saved.float().mean().item()
+    some = slice(300)  # threed's LP, asked only where no controller here saves, costs about 0.1 s a state
+    bound = saveable_bound(plant, s0[some], lambda states: saved[some])
+    assert bound["proved_unsaveable"] >= int(proved[some].sum()) and bound["safe_rate"] >= saved[some].double().mean()
+
+
+def test_the_witness_saves_time_not_the_answer():
+    """saveable_bound's witness (a controller's safe flags) only spares the plant's LP the states it saves: the bound
+    is the same without it, and on threed it is tighter than intervals alone."""
+    from cocktail.closed_loop import saved_by
+    from cocktail.config import ZOO
+    from cocktail.nets import MLPController
+    from cocktail.systems import sample_box
+    from cocktail.verify.reach import saveable_bound, unsaveable
+
+    plant = ControlSystem(make_cfg("system=threed").system, batch_size=1)
+    s0 = sample_box(plant.init_low, plant.init_high, 40, torch.Generator().manual_seed(3))
+    witness = saved_by(plant, MLPController.load(ZOO / "threed" / "ddpg_a.pt").eval())
+    with_witness, without = saveable_bound(plant, s0, witness), saveable_bound(plant, s0)
+    assert with_witness == without and without["proof"] == "intervals and cocktail.systems.threed.unsaveable"
+    assert without["proved_unsaveable"] > int(unsaveable(plant, s0).sum())
 
 
 def test_unsaveable_knows_threed_s_hopeless_corner():

@@ -11,12 +11,14 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import torch
 from torch import nn
 
 from cocktail.affine import Affine, NotEnclosable
 from cocktail.systems import ControlSystem
+from cocktail.systems.base import import_function
 from cocktail.verify.bounds import crown, forward
 
 
@@ -120,15 +122,30 @@ def unsaveable(plant: ControlSystem, states: torch.Tensor, steps: int | None = N
     return dead
 
 
-def saveable_bound(plant: ControlSystem, states: torch.Tensor) -> dict | None:
-    """The highest S_r any controller can have from ``states``: the share not proved :func:`unsaveable`. None for a
-    plant that cannot be evaluated on affine forms (a Gymnasium env)."""
+def proved_unsaveable(plant: ControlSystem, states: torch.Tensor,
+                      saved: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+    """Which ``states`` are proved unsaveable: by intervals (:func:`unsaveable`), then, where the plant has one
+    (``system.unsaveable``), by its own tighter proof of the states intervals leave. ``saved(states) -> [B]`` flags
+    states a controller keeps in X: those are saveable, so the plant's proof (an LP per state on threed) is not asked
+    of them. It changes the time only, never the answer: a sound proof never names a state some controller saves."""
+    dead = unsaveable(plant, states)
+    if plant.cfg.get("unsaveable"):
+        ask = ~dead if saved is None else ~dead & ~saved(states)
+        dead[ask] = import_function(plant.cfg.unsaveable, "system.unsaveable")(plant, states[ask])
+    return dead
+
+
+def saveable_bound(plant: ControlSystem, states: torch.Tensor,
+                   saved: Callable[[torch.Tensor], torch.Tensor] | None = None) -> dict | None:
+    """The highest S_r any controller can have from ``states``: the share not :func:`proved_unsaveable` (``saved`` as
+    there), and which proofs were used. None for a plant that cannot be evaluated on affine forms (a Gymnasium env)."""
     try:
-        dead = unsaveable(plant, states)
+        dead = proved_unsaveable(plant, states, saved)
     except NotEnclosable:
         return None
     proved = int(dead.sum())
-    return {"safe_rate": (len(dead) - proved) / len(dead), "proved_unsaveable": proved, "states": len(dead)}
+    return {"safe_rate": (len(dead) - proved) / len(dead), "proved_unsaveable": proved, "states": len(dead),
+            "proof": "intervals" + (f" and {plant.cfg.unsaveable}" if plant.cfg.get("unsaveable") else "")}
 
 
 def inside_X(plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
