@@ -46,7 +46,7 @@ refine:
   iterations: 10
   batch_size: 128
   eval_every: 5
-  saveable_pool: 256   # threed's refinement proves its pool's states (an LP each where kappa_D fails)
+  saveable_pool: 256   # threed's refinement proves its pool's states (an LP each where no witness saves one)
   linear:
     iterations: 10
 direct:
@@ -54,3 +54,4 @@ direct:
   batch_size: 128
   eval_every: 5
   hidden: [16]   # the smoke run checks that the stage runs, not the baseline's strength
+  saveable_pool: 256

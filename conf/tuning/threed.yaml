@@ -11,8 +11,10 @@ verifier:
     steps: 15
   invariant:
     cells: 24   # a 3-D grid: 24^3 cells
-# kappa*'s refinement trains on X0 less its proved-unsaveable states (12 % of it, cocktail/systems/threed.py's LP):
-# seeds 0-2, validation 88.15-88.30 -> 88.50-88.60 %, fresh 85.69 -> 86.0 % (docs/results.md, "The most any
-# controller can reach on threed")
+# kappa*'s refinement and the direct baseline train on X0 less its proved-unsaveable states (12 % of it,
+# cocktail/systems/threed.py's LP), seeds 0-2 on fresh states: kappa* 85.69 -> 86.0 %, direct 85.7 -> 86.5 %
+# (docs/results.md, "The most any controller can reach on threed", "direct on the saveable states")
 refine:
+  saveable_only: true
+direct:
   saveable_only: true
