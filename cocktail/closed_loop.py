@@ -19,7 +19,9 @@ validation states, and the starting controller is a candidate too, so refinement
 
 from __future__ import annotations
 
+import contextlib
 import copy
+import hashlib
 import logging
 import math
 import time
@@ -27,10 +29,12 @@ from pathlib import Path
 from typing import Callable
 
 import torch
+from omegaconf import OmegaConf
 from torch import nn
 from torchrl.record.loggers import Logger
 
 from cocktail.checkpoint import Checkpoint, HeldLog, seeded
+from cocktail.io import ArtefactError, load_torch, save_torch
 from cocktail.metrics import Selection
 from cocktail.progress import progress_bar
 from cocktail.systems import ControlSystem, sample_box
@@ -118,7 +122,7 @@ def train_closed_loop(
     teacher: nn.Module | None = None, teacher_states: torch.Tensor | None = None,
     attack_box: torch.Tensor | None = None, lipschitz_budget: float | None = None,
     logger: Logger | None = None, checkpoint: Path | None = None, resume: bool = False, progress: bool = True,
-    witnesses: tuple[nn.Module, ...] = (),
+    witnesses: tuple[nn.Module, ...] = (), proof_cache: Path | None = None,
 ) -> tuple[nn.Module, dict]:
     """Fine-tune (or train from scratch) ``controller`` through the closed loop of ``plant``; see the module doc.
 
@@ -126,7 +130,8 @@ def train_closed_loop(
     output near the teacher's on those states (weight ``train.teacher_weight``). ``attack_box``: the per-dimension
     bound of the closed-loop FGSM observation perturbation. ``lipschitz_budget``: a soft cap on the spectral
     product. ``select``: metrics on the validation states; the starting controller is candidate 0. ``witnesses``:
-    controllers whose safe trajectories spare ``saveable_only``'s proofs (time only: :func:`saveable_states`).
+    controllers whose safe trajectories spare ``saveable_only``'s proofs (time only: :func:`saveable_states`), and
+    ``proof_cache`` a directory where those proofs are kept for the next trainer that draws the same pool.
     Returns the selected controller and a card (``selected`` is ``"start"`` or ``"iteration N"``). The training
     state is saved to ``checkpoint`` at every validation; with ``resume`` an interrupted run continues from it.
     """
@@ -134,11 +139,11 @@ def train_closed_loop(
         Checkpoint(checkpoint, CHECKPOINT_KIND).clear()
     with seeded(train.seed):
         return _train(controller, plant, train, select, tag, teacher, teacher_states, attack_box, lipschitz_budget,
-                      logger, checkpoint, progress, witnesses)
+                      logger, checkpoint, progress, witnesses, proof_cache)
 
 
 def _train(controller, plant, train, select, tag, teacher, teacher_states, attack_box, lipschitz_budget, logger,
-           checkpoint, progress, witnesses):
+           checkpoint, progress, witnesses, proof_cache):
     held = HeldLog(logger)  # logged once the checkpoint covers it
     loop = ClosedLoop(plant, train.margin, train.sharpness, truncate=train.truncate)
     controller = copy.deepcopy(controller).train()
@@ -156,7 +161,7 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     if train.saveable_only:
         pool_start = time.perf_counter()
         drawn = sample_box(plant.init_low, plant.init_high, train.saveable_pool, g)
-        pool = saveable_states(plant, drawn, controller.eval(), *witnesses)
+        pool = saveable_states(plant, drawn, controller.eval(), *witnesses, cache=proof_cache)
         pool_s = time.perf_counter() - pool_start
         if not len(pool):
             raise ValueError(f"{tag}: all {len(drawn)} states of the saveable_only pool are proved unsaveable: no "
@@ -270,10 +275,28 @@ def saved_by(plant: ControlSystem, *controllers: nn.Module) -> Callable[[torch.T
     return saved
 
 
-def saveable_states(plant: ControlSystem, states: torch.Tensor, *witnesses: nn.Module) -> torch.Tensor:
+PROOF_KIND = "cocktail.unsaveable_proof"
+
+
+def saveable_states(plant: ControlSystem, states: torch.Tensor, *witnesses: nn.Module,
+                    cache: Path | None = None) -> torch.Tensor:
     """``states`` less those proved unsaveable (:func:`cocktail.verify.reach.proved_unsaveable`), the plant's own
-    proof asked only of the states none of the ``witnesses`` (controllers) saves."""
-    return states[~proved_unsaveable(plant, states, saved_by(plant, *witnesses))]
+    proof asked only of the states none of the ``witnesses`` (controllers) saves. With ``cache`` (a directory) the
+    proof of the same states on the same plant is read back, not made again: ``direct`` and kappa*'s refinement draw
+    the same pool (the same seed and size), and on threed its LPs take 30-50 s."""
+    path = None
+    if cache is not None:
+        key = hashlib.sha256(states.numpy().tobytes() + OmegaConf.to_yaml(plant.cfg).encode()).hexdigest()[:16]
+        path = Path(cache) / f"{key}.pt"
+        with contextlib.suppress(ArtefactError, KeyError):  # none yet, or a broken one: proved again, overwritten
+            kept = load_torch(path, kind=PROOF_KIND)
+            if torch.equal(kept["states"], states):
+                log.info("saveable states: the proof of these %d states read from %s", len(states), path)
+                return states[~kept["unsaveable"]]
+    dead = proved_unsaveable(plant, states, saved_by(plant, *witnesses))
+    if path is not None:
+        save_torch({"kind": PROOF_KIND, "states": states, "unsaveable": dead}, path)
+    return states[~dead]
 
 
 def relu_instability(net: nn.Sequential, states: torch.Tensor, radius: torch.Tensor) -> torch.Tensor:

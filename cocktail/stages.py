@@ -293,7 +293,8 @@ def stage_refine(ctx: Context) -> dict:
         refined[name], card = train_closed_loop(
             start, plant, train, ctx.validation, tag, teacher=teacher, teacher_states=states,
             attack_box=train.attack_frac * plant.attack_scale, lipschitz_budget=budget, logger=ctx.logger,
-            checkpoint=out / checkpoint, resume=ctx.resume, witnesses=(teacher, *ctx.experts.values()))
+            checkpoint=out / checkpoint, resume=ctx.resume, witnesses=(teacher, *ctx.experts.values()),
+            proof_cache=ctx.run_dir / "saveable")
         card["lipschitz"] = {"kappa_D": controller_spectral_product(plain), "start": controller_spectral_product(start),
                              "budget": budget, "end": controller_spectral_product(refined[name])}
         cards[name] = card
@@ -337,7 +338,8 @@ def stage_direct(ctx: Context) -> dict:
                                         u_max if d.output == "tanh" else None))
     trained, card = train_closed_loop(  # the experts spare saveable_only's LPs; direct's training never sees them
         student, plant, d, ctx.validation, "direct", attack_box=d.attack_frac * plant.attack_scale, logger=ctx.logger,
-        checkpoint=out / "checkpoint.pt", resume=ctx.resume, witnesses=tuple(ctx.experts.values()))
+        checkpoint=out / "checkpoint.pt", resume=ctx.resume, witnesses=tuple(ctx.experts.values()),
+        proof_cache=ctx.run_dir / "saveable")  # refine draws the same pool: its proofs are read, not made again
     trained.save(artefact(ctx.run_dir, "direct"), card={"method": "direct", **card})
     save_json({**card, "direct": OmegaConf.to_container(d, resolve=True), "machine": machine()}, out / "card.json")
     log.info("direct: %s (%.0f s)", _fmt(card["best"]), card["wall_time_s"])
@@ -377,17 +379,12 @@ def stage_evaluate(ctx: Context) -> dict:
     results = {"system": cfg.system.name, "seed": int(cfg.seed),
                "eval": {"num_initial_states": int(cfg.eval.num_initial_states), "seed": int(cfg.eval.seed)},
                "energy_unit": cfg.system.energy_unit, "selected": selections(ctx.run_dir), **out,
-               "saveable": _saveable(ctx, methods)}
+               # the S_r no controller beats on these states; a state some method saves needs no LP
+               "saveable": saveable_bound(ctx.plant(), ctx.evaluation.states, saved_by(ctx.plant(), *methods.values()))}
     save_json(results, ctx.run_dir / "results.json")
     log.info("evaluate: %d methods x %d settings in %.0f s (%d of them in the side lane)", len(out["methods"]),
              1 + len(out["attacks"]), out["wall_time_s"], sum(share.by(n) == SIDE for n in methods))
     return {"wall_time_s": out["wall_time_s"]}
-
-
-def _saveable(ctx: Context, methods: dict[str, nn.Module]) -> dict | None:
-    """The S_r no controller beats on the evaluation states; a state a method saves needs no LP (saveable_bound)."""
-    plant = ctx.plant()
-    return saveable_bound(plant, ctx.evaluation.states, saved_by(plant, *methods.values()))
 
 
 def evaluate_some(cfg: DictConfig, run_dir: Path, names: list[str] | None = None, ctx: Context | None = None) -> None:

@@ -326,13 +326,33 @@ def test_saveable_states_drop_only_proved_states_and_ask_the_plants_proof_only_w
     assert len(kept) < int((~intervals).sum())  # and it proved more than intervals
 
 
+def test_the_pool_s_proof_is_read_back_for_the_same_states_and_a_broken_one_is_made_again(monkeypatch, tmp_path):
+    """saveable_states with a cache: the second trainer to draw the same pool asks no LP; other states, or a corrupt
+    file, are proved again."""
+    import cocktail.systems.threed as threed
+    from cocktail.closed_loop import saveable_states
+    from cocktail.systems import sample_box
+
+    plant = make_plant(make_cfg("system=threed").system)
+    states = sample_box(plant.init_low, plant.init_high, 24, torch.Generator().manual_seed(1))
+    asked, lp = [], threed.unsaveable
+    monkeypatch.setattr(threed, "unsaveable", lambda p, s: asked.append(len(s)) or lp(p, s))
+    first = saveable_states(plant, states, cache=tmp_path)
+    assert asked and torch.equal(saveable_states(plant, states, cache=tmp_path), first) and len(asked) == 1
+    saveable_states(plant, states[:12], cache=tmp_path)
+    assert len(asked) == 2  # other states: another proof, another file
+    for path in tmp_path.iterdir():
+        path.write_bytes(b"not a checkpoint")
+    assert torch.equal(saveable_states(plant, states, cache=tmp_path), first) and len(asked) == 3
+
+
 def test_saveable_only_trains_on_the_pool(monkeypatch):
     """With saveable_only, every training batch is drawn from saveable_states' pool, not from X0."""
     import cocktail.closed_loop as closed_loop
 
     cfg, plant, select, start = setup("direct.iterations=3", "direct.saveable_only=true", "direct.saveable_pool=64")
     the_state = torch.tensor([[0.1, -0.2]])
-    monkeypatch.setattr(closed_loop, "saveable_states", lambda p, s, *w: the_state)
+    monkeypatch.setattr(closed_loop, "saveable_states", lambda p, s, *w, cache=None: the_state)
     seen = []
     rollout = closed_loop.ClosedLoop.rollout
     monkeypatch.setattr(closed_loop.ClosedLoop, "rollout",
@@ -346,6 +366,6 @@ def test_a_pool_with_no_saveable_state_is_refused(monkeypatch):
     import cocktail.closed_loop as closed_loop
 
     cfg, plant, select, start = setup("direct.iterations=2", "direct.saveable_only=true", "direct.saveable_pool=16")
-    monkeypatch.setattr(closed_loop, "saveable_states", lambda p, s, *w: s[:0])
+    monkeypatch.setattr(closed_loop, "saveable_states", lambda p, s, *w, cache=None: s[:0])
     with pytest.raises(ValueError, match="all 16 states of the saveable_only pool are proved unsaveable"):
         train_closed_loop(start, plant, cfg.direct, select, "direct", progress=False)

@@ -127,7 +127,9 @@ def proved_unsaveable(plant: ControlSystem, states: torch.Tensor,
     """Which ``states`` are proved unsaveable: by intervals (:func:`unsaveable`), then, where the plant has one
     (``system.unsaveable``), by its own tighter proof of the states intervals leave. ``saved(states) -> [B]`` flags
     states a controller keeps in X: those are saveable, so the plant's proof (an LP per state on threed) is not asked
-    of them. It changes the time only, never the answer: a sound proof never names a state some controller saves."""
+    of them. It changes the time only, not the answer (a sound proof never names a state some controller saves), on
+    a plant without disturbance; ``saved`` rolls out without one, so with a disturbance the bound may be looser, and
+    stays sound."""
     dead = unsaveable(plant, states)
     if plant.cfg.get("unsaveable"):
         ask = ~dead if saved is None else ~dead & ~saved(states)
