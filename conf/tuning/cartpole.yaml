@@ -28,9 +28,10 @@ refine:
     enabled: true
 # The 2x64 tanh direct baseline, seed 0, validation: 250 iterations at lr 3e-3 100 % / 85 N-steps; 500 at lr 1e-2 with
 # energy weight 3 / 10 / 30: 100 % / 41.1 / 34.3 / 32.5; batch 256 instead of 1,024: 32.0 against 31.9 N-steps, in
-# 53-62 % of the time (docs/results.md, "An honest direct on cartpole")
+# 53-62 % of the time (docs/results.md, "An honest direct on cartpole"). Weight 50: 100 % at 2.9 % less energy on the
+# validation states of every seed 0-2; 100 is not lower on every seed, 300 loses safety ("direct's energy weight")
 direct:
   iterations: 500
   lr: 1.0e-2
-  energy_weight: 30.0
+  energy_weight: 50.0
   batch_size: 256
