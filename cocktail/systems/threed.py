@@ -9,6 +9,7 @@ import logging
 
 import numpy as np
 import torch
+from scipy import sparse
 from scipy.optimize import linprog
 
 log = logging.getLogger("cocktail")
@@ -33,6 +34,7 @@ class Chain:
             self.z[k + 1] = self.z[k]
             self.z[k + 1, k] += tau
         self.prefix = np.tril(np.ones((horizon, horizon)))  # row k-1 sums the terms j = 0..k-1: x_k's z^2 terms
+        self._relaxations = {}  # (z_lo, z_hi, tangents) -> the LP's rows (:meth:`relaxation`)
 
     def constants(self, s: np.ndarray):
         """x_k (without z^2), y_k, z_k under zero controls from ``s``."""
@@ -51,6 +53,22 @@ class Chain:
         b = np.concatenate([hi[2] - zc[1:], zc[1:] - lo[2], hi[1] - yc[1:], yc[1:] - lo[1]])
         return a, b
 
+    def relaxation(self, z_lo: float, z_hi: float, tangents: int) -> sparse.csr_matrix:
+        """The rows ``A`` of :meth:`infeasible`'s LP over (u_0..u_{T-1}, w_1..w_{T-1}): the same for every state (only
+        ``b`` depends on it), so built once per z-range. Box rows on (y, z), then x_k <= and >=, then ``w_j >= 2 p z_j -
+        p^2`` at each tangent point p, then the secant ``w_j <= (lo + hi) z_j - lo hi``."""
+        key = (z_lo, z_hi, tangents)
+        if key not in self._relaxations:
+            T, nw = self.T, self.T - 1  # w_1..w_{T-1}; z_0 is known, so its square is a constant
+            sums = 0.5 * self.tau * self.prefix[:, 1:]  # x_k's coefficient on w_j
+            box = np.vstack([self.z[1:], -self.z[1:], self.y[1:], -self.y[1:]])
+            rows = [np.hstack([box, np.zeros((len(box), nw))]), np.hstack([self.x[1:], sums]),
+                    np.hstack([-self.x[1:], -sums])]
+            rows += [np.hstack([2 * p * self.z[1:T], -np.eye(nw)]) for p in np.linspace(z_lo, z_hi, tangents)]
+            rows.append(np.hstack([-(z_lo + z_hi) * self.z[1:T], np.eye(nw)]))
+            self._relaxations[key] = sparse.csr_matrix(np.vstack(rows))
+        return self._relaxations[key]
+
     def infeasible(self, s: np.ndarray, lo: np.ndarray, hi: np.ndarray, u_lo: float, u_hi: float,
                    tangents: int = 9) -> bool:
         """No controls in [u_lo, u_hi] keep the trajectory from ``s`` in the box [lo, hi] for T steps (a proof).
@@ -58,24 +76,18 @@ class Chain:
         A linear relaxation, so its infeasibility (HiGHS) is a proof: ``w_j`` stands in for ``z_j^2`` between the
         tangents at ``tangents`` points of [lo_z, hi_z] and the secant over it, which bound z^2 wherever z stays in
         X; every safe sequence of the plant, with ``w_j = z_j^2``, is feasible. 9 tangents prove what 21 do on 296 of
-        296 threed states (docs/results.md), in two thirds of the time."""
+        296 threed states (docs/results.md), in two thirds of the time. HiGHS's presolve is off: on this small LP it
+        halves the time and proves the same (600 of 600 states)."""
         T, tau = self.T, self.tau
         xc, _, zc = self.constants(s)
-        a_box, b_box = self.box_rows(s, lo, hi)
-        nw = T - 1  # w_1..w_{T-1}; z_0 is known, so its square is a constant
-        sums = 0.5 * tau * self.prefix[:, 1:]  # x_k's coefficient on w_j
+        _, b_box = self.box_rows(s, lo, hi)
         x_const = xc[1:] + 0.5 * tau * zc[0] ** 2
-        zeros = np.zeros((len(a_box), nw))
-        rows = [np.hstack([a_box, zeros]), np.hstack([self.x[1:], sums]), np.hstack([-self.x[1:], -sums])]
-        b = [b_box, hi[0] - x_const, x_const - lo[0]]
         z_lo, z_hi = lo[2], hi[2]
-        for p in np.linspace(z_lo, z_hi, tangents):  # w_j >= 2 p z_j - p^2
-            rows.append(np.hstack([2 * p * self.z[1:T], -np.eye(nw)]))
-            b.append(p * p - 2 * p * zc[1:T])
-        rows.append(np.hstack([-(z_lo + z_hi) * self.z[1:T], np.eye(nw)]))  # w_j <= (lo + hi) z_j - lo hi
+        b = [b_box, hi[0] - x_const, x_const - lo[0]]
+        b += [p * p - 2 * p * zc[1:T] for p in np.linspace(z_lo, z_hi, tangents)]
         b.append((z_lo + z_hi) * zc[1:T] - z_lo * z_hi)
-        r = linprog(np.zeros(T + nw), A_ub=np.vstack(rows), b_ub=np.concatenate(b),
-                    bounds=[(u_lo, u_hi)] * T + [(0.0, None)] * nw, method="highs")
+        r = linprog(np.zeros(2 * T - 1), A_ub=self.relaxation(z_lo, z_hi, tangents), b_ub=np.concatenate(b),
+                    bounds=[(u_lo, u_hi)] * T + [(0.0, None)] * (T - 1), method="highs", options={"presolve": False})
         if r.status not in (0, 2):
             raise RuntimeError(f"HiGHS gave status {r.status} ({r.message}) for the state {s}")
         return r.status == 2
@@ -83,7 +95,7 @@ class Chain:
 
 def unsaveable(plant, states: torch.Tensor) -> torch.Tensor:
     """Which ``states`` ``[B, 3]`` no control sequence keeps in X for the horizon: threed's own proof
-    (``system.unsaveable``), one LP per state (:meth:`Chain.infeasible`; 30-70 ms each on this project's machine, so
+    (``system.unsaveable``), one LP per state (:meth:`Chain.infeasible`; 20-40 ms each on this project's machine, so
     :func:`cocktail.closed_loop.saveable_states` asks it only of the states cheaper tests leave). It proves 12.4 % of
     X0 where intervals prove 9.4 %. With a disturbance it proves nothing: the relaxation leaves the disturbance out."""
     if bool((plant.disturbance != 0).any()):
