@@ -34,6 +34,7 @@ class Chain:
             self.z[k + 1] = self.z[k]
             self.z[k + 1, k] += tau
         self.prefix = np.tril(np.ones((horizon, horizon)))  # row k-1 sums the terms j = 0..k-1: x_k's z^2 terms
+        self.box = np.vstack([self.z[1:], -self.z[1:], self.y[1:], -self.y[1:]])  # :meth:`box_rows`' A
         self._relaxations = {}  # (z_lo, z_hi, tangents) -> the LP's rows (:meth:`relaxation`)
 
     def constants(self, s: np.ndarray):
@@ -49,9 +50,8 @@ class Chain:
     def box_rows(self, s: np.ndarray, lo: np.ndarray, hi: np.ndarray):
         """lo <= (y_k, z_k) <= hi for k = 1..T, as ``A u <= b``."""
         _, yc, zc = self.constants(s)
-        a = np.vstack([self.z[1:], -self.z[1:], self.y[1:], -self.y[1:]])
         b = np.concatenate([hi[2] - zc[1:], zc[1:] - lo[2], hi[1] - yc[1:], yc[1:] - lo[1]])
-        return a, b
+        return self.box, b
 
     def relaxation(self, z_lo: float, z_hi: float, tangents: int) -> sparse.csr_matrix:
         """The rows ``A`` of :meth:`infeasible`'s LP over (u_0..u_{T-1}, w_1..w_{T-1}): the same for every state (only
@@ -61,8 +61,7 @@ class Chain:
         if key not in self._relaxations:
             T, nw = self.T, self.T - 1  # w_1..w_{T-1}; z_0 is known, so its square is a constant
             sums = 0.5 * self.tau * self.prefix[:, 1:]  # x_k's coefficient on w_j
-            box = np.vstack([self.z[1:], -self.z[1:], self.y[1:], -self.y[1:]])
-            rows = [np.hstack([box, np.zeros((len(box), nw))]), np.hstack([self.x[1:], sums]),
+            rows = [np.hstack([self.box, np.zeros((len(self.box), nw))]), np.hstack([self.x[1:], sums]),
                     np.hstack([-self.x[1:], -sums])]
             rows += [np.hstack([2 * p * self.z[1:T], -np.eye(nw)]) for p in np.linspace(z_lo, z_hi, tangents)]
             rows.append(np.hstack([-(z_lo + z_hi) * self.z[1:T], np.eye(nw)]))
