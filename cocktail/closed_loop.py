@@ -283,7 +283,7 @@ def saveable_states(plant: ControlSystem, states: torch.Tensor, *witnesses: nn.M
     """``states`` less those proved unsaveable (:func:`cocktail.verify.reach.proved_unsaveable`), the plant's own
     proof asked only of the states none of the ``witnesses`` (controllers) saves. With ``cache`` (a directory) the
     proof of the same states on the same plant is read back, not made again: ``direct`` and kappa*'s refinement draw
-    the same pool (the same seed and size), and on threed its LPs take 30-50 s."""
+    the same pool (the same seed and size), and on threed its LPs take about 30 s."""
     path = None
     if cache is not None:
         key = hashlib.sha256(states.numpy().tobytes() + OmegaConf.to_yaml(plant.cfg).encode()).hexdigest()[:16]

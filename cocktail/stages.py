@@ -354,7 +354,8 @@ def stage_evaluate(ctx: Context) -> dict:
     ctx.wait_for(*SIDE_LANE)
     cfg, start = ctx.cfg, time.perf_counter()
     save_torch(evaluation_set_record(ctx.evaluation.states, cfg.eval), ctx.run_dir / "evaluation_states.pt")
-    methods = load_methods(ctx.experts, ctx.plant(), ctx.run_dir)
+    plant = ctx.plant()
+    methods = load_methods(ctx.experts, plant, ctx.run_dir)
     share, lane = EvaluationShare(ctx.run_dir), ctx.lane if ctx.lane_evaluates else None
     started = None
     if lane is None:
@@ -380,7 +381,7 @@ def stage_evaluate(ctx: Context) -> dict:
                "eval": {"num_initial_states": int(cfg.eval.num_initial_states), "seed": int(cfg.eval.seed)},
                "energy_unit": cfg.system.energy_unit, "selected": selections(ctx.run_dir), **out,
                # the S_r no controller beats on these states; a state some method saves needs no LP
-               "saveable": saveable_bound(ctx.plant(), ctx.evaluation.states, saved_by(ctx.plant(), *methods.values()))}
+               "saveable": saveable_bound(plant, ctx.evaluation.states, saved_by(plant, *methods.values()))}
     save_json(results, ctx.run_dir / "results.json")
     log.info("evaluate: %d methods x %d settings in %.0f s (%d of them in the side lane)", len(out["methods"]),
              1 + len(out["attacks"]), out["wall_time_s"], sum(share.by(n) == SIDE for n in methods))

@@ -94,7 +94,7 @@ class Chain:
 
 def unsaveable(plant, states: torch.Tensor) -> torch.Tensor:
     """Which ``states`` ``[B, 3]`` no control sequence keeps in X for the horizon: threed's own proof
-    (``system.unsaveable``), one LP per state (:meth:`Chain.infeasible`; 20-40 ms each on this project's machine, so
+    (``system.unsaveable``), one LP per state (:meth:`Chain.infeasible`; 33-73 ms each on this project's machine, so
     :func:`cocktail.closed_loop.saveable_states` asks it only of the states cheaper tests leave). It proves 12.4 % of
     X0 where intervals prove 9.4 %. With a disturbance it proves nothing: the relaxation leaves the disturbance out."""
     if bool((plant.disturbance != 0).any()):
