@@ -7,7 +7,9 @@ sampled) is differentiable with respect to the controller's parameters. :func:`t
 
 where ``safety`` is a softplus penalty on the normalised distance past ``(1 - margin)`` of X's half-width, summed
 over X's bounded dimensions; the energy weight ``lambda`` is switched on after a safety-first phase. A trajectory
-stops contributing (and is frozen, detached) after its first exit from X, exactly as the plant terminates it.
+stops contributing (and is frozen, detached) after its first exit from X, exactly as the plant terminates it; with
+``exit_weight`` its exit step's penalty is charged again for every step it does not live, so that leaving X early
+never costs less than grazing its edge to the end.
 With ``adversarial > 0`` a fraction of the iterations trains on a closed-loop FGSM perturbation of the observations:
 one sign-gradient step, through the plant, of the safety penalty with respect to every step's observation.
 
@@ -69,8 +71,9 @@ class ClosedLoop:
     """The differentiable closed loop of ``plant``: rollouts, the safety penalty, the energy."""
 
     def __init__(self, plant: ControlSystem, margin: float, sharpness: float, settle_from: float = 0.75,
-                 truncate: int | None = None):
+                 truncate: int | None = None, exit_weight: float = 0.0):
         self.plant, self.margin, self.sharpness = plant, float(margin), float(sharpness)
+        self.exit_weight = float(exit_weight)  # the exit step's penalty, again for each step lost, times this
         self.truncate = truncate  # backpropagate through at most this many steps (None: the whole horizon)
         half = (plant.safe_high - plant.safe_low) / 2
         self.bounded = half.isfinite()
@@ -108,8 +111,12 @@ class ClosedLoop:
         nxt, u, live = (torch.stack(x) for x in zip(*steps))
         self.visited = nxt.detach()[live]  # the states the trajectories reached inside X, for relu_instability
         self.safe = alive  # which trajectories stayed in X for the whole horizon
+        # a frozen trajectory pays no more penalty, so leaving X early can cost less than grazing its edge to the end;
+        # with exit_weight the exit step is charged again for every step the trajectory does not live
+        lost = torch.arange(len(live) - 1, -1, -1).unsqueeze(-1) * (live & ~torch.cat((live[1:], alive[None])))
         live = live.float()
-        penalty = (live * torch.nan_to_num(self.penalty(nxt), nan=0.0, posinf=0.0)).sum(0)
+        weight = live + self.exit_weight * lost
+        penalty = (weight * torch.nan_to_num(self.penalty(nxt), nan=0.0, posinf=0.0)).sum(0)
         energy = (live * u.abs().sum(-1)).sum(0) / plant.u_scale
         late = slice(self.settle_from, None)
         away = ((nxt[late] - self.init_centre) / self.init_half).square().mean(-1)
@@ -145,7 +152,7 @@ def train_closed_loop(
 def _train(controller, plant, train, select, tag, teacher, teacher_states, attack_box, lipschitz_budget, logger,
            checkpoint, progress, witnesses, proof_cache):
     held = HeldLog(logger)  # logged once the checkpoint covers it
-    loop = ClosedLoop(plant, train.margin, train.sharpness, truncate=train.truncate)
+    loop = ClosedLoop(plant, train.margin, train.sharpness, truncate=train.truncate, exit_weight=train.exit_weight)
     controller = copy.deepcopy(controller).train()
     trainable = [p for p in controller.parameters() if p.requires_grad]  # a mixture's experts are frozen
     optim = torch.optim.Adam(trainable, lr=train.lr)

@@ -137,8 +137,7 @@ class ExpertConfig:
     # lqr: diagonals of Q and R for the plant linearised at the origin
     q: list[float] = field(default_factory=list)
     r: list[float] = field(default_factory=list)
-    # mlp experts that ``stage=experts`` can (re)train
-    train: Optional[DDPGConfig] = None
+    train: Optional[DDPGConfig] = None  # how ``stage=experts`` can (re)train an mlp expert
 
 
 @dataclass
@@ -188,8 +187,7 @@ class DistillConfig:
     num_rollouts: int = 500  # initial states of the teacher's rollouts
     noisy_rollouts: bool = True  # as many again with observation noise in the Delta-box
     steps: int = 20_000
-    # DAgger: rounds of rolling the student out, labelling its visits with A_W and refitting; 0: the paper's one-shot
-    dagger_rounds: int = 2
+    dagger_rounds: int = 2  # DAgger rounds: roll the student out, label its visits with A_W, refit (0: one-shot)
     dagger_steps: int = 5_000
     batch_size: int = 256
     lr: float = 3e-3
@@ -209,6 +207,7 @@ class ClosedLoopConfig:
     energy_start: float = 0.3  # fraction of the iterations spent on safety alone before the energy term
     margin: float = 0.1  # the safety penalty starts at (1 - margin) of X's half-width
     sharpness: float = 20.0  # of the softplus penalty
+    exit_weight: float = 0.0  # a trajectory's exit step is charged again for each step lost, times this
     adversarial: float = 0.0  # fraction of iterations on closed-loop FGSM observations
     attack_frac: float = 0.1  # their budget, as a fraction of system.attack_scale
     teacher_weight: float = 0.0  # weight of MSE(student, A_W) / u_max^2 on the distillation buffer's states

@@ -120,7 +120,7 @@ def validate_closed_loop(c, key: str) -> None:
                  "saveable_pool"):
         require(c[name] > 0, f"{key}.{name}", "must be > 0")
     for name in ("energy_weight", "teacher_weight", "lipschitz_weight", "attack_frac", "settle_weight",
-                 "stability_weight"):
+                 "stability_weight", "exit_weight"):
         require(c[name] >= 0, f"{key}.{name}", "must be >= 0")
     for name in ("energy_start", "adversarial", "margin"):
         require(0 <= c[name] <= 1, f"{key}.{name}", "is a fraction, in [0, 1]")

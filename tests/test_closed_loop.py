@@ -186,14 +186,16 @@ def test_the_settling_term_is_larger_for_a_loop_that_does_not_come_to_rest():
     assert (rests >= 0).all() and rests.mean() < 0.5 * drifts.mean(), (rests.mean(), drifts.mean())
 
 
-def test_the_rollouts_terms_are_those_of_the_trajectory_step_by_step_until_it_leaves_X():
+@pytest.mark.parametrize("exit_weight", [0.0, 2.0])
+def test_the_rollouts_terms_are_those_of_the_trajectory_step_by_step_until_it_leaves_X(exit_weight):
     """The rollout sums its terms over the whole horizon at once; stepping the plant one state at a time gives the
-    same penalty and energy, counting each trajectory up to and including the step that leaves X and nothing after."""
+    same penalty and energy, counting each trajectory up to and including the step that leaves X and nothing after,
+    but the exit step's penalty once more for each step lost, times ``exit_weight``."""
     from cocktail.closed_loop import ClosedLoop
 
     cfg = make_cfg("system=cartpole")
     plant = make_plant(cfg.system, cfg.reward)
-    loop = ClosedLoop(plant, 0.1, 20.0)
+    loop = ClosedLoop(plant, 0.1, 20.0, exit_weight=exit_weight)
     g = torch.Generator().manual_seed(0)
     s0, noise = torch.rand(32, 4, generator=g) * 0.4 - 0.2, (torch.rand(plant.horizon, 32, 4, generator=g) - 0.5) * 0.01
     gain = torch.tensor([[1.0, 2.0, 30.0, 5.0]])  # some trajectories stay in X, some leave it early
@@ -208,6 +210,7 @@ def test_the_rollouts_terms_are_those_of_the_trajectory_step_by_step_until_it_le
             expected_energy[i] += u.abs().sum() / plant.u_scale
             if not plant.in_safe_set(s).all():
                 exits[i] = t
+                expected_penalty[i] += exit_weight * (plant.horizon - 1 - t) * loop.penalty(s)[0]
                 break
     assert (exits >= 0).any() and (exits < 0).any(), exits  # both kinds are tested
     torch.testing.assert_close(penalty, expected_penalty, rtol=1e-5, atol=1e-6)
@@ -241,7 +244,7 @@ def test_a_truncated_rollout_backpropagates_through_at_most_truncate_steps():
 
 
 @pytest.mark.parametrize("setting", ["mix_gradient.truncate=0", "refine.stability_weight=-1",
-                                     "direct.stability_frac=0"])
+                                     "direct.stability_frac=0", "direct.exit_weight=-1"])
 def test_closed_loop_settings_out_of_range_are_refused_by_name(setting):
     with pytest.raises(ConfigError, match=setting.split("=")[0].replace(".", r"\.")):
         validate(make_cfg("system=cartpole", setting))

@@ -18,3 +18,6 @@ refine:
   saveable_only: true
 direct:
   saveable_only: true
+  # a trajectory that leaves X pays its exit step's penalty for every step lost: seeds 0-2, 4 % less energy at the
+  # same S_r (fresh 86.51 / 13.0 -> 86.51 / 12.47); on cartpole up to 17 % more (docs/results.md, "exit_weight")
+  exit_weight: 1.0
