@@ -111,8 +111,7 @@ class ClosedLoop:
         nxt, u, live = (torch.stack(x) for x in zip(*steps))
         self.visited = nxt.detach()[live]  # the states the trajectories reached inside X, for relu_instability
         self.safe = alive  # which trajectories stayed in X for the whole horizon
-        # a frozen trajectory pays no more penalty, so leaving X early can cost less than grazing its edge to the end;
-        # with exit_weight the exit step is charged again for every step the trajectory does not live
+        # steps lost at each trajectory's exit step (0 elsewhere), which exit_weight charges again (module doc: why)
         lost = torch.arange(len(live) - 1, -1, -1).unsqueeze(-1) * (live & ~torch.cat((live[1:], alive[None])))
         live = live.float()
         weight = live + self.exit_weight * lost

@@ -35,6 +35,7 @@ class Chain:
             self.z[k + 1, k] += tau
         self.prefix = np.tril(np.ones((horizon, horizon)))  # row k-1 sums the terms j = 0..k-1: x_k's z^2 terms
         self.box = np.vstack([self.z[1:], -self.z[1:], self.y[1:], -self.y[1:]])  # :meth:`box_rows`' A
+        self.box.flags.writeable = False  # shared by every state's LP: a caller's in-place edit would corrupt them all
         self._relaxations = {}  # (z_lo, z_hi, tangents) -> the LP's rows (:meth:`relaxation`)
 
     def constants(self, s: np.ndarray):
