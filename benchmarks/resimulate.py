@@ -129,7 +129,7 @@ def resimulate_gym(cfg, run_dir: Path, n: int, seed: int) -> dict:
     lo, hi = (torch.tensor(list(v), dtype=torch.float64) for v in (system.init.low, system.init.high))
     s0 = lo + (hi - lo) * torch.rand((n, len(lo)), generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
     if n == 0:  # --states 0: the run's own evaluation states, to compare with results.json number for number
-        s0 = torch.load(run_dir / "evaluation_states.pt", weights_only=False)["states"].double()
+        s0 = torch.load(run_dir / "evaluation_states.pt", weights_only=True)["states"].double()
     out = {}
     for path in sorted((run_dir / "controllers").glob("*.onnx")):
         session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])

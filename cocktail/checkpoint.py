@@ -3,7 +3,9 @@
 * :func:`seeded`: run a block with the global torch RNG seeded, restoring the caller's RNG afterwards, so a library
   function never leaves the global RNG changed behind the caller's back.
 * :class:`Checkpoint`: an atomic ``.pt`` of a training state plus the RNG states it needs to continue exactly.
-* :func:`atomic_dir`: write a directory (a TorchRL buffer dump) so that it appears complete or not at all.
+* :func:`atomic_dir`: write a directory so that it appears complete or not at all.
+* :func:`save_buffer` / :func:`load_buffer`: a TorchRL replay buffer as one tensors-only file (its ``state_dict``;
+  TorchRL's own ``dumps`` writes a pickle, which would run code when a run dir someone sent is opened).
 * :class:`HeldLog`: scalars held back until the training state they describe is checkpointed, so that a resumed
   training logs every step once (TensorBoard shows no repeated, out-of-order steps).
 
@@ -26,7 +28,7 @@ from typing import Iterator
 
 import torch
 
-from cocktail.io import load_torch, save_torch
+from cocktail.io import ArtefactError, load_torch, save_torch
 
 
 @contextlib.contextmanager
@@ -74,6 +76,28 @@ def atomic_dir(path: Path, write) -> Path:
         shutil.rmtree(path)
     tmp.rename(path)
     return path
+
+
+BUFFER_KIND = "replay_buffer"
+
+
+def save_buffer(buffer, path: Path) -> Path:
+    """Write a ``ReplayBuffer`` over a ``LazyTensorStorage`` atomically: its storage, writer and sampler state."""
+    return save_torch({"kind": BUFFER_KIND, "capacity": buffer.storage.max_size, "state": buffer.state_dict()}, path)
+
+
+def load_buffer(path: Path, batch_size: int):
+    """The buffer :func:`save_buffer` wrote, read with ``weights_only=True`` (a broken file is named)."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    saved = load_torch(path, kind=BUFFER_KIND)
+    buffer = ReplayBuffer(storage=LazyTensorStorage(int(saved["capacity"])), batch_size=batch_size)
+    try:
+        buffer.load_state_dict(saved["state"])
+    except Exception as e:
+        raise ArtefactError(f"replay buffer {path} is corrupt ({type(e).__name__}: {e}); delete it and re-run the "
+                            "stage that writes it") from None
+    return buffer
 
 
 class HeldLog:

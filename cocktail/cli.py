@@ -54,6 +54,11 @@ def check_group_options(argv: list[str]) -> None:
             continue
         value = override.value()
         for choice in value.list if isinstance(value, ChoiceSweep) else [value]:
+            if isinstance(choice, list):  # Hydra would compose [a, a] into one entry without a word
+                twice = sorted({o for o in choice if isinstance(o, str) and choice.count(o) > 1})
+                if twice:
+                    raise ConfigError(f"{group}=[{','.join(map(str, choice))}]: names {', '.join(twice)} "
+                                      "more than once; each option may appear once")
             for option in choice if isinstance(choice, list) else [choice]:
                 if isinstance(option, str) and not any((f / f"{option}.yaml").is_file() for f in folders):
                     existing = sorted({p.stem for f in folders for p in f.glob("*.yaml")})

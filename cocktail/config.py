@@ -138,6 +138,8 @@ class ExpertConfig:
     q: list[float] = field(default_factory=list)
     r: list[float] = field(default_factory=list)
     train: Optional[DDPGConfig] = None  # how ``stage=experts`` can (re)train an mlp expert
+    # sb3 / torchrl: may the file be unpickled (which runs any code it holds)? Only for a file you trust
+    trusted: bool = False
 
 
 @dataclass
@@ -237,7 +239,7 @@ class LinearCandidateConfig:
 
 @dataclass
 class RefineConfig(ClosedLoopConfig):
-    lr: float = 1e-2  # seed 0, validation: oscillator e 86.7 -> 63.4, threed 88.0 -> 88.4%, cartpole 1.90 -> 1.74
+    lr: float = 1e-2  # a fine-tuning step, below direct's from-scratch one
     energy_start: float = 0.0  # the distilled student is already safe: no safety-only phase
     adversarial: float = 0.5
     teacher_weight: float = 0.1
@@ -388,10 +390,8 @@ class ReportConfig:
 @dataclass
 class ExpertsStageConfig:
     retrain: bool = False  # stage=all: train the neural experts instead of loading the zoo
-    # stage=experts: also write the trained experts here (cocktail/zoo/<system> of a checkout: the zoo); None: not
-    install_dir: Optional[str] = None
-    # a cap on every DDPG expert's train.total_frames (budget=smoke sets it; None: each expert's own budget)
-    max_frames: Optional[int] = None
+    install_dir: Optional[str] = None  # stage=experts: also write the experts here (a checkout's cocktail/zoo/<system>)
+    max_frames: Optional[int] = None  # a cap on every DDPG expert's train.total_frames (budget=smoke sets it)
 
 
 @dataclass

@@ -15,10 +15,8 @@ at most 1, so the product of spectral norms is bounded by construction) as an op
 from __future__ import annotations
 
 import copy
-import json
 import logging
 import time
-from pathlib import Path
 from typing import Callable
 
 import torch
@@ -28,8 +26,7 @@ from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.record.loggers import Logger
 
-from cocktail.checkpoint import atomic_dir, seeded
-from cocktail.io import ArtefactError
+from cocktail.checkpoint import seeded
 from cocktail.keys import KEYS
 from cocktail.metrics import Selection, as_policy
 from cocktail.nets import MLPController, MLPSpec
@@ -132,23 +129,6 @@ def dagger(student: MLPController, teacher: nn.Module, buffer: ReplayBuffer, d: 
     selected, _, weights = candidates.chosen
     student.load_state_dict(weights)
     return student, aggregated, {"rounds": rounds, "selected": selected}
-
-
-def save_buffer(buffer: ReplayBuffer, path: Path) -> None:
-    """Write the buffer's storage atomically (it appears complete or not at all)."""
-    atomic_dir(path, buffer.dumps)
-
-
-def load_buffer(path: Path, batch_size: int) -> ReplayBuffer:
-    if not (path / "buffer_metadata.json").is_file():
-        raise ArtefactError(f"distillation buffer not found or incomplete: {path}")
-    try:
-        size = json.loads((path / "storage" / "storage_metadata.json").read_text())["len"]
-        buffer = ReplayBuffer(storage=LazyTensorStorage(size), batch_size=batch_size)
-        buffer.loads(path)
-    except Exception as e:
-        raise ArtefactError(f"distillation buffer {path} is corrupt: {e}") from e
-    return buffer
 
 
 def make_student(d: DictConfig, plant: ControlSystem) -> MLPController:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -15,6 +16,35 @@ os.umask(UMASK)
 
 class ArtefactError(RuntimeError):
     """A checkpoint or artefact that is missing, truncated or not what it claims to be."""
+
+
+@contextlib.contextmanager
+def exclusive(run_dir: str | Path):
+    """Hold ``run_dir`` for this process alone: a second process is refused, naming the holder's PID.
+
+    The lock is ``fcntl.flock`` on ``run_dir/.lock``: the OS releases it when the holder exits, killed or not, so a
+    killed run resumes with no stale lock to remove (where ``fcntl`` is missing, as on Windows, nothing is locked).
+    """
+    try:
+        import fcntl
+    except ImportError:
+        yield
+        return
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(run_dir / ".lock", os.O_RDWR | os.O_CREAT, 0o666 & ~UMASK)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            raise ArtefactError(f"{run_dir} is in use by process {holder} (one process per run dir): wait for it, "
+                                "stop it, or choose another hydra.run.dir") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        yield
+    finally:
+        os.close(fd)
 
 
 def _atomic(path: Path, write) -> Path:

@@ -22,7 +22,7 @@ from cocktail.config import AttackConfig, Config, ConfigError, ExpertConfig, Sta
 from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, marker
 from cocktail.evaluate import EvaluationShare
 from cocktail.experts import build_expert
-from cocktail.io import json_safe, load_json, save_json
+from cocktail.io import exclusive, json_safe, load_json, save_json
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
 from cocktail.report.tables import attacked_rates, certified_rates, markdown
@@ -139,6 +139,11 @@ def run(cfg: DictConfig, run_dir: Path) -> dict:
     """Run ``cfg.stage`` (or the whole pipeline) into ``run_dir``; returns each stage's summary."""
     validate(cfg)
     check_experts(cfg, run_dir)
+    with exclusive(run_dir):  # before anything is written: a second process on the dir is refused
+        return _run_locked(cfg, run_dir)
+
+
+def _run_locked(cfg: DictConfig, run_dir: Path) -> dict:
     torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)  # the one global seed of a run; library code seeds its own blocks (checkpoint.seeded)
     run_dir.mkdir(parents=True, exist_ok=True)

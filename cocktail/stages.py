@@ -19,11 +19,11 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
-from cocktail.checkpoint import seeded
+from cocktail.checkpoint import load_buffer, save_buffer, seeded
 from cocktail.closed_loop import NotDifferentiable, check_differentiable, saved_by, train_closed_loop
 from cocktail.config import ZOO, Stage, register
 from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context
-from cocktail.distill import collect_teacher_data, dagger, load_buffer, save_buffer, train_student
+from cocktail.distill import collect_teacher_data, dagger, train_student
 from cocktail.evaluate import SIDE, EvaluationShare, evaluate_claimed, evaluate_methods, evaluation_set_record
 from cocktail.experts.ddpg import expert_reward, save_expert, snapshot_score, train_card, train_ddpg
 from cocktail.export import export_controller
@@ -223,7 +223,7 @@ def stage_distill(ctx: Context) -> dict:
         raise ArtefactError(f"the teacher (A_W or A_W∇) was not found at {path}: run stage=mix into this run dir first")
     teacher = load_policy(path, ctx.experts, ctx.plant())
     out = ctx.run_dir / "distill"
-    buffer_path = out / "buffer"
+    buffer_path = out / "buffer.pt"
     if buffer_path.exists():
         buffer = load_buffer(buffer_path, d.batch_size)
         log.info("distill: reusing %d teacher pairs from %s", len(buffer), buffer_path)
@@ -243,7 +243,7 @@ def stage_distill(ctx: Context) -> dict:
                                                       ctx.plant(d.num_rollouts, seed=d.seed), method, ctx.logger,
                                                       select=ctx.validation)
         if d.dagger_rounds:
-            save_buffer(aggregated, out / f"buffer_{method}")
+            save_buffer(aggregated, out / f"buffer_{method}.pt")
         metrics = ctx.validation(student)
         card = {"method": method, "system": cfg.system.name, "seed": int(cfg.seed),
                 "architecture": asdict(student.spec), "distill": OmegaConf.to_container(d, resolve=True),
@@ -282,7 +282,7 @@ def stage_refine(ctx: Context) -> dict:
     distilled_path = ctx.run_dir / METHODS["kappa_star"].extra["path"]
     runs = {"network": (MLPController.load(distilled_path), r)}  # candidate -> (start, training settings)
     teacher = load_policy(teacher_path(ctx.run_dir), ctx.experts, plant)
-    states = load_buffer(ctx.run_dir / "distill" / "buffer", cfg.distill.batch_size)[:]["state"]
+    states = load_buffer(ctx.run_dir / "distill" / "buffer.pt", cfg.distill.batch_size)[:]["state"]
     if r.linear.enabled:
         runs["linear"] = (linear_start(plant), linear_settings(r))
     plain = MLPController.load(artefact(ctx.run_dir, "kappa_D"))

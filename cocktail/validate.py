@@ -34,6 +34,8 @@ def validate(cfg: DictConfig) -> None:
     validate_system(cfg.system)
     check_plant_function(cfg.system)
     require(cfg.num_threads > 0, "num_threads", "must be > 0")
+    require(0 <= cfg.seed < 2**32, "seed", f"must be in [0, 2^32) (numpy's seeds), got {cfg.seed}")
+    require(len(cfg.expert) > 0, "expert", "names no expert: give at least one, e.g. expert=[ddpg_a,ddpg_b]")
     require(cfg.eval.num_initial_states > 0, "eval.num_initial_states", "must be > 0")
     require(cfg.report.region_cells >= 2, "report.region_cells", "must be >= 2 (cells per side of Fig. 4's grid)")
     require(cfg.eval.num_validation_states > 0, "eval.num_validation_states", "must be > 0")

@@ -7,8 +7,9 @@ from tensordict import TensorDict
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
+from cocktail.checkpoint import load_buffer, save_buffer
 from cocktail.context import Context
-from cocktail.distill import fgsm_step, load_buffer, pgd_step, save_buffer, train_student
+from cocktail.distill import fgsm_step, pgd_step, train_student
 from cocktail.experts import LinearController, PolynomialController
 from cocktail.export import export_controller, load_exported_state
 from cocktail.io import ArtefactError
@@ -97,11 +98,14 @@ def test_robust_distillation_lowers_the_lipschitz_constant():
 
 def test_buffer_roundtrip_and_corruption(tmp_path):
     buffer = teacher_buffer(100)
-    save_buffer(buffer, tmp_path / "buffer")
-    again = load_buffer(tmp_path / "buffer", 16)
+    save_buffer(buffer, tmp_path / "buffer.pt")
+    again = load_buffer(tmp_path / "buffer.pt", 16)
     assert torch.equal(again[:]["state"], buffer[:]["state"])
     with pytest.raises(ArtefactError, match="nothere"):
-        load_buffer(tmp_path / "nothere", 16)
+        load_buffer(tmp_path / "nothere.pt", 16)
+    (tmp_path / "broken.pt").write_bytes((tmp_path / "buffer.pt").read_bytes()[:100])
+    with pytest.raises(ArtefactError, match="broken.pt"):
+        load_buffer(tmp_path / "broken.pt", 16)
 
 
 def controllers_to_export():

@@ -207,7 +207,7 @@ def test_ddpg_resumes_from_its_last_checkpoint(tmp_path):
     _, first = train_ddpg("ddpg_b", ddpg_plant(short, "ddpg_b"), short.expert.ddpg_b.train, progress=False,
                           checkpoint=tmp_path)
     assert first["resumed_from_frame"] == 0 and (tmp_path / "state.pt").is_file()
-    assert (tmp_path / "buffer" / "buffer_metadata.json").is_file()
+    assert (tmp_path / "buffer.pt").is_file()
     longer = make_cfg(*base, "expert.ddpg_b.train.total_frames=8192")
     _, second = train_ddpg("ddpg_b", ddpg_plant(longer, "ddpg_b"), longer.expert.ddpg_b.train, progress=False,
                            checkpoint=tmp_path)

@@ -115,13 +115,15 @@ def test_a_torchrl_actor_and_an_onnx_graph_are_experts(tmp_path):
     mlp = MLP(in_features=2, out_features=1, num_cells=[8], activation_class=nn.Tanh)
     path = tmp_path / "actor.pt"
     torch.save(TensorDictModule(mlp, in_keys=["observation"], out_keys=["action"]), path)
-    expert = torchrl_expert(path)
+    with pytest.raises(ArtefactError, match="trusted=true"):  # a pickle: only on the user's word
+        torchrl_expert(path)
+    expert = torchrl_expert(path, trusted=True)
     x = torch.randn(5, 2)
     torch.testing.assert_close(expert(x), mlp(x))
     torch.testing.assert_close(nn.Sequential(*as_layers(expert))(x.double()).float(), mlp(x), atol=1e-6, rtol=0)
     torch.save({"not": "an actor"}, tmp_path / "dict.pt")
     with pytest.raises(ArtefactError, match="not a TorchRL actor"):
-        torchrl_expert(tmp_path / "dict.pt")
+        torchrl_expert(tmp_path / "dict.pt", trusted=True)
     # an ONNX graph that is not a feed-forward network still runs, in onnxruntime, without gradients
 
     class Wavy(nn.Module):

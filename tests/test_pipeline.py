@@ -69,7 +69,7 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
     assert (run_dir / "figures" / "attack_control.png").stat().st_size > 1000
     assert (run_dir / "figures" / "phase_kappa_star.png").stat().st_size > 1000
     assert any((run_dir / "tensorboard").rglob("events.out.tfevents.*"))
-    assert (run_dir / "distill" / "buffer" / "buffer_metadata.json").is_file()
+    assert (run_dir / "distill" / "buffer.pt").is_file()
     verification = json.loads((run_dir / "verification.json").read_text())
     for student in ("kappa_D", "kappa_star"):
         v = verification["controllers"][student]

@@ -128,9 +128,10 @@ EXPERTS.register("mlp", lambda name, cfg, plant, run_dir: MLPController.load(_ch
 EXPERTS.register("onnx", lambda name, cfg, plant, run_dir: onnx_expert(_checkpoint(name, cfg, plant, run_dir)),
                  doc="an ONNX file: a torch module if feed-forward, else run in onnxruntime", check=_check_path)
 EXPERTS.register("sb3", lambda name, cfg, plant, run_dir: sb3_expert(_checkpoint(name, cfg, plant, run_dir),
-                                                                      plant.obs_dim, plant.control_dim),
+                                                                      plant.obs_dim, plant.control_dim, cfg.trusted),
                  doc="a Stable-Baselines3 .zip (any algorithm): its deterministic action", check=_check_path)
-EXPERTS.register("torchrl", lambda name, cfg, plant, run_dir: torchrl_expert(_checkpoint(name, cfg, plant, run_dir)),
+EXPERTS.register("torchrl", lambda name, cfg, plant, run_dir: torchrl_expert(_checkpoint(name, cfg, plant, run_dir),
+                                                                              cfg.trusted),
                  doc="a TorchRL actor saved with torch.save(actor, path)", check=_check_path)
 EXPERTS.register("polynomial", lambda name, cfg, plant, run_dir: PolynomialController(
     list(cfg.coefficients), [list(p) for p in cfg.powers], cfg.scale), doc="u = scale * sum_k c_k prod_j s_j^p_kj",

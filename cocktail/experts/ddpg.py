@@ -18,7 +18,7 @@ from torchrl.modules import MLP, AdditiveGaussianModule, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from torchrl.record.loggers import Logger
 
-from cocktail.checkpoint import Checkpoint, HeldLog, atomic_dir, seeded
+from cocktail.checkpoint import Checkpoint, HeldLog, load_buffer, save_buffer, seeded
 from cocktail.config import DDPGConfig, RewardConfig, SnapshotConfig
 from cocktail.io import save_json
 from cocktail.keys import KEYS
@@ -110,13 +110,13 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
         opt_actor.load_state_dict(state["opt_actor"])
         opt_critic.load_state_dict(state["opt_critic"])
         noise.sigma.copy_(state["sigma"])
-        buffer.loads(checkpoint / "buffer")
+        buffer = load_buffer(checkpoint / "buffer.pt", train.batch_size)
         best, scored_snapshots, batches = state["best"], state["scored_snapshots"], state["batches"]
         frames = resumed_from = state["frames"]
         log.info("DDPG %s: resuming at frame %d of %d (%s)", name, frames, train.total_frames, checkpoint)
 
     def save_checkpoint() -> None:
-        atomic_dir(checkpoint / "buffer", buffer.dumps)
+        save_buffer(buffer, checkpoint / "buffer.pt")
         state_file.save({"frames": frames, "loss": loss.state_dict(), "opt_actor": opt_actor.state_dict(),
                          "opt_critic": opt_critic.state_dict(), "sigma": noise.sigma.clone(), "best": best,
                          "scored_snapshots": scored_snapshots, "batches": batches},

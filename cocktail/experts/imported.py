@@ -131,9 +131,14 @@ class SB3Controller(nn.Module):
         return layers + [_scale_layer(self.low, self.high)] if p.squash_output else layers
 
 
-def sb3_expert(path: str | Path, obs_dim: int, control_dim: int) -> SB3Controller:
+def sb3_expert(path: str | Path, obs_dim: int, control_dim: int, trusted: bool = False) -> SB3Controller:
     """The policy of an SB3 ``.zip`` (any algorithm: the zip names its policy class), without its env; refused in
-    one line if it is not an SB3 zip or its spaces do not fit the plant."""
+    one line if it is not an SB3 zip or its spaces do not fit the plant.
+
+    The zip is read without unpickling (:func:`_sb3_plain`): its weights with ``weights_only=True``, its policy
+    class, spaces and ``policy_kwargs`` from the plain fields of its ``data`` JSON. Only ``trusted`` lets
+    Stable-Baselines3's own loader unpickle the ``:serialized:`` entries (code of the file's author runs then).
+    """
     try:
         import gymnasium
         from stable_baselines3.common.save_util import load_from_zip_file
@@ -144,7 +149,9 @@ def sb3_expert(path: str | Path, obs_dim: int, control_dim: int) -> SB3Controlle
     if not path.is_file():
         raise ArtefactError(f"Stable-Baselines3 file not found: {path}")
     try:
-        data, params, _ = load_from_zip_file(path, device="cpu")
+        data, params, _ = load_from_zip_file(path, device="cpu") if trusted else _sb3_plain(path)
+    except ArtefactError:
+        raise
     except Exception as e:
         raise ArtefactError(f"{path} is not a Stable-Baselines3 zip: {type(e).__name__}: {e}") from e
     if not data or "policy_class" not in data or "policy" not in (params or {}):
@@ -157,6 +164,60 @@ def sb3_expert(path: str | Path, obs_dim: int, control_dim: int) -> SB3Controlle
     policy = data["policy_class"](obs, act, lr_schedule=lambda _: 0.0, **data.get("policy_kwargs", {}))
     policy.load_state_dict(params["policy"])
     return SB3Controller(policy.to("cpu"), path)
+
+
+def _sb3_plain(path: Path) -> tuple[dict, dict, None]:
+    """What :func:`sb3_expert` needs of an SB3 zip, as ``load_from_zip_file`` returns it, read from plain fields
+    only: the policy class named by its module and ``__init__`` (imported from ``stable_baselines3`` alone), the
+    Box spaces from their ``dtype``, ``_shape``, ``low`` and ``high``, the weights as tensors. What only an unpickled
+    entry could give is refused, naming the field and ``trusted``."""
+    import importlib
+    import io
+    import json
+    import re
+    import zipfile
+
+    import gymnasium
+    from stable_baselines3.common.policies import BasePolicy
+
+    def refuse(field: str, why: str):
+        raise ArtefactError(f"{path}: its {field} {why}, which only unpickling could read; set the expert's "
+                            "trusted=true if you trust this file (unpickling runs any code it holds)")
+
+    with zipfile.ZipFile(path) as zf:
+        names = set(zf.namelist())
+        if "data" not in names or "policy.pth" not in names:
+            raise ArtefactError(f"{path} is not a Stable-Baselines3 zip with a policy")
+        data = json.loads(zf.read("data"))
+        weights = torch.load(io.BytesIO(zf.read("policy.pth")), map_location="cpu", weights_only=True)
+    cls = data.get("policy_class", {})
+    name = re.match(r"<function (\w+)\.__init__ ", str(cls.get("__init__", "")))
+    module = str(cls.get("__module__", ""))
+    if name is None or not (module == "stable_baselines3" or module.startswith("stable_baselines3.")):
+        refuse("policy_class", f"is not a Stable-Baselines3 policy ({module or 'no module'})")
+    policy_class = getattr(importlib.import_module(module), name[1], None)
+    if not (isinstance(policy_class, type) and issubclass(policy_class, BasePolicy)):
+        refuse("policy_class", f"{module}.{name[1]} is not a policy class")
+
+    def box(field: str):
+        space = data.get(field, {})
+        if "Box" not in str(space.get(":type:")) or not all(k in space for k in ("dtype", "_shape", "low", "high")):
+            refuse(field, "is not a Box described in plain fields")
+        shape = tuple(json.loads(space["_shape"]) if isinstance(space["_shape"], str) else space["_shape"])
+        low, high = (np.array(str(space[k]).strip("[]").split(), dtype=space["dtype"]).reshape(shape)
+                     for k in ("low", "high"))
+        return gymnasium.spaces.Box(low, high, shape, dtype=space["dtype"])
+
+    kwargs = data.get("policy_kwargs", {})
+    if ":serialized:" in kwargs:  # it held an object; an activation of torch.nn is named in its plain fields
+        plain = {k: v for k, v in kwargs.items() if not k.startswith(":")}
+        activation = re.fullmatch(r"<class 'torch\.nn\.modules\.activation\.(\w+)'>", str(plain.get("activation_fn")))
+        if activation is None or any(isinstance(v, str) and v.startswith("<") for k, v in plain.items()
+                                     if k != "activation_fn"):
+            refuse("policy_kwargs", "hold Python objects")
+        kwargs = {**plain, "activation_fn": getattr(nn, activation[1])}
+    return {"policy_class": policy_class, "observation_space": box("observation_space"),
+            "action_space": box("action_space"), "policy_kwargs": kwargs}, {"policy": weights}, None
 
 
 class TorchRLController(nn.Module):
@@ -187,13 +248,17 @@ class TorchRLController(nn.Module):
         return layers
 
 
-def torchrl_expert(path: str | Path) -> TorchRLController:
-    """A TorchRL actor saved with ``torch.save(actor, path)``: unpickled, so only from a file you trust."""
+def torchrl_expert(path: str | Path, trusted: bool = False) -> TorchRLController:
+    """A TorchRL actor saved with ``torch.save(actor, path)``: unpickled (which runs any code the file holds), so
+    only with ``trusted``, the user's word that the file is theirs to trust."""
     from tensordict.nn import TensorDictModuleBase
 
     path = Path(path)
     if not path.is_file():
         raise ArtefactError(f"TorchRL actor file not found: {path}")
+    if not trusted:
+        raise ArtefactError(f"{path}: a TorchRL actor is a pickle, and unpickling runs any code it holds; set the "
+                            "expert's trusted=true if you trust this file, or export the actor to ONNX (kind: onnx)")
     try:
         actor = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:

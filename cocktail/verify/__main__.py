@@ -14,6 +14,7 @@ from omegaconf import DictConfig
 
 from cocktail.cli import check_group_options, plain_errors
 from cocktail.config import register
+from cocktail.io import exclusive
 from cocktail.validate import validate
 from cocktail.verify.run import verify_controllers
 
@@ -26,7 +27,8 @@ def main(cfg: DictConfig) -> None:
         validate(cfg)
         torch.set_num_threads(cfg.num_threads)  # as the pipeline: small batched ops gain nothing from more threads
         run_dir = Path(HydraConfig.get().runtime.output_dir)
-        out = verify_controllers(cfg, run_dir)
+        with exclusive(run_dir):
+            out = verify_controllers(cfg, run_dir)
     for name, result in out["controllers"].items():
         print(f"{name}:")
         for verifier, figures in result.items():
