@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import torch
 
-SUPPORTED = "+, -, *, /, ** (integer powers), torch.sin, torch.cos, unbind, torch.stack, x[..., i]"
+SUPPORTED = ("+, -, *, /, ** (integer powers), sin, cos, tanh, abs, clamp / clip, square, unbind, torch.stack, "
+             "x[..., i] (as torch functions or tensor methods)")
 
 
 
@@ -25,6 +26,14 @@ class NotEnclosable(TypeError):
 class Affine:
     def __init__(self, c: torch.Tensor, G: torch.Tensor, r: torch.Tensor):
         self.c, self.G, self.r = c, G, r
+
+    def __getattr__(self, name: str):
+        """A tensor method (``x.abs()``, ``x.clamp(-1, 1)``, ``x.sin()``) as the torch function of the same name, so
+        that a plant written either way meets the same enclosures (or the same :class:`NotEnclosable`)."""
+        fn = None if name.startswith("_") else getattr(torch, name, None)
+        if not callable(fn):
+            raise AttributeError(f"'Affine' object has no attribute {name!r}")
+        return lambda *args, **kwargs: fn(self, *args, **kwargs)
 
     # -- construction and views ------------------------------------------------
 
@@ -152,6 +161,27 @@ class Affine:
     def __rtruediv__(self, other):
         return self.reciprocal() * other
 
+    def abs(self) -> "Affine":
+        """|x|: x or -x where the range keeps its sign; across 0, the chord of |x| over [lo, hi], ``slope x + gap``,
+        which lies above |x| by at most ``gap = -2 lo hi / (hi - lo)`` (at the kink): so the chord minus gap/2, +-
+        gap/2."""
+        lo, hi = self.box()
+        signed = (lo >= 0) | (hi <= 0)
+        span = torch.where(signed, torch.ones_like(lo), hi - lo)
+        slope = torch.where(lo >= 0, 1.0, torch.where(hi <= 0, -1.0, (hi + lo) / span))
+        gap = torch.where(signed, 0.0, -2 * lo * hi / span)
+        out = self * slope
+        return Affine(out.c + gap / 2, out.G, out.r + gap / 2)
+
+    def clamp(self, min=None, max=None) -> "Affine":  # noqa: A002 (torch.clamp's own names)
+        """``clamp(x, a, b)`` as ``max(x, a) = (x + a + |x - a|) / 2``, then ``min(., b) = (. + b - |. - b|) / 2``."""
+        out = self
+        if min is not None:
+            out = (out + min + (out - min).abs()) * 0.5
+        if max is not None:
+            out = (out + max - (out - max).abs()) * 0.5
+        return out
+
     def _smooth(self, f, df, bound_d2: float) -> "Affine":
         """f(c + d) = f(c) + f'(c) d + R with |R| <= sup|f''| rad^2 / 2."""
         rad = self.radius()
@@ -167,7 +197,19 @@ class Affine:
             return args[0]._smooth(torch.cos, lambda x: -torch.sin(x), 1.0)
         if func is torch.stack:
             return cls.stack(*args, **kwargs)
+        if func is torch.tanh:  # |tanh''| <= 4 / (3 sqrt 3)
+            return args[0]._smooth(torch.tanh, lambda x: 1 - torch.tanh(x) ** 2, 0.7699)
         if func is torch.square:
             return args[0].square()
+        if func is torch.abs:
+            return args[0].abs()
+        if func in (torch.clamp, torch.clip):
+            return args[0].clamp(*args[1:], **kwargs)
+        if func is torch.pow and isinstance(args[0], Affine):
+            return args[0] ** args[1]
+        operators = {torch.add: "__add__", torch.sub: "__sub__", torch.mul: "__mul__", torch.div: "__truediv__",
+                     torch.neg: "__neg__"}
+        if func in operators and isinstance(args[0], Affine) and not kwargs:
+            return getattr(args[0], operators[func])(*args[1:])
         raise NotEnclosable(f"{getattr(func, '__name__', func)} is not supported on affine forms; the plant's "
                             f"dynamics must use only {SUPPORTED}")

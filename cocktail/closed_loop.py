@@ -101,7 +101,7 @@ class ClosedLoop:
                 s = s.detach()  # truncated backpropagation: later losses no longer reach the earlier steps
             obs = s if delta is None else s + delta[t]
             u = plant.clip_control(controller(obs))
-            nxt = plant.next_state(s, u, noise[t])
+            nxt = plant.next_state(s, u, noise[t], step=t)
             steps.append((nxt, u, alive))
             alive = alive & plant.in_safe_set(nxt)[..., 0] & torch.isfinite(nxt).all(-1)
             # a trajectory that left X is frozen (detached): it no longer contributes and cannot blow up

@@ -127,3 +127,17 @@ def pytest_collection_modifyitems(items):
     """The end-to-end runs first: with ``-n 2`` the short tests then fill the gaps beside them instead of leaving
     one worker alone with the last long run."""
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
+def method_oscillator(s, u, tau):
+    """The oscillator with a damping written in tensor methods (``.abs()``, ``.clamp()``, ``.sin()``, ``** 2``)."""
+    s1, s2 = s.unbind(-1)
+    damping = (1 - s1**2) * s2 - 0.1 * s2.abs() * s2.clamp(-1.0, 1.0) + 0.05 * s1.sin()
+    return torch.stack((s1 + tau * s2, s2 + tau * (damping - s1 + u[..., 0])), dim=-1)
+
+
+def nan_oscillator(s, u, tau):
+    """The oscillator, but NaN wherever s1 > 1.5 (inside X): a user plant's bug."""
+    s1, s2 = s.unbind(-1)
+    nxt = torch.stack((s1 + tau * s2, s2 + tau * ((1 - s1**2) * s2 - s1 + u[..., 0])), dim=-1)
+    return torch.where((s1 > 1.5).unsqueeze(-1), torch.nan, nxt)

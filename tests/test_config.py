@@ -71,3 +71,19 @@ def test_the_linear_candidate_trains_with_refines_settings_but_those_it_sets_its
     assert settings.energy_weight == cfg.refine.linear.energy_weight != cfg.refine.energy_weight
     assert settings.lr == cfg.refine.linear.lr != cfg.refine.lr
     assert settings.seed == 3  # the run's seed, resolved
+
+
+@pytest.mark.parametrize("override, key", [("seed=-1", "seed"), ("expert=[]", "expert")])
+def test_a_refused_value_leaves_nothing_that_blocks_the_corrected_run(override, key, tmp_path):
+    with pytest.raises(ConfigError, match=key):
+        run(make_cfg("system=oscillator", "stage=plant", "eval.num_initial_states=50", override), tmp_path)
+    assert not (tmp_path / "stages").exists() and not (tmp_path / "tensorboard").exists()
+    assert run(make_cfg("system=oscillator", "stage=plant", "eval.num_initial_states=50"), tmp_path)["plant"]
+
+
+def test_an_expert_named_twice_is_refused_before_hydra_composes():
+    from cocktail.cli import check_group_options
+
+    with pytest.raises(ConfigError, match="ddpg_a more than once"):
+        check_group_options(["system=oscillator", "expert=[ddpg_a,ddpg_a]"])
+    check_group_options(["system=oscillator", "expert=[ddpg_a,lqr]"])

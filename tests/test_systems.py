@@ -226,3 +226,41 @@ def test_a_user_plant_mistake_is_named_in_one_line(override, message):
     with pytest.raises(ConfigError, match=message) as raised:
         validate(make_cfg("system=oscillator", override))
     assert "\n" not in str(raised.value)
+
+
+def test_a_plant_written_with_tensor_methods_is_enclosed_and_verified(tmp_path):
+    from conftest import job, random_net
+
+    from cocktail.affine import Affine, NotEnclosable
+    from cocktail.verify.run import verify_layers
+
+    cfg = make_cfg("system=oscillator", "system.dynamics=conftest.method_oscillator", "verifier=reach",
+                   "verifier.reach.steps=5", "verifier.reach.samples=200")
+    env = ControlSystem(cfg.system, batch_size=1)
+    g = torch.Generator().manual_seed(0)
+    lo = -2 + 3.5 * torch.rand(32, 2, generator=g, dtype=torch.float64)  # boxes across 0, where |.| and clamp kink
+    hi = lo + 0.5
+    u = Affine(torch.full((32, 1), 1.0, dtype=torch.float64), torch.zeros(32, 1, 2, dtype=torch.float64),
+               torch.full((32, 1), 0.5, dtype=torch.float64))
+    b_lo, b_hi = env.dynamics(Affine.from_box(lo, hi), u, env.tau).box()
+    x = lo.unsqueeze(1) + (hi - lo).unsqueeze(1) * torch.rand(32, 3000, 2, generator=g, dtype=torch.float64)
+    y = env.dynamics(x, 0.5 + torch.rand(32, 3000, 1, generator=g, dtype=torch.float64), env.tau)
+    assert (y >= b_lo.unsqueeze(1) - 1e-12).all() and (y <= b_hi.unsqueeze(1) + 1e-12).all()
+    out = verify_layers(random_net(0, 2, 8, 1, "relu"), env, cfg.verifier, job(cfg, env, tmp_path))
+    assert out["reach"]["verdict"] in ("Safe", "Unsafe", "Unknown")  # decided, not refused
+    with pytest.raises(NotEnclosable, match="exp is not supported"):  # a method with no enclosure: its reason
+        Affine.from_box(lo, hi).exp()
+
+
+def test_a_plant_that_returns_nan_inside_X_is_named():
+    from cocktail.config import ConfigError
+    from cocktail.verify.reach import inside_X, sample_trajectories
+
+    cfg = make_cfg("system=oscillator", "system.dynamics=conftest.nan_oscillator")
+    env = ControlSystem(cfg.system, batch_size=2)
+    with pytest.raises(ConfigError, match=r"returned \[nan, nan\] from state \[1.6.*control \[0.0\] at step 0"):
+        step_from(env, [[0.0, 0.0], [1.6, 0.0]], [[0.0], [0.0]])
+    with pytest.raises(ConfigError, match=r"returned \[nan, nan\] from state \[1.[5-9]"):  # the verifier's samples
+        sample_trajectories([torch.nn.Linear(2, 1).double()], env, torch.tensor([1.0, -0.5]), torch.tensor([1.9, 0.5]),
+                            3, 100)
+    assert not inside_X(env, torch.tensor([[0.0, -torch.inf]]), torch.tensor([[0.1, 0.1]])).any()

@@ -27,6 +27,7 @@ from cocktail.systems.gym import check_gym_plant, gym_step
 from cocktail.systems.ode import flow_enclosure, rk4_step
 
 # A state beyond this magnitude is treated as a numerical blow-up (unsafe).
+log = logging.getLogger("cocktail")
 OVERFLOW = 1e6
 
 
@@ -202,6 +203,7 @@ class ControlSystem(EnvBase):
         self.substeps = int(getattr(cfg, "substeps", SystemConfig.substeps))
         # why no gradient flows and nothing is enclosed (a black box), or None for a torch plant
         self.black_box: str | None = None
+        self._warned_non_finite = False
         if getattr(cfg, "ode", None) is not None:  # continuous time: RK4 simulates it, verification encloses the flow
             self.rhs: Callable[..., torch.Tensor] | None = get_method(cfg.ode)
             self.dynamics: Callable[..., torch.Tensor] = partial(rk4_step, self.rhs, substeps=self.substeps)
@@ -290,10 +292,34 @@ class ControlSystem(EnvBase):
         w = 2 * torch.rand((shape[0] // k, *shape[1:], self.state_dim), generator=self.rng, device=self.device) - 1
         return (w if k == 1 else w.repeat(k, *[1] * (w.dim() - 1))) * self.disturbance
 
-    def next_state(self, state: torch.Tensor, u: torch.Tensor, disturbance: torch.Tensor | None = None) -> torch.Tensor:
-        """One step of the plant from true states and applied controls; differentiable."""
+    def next_state(self, state: torch.Tensor, u: torch.Tensor, disturbance: torch.Tensor | None = None,
+                   step=None) -> torch.Tensor:
+        """One step of the plant from true states and applied controls; differentiable. A non-finite successor of a
+        state inside X is the plant's error, named (:meth:`_non_finite`); ``step`` (per row or one) says when."""
         nxt = self.dynamics(state, u, self.tau, **self.params)
+        if not bool(torch.isfinite(nxt).all()):
+            self._non_finite(state, u, nxt, step)
         return nxt if disturbance is None else nxt + disturbance
+
+    def _non_finite(self, state: torch.Tensor, u: torch.Tensor, nxt: torch.Tensor, step) -> None:
+        """Name the first state inside X (below OVERFLOW, with a finite control) whose successor is NaN or inf: an error for a torch
+        plant (its results would count the NaN as unsafe, and no proof can be sound for it), one warning for a black
+        box. Outside X a trajectory has failed already: a diverged one's non-finite step is unsafe, as documented."""
+        n = self.state_dim
+        s, a, out = state.detach().reshape(-1, n), u.detach().reshape(-1, u.shape[-1]), nxt.detach().reshape(-1, n)
+        asked = self.in_safe_set(s)[:, 0] & (s.abs() < OVERFLOW).all(-1) & torch.isfinite(a).all(-1)
+        bad = ~torch.isfinite(out).all(-1) & asked
+        if not bad.any() or (self.black_box is not None and self._warned_non_finite):
+            return
+        i = int(bad.nonzero()[0, 0])
+        steps = None if step is None else torch.as_tensor(step).reshape(-1)
+        when = "" if steps is None else f" at step {int(steps[i if len(steps) > 1 else 0])}"
+        what = (f"system {self.cfg.name}: the plant returned {out[i].tolist()} from state {s[i].tolist()} (inside X) "
+                f"and control {a[i].tolist()}{when}")
+        if self.black_box is None:
+            raise ConfigError(f"{what}; a plant must be finite on X x U")
+        self._warned_non_finite = True
+        log.warning("%s; such steps count as unsafe (said once)", what)
 
     def enclose_step(self, Z, u):
         """An affine form containing every disturbance-free successor of the states of ``Z`` under the controls of
@@ -333,7 +359,7 @@ class ControlSystem(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         state = tensordict[KEYS.state]
         u = self.clip_control(tensordict[KEYS.action])
-        nxt = self.next_state(state, u, self.sample_disturbance(state.shape[:-1]))
+        nxt = self.next_state(state, u, self.sample_disturbance(state.shape[:-1]), step=tensordict[KEYS.step_count])
         finite = (nxt.abs() < OVERFLOW).all(-1, keepdim=True)  # False for NaN and inf too
         if not finite.all():  # rare: a diverged trajectory keeps its (finite) last state; it is unsafe from here
             nxt = torch.where(finite, nxt, torch.nan_to_num(state, nan=0.0, posinf=OVERFLOW, neginf=-OVERFLOW))

@@ -151,8 +151,8 @@ def saveable_bound(plant: ControlSystem, states: torch.Tensor,
 
 
 def inside_X(plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-    safe_lo, safe_hi = exact_bounds(plant)["safe"]
-    return ((lo >= safe_lo) & (hi <= safe_hi)).all(-1)
+    safe_lo, safe_hi = exact_bounds(plant)["safe"]  # a set with a non-finite bound is never inside (X unbounded)
+    return ((lo >= safe_lo) & (hi <= safe_hi) & lo.isfinite() & hi.isfinite()).all(-1)
 
 
 @dataclass
@@ -346,7 +346,7 @@ def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: in
     path, disturbance = [s[record]], []
     width = n if attack is None else 2 * n
     with torch.no_grad():
-        for _ in range(steps if len(s) else 0):
+        for t in range(steps if len(s) else 0):
             w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * plant.disturbance.double()
             if attack is not None:
                 w = torch.cat([w, torch.sign(torch.rand(s.shape, generator=g, dtype=s.dtype) - 0.5) * attack.double()],
@@ -354,7 +354,7 @@ def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: in
             live = (recorded if only_recorded else ~left | recorded).nonzero()[:, 0]
             x, wx = s[live].to(dtype), w[live].to(dtype)
             u = plant.clip_control(forward(layers, x if attack is None else x + wx[:, n:]))
-            x = torch.nan_to_num(plant.dynamics(x, u, plant.tau, **plant.params) + wx[:, :n], nan=1e9)
+            x = torch.nan_to_num(plant.next_state(x, u, wx[:, :n], step=t), nan=1e9)  # NaN in X: named there
             s[live] = x.double()
             left[live] |= ~((x >= safe_lo) & (x <= safe_hi)).all(-1)
             path.append(s[record])
