@@ -13,6 +13,7 @@ from torchrl.record.loggers import TensorboardLogger
 
 from cocktail.config import Stage
 from cocktail.experts import build_experts
+from cocktail.io import load_json
 from cocktail.lanes import SideLane
 from cocktail.metrics import Scorer, evaluation_states, validation_states
 from cocktail.systems import ControlSystem, make_plant
@@ -25,9 +26,22 @@ SIDE_LANE = (Stage.switch, Stage.direct)
 EARLY_EVALUATION = {"after": (Stage.mix, Stage.distill), "changed_later": ("kappa_star",)}
 
 
+READS = "reads"  # a marker's record of every setting its stage read, with its value (cocktail.reads.ReadLog)
+
+
 def marker(run_dir: Path, stage: Stage) -> Path:
-    """``stages/<stage>.json``: the stage finished (its summary)."""
+    """``stages/<stage>.json``: the stage finished (its summary, and under :data:`READS` the settings it read)."""
     return run_dir / "stages" / f"{stage.value}.json"
+
+
+def summary(run_dir: Path, stage: Stage) -> dict:
+    """A finished stage's summary, as the stage returned it."""
+    return {k: v for k, v in load_json(marker(run_dir, stage)).items() if k != READS}
+
+
+def reads(run_dir: Path, stage: Stage) -> dict | None:
+    """The settings a finished stage read (dotted key -> value), or None for a marker that did not record them."""
+    return load_json(marker(run_dir, stage)).get(READS)
 
 
 class StageLog:

@@ -79,7 +79,8 @@ def is_exportable(controller: nn.Module) -> bool:
 
 
 def export_controller(method: str, controller: nn.Module, cfg: DictConfig, plant, run_dir: Path) -> Path | None:
-    """Write ``controllers/<method>.onnx`` and ``.pt`` (state dict + config); skip non-torch controllers."""
+    """Write ``controllers/<method>.onnx`` and ``.pt`` (state dict, the plant's config and the seed); skip
+    non-torch controllers."""
     if not is_exportable(controller):
         log.info("%s contains a non-torch expert; not exported", method)
         return None
@@ -96,7 +97,9 @@ def export_controller(method: str, controller: nn.Module, cfg: DictConfig, plant
         if isinstance(controller, MLPController):
             network.update(spec=asdict(controller.spec), network_state_dict=frozen(controller).state_dict())
     return save_torch(
-        {"kind": EXPORT_KIND, "method": method, "config": to_container(cfg), "state_dict": clipped.state_dict(),
+        # the plant it controls (the training settings are in the cards; the verifier's are not the controller's)
+        {"kind": EXPORT_KIND, "method": method, "config": {"system": to_container(cfg.system), "seed": cfg.seed},
+         "state_dict": clipped.state_dict(),
          **network},
         out / f"{method}.pt",
     )
@@ -112,6 +115,6 @@ def is_network(controller: nn.Module) -> bool:
 
 
 def load_exported_state(path: Path) -> tuple[str, DictConfig, dict]:
-    """The method name, config and state dict of an exported ``.pt``."""
+    """The method name, config (``system`` and ``seed``) and state dict of an exported ``.pt``."""
     ckpt = load_torch(path, kind=EXPORT_KIND)
     return ckpt["method"], OmegaConf.create(ckpt["config"]), ckpt["state_dict"]

@@ -3,9 +3,9 @@ and the second process (``parallel=true``) that runs the side lane's stages besi
 
 ``stage=all`` runs :func:`pipeline`'s list; a finished stage leaves ``stages/<stage>.json``, so re-running
 ``stage=all`` into the same run dir skips it, and a training stage continues from its checkpoint. A stage named
-explicitly (``stage=mix``) always starts afresh, under its own settings only: a setting an earlier stage used must
-be the one it used (:data:`OWNERS`), and the later stages' markers are dropped, since their artefacts came from
-what this stage replaces. ``stages/config.json`` is always the settings the run dir's artefacts were made with.
+explicitly (``stage=mix``) always starts afresh, and may change only settings no earlier finished stage read (each
+marker records what its stage read: :mod:`cocktail.reads`); the later stages' markers are dropped, since their
+artefacts came from what this stage replaces. ``stages/config.json`` is always the settings the run dir's artefacts were made with.
 """
 
 from __future__ import annotations
@@ -19,12 +19,13 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from cocktail.config import AttackConfig, Config, ConfigError, ExpertConfig, Stage, SystemConfig, register, to_container
-from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, marker
+from cocktail.context import EARLY_EVALUATION, READS, SIDE_LANE, Context, marker, reads, summary
 from cocktail.evaluate import EvaluationShare
 from cocktail.experts import build_expert
 from cocktail.io import exclusive, json_safe, load_json, save_json
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
+from cocktail.reads import ReadLog, changed, current, shown
 from cocktail.report.tables import attacked_rates, certified_rates, markdown
 from cocktail.stages import STAGES, evaluate_some
 from cocktail.systems import make_plant
@@ -48,12 +49,15 @@ def _flat(tree, prefix: str = "") -> dict:
         prefix: tree}
 
 
+# how a run is carried out, not what it makes: these may change between any two runs of a run dir
+HOW = ("stage", "num_threads", "parallel", "fresh", "experts.retrain", "experts.install_dir")
+
+
 def fingerprint(cfg: DictConfig) -> dict:
     """The settings a run dir's artefacts depend on: the whole config but the stage, threads, the second process,
     the restart flag and whether the experts stage is part of the pipeline."""
-    ignored = ("stage", "num_threads", "parallel", "fresh", "experts.retrain", "experts.install_dir")
     return json_safe({k.rstrip("."): v for k, v in _flat(to_container(cfg)).items()  # as config.json holds them
-                      if not k.rstrip(".").startswith(ignored)})
+                      if not k.rstrip(".").startswith(HOW)})
 
 
 def schema_defaults(names: dict[str, list[str]]) -> dict:
@@ -65,54 +69,79 @@ def schema_defaults(names: dict[str, list[str]]) -> dict:
     return json_safe({k.rstrip("."): v for k, v in _flat(tree).items()})
 
 
-# The first stage whose artefacts a setting changes (the longest matching prefix); any other setting changes them all.
-OWNERS = {"expert": Stage.experts, "experts": Stage.experts, "eval.num_validation_states": Stage.experts,
-          "eval.validation_seed": Stage.experts, "switch": Stage.switch, "mix": Stage.mix, "mix_gradient": Stage.mix,
-          "distill": Stage.distill,
-          "refine": Stage.refine, "direct": Stage.direct, "eval": Stage.evaluate, "attack": Stage.evaluate,
-          "verifier": Stage.verify, "report": Stage.report}
 ORDER = list(Stage)[1:]  # plant ... report
 
 
-def owner(key: str) -> Stage:
-    """The first stage whose artefacts the setting ``key`` (a dotted path) changes."""
-    prefixes = [p for p in OWNERS if key == p or key.startswith(p + ".")]
-    return OWNERS[max(prefixes, key=len)] if prefixes else Stage.plant
+def read_and_changed(cfg: DictConfig, run_dir: Path, stages: list[Stage]) -> dict[Stage, list[str]]:
+    """For each finished stage of ``stages``, the settings it read (its marker's record) that ``cfg`` gives another
+    value; a marker that recorded no reads (written before they were) counts as having read every setting."""
+    out = {}
+    for stage in stages:
+        if not marker(run_dir, stage).is_file():
+            continue
+        recorded = reads(run_dir, stage)
+        keys = changed(recorded, cfg) if recorded is not None else differing(cfg, run_dir)
+        keys = [k for k in keys if not k.startswith(HOW)]
+        if keys:
+            out[stage] = keys
+    return out
+
+
+def differing(cfg: DictConfig, run_dir: Path) -> list[str]:
+    """The settings in which ``cfg`` differs from ``stages/config.json`` (the run dir's), the likeliest mistakes
+    first; a setting added to the schema since the run dir was made counts as the same if it keeps its default."""
+    path = run_dir / "stages" / "config.json"
+    if not path.is_file():
+        return []
+    before, now = load_json(path), fingerprint(cfg)
+    new = schema_defaults({group: list(cfg[group]) for group in ("expert", "attack")})
+    first = ("system.name", "seed")  # the differences a user most likely made by mistake, named first
+    return sorted((k for k in set(before) | set(now) if before.get(k) != now.get(k)
+                   and not (k not in before and k in new and new[k] == now.get(k))),
+                  key=lambda k: (k not in first, first.index(k) if k in first else 0, k))
+
+
+def _listed(pairs: list[str]) -> str:
+    return ", ".join(pairs[:8]) + (f" and {len(pairs) - 8} more" if len(pairs) > 8 else "")
 
 
 def check_resumable(cfg: DictConfig, run_dir: Path) -> None:
-    """Refuse to resume a run dir made under another config, naming the settings that differ; for a stage named
-    explicitly, only the settings of earlier stages must be the same (its own are its to change)."""
-    path = run_dir / "stages" / "config.json"
+    """Refuse to resume a run dir under another config, naming the settings that differ. ``stage=all`` resumes
+    under the run dir's own settings only; a stage named explicitly may change any setting that no earlier finished
+    stage read (derived from what each read, :mod:`cocktail.reads`), and is refused naming the stage that did."""
     if cfg.fresh:  # markers, results and curves only: the other artefacts are overwritten as their stages rerun
         shutil.rmtree(run_dir / "stages", ignore_errors=True)
         shutil.rmtree(run_dir / "tensorboard", ignore_errors=True)
         for stale in RESULTS:  # a fresh run that fails must not show the old run's results
             (run_dir / stale).unlink(missing_ok=True)
         return
-    if not path.is_file():
-        return
-    before, now = load_json(path), fingerprint(cfg)
-    # a setting added to the schema since the run was made had its default then
-    new = schema_defaults({group: list(cfg[group]) for group in ("expert", "attack")})
-    first = ("system.name", "seed")  # the differences a user most likely made by mistake, named first
-    keys = sorted((k for k in set(before) | set(now) if before.get(k) != now.get(k)
-                   and not (k not in before and k in new and new[k] == now.get(k))),
-                  key=lambda k: (k not in first, first.index(k) if k in first else 0, k))
     requested = Stage(cfg.stage)
-    if requested is not Stage.all:  # the stage's own settings and later ones may change
-        keys = [k for k in keys if ORDER.index(owner(k)) < ORDER.index(requested)]
+    if requested is not Stage.all:
+        read = read_and_changed(cfg, run_dir, ORDER[:ORDER.index(requested)])
+        if read:
+            stage, keys = next(iter(read.items()))
+            raise ConfigError(f"stage={requested.value} would mix settings in {run_dir}: stage {stage.value} read "
+                              f"{_listed([_change(cfg, run_dir, stage, k) for k in keys])}; run it with those, run "
+                              f"stage={stage.value} first, choose another hydra.run.dir, or start afresh with fresh=true")
+        return
+    keys = differing(cfg, run_dir)
     if keys:
-        shown = ", ".join(f"{k} ({before.get(k)!r} -> {now.get(k)!r})" for k in keys[:8])
-        more = f" and {len(keys) - 8} more" if len(keys) > 8 else ""
-        if requested is Stage.all:
-            since = min((owner(k) for k in keys), key=ORDER.index)
-            raise ConfigError(f"{run_dir} holds a run made with other settings: {shown}{more}; resume it with its "
-                              f"own settings, run stage={since.value} (the first stage they concern) with these ones first, "
-                              "choose another hydra.run.dir, or start it afresh with fresh=true")
-        raise ConfigError(f"stage={requested.value} would mix settings in {run_dir}: its earlier stages were made "
-                          f"with {shown}{more}; run it with those, choose another hydra.run.dir, or start afresh with "
-                          "fresh=true")
+        before, now = load_json(run_dir / "stages" / "config.json"), fingerprint(cfg)
+        read = read_and_changed(cfg, run_dir, ORDER)
+        since = next(iter(read), None) or next((s for s in pipeline(cfg) if not marker(run_dir, s).is_file()),
+                                              Stage.plant)
+        raise ConfigError(f"{run_dir} holds a run made with other settings: "
+                          f"{_listed([f'{k} ({before.get(k)!r} -> {now.get(k)!r})' for k in keys])}; resume it with "
+                          f"its own settings, run stage={since.value} (the first stage they concern) with these ones "
+                          "first, choose another hydra.run.dir, or start it afresh with fresh=true")
+
+
+def _change(cfg: DictConfig, run_dir: Path, stage: Stage, key: str) -> str:
+    """``key (was -> now)`` for a setting ``stage`` read."""
+    recorded = reads(run_dir, stage)
+    if recorded is None:  # an old marker: the run dir's config.json holds the value
+        return f"{key} ({load_json(run_dir / 'stages' / 'config.json').get(key)!r} -> {fingerprint(cfg).get(key)!r})"
+    return f"{key} ({shown(recorded[key])} -> {shown(current(cfg, key))})"
 
 
 def drop_later_markers(run_dir: Path, stage: Stage) -> None:
@@ -188,16 +217,17 @@ def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage]
             continue
         done = marker(ctx.run_dir, stage)
         if reuse and done.is_file():
-            out[stage.value] = load_json(done)
+            out[stage.value] = summary(ctx.run_dir, stage)
             log.info("%s: finished in an earlier run, reused (%s)", stage.value, done)
             continue
         # inside stage=all a stage resumes its own partial work (checkpoints); a stage named explicitly starts afresh
         ctx.log_for(stage, afresh=not reuse)
-        out[stage.value] = STAGES[stage](ctx)
-        save_json(out[stage.value], done)
+        with ReadLog(ctx.cfg) as read:
+            out[stage.value] = STAGES[stage](ctx)
+        save_json({**out[stage.value], READS: read.values}, done)
     for stage in side:
         ctx.wait_for(stage)
-        out[stage.value] = load_json(marker(ctx.run_dir, stage))
+        out[stage.value] = summary(ctx.run_dir, stage)
     return out
 
 

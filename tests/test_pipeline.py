@@ -39,8 +39,17 @@ def smoke_run(system: str, tmp_path_factory) -> Path:
     """One uninterrupted smoke run per system, shared by the tests of this module."""
     if system not in _smoke_runs:
         run_dir = tmp_path_factory.mktemp(f"smoke_{system}") / "run"
-        proc = cocktail(f"system={system}", *SERIAL, f"hydra.run.dir={run_dir}")
-        assert proc.returncode == 0, proc.stderr[-3000:]
+        args = [sys.executable, "-m", "cocktail.main", f"system={system}", *SERIAL, f"hydra.run.dir={run_dir}"]
+        proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        if system == "oscillator":  # the same command again while it runs: refused in one line, naming the holder
+            deadline = time.monotonic() + 120
+            while not (run_dir / ".lock").is_file() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            second = cocktail(f"system={system}", *SERIAL, f"hydra.run.dir={run_dir}")
+            assert second.returncode == 1 and f"is in use by process {proc.pid}" in second.stderr, second.stderr
+            assert "Traceback" not in second.stderr
+        _, stderr = proc.communicate(timeout=600)
+        assert proc.returncode == 0, stderr[-3000:]
         _smoke_runs[system] = run_dir
     return _smoke_runs[system]
 
@@ -84,6 +93,10 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
         assert c["total_time_s"] == pytest.approx(c["time_s"] + sum(a["time_s"] for a in c["under_attack"].values()))
     if system == "cartpole":  # refine.linear.enabled: both candidates on validation, chosen with their certified shares
         card = json.loads((run_dir / "refine" / "card.json").read_text())
+        if any("certified" in c["validation"] for c in card["candidates"].values()):  # refine read the verifier's cells
+            refine_read = json.loads((run_dir / "stages" / "refine.json").read_text())["reads"]
+            assert refine_read["verifier.certified.cells"] == json.loads(
+                (run_dir / "stages" / "config.json").read_text())["verifier.certified.cells"]
         assert set(card["candidates"]) == {"network", "linear"}
         assert card["selected"].endswith((", network", ", linear"))
         from cocktail.metrics import equally_safe
@@ -113,6 +126,17 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
         reused = (again.stdout + again.stderr).count("finished in an earlier run, reused")
         assert reused == 10  # plant, switch, mix, distill, refine, direct, evaluate, export, verify, report
         assert (run_dir / "results.json").stat().st_mtime_ns == before
+        log = (run_dir / "main.log").read_text().splitlines()  # the refused second process wrote no stage's lines
+        assert sum("mix: best PPO iterate" in line for line in log) == 1
+        # what a stage re-run may change follows from what each stage read: the selection's level is refused,
+        # naming the first stage that read it; the verifier's settings were read by no stage before verify
+        refused = cocktail(f"system={system}", *SERIAL, "stage=evaluate", "eval.same_safety_level=0.2",
+                           f"hydra.run.dir={run_dir}")
+        assert refused.returncode == 1 and "stage plant read eval.same_safety_level (0.05 -> 0.2)" in refused.stderr
+        stages = ("plant", "switch", "mix", "distill", "refine", "direct", "evaluate", "export")
+        read = {stage: json.loads((run_dir / "stages" / f"{stage}.json").read_text())["reads"] for stage in stages}
+        assert read["mix"]["eval.same_safety_level"] == 0.05 and read["distill"]["distill.steps"] > 0
+        assert not any(key.startswith("verifier") for r in read.values() for key in r)
 
 
 def results_without_timings(path: Path) -> dict:

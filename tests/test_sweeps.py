@@ -79,33 +79,47 @@ def test_corrupt_artefacts_are_reported_by_name(tmp_path):
         tiny(tmp_path)
 
 
-def test_a_stage_run_on_its_own_may_change_its_own_settings_only(tmp_path):
-    """stage=X into a run dir: a setting an earlier stage used is refused (the run dir would hold seed 0's policy and
-    seed 5's verification); X's own settings are recorded as the run's, and the later stages' markers dropped."""
+def test_a_stage_run_on_its_own_may_change_only_settings_no_earlier_stage_read(tmp_path):
+    """stage=X into a run dir: a setting an earlier finished stage read is refused, naming that stage (the run dir
+    would hold seed 0's policy and seed 5's verification); what each stage read is its marker's record, not a table.
+    X's own settings are recorded as the run's, and the later stages' markers dropped."""
     from cocktail.config import ConfigError, Stage
-    from cocktail.context import marker
-    from cocktail.schedule import fingerprint, owner
+    from cocktail.context import READS, marker, reads
+    from cocktail.schedule import fingerprint
 
     base = ("system=oscillator", "stage=plant", "eval.num_validation_states=20")
     run(make_cfg(*base), tmp_path)
-    for done in (Stage.mix, Stage.verify, Stage.report):  # as if the whole pipeline had run
-        save_json({}, marker(tmp_path, done))
-    with pytest.raises(ConfigError, match=r"stage=verify would mix settings.*seed \(0 -> 5\)"):
+    recorded = reads(tmp_path, Stage.plant)  # what the plant stage's code read, as it ran
+    assert recorded["eval.num_validation_states"] == 20 and recorded["seed"] == 0
+    assert not any(k.startswith(("verifier", "mix", "attack")) for k in recorded)
+    # the validation summaries carry the selection's level, so the first stage that scores on them read it
+    with pytest.raises(ConfigError, match=r"stage=evaluate would mix.*stage plant read eval.same_safety_level "
+                                          r"\(0.05 -> 0.2\)"):
+        run(make_cfg(*base[:1], "stage=evaluate", base[2], "eval.same_safety_level=0.2"), tmp_path)
+    # as if later stages had run: mix read its own settings, cartpole's refine the certified verifier's cells; a
+    # marker written before reads were recorded counts as having read every setting
+    fake = {Stage.mix: {"mix.bound": 2.0}, Stage.refine: {"verifier.certified.cells": 16},
+            Stage.verify: {"verifier.kinds": []}, Stage.report: {}}
+    for stage, read in fake.items():
+        save_json({READS: read}, marker(tmp_path, stage))
+    with pytest.raises(ConfigError, match=r"stage=evaluate would mix.*stage mix read mix.bound \(2.0 -> 3.0\)"):
+        run(make_cfg(*base[:1], "stage=evaluate", base[2], "mix.bound=3"), tmp_path)
+    with pytest.raises(ConfigError, match=r"stage=verify would mix.*stage refine read verifier.certified.cells "
+                                          r"\(16 -> 4\).*run stage=refine first"):
+        run(make_cfg(*base[:1], "stage=verify", base[2], "verifier.certified.cells=4"), tmp_path)
+    with pytest.raises(ConfigError, match=r"stage=verify would mix.*stage plant read seed \(0 -> 5\)"):
         run(make_cfg(*base[:1], "stage=verify", base[2], "seed=5"), tmp_path)
-    with pytest.raises(ConfigError, match=r"direct\.batch_size"):  # the README's verify line without budget=smoke
-        run(make_cfg(*base[:1], "stage=verify", base[2], "direct.batch_size=7"), tmp_path)
     assert marker(tmp_path, Stage.report).is_file()  # nothing changed by a refused run
-    verify_only = make_cfg(*base[:1], "stage=report", base[2], "verifier=certified")
-    assert owner("verifier.certified.cells") is Stage.verify and owner("eval.validation_seed") is Stage.experts
-    with pytest.raises(ConfigError, match="verifier.kinds"):  # report comes after verify: verify's settings are fixed
-        run(verify_only, tmp_path)
     verify = make_cfg(*base[:1], "stage=verify", base[2], "verifier=lipschitz", "verifier.controllers=[]")
-    with pytest.raises(ArtefactError, match="nothing to verify"):  # allowed: it ran (and found no controller)
+    with pytest.raises(ArtefactError, match="nothing to verify"):  # allowed: no earlier stage read verifier.kinds
         run(verify, tmp_path)
     assert load_json(tmp_path / "stages" / "config.json") == fingerprint(verify)
     assert marker(tmp_path, Stage.mix).is_file() and not marker(tmp_path, Stage.report).is_file()
     with pytest.raises(ConfigError, match=r"verifier\.kinds.*run stage=verify"):  # the old command now names it
         run(make_cfg(*base[:1], base[2]), tmp_path)
+    save_json({}, marker(tmp_path, Stage.mix))  # an old marker: it read everything
+    with pytest.raises(ConfigError, match=r"stage mix read .*direct\.batch_size \(1024 -> 7\)"):
+        run(make_cfg(*base[:1], "stage=verify", base[2], "verifier=lipschitz", "direct.batch_size=7"), tmp_path)
 
 
 def test_a_plant_with_an_unbounded_x_resumes(tmp_path):
