@@ -24,8 +24,12 @@ from cocktail.verify.polar import read_polar
 
 
 def layers_from_onnx(path: Path) -> list[nn.Module]:
-    """Read a feed-forward ONNX controller (Gemm / MatMul+Add, Relu, Tanh, Sigmoid, Mul by a constant), ignoring a
-    final clip (Min/Max/Clip: the closed-loop verifiers clip to U themselves)."""
+    """Read a feed-forward ONNX controller as float64 layers, as MATLAB, Keras and PyTorch export them: Gemm,
+    MatMul + Add, a 1x1 (or whole-input) Conv on a ``[1, C, H, W]`` input, Relu / Tanh / Sigmoid, an input mean
+    subtracted or any constant added, multiplied or divided (folded into the neighbouring affine layer), and
+    Flatten / Reshape / Squeeze / Unsqueeze / Identity, which do not reorder a flat vector. A final clip
+    (Min / Max / Clip) is dropped: the closed-loop verifiers clip to U themselves. Anything else is refused in one
+    line naming the operator."""
     import onnx
     from onnx import numpy_helper
 
@@ -33,68 +37,95 @@ def layers_from_onnx(path: Path) -> list[nn.Module]:
         model = onnx.load(str(path))
     except Exception as e:
         raise ArtefactError(f"ONNX file {path} cannot be read: {e}") from e
-    consts = {t.name: numpy_helper.to_array(t) for t in model.graph.initializer}
-    for node in model.graph.node:
+    graph = model.graph
+    consts = {t.name: numpy_helper.to_array(t).astype(np.float64) for t in graph.initializer}
+    for node in graph.node:
         if node.op_type == "Constant":
-            consts[node.output[0]] = numpy_helper.to_array(node.attribute[0].t)
+            consts[node.output[0]] = numpy_helper.to_array(node.attribute[0].t).astype(np.float64)
+    inputs = [i for i in graph.input if i.name not in consts]
+    dims = [d.dim_value for d in inputs[0].type.tensor_type.shape.dim] if inputs else []
+    # the values as (channels, height, width) while they are an image (a MATLAB export's [1, 1, 1, n] input), and
+    # the affine map applied so far, W x + b, folded until an activation needs it as a layer
+    shape = tuple(dims[1:]) if len(dims) == 4 else None
+    width = int(np.prod(dims[1:])) if dims and all(dims[1:]) else (dims[-1] if dims else 0)
     layers: list[nn.Module] = []
+    W, b = np.eye(width), np.zeros(width)
+    current = inputs[0].name if inputs else None
 
-    def linear(W: np.ndarray, b: np.ndarray) -> nn.Linear:
-        return linear_layer(torch.from_numpy(np.array(W, dtype=np.float64)), torch.from_numpy(np.array(b, dtype=np.float64)))
+    def affine(M: np.ndarray, c: np.ndarray) -> None:  # the values become M x + c
+        nonlocal W, b
+        W, b = M @ W, M @ b + c
 
-    acts = {"Relu": nn.ReLU, "Tanh": nn.Tanh, "Sigmoid": nn.Sigmoid}
-    dims = model.graph.input[0].type.tensor_type.shape.dim
-    width = dims[-1].dim_value if dims else 0  # of the current values (an elementwise Neg needs it)
-    pending = None  # the weight of a MatMul waiting for its Add
+    def refuse(what: str):
+        branches = sum(i.name in n.input for i in inputs for n in graph.node)
+        mixture = " (the graph reads its input in several branches, as an exported mixture of experts, A_W or " \
+                  "A_S, does: verify one network, such as kappa_star)" if branches > 1 else ""
+        raise ArtefactError(f"{path}: {what} is not supported by the verifiers{mixture}; a feed-forward network of "
+                            "Gemm / MatMul / Conv (1x1) / Add / Sub / Mul / Div by constants and Relu / Tanh / "
+                            "Sigmoid reads")
 
-    def push(layer: nn.Module) -> None:
-        nonlocal pending, width
-        if pending is not None:  # a MatMul with no Add: a layer without bias
-            W, pending = pending, None
-            push(linear(W, np.zeros(W.shape[0])))
-        layers.append(layer)
-        width = layer.out_features if isinstance(layer, nn.Linear) else width
-
-    for node in model.graph.node:
-        op = node.op_type
+    for node in graph.node:
+        op, attrs = node.op_type, {a.name: onnx.helper.get_attribute_value(a) for a in node.attribute}
         if op == "Constant":
             continue
+        if all(i in consts for i in node.input if i):  # a computation on constants only (Identity, Neg, ...)
+            if op in ("Identity", "Neg") and node.input[0] in consts:
+                consts[node.output[0]] = consts[node.input[0]] * (-1 if op == "Neg" else 1)
+                continue
+            refuse(f"ONNX operator {op} on constants")
+        computed = [i for i in node.input if i and i not in consts]
+        if computed != [current]:  # a chain: every node reads the one value the node before it made
+            refuse(f"ONNX operator {op} of {'two computed values' if len(computed) > 1 else 'an earlier value'}")
+        current = node.output[0]
         if op == "Gemm":
-            attrs = {a.name: a for a in node.attribute}
-            W = consts[node.input[1]]
-            if not (attrs.get("transB") and attrs["transB"].i):
-                W = W.T
-            push(linear(W, consts[node.input[2]] if len(node.input) > 2 else np.zeros(W.shape[0])))
-        elif op == "MatMul":
-            W = consts[node.input[1]].T
-            if pending is not None:
-                push(linear(pending, np.zeros(pending.shape[0])))
-            pending = W
-        elif op == "Add" and pending is not None:
-            W, pending = pending, None
-            push(linear(W, consts[node.input[1]]))
-        elif op in acts:
-            push(acts[op]())
-        elif op == "Mul" and any(i in consts for i in node.input):  # a constant scale
-            scale = next(consts[i] for i in node.input if i in consts).reshape(-1)
-            push(linear(np.diag(scale), np.zeros(len(scale))))
-        elif op == "Neg":  # of a constant (folded), or of the values: the linear layer -I
-            if node.input[0] in consts:
-                consts[node.output[0]] = -consts[node.input[0]]
+            M = consts[node.input[1]]
+            M = M if attrs.get("transB") else M.T
+            M = M * attrs.get("alpha", 1.0)
+            c = consts[node.input[2]].reshape(-1) * attrs.get("beta", 1.0) if len(node.input) > 2 else 0.0
+            affine(M, np.broadcast_to(c, M.shape[:1]))
+            shape = None
+        elif op == "MatMul" and node.input[1] in consts:
+            M = consts[node.input[1]].T
+            affine(M, np.zeros(M.shape[0]))
+            shape = None
+        elif op == "Conv":
+            K = consts[node.input[1]]  # [out, C, kh, kw]
+            if shape is None or tuple(K.shape[1:]) != tuple(shape) or any(attrs.get("pads", [0])) \
+                    or attrs.get("group", 1) != 1:
+                refuse(f"ONNX operator Conv with kernel {list(K.shape)} on values {shape} (only a kernel as large "
+                       "as its input, a dense layer, is)")
+            affine(K.reshape(K.shape[0], -1), consts[node.input[2]] if len(node.input) > 2 else np.zeros(len(K)))
+            shape = (K.shape[0], 1, 1)
+        elif op in ("Add", "Sub", "Mul", "Div"):
+            const = next(consts[i] for i in node.input if i in consts)
+            c = np.broadcast_to(const.reshape(-1), (len(b),)).astype(np.float64)
+            first = node.input[0] == computed[0]
+            if op == "Add":
+                affine(np.eye(len(b)), c)
+            elif op == "Sub":
+                affine(np.eye(len(b)) * (1 if first else -1), -c if first else c)
+            elif op == "Mul":
+                affine(np.diag(c), np.zeros(len(b)))
+            elif first:
+                affine(np.diag(1 / c), np.zeros(len(b)))
             else:
-                n = pending.shape[0] if pending is not None else width
-                push(linear(-np.eye(n), np.zeros(n)))
-        elif op == "Identity":  # the exporter passes some constants (a buffer such as u_max) through Identity
-            if node.input[0] in consts:
-                consts[node.output[0]] = consts[node.input[0]]
+                refuse("ONNX operator Div of a constant by a computed value")
+        elif op in ("Relu", "Tanh", "Sigmoid"):
+            layers += [linear_layer(torch.from_numpy(W), torch.from_numpy(b)), {"Relu": nn.ReLU, "Tanh": nn.Tanh,
+                                                                                 "Sigmoid": nn.Sigmoid}[op]()]
+            W, b = np.eye(len(b)), np.zeros(len(b))
+        elif op == "Neg":
+            affine(-np.eye(len(b)), np.zeros(len(b)))
+        elif op in ("Flatten", "Reshape", "Squeeze", "Unsqueeze", "Identity"):
+            if shape is not None and op != "Identity" and shape[1:] != (1, 1) and shape[0] != 1:
+                refuse(f"ONNX operator {op} of values shaped {shape}")
+            shape = None if op != "Identity" else shape
         elif op in ("Min", "Max", "Clip"):  # the clip to U: the closed-loop verifiers clip themselves
             continue
         else:
-            raise ArtefactError(f"{path}: ONNX operator {op} is not supported by the verifiers "
-                                "(feed-forward Gemm/MatMul/Add/Neg/Relu/Tanh/Sigmoid/Mul networks only; an exported "
-                                "A_W or A_S is a mixture of experts, not one network: verify kappa_star instead)")
-    if pending is not None:
-        layers.append(linear(pending, np.zeros(pending.shape[0])))
+            refuse(f"ONNX operator {op}")
+    if not np.array_equal(W, np.eye(len(b))) or b.any() or not layers:  # the affine map after the last activation
+        layers.append(linear_layer(torch.from_numpy(W), torch.from_numpy(b)))
     return layers
 
 
