@@ -77,7 +77,8 @@ def validate(cfg: DictConfig) -> None:
         box = cfg.verifier.reach[key]
         if len(box.low) or len(box.high):
             require_box(box, f"verifier.reach.{key}", len(cfg.system.state_names))
-    require(cfg.verifier.reach.target_when in ("final", "any"), "verifier.reach.target_when", "is 'final' or 'any'")
+    require(cfg.verifier.reach.target_when in ("final", "any", "always"), "verifier.reach.target_when",
+            "is 'final', 'any' or 'always'")
     require(cfg.verifier.reach.tightness is None or cfg.verifier.reach.tightness > 1, "verifier.reach.tightness",
             "must be > 1 (a multiple of the simulated hull's width) or null")
     for name, attack in cfg.attack.items():

@@ -157,23 +157,29 @@ def inside_X(plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor) -> torch.
 
 @dataclass
 class Target:
-    """The reach part of a reach-avoid property: be inside [lo, hi] at the last step (``when="final"``) or at some
-    step (``when="any"``); the avoid part is always leaving X."""
+    """The reach part of a reach-avoid property: be inside [lo, hi] at the last step (``when="final"``), at some
+    step (``"any"``) or at every step (``"always"``) from step ``first`` on; the avoid part is always leaving X."""
 
     lo: torch.Tensor
     hi: torch.Tensor
     when: str = "final"
+    first: int = 1
+
+    def _required(self, inside: torch.Tensor) -> torch.Tensor:
+        """``inside`` [T + 1, ...] per step -> whether the property holds, as ``when`` asks."""
+        if self.when == "final":
+            return inside[-1]
+        window = inside[self.first:]
+        return window.any(0) if self.when == "any" else window.all(0)
 
     def proved(self, boxes: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
         """[K]: whether each initial box's reachable boxes (per step, [K, n]) are inside the target as required."""
         lo, hi = torch.stack([b[0] for b in boxes]), torch.stack([b[1] for b in boxes])  # [T + 1, K, n]
-        inside = ((lo >= self.lo) & (hi <= self.hi)).all(-1)
-        return inside[-1] if self.when == "final" else inside[1:].any(0)
+        return self._required(((lo >= self.lo) & (hi <= self.hi)).all(-1))
 
     def met(self, paths: torch.Tensor) -> torch.Tensor:
         """[N]: whether each simulated path ([N, T + 1, n]) meets the target as required."""
-        inside = ((paths >= self.lo) & (paths <= self.hi)).all(-1)
-        return inside[:, -1] if self.when == "final" else inside[:, 1:].any(1)
+        return self._required(((paths >= self.lo) & (paths <= self.hi)).all(-1).T)
 
 
 @dataclass

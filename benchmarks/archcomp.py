@@ -1,0 +1,73 @@
+"""The ARCH-COMP AINNCS instances (cocktail/verify/archcomp.py), verified from a checkout of the suite and compared
+with the competition's verdicts.
+
+    python benchmarks/archcomp.py SUITE [--only tora,single_pendulum] [--max-splits 8] [--max-boxes 4096]
+
+SUITE is a checkout of github.com/verivital/ARCH-COMP2024 (its networks carry no licence to redistribute, so Cocktail
+ships none). Each instance's ONNX network is read as layers (cocktail.verify.readers), its ODE's flow enclosed soundly,
+the initial box split where unproved (``cocktail.verify.reach``), after 10,000 simulated trajectories (RK4, float64)
+have tried to falsify it. Verdicts: Safe (proved), Unsafe (a simulated trajectory violates the property), Unknown.
+Prints one row per instance and writes benchmarks/results/archcomp.json (wall time includes the simulations).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from cocktail.machine import machine
+from cocktail.verify.archcomp import INSTANCES
+from cocktail.verify.reach import reach
+from cocktail.verify.readers import layers_from_onnx
+
+ROOT = Path(__file__).resolve().parents[1]
+SAME = {"Verified": "Safe", "Falsified": "Unsafe"}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("suite", type=Path, help="a checkout of the ARCH-COMP AINNCS repository")
+    parser.add_argument("--only", default="", help="comma-separated instance names (default: all)")
+    parser.add_argument("--max-splits", type=int, default=8)
+    parser.add_argument("--max-boxes", type=int, default=4096)
+    parser.add_argument("--max-generators", type=int, default=40)
+    parser.add_argument("--substeps", type=int, default=None)
+    parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "archcomp.json")
+    args = parser.parse_args()
+    only = {x for x in args.only.split(",") if x}
+    torch.set_num_threads(1)
+    rows = []
+    for inst in INSTANCES:
+        if only and inst.name not in only:
+            continue
+        path = args.suite / "benchmarks" / inst.folder / inst.network
+        if not path.is_file():
+            print(f"{inst.name:30s} network not found: {path}: skipped")
+            continue
+        start = time.perf_counter()
+        layers, env = layers_from_onnx(path), inst.plant(args.substeps)
+        lo, hi = (torch.tensor(b, dtype=torch.float64) for b in (inst.init_low, inst.init_high))
+        res = reach(layers, env, lo, hi, inst.steps, max_splits=args.max_splits, max_generators=args.max_generators,
+                    target=inst.target(), max_boxes=args.max_boxes)
+        seconds = time.perf_counter() - start
+        same = res.verdict == SAME[inst.published]
+        rows.append({"instance": inst.name, "verdict": res.verdict, "seconds": seconds, "boxes": res.partitions,
+                     "published": inst.published, "same_verdict": same, "tightness_final": res.tightness,
+                     "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
+        print(f"{inst.name:30s} ours {res.verdict:7s} {seconds:7.1f} s ({res.partitions:4d} boxes)   "
+              f"published {inst.published:9s}{'' if same else '   DIFFERENT'}", flush=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"rows": rows, "max_splits": args.max_splits, "max_boxes": args.max_boxes,
+                                    "max_generators": args.max_generators, "machine": machine(),
+                                    "command": " ".join(sys.argv)}, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

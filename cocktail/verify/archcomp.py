@@ -1,0 +1,110 @@
+"""The ARCH-COMP AINNCS benchmarks (Artificial Intelligence and Neural Network Control Systems) as ODE right-hand sides
+and properties, for ``benchmarks/archcomp.py``.
+
+Equations, initial sets and properties are those of the public specification files of
+github.com/verivital/ARCH-COMP2024, ``benchmarks/<name>/`` (each instance names its folder). Only the equations are
+here: the networks carry no licence to redistribute, so they are read from a checkout the user points to. Each
+right-hand side runs on tensors (simulation) and on affine forms (verification), like every plant here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from omegaconf import OmegaConf
+
+from cocktail.config import Box, SystemConfig
+from cocktail.systems.base import ControlSystem
+from cocktail.verify.reach import Target
+
+
+def tora(s, u):
+    """Benchmark9-Tora/dynamics9.m: the network's output f(x) enters as u = f(x) - 10."""
+    x1, x2, x3, x4 = s.unbind(-1)
+    return torch.stack((x2, -x1 + 0.1 * torch.sin(x3), x4, u[..., 0] - 10), dim=-1)
+
+
+def double_pendulum(s, u):
+    """Double_Pendulum/dynamics_dp.m (m = 0.5, L = 0.5, c = 0, g = 1): angles th1, th2, velocities w1, w2."""
+    th1, th2, w1, w2 = s.unbind(-1)
+    t1, t2 = u[..., 0], u[..., 1]
+    d = th1 - th2
+    sin_d, cos_d = torch.sin(d), torch.cos(d)
+    inner = sin_d * w1**2 + 8 * t2 + 2 * torch.sin(th2) - cos_d * (-(sin_d * w2**2) / 2 + 4 * t1 + 2 * torch.sin(th1))
+    denominator = cos_d**2 / 2 - 1  # in [-1, -1/2]: never 0
+    dw1 = 4 * t1 + 2 * torch.sin(th1) - (w2**2 * sin_d) / 2 + cos_d * inner / (2 * denominator)
+    return torch.stack((w1, w2, dw1, -inner / denominator), dim=-1)
+
+
+def single_pendulum(s, u):
+    """Single_Pendulum/dynamics_sp.m (l = 0.5, m = 0.5, g = 1, c = 0)."""
+    x1, x2 = s.unbind(-1)
+    return torch.stack((x2, 2 * torch.sin(x1) + 8 * u[..., 0]), dim=-1)
+
+
+def unicycle(s, u):
+    """Benchmark10-Unicycle/dynamics10.m, u_i = f(x)_i - 20 (its disturbance of 1e-4 on the velocity left out)."""
+    x1, x2, x3, x4 = s.unbind(-1)
+    return torch.stack((x4 * torch.cos(x3), x4 * torch.sin(x3), u[..., 1] - 20, u[..., 0] - 20), dim=-1)
+
+
+@dataclass(frozen=True)
+class Instance:
+    """One benchmark instance: from the box ``init``, ``steps`` control periods of ``tau`` (u held); every state in
+    the box ``safe`` throughout, and, with a ``target``, in it at the last step (``final``) or at every step from
+    ``first`` to the last (``always``)."""
+
+    name: str
+    folder: str  # in the suite's benchmarks/
+    network: str  # its ONNX file there
+    rhs: str
+    tau: float
+    steps: int
+    init_low: tuple[float, ...]
+    init_high: tuple[float, ...]
+    safe_low: tuple[float, ...]
+    safe_high: tuple[float, ...]
+    published: str  # the competition's verdict: "Verified" or "Falsified"
+    controls: int = 1
+    target_low: tuple[float, ...] | None = None
+    target_high: tuple[float, ...] | None = None
+    when: str = "final"
+    first: int = 1
+    substeps: int = 10  # flow-enclosure substeps per period
+
+    def plant(self, substeps: int | None = None) -> ControlSystem:
+        """As a continuous-time plant: no disturbance, no control bound (the suite has none)."""
+        n = len(self.init_low)
+        cfg = OmegaConf.structured(SystemConfig(
+            name=f"archcomp_{self.name}", ode=f"cocktail.verify.archcomp.{self.rhs}",
+            substeps=substeps or self.substeps, state_names=[f"x{i + 1}" for i in range(n)], tau=self.tau,
+            horizon=self.steps, safe=Box(list(self.safe_low), list(self.safe_high)),
+            init=Box(list(self.init_low), list(self.init_high)),
+            control=Box([-1e6] * self.controls, [1e6] * self.controls), disturbance=[0.0] * n))
+        return ControlSystem(cfg, batch_size=1)
+
+    def target(self) -> Target | None:
+        if self.target_low is None:
+            return None
+        return Target(torch.tensor(self.target_low, dtype=torch.float64),
+                      torch.tensor(self.target_high, dtype=torch.float64), when=self.when, first=self.first)
+
+
+FREE = 1e3  # a bound that never binds: the property does not constrain this state
+INSTANCES = [
+    Instance("tora", "Benchmark9-Tora", "controllerTora.onnx", "tora", 1.0, 20, (0.6, -0.7, -0.4, 0.5),
+             (0.7, -0.6, -0.3, 0.6), (-2.0,) * 4, (2.0,) * 4, "Verified"),
+    Instance("double_pendulum_less_robust", "Double_Pendulum", "controller_double_pendulum_less_robust.onnx",
+             "double_pendulum", 0.05, 20, (1.0,) * 4, (1.3,) * 4, (-1.7,) * 4, (2.0,) * 4, "Verified", controls=2),
+    Instance("double_pendulum_more_robust", "Double_Pendulum", "controller_double_pendulum_more_robust.onnx",
+             "double_pendulum", 0.02, 20, (1.0,) * 4, (1.3,) * 4, (-1.5,) * 4, (1.5,) * 4, "Falsified", controls=2),
+    # x1 in [0, 1] for 0.5 <= t <= 1: steps 10 to 20 of 0.05 s
+    Instance("single_pendulum", "Single_Pendulum", "controller_single_pendulum.onnx", "single_pendulum", 0.05, 20,
+             (1.0, 0.0), (1.175, 0.2), (-FREE,) * 2, (FREE,) * 2, "Verified", target_low=(0.0, -math.inf),
+             target_high=(1.0, math.inf), when="always", first=10),
+    Instance("unicycle", "Benchmark10-Unicycle", "controllerB.onnx", "unicycle", 0.2, 50, (9.5, -4.5, 2.1, 1.5),
+             (9.55, -4.45, 2.11, 1.51), (-FREE,) * 4, (FREE,) * 4, "Verified", controls=2,
+             target_low=(-0.6, -0.2, -0.06, -0.3), target_high=(0.6, 0.2, 0.06, 0.3)),
+]
