@@ -300,17 +300,18 @@ class AttackConfig:
 
 @dataclass
 class ReachConfig:
-    # initial box; empty (the default): X0 shrunk to init_frac of its size around its centre. (An empty Box, not
-    # None: OmegaConf cannot merge a command-line dict into a None-valued structured node.)
+    # initial box; empty (not None, which OmegaConf cannot merge a dict into): X0 shrunk to init_frac of its size
     init: Box = field(default_factory=lambda: Box(low=[], high=[]))
     init_frac: float = 0.05
     steps: int = 20
     max_splits: int = 6  # rounds of bisecting the inconclusive initial sub-boxes
     max_generators: int = 40  # zonotope order reduction
     samples: int = 10_000  # simulated trajectories (falsification and tightness)
-    # reach-avoid: also reach this box (empty: no target) at the last step (target_when: final) or at any step (any)
+    # reach-avoid: also reach this box (empty: no target) at the last step (target_when: final), at any step (any) or
+    # at every step (always) from step target_first on
     target: Box = field(default_factory=lambda: Box(low=[], high=[]))
     target_when: str = "final"
+    target_first: int = 1
     # also split where the last reachable set is wider than this multiple of the simulated hull's (None: undecided only)
     tightness: Optional[float] = None
 
@@ -337,9 +338,7 @@ class CertifiedConfig:
     # rounds of halving the cells not yet proved (the undecided ones and those holding the safe region's boundary)
     max_splits: int = 10
     max_boxes: int = 20_000  # cap on the boxes propagated in one round (shared evenly by the parts)
-    # X0's cells are dealt into this many parts, each proved on its own: with parallel=true a second process proves
-    # half of them; the results are the same either way
-    parts: int = 2
+    parts: int = 2  # X0's cells dealt into parts, each proved on its own (parallel=true: a second process takes half)
     steps: Optional[int] = None  # None: the plant's horizon T
     # simulated trajectories per unproved box and round, looking for one that leaves X (a box all of whose
     # trajectories leave X is falsified and not split again)
@@ -361,6 +360,7 @@ class VerifierConfig:
     # methods of the run dir (a method whose stage was skipped is skipped here too)
     controllers: list[str] = field(default_factory=lambda: ["kappa_D", "kappa_star", "direct"])
     path: Optional[str] = None  # or one controller file (.onnx or .pt) to verify instead
+    memory_gb: float = 4.0  # no verifier run asks for more: the boxes are propagated in batches that fit
     reach: ReachConfig = field(default_factory=ReachConfig)
     bernstein: BernsteinConfig = field(default_factory=BernsteinConfig)
     invariant: InvariantConfig = field(default_factory=InvariantConfig)

@@ -59,6 +59,9 @@ def validate(cfg: DictConfig) -> None:
     for kind in cfg.verifier.kinds:
         VERIFIERS.check(kind, "verifier.kinds", ConfigError)
     require(cfg.verifier.reach.steps > 0, "verifier.reach.steps", "must be > 0")
+    require(cfg.verifier.memory_gb > 0, "verifier.memory_gb", "must be > 0 (GB a verifier run may allocate)")
+    require(0 <= cfg.verifier.reach.target_first <= cfg.verifier.reach.steps, "verifier.reach.target_first",
+            "must be a step of the horizon, in [0, verifier.reach.steps]")
     n = len(cfg.system.state_names)
     require(cfg.verifier.reach.max_generators >= n, "verifier.reach.max_generators",
             f"must be >= the state dimension ({n}): order reduction keeps at least one generator per state")

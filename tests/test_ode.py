@@ -100,3 +100,25 @@ def test_the_reachnn_benchmark_plants_enclose_their_exact_flow(number):
     us = -0.3 + torch.rand(10_000, 1, generator=g, dtype=torch.float64)
     nxt = exact_flow(plant, s, us, plant.tau)
     assert (nxt >= out_lo).all() and (nxt <= out_hi).all()
+
+
+@pytest.mark.parametrize("name", ["tora", "double_pendulum_less_robust", "double_pendulum_more_robust",
+                                  "single_pendulum", "unicycle"])
+def test_the_archcomp_plants_enclose_their_exact_flow(name):
+    """The ARCH-COMP AINNCS plants (benchmarks/archcomp.py), on their own initial boxes and a control interval about
+    where their networks act: the exact successors of 10,000 sampled (state, control) pairs lie in the enclosure."""
+    from cocktail.verify.archcomp import INSTANCES
+
+    inst = next(i for i in INSTANCES if i.name == name)
+    plant = inst.plant()
+    lo, hi = (torch.tensor(v, dtype=torch.float64)[None] for v in (inst.init_low, inst.init_high))
+    n, m = lo.shape[-1], inst.controls
+    centre = {"tora": 10.0, "unicycle": 20.0}.get(name, 0.0)  # the offset the network's output carries there
+    u = Affine(torch.full((1, m), centre, dtype=torch.float64), torch.zeros(1, m, n, dtype=torch.float64),
+               torch.full((1, m), 0.5, dtype=torch.float64))
+    out_lo, out_hi = plant.enclose_step(Affine.from_box(lo, hi), u).box()
+    g = torch.Generator().manual_seed(7)
+    s = lo + (hi - lo) * torch.rand(10_000, n, generator=g, dtype=torch.float64)
+    us = centre - 0.5 + torch.rand(10_000, m, generator=g, dtype=torch.float64)
+    nxt = exact_flow(plant, s, us, plant.tau)
+    assert torch.isfinite(out_lo).all() and (nxt >= out_lo).all() and (nxt <= out_hi).all()

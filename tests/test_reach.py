@@ -262,3 +262,36 @@ def test_unsaveable_knows_threed_s_hopeless_corner():
     plant = ControlSystem(make_cfg("system=threed").system, batch_size=1)
     states = torch.tensor([[0.0, 0.0, 0.0], [0.5, 0.5, 0.5], [-0.5, -0.5, -0.5], [0.45, 0.5, 0.3]])
     assert unsaveable(plant, states).tolist() == [False, True, True, True]
+
+
+def test_propagation_in_batches_within_the_memory_budget_is_the_same():
+    from cocktail.verify.reach import box_bytes, memory_budget, propagate
+
+    cfg = make_cfg("system=oscillator")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    layers = random_net(1, 2, 16, 2, "relu")
+    g = torch.Generator().manual_seed(0)
+    lo = -1.5 + 2.5 * torch.rand(40, 2, generator=g, dtype=torch.float64)
+    hi = lo + 0.2
+    whole_influence, batched_influence = torch.zeros_like(lo), torch.zeros_like(lo)
+    boxes, ok = propagate(layers, plant, lo, hi, 8, 20, influence=whole_influence)
+    seven_boxes = 7 * box_bytes(layers, 2, 20) / 2**30
+    with memory_budget(seven_boxes):  # batches of 7 boxes
+        batched, batched_ok = propagate(layers, plant, lo, hi, 8, 20, influence=batched_influence)
+    assert len(batched) == len(boxes) == 9 and torch.equal(ok, batched_ok) and not ok.all() and ok.any()
+    for (a_lo, a_hi), (b_lo, b_hi) in zip(boxes, batched):
+        torch.testing.assert_close(a_lo, b_lo, rtol=0, atol=1e-12)
+        torch.testing.assert_close(a_hi, b_hi, rtol=0, atol=1e-12)
+    torch.testing.assert_close(whole_influence, batched_influence, rtol=0, atol=1e-12)
+
+
+def test_a_target_throughout_a_window_of_steps():
+    from cocktail.verify.reach import Target
+
+    target = Target(torch.tensor([0.0]), torch.tensor([1.0]), when="always", first=2)
+    paths = torch.tensor([[[5.0], [5.0], [0.5], [0.9]],   # outside before the window only: met
+                          [[0.5], [0.5], [0.5], [1.5]]])  # leaves it at the last step: not met
+    assert target.met(paths).tolist() == [True, False]
+    boxes = [(p - 0.05, p + 0.05) for p in paths.transpose(0, 1)]  # per step, [K, n]
+    assert target.proved(boxes).tolist() == [True, False]
+    assert Target(target.lo, target.hi, when="any", first=3).met(paths).tolist() == [True, False]

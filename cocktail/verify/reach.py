@@ -8,8 +8,10 @@ lower and upper line becomes a remainder), the plant's own dynamics function is 
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import time
+from contextvars import ContextVar
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -199,10 +201,34 @@ class ReachResult:
         return lo.min(0).values, hi.max(0).values
 
 
+MEMORY_GB: ContextVar[float] = ContextVar("MEMORY_GB", default=4.0)  # what one propagation may allocate
+
+
+@contextlib.contextmanager
+def memory_budget(gb: float):
+    """Bound the memory of every :func:`propagate` inside the block to ``gb`` (``verifier.memory_gb``): the boxes go
+    through in batches whose estimated peak (:func:`box_bytes`) fits. A context, not a parameter, so that every
+    verifier built on propagation (reach, certified, invariant, the return boxes) keeps it without threading it."""
+    token = MEMORY_GB.set(float(gb))
+    try:
+        yield
+    finally:
+        MEMORY_GB.reset(token)
+
+
+def box_bytes(layers, n: int, max_generators: int) -> int:
+    """An upper estimate of the peak bytes one box costs a propagation step: CROWN's back-substitution holds a few
+    [width, width] float64 matrices per box (measured on TORA's 3 x 100 network: 0.42 MB a box; this says 1.1)."""
+    widths = [n] + [x.out_features for x in layers if isinstance(x, nn.Linear)]
+    w = max(widths)
+    return 8 * 8 * (w * w + w * (max_generators + 2 * n + 8))
+
+
 @torch.no_grad()  # set computations need no autograd graph (about 40% faster)
 def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attack=None, until=None, influence=None):
     """Per-step boxes of every initial box; a box whose reachable set leaves X is frozen there (inconclusive).
-    ``attack``: the observation perturbation's half-widths (:func:`closed_loop_step`).
+    ``attack``: the observation perturbation's half-widths (:func:`closed_loop_step`). The boxes go through in
+    batches that fit the :func:`memory_budget` (each box's sets are its own, so the result is the same).
 
     ``absorbed(lo, hi) -> [K] bool``: boxes for which it holds (inside a certified invariant set) are proved safe
     from then on and are not propagated further. ``until(lo, hi, ok) -> bool``, asked after every step with every
@@ -212,6 +238,14 @@ def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attac
     half-width reaches along the coordinates that leave X at that step (the initial state's symbols are kept through
     the order reduction for this), which says along which dimension halving the box narrows the set where it fails.
     """
+    batch = max(1, int(MEMORY_GB.get() * 2**30 // box_bytes(layers, lo.shape[-1], max_generators)))
+    if until is None and len(lo) > batch:
+        parts = [propagate(layers, plant, lo[i:i + batch], hi[i:i + batch], steps, max_generators, absorbed, attack,
+                           None, None if influence is None else influence[i:i + batch])  # a view: filled in place
+                 for i in range(0, len(lo), batch)]
+        boxes = [(torch.cat([p[0][t][0] for p in parts]), torch.cat([p[0][t][1] for p in parts]))
+                 for t in range(steps + 1)]
+        return boxes, torch.cat([p[1] for p in parts])
     pinned = 0 if influence is None else lo.shape[-1]
     Z = Affine.from_box(lo.double(), hi.double())
     cur_lo, cur_hi = Z.box()

@@ -31,7 +31,7 @@ from cocktail.systems import ControlSystem, make_plant
 from cocktail.verify.bernstein import approximate
 from cocktail.verify.certify import PartsProof, certified_parts, invariant_set
 from cocktail.verify.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
-from cocktail.verify.reach import Target, exact_bounds, reach
+from cocktail.verify.reach import Target, exact_bounds, memory_budget, reach
 from cocktail.verify.readers import check_input_size, load_layers
 
 log = logging.getLogger(__name__)
@@ -96,7 +96,8 @@ def verify_reach(layers, plant, v: DictConfig, job: Job) -> dict:
     target = None
     if len(v.reach.target.low):
         target = Target(torch.tensor(list(v.reach.target.low), dtype=torch.float64),
-                        torch.tensor(list(v.reach.target.high), dtype=torch.float64), v.reach.target_when)
+                        torch.tensor(list(v.reach.target.high), dtype=torch.float64), v.reach.target_when,
+                        v.reach.target_first)
     r = reach(layers, plant, lo, hi, v.reach.steps, v.reach.max_splits, v.reach.max_generators, v.reach.samples,
               seed=job.seed, target=target, tightness=v.reach.tightness)
     final_lo, final_hi = r.hull(r.steps)
@@ -230,7 +231,8 @@ def verify_layers(layers: list[nn.Module], plant: ControlSystem, v: DictConfig, 
             out[kind] = {"not_verifiable": reason}
             continue
         try:
-            out[kind] = VERIFIERS[kind].entry(layers, plant, v, job)
+            with memory_budget(v.memory_gb):
+                out[kind] = VERIFIERS[kind].entry(layers, plant, v, job)
         except NotEnclosable as e:
             log.warning("verify %s: %s not verifiable: %s", job.name, kind, e)
             out[kind] = {"not_verifiable": str(e)}
@@ -317,8 +319,9 @@ def prove_share(cfg: DictConfig, targets: dict[str, Path], share: Path) -> None:
     which = range(1, cfg.verifier.certified.parts, 2)
     for name, path in targets.items():
         try:
-            proofs = {"proofs": [p.as_dict() for p in prove_budgets(load_layers(path), plant, cfg.verifier,
-                                                                      int(cfg.seed), which)]}
+            with memory_budget(cfg.verifier.memory_gb):
+                proofs = {"proofs": [p.as_dict() for p in prove_budgets(load_layers(path), plant, cfg.verifier,
+                                                                          int(cfg.seed), which)]}
         except NotEnclosable as e:  # the main process meets it too, and reports it
             proofs = {"not_verifiable": str(e)}
         save_torch({"kind": SHARE_KIND, **proofs}, share / f"{name}.pt")
