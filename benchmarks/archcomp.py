@@ -7,7 +7,9 @@ SUITE is a checkout of github.com/verivital/ARCH-COMP2024 (its networks carry no
 ships none). Each instance's ONNX network is read as layers (cocktail.verify.readers), its ODE's flow enclosed soundly,
 the initial box split where unproved (``cocktail.verify.reach``), after 10,000 simulated trajectories (RK4, float64)
 have tried to falsify it. Verdicts: Safe (proved), Unsafe (a simulated trajectory violates the property), Unknown.
-Prints one row per instance and writes benchmarks/results/archcomp.json (wall time includes the simulations).
+A Safe verdict is then checked apart from the verifier on 10,000 fresh trajectories (RK4, 100 substeps a period,
+float64). Prints one row per instance and writes benchmarks/results/archcomp.json (wall time includes the
+falsifier's simulations, not the check's).
 """
 
 from __future__ import annotations
@@ -30,6 +32,25 @@ ROOT = Path(__file__).resolve().parents[1]
 SAME = {"Verified": "Safe", "Falsified": "Unsafe"}
 
 
+def resimulate(inst, layers, samples: int, substeps: int = 100) -> int:
+    """How many of ``samples`` fresh trajectories from X0 (seed 1; the verifier's falsifier uses 0) violate the
+    property, simulated apart from the verifier: RK4 with ``substeps`` steps per period, float64."""
+    plant = inst.plant(substeps)
+    net = torch.nn.Sequential(*layers)
+    lo, hi = (torch.tensor(b, dtype=torch.float64) for b in (inst.init_low, inst.init_high))
+    s = lo + (hi - lo) * torch.rand(samples, len(lo), generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    path = [s]
+    with torch.no_grad():
+        for _ in range(inst.steps):
+            s = plant.dynamics(s, plant.clip_control(net(s)), plant.tau, **plant.params)
+            path.append(s)
+    paths = torch.stack(path, 1)
+    safe_lo, safe_hi = (torch.tensor(b, dtype=torch.float64) for b in (inst.safe_low, inst.safe_high))
+    ok = ((paths >= safe_lo) & (paths <= safe_hi)).all(-1).all(-1)
+    target = inst.target()
+    return int((~(ok & target.met(paths) if target is not None else ok)).sum())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("suite", type=Path, help="a checkout of the ARCH-COMP AINNCS repository")
@@ -38,6 +59,7 @@ def main() -> None:
     parser.add_argument("--max-boxes", type=int, default=4096)
     parser.add_argument("--max-generators", type=int, default=40)
     parser.add_argument("--substeps", type=int, default=None)
+    parser.add_argument("--resimulate", type=int, default=10_000, help="fresh trajectories a Safe verdict is checked on")
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "archcomp.json")
     args = parser.parse_args()
     only = {x for x in args.only.split(",") if x}
@@ -57,11 +79,14 @@ def main() -> None:
                     target=inst.target(), max_boxes=args.max_boxes)
         seconds = time.perf_counter() - start
         same = res.verdict == SAME[inst.published]
+        violated = resimulate(inst, layers, args.resimulate) if res.verdict == "Safe" else None
         rows.append({"instance": inst.name, "verdict": res.verdict, "seconds": seconds, "boxes": res.partitions,
                      "published": inst.published, "same_verdict": same, "tightness_final": res.tightness,
+                     "resimulated": args.resimulate if violated is not None else 0, "resimulated_violating": violated,
                      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
         print(f"{inst.name:30s} ours {res.verdict:7s} {seconds:7.1f} s ({res.partitions:4d} boxes)   "
-              f"published {inst.published:9s}{'' if same else '   DIFFERENT'}", flush=True)
+              f"published {inst.published:9s}{'' if same else '   DIFFERENT'}"
+              f"{'' if violated is None else f'   re-simulated: {violated} of {args.resimulate} violate'}", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"rows": rows, "max_splits": args.max_splits, "max_boxes": args.max_boxes,
                                     "max_generators": args.max_generators, "machine": machine(),

@@ -2,7 +2,7 @@
 
 A ReLU student distilled from a high-gain teacher can be as safe as its teacher and still unprovable: a few unstable
 neurons near where the trajectories gather widen every reachable set by a gap proportional to its width, and a
-slowly contracting mode never wins that width back (docs/verification.md, "Certified safe rate"). A linear student has
+slowly contracting mode never wins that width back (docs/verification.md, "Cartpole: a linear kappa* beside the network one"). A linear student has
 no unstable neuron, so its sets contract with the closed loop, provided the loop is asymptotically stable. The refine
 stage therefore refines a linear kappa* (started at the plant's LQR, :func:`linear_start`) beside the distilled
 network, and :func:`most_provable` chooses between them on the validation states: among

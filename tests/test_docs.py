@@ -6,7 +6,7 @@ import importlib
 import pytest
 from conftest import ROOT
 
-MODULES = ["cocktail.registry", "cocktail.checkpoint", "cocktail.keys", "cocktail.verify.lipschitz", "cocktail.methods",
+MODULES = ["cocktail.registry", "cocktail.checkpoint", "cocktail.reads", "cocktail.keys", "cocktail.verify.lipschitz", "cocktail.methods",
            "cocktail.metrics", "cocktail.mixing", "cocktail.systems.base", "cocktail.verify.polar"]
 
 

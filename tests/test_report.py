@@ -63,7 +63,7 @@ def test_a_truncated_results_json_is_skipped_and_the_rest_aggregated(tmp_path):
 def test_the_certified_safe_rate_joins_table_one_where_a_run_has_it(tmp_path):
     save_json(fake_results(0, 0.8, 10.0, 3.0), tmp_path / "0" / "results.json")
     save_json(fake_results(1, 0.6, 20.0, 5.0), tmp_path / "1" / "results.json")
-    # benchmarks/certify_runs.sh writes one verification file per controller under the run's certified/
+    # one cocktail.verify run per controller, into the run dir's certified/<method>/
     save_json({"system": "oscillator", "seed": 0, "controllers": {"A_W": {"certified": {
         "evaluation_states_certified": 0.9}}}}, tmp_path / "0" / "certified" / "A_W" / "verification.json")
     table, _ = aggregate(tmp_path)

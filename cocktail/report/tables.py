@@ -113,7 +113,7 @@ def attacked_rates(run_dir: Path) -> dict[str, dict[str, float]]:
 def certified_rates(run_dir: Path, eps: str | None = None) -> dict[str, float]:
     """Method -> the share of the evaluation states in certified cells (the certified S_r; with ``eps``, certified
     under that observation attack budget), from the run's own ``verification.json`` or
-    ``certified/<method>/verification.json`` (``benchmarks/certify_runs.sh``)."""
+    ``certified/<method>/verification.json`` (one ``python -m cocktail.verify`` per controller into the run dir)."""
     out = {}
     for path in [run_dir / "verification.json", *sorted(run_dir.glob("certified/*/verification.json"))]:
         if not path.is_file():
