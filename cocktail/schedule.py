@@ -5,7 +5,8 @@ and the second process (``parallel=true``) that runs the side lane's stages besi
 ``stage=all`` into the same run dir skips it, and a training stage continues from its checkpoint. A stage named
 explicitly (``stage=mix``) always starts afresh, and may change only settings no earlier finished stage read (each
 marker records what its stage read: :mod:`cocktail.reads`); the later stages' markers are dropped, since their
-artefacts came from what this stage replaces. ``stages/config.json`` is always the settings the run dir's artefacts were made with.
+artefacts came from what this stage replaces. ``stages/config.json`` is always the settings the run dir's
+artefacts were made with.
 """
 
 from __future__ import annotations
