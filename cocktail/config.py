@@ -183,6 +183,9 @@ class DistillConfig:
     spectral_norm: bool = False  # Lipschitz-bounded layers (beyond the paper)
     p: float = 0.5  # probability that a minibatch is replaced by its FGSM perturbation
     l2: float = 1e-3  # lambda, weight of ||q||_2^2
+    # kappa*'s robustness (p, l2, delta scaled together) tried in turn until kappa* is as safe as its teacher on
+    # validation; none: kappa_D's weights (cocktail.stages._robust_without_loss)
+    strengths: list[float] = field(default_factory=lambda: [1.0, 0.5])
     delta: Optional[list[float]] = None  # Delta per state dimension; None: delta_frac * attack scale
     delta_frac: float = 0.05
     pgd_steps: int = 5
@@ -340,9 +343,7 @@ class CertifiedConfig:
     max_boxes: int = 20_000  # cap on the boxes propagated in one round (shared evenly by the parts)
     parts: int = 2  # X0's cells dealt into parts, each proved on its own (parallel=true: a second process takes half)
     steps: Optional[int] = None  # None: the plant's horizon T
-    # simulated trajectories per unproved box and round, looking for one that leaves X (a box all of whose
-    # trajectories leave X is falsified and not split again)
-    counterexamples: int = 16
+    counterexamples: int = 16  # trajectories per unproved box and round (all leave X: falsified, not split again)
     # observation attack budgets (fractions of system.attack_scale, the evaluation's attack model) also certified, each
     # a cell proved safe for every perturbation |delta_i| <= eps * attack_scale_i at every step
     eps: list[float] = field(default_factory=lambda: [0.05])
@@ -413,8 +414,7 @@ class Config:
     stage: Stage = Stage.all
     seed: int = 0
     num_threads: int = 1
-    # stage=all: a second process beside mix -> distill -> refine, same results (cocktail/lanes.py); sweeps: false
-    parallel: bool = True
+    parallel: bool = True  # stage=all: a second process beside mix -> distill -> refine (cocktail/lanes.py)
     fresh: bool = False  # stage=all into an existing run dir: discard its finished stages instead of resuming
 
 

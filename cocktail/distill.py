@@ -20,7 +20,7 @@ import time
 from typing import Callable
 
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -28,7 +28,7 @@ from torchrl.record.loggers import Logger
 
 from cocktail.checkpoint import seeded
 from cocktail.keys import KEYS
-from cocktail.metrics import Selection, as_policy
+from cocktail.metrics import Selection, as_policy, equally_safe
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.progress import progress_bar
 from cocktail.registry import Registry
@@ -129,6 +129,46 @@ def dagger(student: MLPController, teacher: nn.Module, buffer: ReplayBuffer, d: 
     selected, _, weights = candidates.chosen
     student.load_state_dict(weights)
     return student, aggregated, {"rounds": rounds, "selected": selected}
+
+
+def distil(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig, loss: str, tag: str, plant: ControlSystem,
+           rollout_plant: ControlSystem, select: Callable[[nn.Module], dict], logger: Logger | None = None):
+    """One student: fitted to the buffer with ``loss``, then its DAgger rounds (:func:`dagger`, every round a
+    candidate on ``select``'s validation states: a refit on the student's own visits can also lose). Returns it, its
+    statistics and the aggregated buffer (None without rounds)."""
+    student, stats = train_student(buffer, d, plant, loss, tag, logger)
+    student, aggregated, stats["dagger"] = dagger(student, teacher, buffer, d, loss, rollout_plant, tag, logger,
+                                                  select=select)
+    return student, stats, aggregated if d.dagger_rounds else None
+
+
+def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig, loss: str, kappa_d: MLPController,
+                        plant: ControlSystem, rollout_plant: ControlSystem, select: Callable[[nn.Module], dict],
+                        logger: Logger | None = None):
+    """kappa*, no less safe than its teacher by construction: :func:`distil` with the robust ``loss`` at each of
+    ``d.strengths`` in turn (its FGSM probability, budget and L2 weight scaled together), until the student is as
+    safe as the teacher on ``select``'s validation states by the one selection rule
+    (:func:`cocktail.metrics.equally_safe`); if none is, ``kappa_d``'s weights (strength 0: robustness is given up,
+    never safety). What each strength gave is ``stats["robustness"]``."""
+    teacher_metrics, tried, spent = select(teacher), [], 0.0
+    for strength in d.strengths:
+        scaled = OmegaConf.merge(d, {"p": d.p * strength, "l2": d.l2 * strength, "delta_frac": d.delta_frac * strength,
+                                     "delta": None if d.delta is None else [x * strength for x in d.delta]})
+        tag = "kappa_star" if strength == 1 else f"kappa_star@{strength:g}"  # the curves' names at full strength
+        student, stats, aggregated = distil(buffer, teacher, scaled, loss, tag, plant, rollout_plant, select, logger)
+        spent += stats["wall_time_s"]
+        metrics = select(student)
+        tried.append({"strength": strength, "safe_rate": metrics["safe_rate"], "energy": metrics["energy"]})
+        if "kappa_star" in equally_safe({"teacher": teacher_metrics, "kappa_star": metrics}):
+            break
+        log.info("kappa_star at strength %g: less safe than its teacher on validation (%.4f against %.4f)",
+                 strength, metrics["safe_rate"], teacher_metrics["safe_rate"])
+    else:
+        student, aggregated, strength = copy.deepcopy(kappa_d), None, 0.0
+        log.warning("kappa_star: no robust strength kept its teacher's safety on validation: kappa_D's weights")
+    stats = {**stats, "wall_time_s": spent, "robustness": {"strength": strength, "tried": tried,
+                                                           "teacher_safe_rate": teacher_metrics["safe_rate"]}}
+    return student, stats, aggregated
 
 
 def make_student(d: DictConfig, plant: ControlSystem) -> MLPController:

@@ -71,6 +71,10 @@ def selections(run_dir: Path) -> dict[str, str]:
     out = {m: load_json(p)["selected"] for m, p in cards.items() if p.is_file() and "selected" in load_json(p)}
     if cards["A_W"].is_file() and "teacher" in load_json(cards["A_W"]):  # A_W or A_W∇: what the students learned from
         out["teacher"] = load_json(cards["A_W"])["teacher"]
+    robust = run_dir / "distill" / "kappa_star.json"  # the robust strength that kept the teacher's safety
+    strength = load_json(robust)["training"].get("robustness", {}).get("strength") if robust.is_file() else None
+    if strength is not None:
+        out["robust_strength"] = f"{strength:g}" if strength else "0 (kappa_D's weights: none kept the teacher's safety)"
     return out
 
 

@@ -23,7 +23,7 @@ from cocktail.checkpoint import load_buffer, save_buffer, seeded
 from cocktail.closed_loop import NotDifferentiable, check_differentiable, saved_by, train_closed_loop
 from cocktail.config import ZOO, Stage, register
 from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context
-from cocktail.distill import collect_teacher_data, dagger, train_student
+from cocktail.distill import collect_teacher_data, distil, robust_without_loss
 from cocktail.evaluate import SIDE, EvaluationShare, evaluate_claimed, evaluate_methods, evaluation_set_record
 from cocktail.experts.ddpg import expert_reward, save_expert, snapshot_score, train_card, train_ddpg
 from cocktail.export import export_controller
@@ -230,19 +230,20 @@ def stage_distill(ctx: Context) -> dict:
     else:
         buffer = collect_teacher_data(teacher, d, ctx.plant(d.num_rollouts, seed=d.seed))
         save_buffer(buffer, buffer_path)
-    results = {}
+    results, students = {}, {}
     for method, loss in (("kappa_D", "mse"), ("kappa_star", d.robust)):
         if ctx.resume and (out / f"{method}.json").is_file():  # finished before the run was interrupted
-            MLPController.load(out / f"{method}.pt")  # refuses a corrupt checkpoint, naming it
+            students[method] = MLPController.load(out / f"{method}.pt")  # refuses a corrupt checkpoint, naming it
             results[method] = load_json(out / f"{method}.json")["validation"]
             log.info("%s: reused from %s", method, out)
             continue
-        student, stats = train_student(buffer, d, ctx.plant(), loss, method, ctx.logger)
-        # every round's student is a candidate on validation: a refit on the student's own visits can also lose
-        student, aggregated, stats["dagger"] = dagger(student, teacher, buffer, d, loss,
-                                                      ctx.plant(d.num_rollouts, seed=d.seed), method, ctx.logger,
-                                                      select=ctx.validation)
-        if d.dagger_rounds:
+        plants = (ctx.plant(), ctx.plant(d.num_rollouts, seed=d.seed))  # the loss's, and DAgger's rollouts
+        if method == "kappa_D":
+            student, stats, aggregated = distil(buffer, teacher, d, loss, method, *plants, ctx.validation, ctx.logger)
+        else:  # never less safe than its teacher: the robust strength is chosen on validation
+            student, stats, aggregated = robust_without_loss(buffer, teacher, d, loss, students["kappa_D"], *plants,
+                                                             ctx.validation, ctx.logger)
+        if aggregated is not None:
             save_buffer(aggregated, out / f"buffer_{method}.pt")
         metrics = ctx.validation(student)
         card = {"method": method, "system": cfg.system.name, "seed": int(cfg.seed),
@@ -251,7 +252,7 @@ def stage_distill(ctx: Context) -> dict:
         student.save(out / f"{method}.pt", card=card)
         save_json(card, out / f"{method}.json")
         log.info("%s: %s (%.0f s)", method, _fmt(metrics), stats["wall_time_s"])
-        results[method] = {**metrics, "wall_time_s": stats["wall_time_s"]}
+        results[method], students[method] = {**metrics, "wall_time_s": stats["wall_time_s"]}, student
     return results
 
 

@@ -112,6 +112,8 @@ def validate_distill(d, n: int) -> None:
     require(d.activation in ("relu", "tanh", "sigmoid"), "distill.activation", "must be relu, tanh or sigmoid")
     require(len(d.hidden) > 0 and all(h > 0 for h in d.hidden), "distill.hidden", "needs positive layer widths")
     require(0 <= d.p <= 1, "distill.p", f"is a probability, got {d.p}")
+    require(len(d.strengths) > 0 and all(0 < x <= 1 / max(d.p, 1e-12) for x in d.strengths), "distill.strengths",
+            "needs at least one strength > 0 (a strength times distill.p stays a probability)")
     require(d.l2 >= 0, "distill.l2", "must be >= 0")
     if d.delta is not None:
         require(len(d.delta) == n and all(x >= 0 for x in d.delta), "distill.delta", f"needs {n} values >= 0")
