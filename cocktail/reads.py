@@ -45,6 +45,9 @@ class ReadLog:
 
     def __init__(self, cfg: DictConfig):
         self.root, self.values, self._busy = cfg, {}, False
+        # (parent, key) pairs already seen, each with its parent kept alive so that its id is not reused: a stage
+        # that reads one setting in a loop pays for naming it once
+        self._seen: dict[tuple[int, object], DictConfig] = {}
 
     def __enter__(self) -> ReadLog:
         _open.append(self)
@@ -57,8 +60,9 @@ class ReadLog:
             DictConfig._get_node = _get_node
 
     def _note(self, parent: DictConfig, key, node) -> None:
-        if self._busy:  # what naming and recording a read reads itself
+        if self._busy or self._seen.get((id(parent), key)) is parent:  # what recording reads itself; a repeat
             return
+        self._seen[(id(parent), key)] = parent
         self._busy = True
         try:
             if parent._get_root() is self.root:
