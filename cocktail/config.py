@@ -184,7 +184,7 @@ class DistillConfig:
     p: float = 0.5  # probability that a minibatch is replaced by its FGSM perturbation
     l2: float = 1e-3  # lambda, weight of ||q||_2^2
     # kappa*'s robustness (p, l2, delta scaled together) tried in turn until kappa* is as safe as its teacher on
-    # validation; none: kappa_D's weights (cocktail.stages._robust_without_loss)
+    # validation; none: the strongest as safe as the safest, kappa_D as 0 (cocktail.distill.robust_without_loss)
     strengths: list[float] = field(default_factory=lambda: [1.0, 0.5])
     delta: Optional[list[float]] = None  # Delta per state dimension; None: delta_frac * attack scale
     delta_frac: float = 0.05

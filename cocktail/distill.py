@@ -145,29 +145,34 @@ def distil(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig, loss: str, t
 def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig, loss: str, kappa_d: MLPController,
                         plant: ControlSystem, rollout_plant: ControlSystem, select: Callable[[nn.Module], dict],
                         logger: Logger | None = None):
-    """kappa*, no less safe than its teacher by construction: :func:`distil` with the robust ``loss`` at each of
+    """kappa*, never less safe than it could be by construction: :func:`distil` with the robust ``loss`` at each of
     ``d.strengths`` in turn (its FGSM probability, budget and L2 weight scaled together), until the student is as
     safe as the teacher on ``select``'s validation states by the one selection rule
-    (:func:`cocktail.metrics.equally_safe`); if none is, ``kappa_d``'s weights (strength 0: robustness is given up,
-    never safety). What each strength gave is ``stats["robustness"]``."""
-    teacher_metrics, tried, spent = select(teacher), [], 0.0
+    (:func:`cocktail.metrics.equally_safe`). If no strength is, the strongest student the rule counts as safe as the
+    safest of them and ``kappa_d`` (strength 0: robustness given up for safety) is kept. What each strength gave is
+    ``stats["robustness"]``."""
+    teacher_metrics, tried, spent = select(teacher), {}, 0.0
+    students = {}  # strength -> (student, stats, aggregated buffer)
     for strength in d.strengths:
         scaled = OmegaConf.merge(d, {"p": d.p * strength, "l2": d.l2 * strength, "delta_frac": d.delta_frac * strength,
                                      "delta": None if d.delta is None else [x * strength for x in d.delta]})
         tag = "kappa_star" if strength == 1 else f"kappa_star@{strength:g}"  # the curves' names at full strength
-        student, stats, aggregated = distil(buffer, teacher, scaled, loss, tag, plant, rollout_plant, select, logger)
-        spent += stats["wall_time_s"]
-        metrics = select(student)
-        tried.append({"strength": strength, "safe_rate": metrics["safe_rate"], "energy": metrics["energy"]})
-        if "kappa_star" in equally_safe({"teacher": teacher_metrics, "kappa_star": metrics}):
+        students[strength] = distil(buffer, teacher, scaled, loss, tag, plant, rollout_plant, select, logger)
+        spent += students[strength][1]["wall_time_s"]
+        tried[strength] = select(students[strength][0])
+        if strength in equally_safe({"teacher": teacher_metrics, strength: tried[strength]}):
             break
         log.info("kappa_star at strength %g: less safe than its teacher on validation (%.4f against %.4f)",
-                 strength, metrics["safe_rate"], teacher_metrics["safe_rate"])
-    else:
-        student, aggregated, strength = copy.deepcopy(kappa_d), None, 0.0
-        log.warning("kappa_star: no robust strength kept its teacher's safety on validation: kappa_D's weights")
-    stats = {**stats, "wall_time_s": spent, "robustness": {"strength": strength, "tried": tried,
-                                                           "teacher_safe_rate": teacher_metrics["safe_rate"]}}
+                 strength, tried[strength]["safe_rate"], teacher_metrics["safe_rate"])
+    else:  # the strongest of the students the rule counts as safe as the safest of them, kappa_D included
+        tried[0.0] = select(kappa_d)
+        students[0.0] = (copy.deepcopy(kappa_d), {}, None)
+        strength = equally_safe(tried)[0]
+        log.warning("kappa_star: no robust strength kept its teacher's safety on validation; strength %g kept", strength)
+    student, stats, aggregated = students[strength]
+    stats = {**stats, "wall_time_s": spent, "robustness": {
+        "strength": strength, "teacher_safe_rate": teacher_metrics["safe_rate"],
+        "tried": [{"strength": k, "safe_rate": m["safe_rate"], "energy": m["energy"]} for k, m in tried.items()]}}
     return student, stats, aggregated
 
 

@@ -157,32 +157,35 @@ def test_no_progress_bar_when_the_output_is_not_a_terminal(capfd, monkeypatch):
     assert progress_bar(range(3)).disable
 
 
-@pytest.mark.parametrize("passes_at, strength", [(0, 1.0), (1, 0.5), (None, 0.0)])
-def test_kappa_star_is_never_less_safe_than_its_teacher(passes_at, strength):
+@pytest.mark.parametrize("safe, strength, tried", [
+    ((200,), 1.0, [1.0]),                  # full strength as safe as the teacher: kept, nothing else trained
+    ((150, 200), 0.5, [1.0, 0.5]),         # half strength is
+    ((150, 150, 200), 0.0, [1.0, 0.5, 0.0]),  # neither, and kappa_D is safer than both: its weights
+    ((150, 150, 150), 1.0, [1.0, 0.5, 0.0]),  # none as safe as the teacher, all as safe as each other: the strongest
+])
+def test_kappa_star_is_never_less_safe_than_it_could_be(safe, strength, tried):
     """The robust distillation's strength goes down distill.strengths until kappa* is as safe as its teacher on
-    validation (the one rule: a sign test on the states only one of the two keeps); if none is, kappa_D's weights."""
+    validation (the one rule: a sign test on the states only one of the two keeps); if none is, the strongest of the
+    students as safe as the safest of them, kappa_D (strength 0) among them."""
     from cocktail.distill import robust_without_loss
     from cocktail.metrics import pack_flags
 
     d = make_cfg("system=oscillator", "distill.steps=50", "distill.dagger_rounds=0", "distill.hidden=[8]").distill
     plant = make_plant(make_cfg("system=oscillator").system)
-    students = []  # in the order they are trained, one per strength
+    kappa_d = MLPController(MLPSpec(2, 1, [8]))
+    students = []  # in the order they are scored: one per strength, then kappa_D
 
-    def select(controller):  # the teacher: safe on all 200 states; a student: on 150, or all 200 where it passes
+    def select(controller):  # the teacher keeps all 200 validation states; the i-th student safe[i] of them
         if controller is not TEACHER and not any(controller is s for s in students):
             students.append(controller)
-        safe = torch.ones(200, dtype=torch.bool)
-        if controller is not TEACHER and next(i for i, s in enumerate(students) if s is controller) != passes_at:
-            safe[:50] = False
-        return {"safe_rate": float(safe.float().mean()), "energy": 1.0, "safe_states": pack_flags(safe),
-                "same_safety_level": 0.05}
+        kept = 200 if controller is TEACHER else safe[next(i for i, s in enumerate(students) if s is controller)]
+        flags = torch.arange(200) < kept
+        return {"safe_rate": kept / 200, "energy": 1.0, "safe_states": pack_flags(flags), "same_safety_level": 0.05}
 
-    kappa_d = MLPController(MLPSpec(2, 1, [8]))
     student, stats, _ = robust_without_loss(teacher_buffer(400), TEACHER, d, "fgsm_prob", kappa_d, plant, plant,
                                             select)
     robustness = stats["robustness"]
     assert robustness["strength"] == strength and robustness["teacher_safe_rate"] == 1.0
-    assert [t["strength"] for t in robustness["tried"]] == [1.0, 0.5][:2 if passes_at != 0 else 1]
-    if strength == 0.0:  # robustness given up, safety kept: the plain student's weights
-        assert all(torch.equal(a, b) for a, b in zip(student.state_dict().values(), kappa_d.state_dict().values()))
-        assert student is not kappa_d
+    assert [t["strength"] for t in robustness["tried"]] == tried
+    same = all(torch.equal(a, b) for a, b in zip(student.state_dict().values(), kappa_d.state_dict().values()))
+    assert same == (strength == 0.0) and student is not kappa_d  # kappa_D's weights in a copy, or a robust student
