@@ -3,7 +3,6 @@
 * :func:`seeded`: run a block with the global torch RNG seeded, restoring the caller's RNG afterwards, so a library
   function never leaves the global RNG changed behind the caller's back.
 * :class:`Checkpoint`: an atomic ``.pt`` of a training state plus the RNG states it needs to continue exactly.
-* :func:`atomic_dir`: write a directory so that it appears complete or not at all.
 * :func:`save_buffer` / :func:`load_buffer`: a TorchRL replay buffer as one tensors-only file (its ``state_dict``;
   TorchRL's own ``dumps`` writes a pickle, which would run code when a run dir someone sent is opened).
 * :class:`HeldLog`: scalars held back until the training state they describe is checkpointed, so that a resumed
@@ -22,7 +21,6 @@ Example:
 from __future__ import annotations
 
 import contextlib
-import shutil
 from pathlib import Path
 from typing import Iterator
 
@@ -63,19 +61,6 @@ class Checkpoint:
 
     def clear(self) -> None:
         self.path.unlink(missing_ok=True)
-
-
-def atomic_dir(path: Path, write) -> Path:
-    """``write(tmp)`` fills a temporary sibling directory, which then replaces ``path``."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    shutil.rmtree(tmp, ignore_errors=True)
-    write(tmp)
-    if path.exists():
-        shutil.rmtree(path)
-    tmp.rename(path)
-    return path
 
 
 BUFFER_KIND = "replay_buffer"
