@@ -204,8 +204,8 @@ def _sb3_plain(path: Path) -> tuple[dict, dict, None]:
         if "Box" not in str(space.get(":type:")) or not all(k in space for k in ("dtype", "_shape", "low", "high")):
             refuse(field, "is not a Box described in plain fields")
         shape = tuple(json.loads(space["_shape"]) if isinstance(space["_shape"], str) else space["_shape"])
-        low, high = (np.array(str(space[k]).strip("[]").split(), dtype=space["dtype"]).reshape(shape)
-                     for k in ("low", "high"))
+        low, high = (np.array(str(space[k]).replace("[", " ").replace("]", " ").split(), dtype=space["dtype"])
+                     .reshape(shape) for k in ("low", "high"))  # numpy's repr of the bounds, nested rows too
         return gymnasium.spaces.Box(low, high, shape, dtype=space["dtype"])
 
     kwargs = data.get("policy_kwargs", {})
