@@ -28,7 +28,7 @@ from torchrl.objectives.value import GAE
 from torchrl.record.loggers import Logger
 
 from cocktail.checkpoint import Checkpoint, HeldLog, seeded
-from cocktail.io import load_torch, save_torch
+from cocktail.io import ArtefactError, load_torch, save_torch
 from cocktail.keys import KEYS
 from cocktail.metrics import Selection
 from cocktail.mixing import MixedController, MixingTransform
@@ -38,7 +38,8 @@ from cocktail.registry import Registry
 from cocktail.systems import ControlSystem
 
 log = logging.getLogger(__name__)
-POLICY_KIND = "cocktail.mixing_policy"
+POLICY_KIND = "cocktail.mixing_policy"  # A_W or A_S as PPO (or a selection among its candidates) made it
+GRADIENT_POLICY_KIND = "cocktail.mixing_policy_gradient"  # A_W∇: the same network, trained through the closed loop
 CHECKPOINT_KIND = "cocktail.ppo_checkpoint"
 Selector = Callable[[nn.Module], dict]  # a controller -> its metrics on the validation states
 
@@ -217,16 +218,21 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
 
 
 def save_policy(weights_net: nn.Module, mode: str, train: DictConfig, expert_names: list[str], path: Path,
-                metrics: dict | None = None) -> Path:
+                metrics: dict | None = None, gradient: DictConfig | None = None) -> Path:
+    """A mixing policy: ``train`` is the PPO section its network was built (and, without ``gradient``, trained)
+    with; with ``gradient`` (``mix_gradient``) it is A_W∇, its own kind, recording the settings that trained it."""
     return save_torch({
-        "kind": POLICY_KIND, "mode": mode, "experts": expert_names, "state_dict": weights_net.state_dict(),
-        "train": OmegaConf.to_container(train, resolve=True), "metrics": metrics,
+        "kind": POLICY_KIND if gradient is None else GRADIENT_POLICY_KIND, "mode": mode, "experts": expert_names,
+        "state_dict": weights_net.state_dict(), "train": OmegaConf.to_container(train, resolve=True),
+        "metrics": metrics, **({} if gradient is None else {"gradient": OmegaConf.to_container(gradient, resolve=True)}),
     }, path)
 
 
 def load_policy(path: Path, experts: nn.ModuleDict, plant: ControlSystem) -> MixedController:
-    """Rebuild A_W or A_S from ``save_policy``'s checkpoint around the given experts."""
-    ckpt = load_torch(path, kind=POLICY_KIND)
+    """Rebuild A_W, A_W∇ or A_S from ``save_policy``'s checkpoint around the given experts."""
+    ckpt = load_torch(path)
+    if ckpt.get("kind") not in (POLICY_KIND, GRADIENT_POLICY_KIND):
+        raise ArtefactError(f"checkpoint {path} is not a mixing policy (found {ckpt.get('kind')!r})")
     if ckpt["experts"] != list(experts):
         raise ValueError(f"{path} was trained with experts {ckpt['experts']}, but the run selects {list(experts)}")
     train = OmegaConf.create(ckpt["train"])

@@ -183,7 +183,7 @@ def _gradient_mixture(ctx: Context, policy: MixedController, start: str) -> dict
     trained, card = train_closed_loop(policy, plant, g, ctx.validation, "mix_gradient", logger=ctx.logger,
                                       checkpoint=ctx.run_dir / "mix" / "gradient_checkpoint.pt", resume=ctx.resume)
     save_policy(trained.weights_net, "weights", ctx.cfg.mix, list(ctx.experts), artefact(ctx.run_dir, "A_W_grad"),
-                card["best"])
+                card["best"], gradient=g)
     log.info("mix: A_W∇ from %s: %s (%s, %.0f s)", start, _fmt(card["best"]), card["selected"], card["wall_time_s"])
     return {**card, "start": start}
 

@@ -156,6 +156,11 @@ def test_a_w_is_never_below_its_special_cases_on_validation(tmp_path):
     assert {"iteration": 0 if grad["selected"] == "start" else int(grad["selected"].split()[-1]),
             **grad["best"]} in grad["history"]
     again = scorer(load_policy(tmp_path / "mix" / "gradient.pt", build_experts(cfg.expert, plant), plant))
+    from cocktail.io import load_torch
+    from cocktail.ppo import GRADIENT_POLICY_KIND
+
+    saved = load_torch(tmp_path / "mix" / "gradient.pt")  # its own kind, with the settings that trained it
+    assert saved["kind"] == GRADIENT_POLICY_KIND and saved["gradient"]["iterations"] == cfg.mix_gradient.iterations
     assert again["safe_rate"] == grad["best"]["safe_rate"]
     assert again["energy"] == pytest.approx(grad["best"]["energy"], rel=1e-5)
     assert card["teacher"] == choose({"A_W": chosen, "A_W_grad": grad["best"]})
