@@ -25,6 +25,7 @@ distill:
   num_rollouts: 100
   steps: 300
   dagger_steps: 100
+  strengths: [1.0]   # an untrained kappa* loses its teacher's safety at every strength: the fallback is what runs
 verifier:
   bernstein:
     max_partitions: 64
