@@ -26,8 +26,8 @@ from cocktail.keys import KEYS
 from cocktail.systems.gym import check_gym_plant, gym_step
 from cocktail.systems.ode import flow_enclosure, rk4_step
 
-# A state beyond this magnitude is treated as a numerical blow-up (unsafe).
 log = logging.getLogger("cocktail")
+# A state beyond this magnitude is treated as a numerical blow-up (unsafe).
 OVERFLOW = 1e6
 
 
@@ -302,9 +302,10 @@ class ControlSystem(EnvBase):
         return nxt if disturbance is None else nxt + disturbance
 
     def _non_finite(self, state: torch.Tensor, u: torch.Tensor, nxt: torch.Tensor, step) -> None:
-        """Name the first state inside X (below OVERFLOW, with a finite control) whose successor is NaN or inf: an error for a torch
-        plant (its results would count the NaN as unsafe, and no proof can be sound for it), one warning for a black
-        box. Outside X a trajectory has failed already: a diverged one's non-finite step is unsafe, as documented."""
+        """Name the first state inside X (below OVERFLOW, with a finite control) whose successor is NaN or inf: an
+        error for a torch plant (its results would count the NaN as unsafe, and no proof can be sound for it), one
+        warning for a black box. Outside X a trajectory has failed already: a diverged one's non-finite step is
+        unsafe, as documented."""
         n = self.state_dim
         s, a, out = state.detach().reshape(-1, n), u.detach().reshape(-1, u.shape[-1]), nxt.detach().reshape(-1, n)
         asked = self.in_safe_set(s)[:, 0] & (s.abs() < OVERFLOW).all(-1) & torch.isfinite(a).all(-1)
