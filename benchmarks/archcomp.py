@@ -55,7 +55,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("suite", type=Path, help="a checkout of the ARCH-COMP AINNCS repository")
     parser.add_argument("--only", default="", help="comma-separated instance names (default: all)")
-    parser.add_argument("--max-splits", type=int, default=8)
+    parser.add_argument("--max-splits", type=int, default=12)
     parser.add_argument("--max-boxes", type=int, default=4096)
     parser.add_argument("--max-generators", type=int, default=40)
     parser.add_argument("--substeps", type=int, default=None)

@@ -19,6 +19,11 @@ SUPPORTED = ("+, -, *, /, ** (integer powers), sin, cos, tanh, abs, clamp / clip
 
 
 
+def _foreign(other) -> bool:
+    """Another form (a :class:`~cocktail.dual.Dual` over affine forms): its own operators apply."""
+    return hasattr(type(other), "__torch_function__") and not isinstance(other, (Affine, torch.Tensor))
+
+
 class NotEnclosable(TypeError):
     """An operation of the plant's dynamics that affine arithmetic cannot enclose soundly."""
 
@@ -97,6 +102,8 @@ class Affine:
     # -- arithmetic -----------------------------------------------------------
 
     def __add__(self, other):
+        if _foreign(other):
+            return NotImplemented
         if isinstance(other, Affine):
             return Affine(self.c + other.c, self.G + other.G, self.r + other.r)
         other = torch.as_tensor(other, dtype=self.c.dtype)
@@ -114,6 +121,8 @@ class Affine:
         return (-self) + other
 
     def __mul__(self, other):
+        if _foreign(other):
+            return NotImplemented
         if isinstance(other, Affine):
             # (c1 + d1)(c2 + d2) = c1 c2 + c1 d2 + c2 d1 + d1 d2, |d1 d2| <= rad1 rad2
             c1, c2 = self.c, other.c
@@ -154,6 +163,8 @@ class Affine:
         return Affine(1 / c, -self.G / (c**2).unsqueeze(-1), self.r / c**2 + rad**2 / m**3)
 
     def __truediv__(self, other):
+        if _foreign(other):
+            return NotImplemented
         if isinstance(other, Affine):
             return self * other.reciprocal()
         return self * (1 / torch.as_tensor(other, dtype=self.c.dtype))
@@ -191,6 +202,8 @@ class Affine:
     @classmethod
     def __torch_function__(cls, func, types, args=(), kwargs=None):
         kwargs = kwargs or {}
+        if any(not issubclass(t, (Affine, torch.Tensor)) for t in types):
+            return NotImplemented  # another form among the arguments: its own rules apply
         if func is torch.sin:
             return args[0]._smooth(torch.sin, torch.cos, 1.0)
         if func is torch.cos:

@@ -31,10 +31,11 @@ def test_an_ode_plant_is_simulated_with_rk4_substeps():
     assert (stepped - euler).abs().max() > 1e-4  # really integrated, not one Euler step
 
 
+@pytest.mark.parametrize("order", [1, 2, 3])
 @pytest.mark.parametrize("width", [0.02, 0.2, 1.0])
-def test_the_flow_enclosure_contains_the_exact_flow(width):
-    """10,000 sampled (state, control) pairs: the ODE's exact successor lies in the enclosure, and the enclosure
-    is not much wider than the sampled successors."""
+def test_the_flow_enclosure_contains_the_exact_flow(width, order):
+    """10,000 sampled (state, control) pairs: the ODE's exact successor lies in the enclosure (every Taylor order),
+    and the enclosure is not much wider than the sampled successors."""
     from cocktail.affine import Affine
     from cocktail.systems.ode import flow_enclosure
 
@@ -44,7 +45,7 @@ def test_the_flow_enclosure_contains_the_exact_flow(width):
     Z = Affine.from_box(lo, hi)
     u = Affine(torch.tensor([[1.0]], dtype=torch.float64), torch.zeros(1, 1, 2, dtype=torch.float64),
                torch.tensor([[0.5]], dtype=torch.float64))  # u in [0.5, 1.5], any value at any state
-    out_lo, out_hi = flow_enclosure(plant.rhs, Z, u, plant.tau, 10).box()
+    out_lo, out_hi = flow_enclosure(plant.rhs, Z, u, plant.tau, 10, order=order).box()
     g = torch.Generator().manual_seed(0)
     s = lo + (hi - lo) * torch.rand(10_000, 2, generator=g, dtype=torch.float64)
     us = 0.5 + torch.rand(10_000, 1, generator=g, dtype=torch.float64)
@@ -122,3 +123,50 @@ def test_the_archcomp_plants_enclose_their_exact_flow(name):
     us = centre - 0.5 + torch.rand(10_000, m, generator=g, dtype=torch.float64)
     nxt = exact_flow(plant, s, us, plant.tau)
     assert torch.isfinite(out_lo).all() and (nxt >= out_lo).all() and (nxt <= out_hi).all()
+
+
+def test_the_time_derivatives_are_those_of_the_flow():
+    """The second and third time derivatives from nested dual numbers equal autograd's J_f f and J_(J_f f) f on the
+    double pendulum (sin, cos, products, a division) at random states: the flow enclosure's Taylor terms are the ODE's."""
+    from cocktail.systems.ode import time_derivatives
+    from cocktail.verify.archcomp import double_pendulum
+
+    g = torch.Generator().manual_seed(0)
+    s = torch.rand(5, 4, generator=g, dtype=torch.float64) * 2 - 1
+    u = torch.rand(5, 2, generator=g, dtype=torch.float64) - 0.5
+    f = lambda x: double_pendulum(x, u)  # noqa: E731
+    along = lambda fn: lambda x: torch.func.jvp(fn, (x,), (f(x),))[1]  # noqa: E731
+    first, second, third = time_derivatives(double_pendulum, u, 3)
+    torch.testing.assert_close(first(s), f(s))
+    torch.testing.assert_close(second(s), along(f)(s))
+    torch.testing.assert_close(third(s), along(along(f))(s))
+
+
+def test_a_higher_order_enclosure_is_tighter_and_a_non_smooth_plant_falls_back_to_first_order():
+    """On the continuous Van der Pol, order 2 pays a fraction of first order's excess width over the exact
+    successors; a right-hand side with abs (no Lagrange remainder) is enclosed at first order, still soundly."""
+    from cocktail.systems.ode import flow_enclosure, rk4_step
+
+    _, plant = ode_oscillator()
+    lo = torch.tensor([[0.3, -0.4]], dtype=torch.float64)
+    Z = Affine.from_box(lo, lo + 0.01)
+    u = Affine(torch.tensor([[1.0]], dtype=torch.float64), torch.zeros(1, 1, 2, dtype=torch.float64),
+               torch.zeros(1, 1, dtype=torch.float64))
+    s = lo + 0.01 * torch.rand(4000, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    ones = torch.ones(4000, 1, dtype=torch.float64)
+    nxt = exact_flow(plant, s, ones, plant.tau)
+    excess = {}
+    for order in (1, 2):
+        out_lo, out_hi = flow_enclosure(plant.rhs, Z, u, plant.tau, 4, order=order).box()
+        excess[order] = float(((out_hi - out_lo) - (nxt.amax(0) - nxt.amin(0))).max())
+    assert 0 < excess[2] < excess[1] / 3
+
+    def kinked(x, v):
+        s1, s2 = x.unbind(-1)
+        return torch.stack((s2, -torch.abs(s1) - s2 + v[..., 0]), dim=-1)
+
+    out_lo, out_hi = flow_enclosure(kinked, Z, u, plant.tau, 4, order=3).box()
+    first_lo, first_hi = flow_enclosure(kinked, Z, u, plant.tau, 4, order=1).box()
+    assert torch.equal(out_lo, first_lo) and torch.equal(out_hi, first_hi)
+    ref = rk4_step(kinked, s, ones, plant.tau, 400)
+    assert (ref >= out_lo).all() and (ref <= out_hi).all()
