@@ -1,5 +1,5 @@
 """The package's floors (docs/design.md, "Where code goes"): no import circle (imports inside functions count too),
-no import from a higher floor, config.py on the ground, and no module longer than 450 lines."""
+no import from a higher floor, the config package on the ground, and no module longer than 450 lines."""
 
 import ast
 import re
@@ -115,7 +115,10 @@ def test_no_import_circle():
 
 
 def test_config_is_the_ground_floor():
-    assert imports("cocktail.config") == set()
+    schema = [name for name in MODULES if name == "cocktail.config" or name.startswith("cocktail.config.")]
+    assert len(schema) > 1
+    assert {name: {d for d in imports(name) if not d.startswith("cocktail.config")} for name in schema} == {
+        name: set() for name in schema}
 
 
 def test_no_module_is_longer_than_the_limit():

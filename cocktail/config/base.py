@@ -1,0 +1,36 @@
+"""What every schema file shares: the error a config value raises, the box, and the checks that name a key."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from omegaconf import MISSING
+
+
+class ConfigError(ValueError):
+    """A configuration value that is well-typed but impossible."""
+
+
+@dataclass
+class Box:
+    """An axis-aligned box ``{x : low <= x <= high}``; ``.inf`` leaves a side open."""
+
+    low: list[float] = MISSING
+    high: list[float] = MISSING
+
+
+
+def require(ok: bool, key: str, message: str) -> None:
+    """Raise :class:`ConfigError` ``"key: message"`` unless ``ok``."""
+    if not ok:
+        raise ConfigError(f"{key}: {message}")
+
+
+def require_box(box: Box, key: str, dim: int) -> None:
+    """A box of ``dim`` values per side, no NaN, low < high in every dimension."""
+    require(len(box.low) == dim, f"{key}.low", f"expected {dim} values, got {len(box.low)}")
+    require(len(box.high) == dim, f"{key}.high", f"expected {dim} values, got {len(box.high)}")
+    for i, (lo, hi) in enumerate(zip(box.low, box.high, strict=True)):
+        require(not (math.isnan(lo) or math.isnan(hi)), key, f"dimension {i} is NaN")
+        require(lo < hi, key, f"empty in dimension {i}: low={lo} >= high={hi}")
