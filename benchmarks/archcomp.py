@@ -26,7 +26,6 @@ import torch
 from cocktail.machine import machine
 from cocktail.verify.archcomp import INSTANCES
 from cocktail.verify.reach import reach
-from cocktail.verify.readers import layers_from_onnx
 
 ROOT = Path(__file__).resolve().parents[1]
 SAME = {"Verified": "Safe", "Falsified": "Unsafe"}
@@ -47,6 +46,8 @@ def resimulate(inst, layers, samples: int, substeps: int = 100) -> int:
     paths = torch.stack(path, 1)
     safe_lo, safe_hi = (torch.tensor(b, dtype=torch.float64) for b in (inst.safe_low, inst.safe_high))
     ok = ((paths >= safe_lo) & (paths <= safe_hi)).all(-1).all(-1)
+    for a, b in inst.halfspaces:
+        ok &= (paths @ torch.tensor(a, dtype=torch.float64) <= b).all(-1)
     target = inst.target()
     return int((~(ok & target.met(paths) if target is not None else ok)).sum())
 
@@ -73,7 +74,7 @@ def main() -> None:
             print(f"{inst.name:30s} network not found: {path}: skipped")
             continue
         start = time.perf_counter()
-        layers, env = layers_from_onnx(path), inst.plant(args.substeps)
+        layers, env = inst.layers(args.suite), inst.plant(args.substeps)
         lo, hi = (torch.tensor(b, dtype=torch.float64) for b in (inst.init_low, inst.init_high))
         res = reach(layers, env, lo, hi, inst.steps, max_splits=args.max_splits, max_generators=args.max_generators,
                     target=inst.target(), max_boxes=args.max_boxes)

@@ -295,3 +295,46 @@ def test_a_target_throughout_a_window_of_steps():
     boxes = [(p - 0.05, p + 0.05) for p in paths.transpose(0, 1)]  # per step, [K, n]
     assert target.proved(boxes).tolist() == [True, False]
     assert Target(target.lo, target.hi, when="any", first=3).met(paths).tolist() == [True, False]
+
+
+@pytest.mark.parametrize("bound, expected", [(0.7, "Safe"), (0.5, "Unsafe")])
+def test_a_halfspace_of_X_is_one_constraint_for_the_plant_the_falsifier_and_the_proof(bound, expected):
+    """X = the box and s2 >= -bound (a half-space). The plant's own safe flag (what S_r and training count), the
+    verifier's simulations and its proof agree: from [0.5, 0.6]^2 the stabilised loop dips to s2 = -0.58."""
+    from cocktail.experts import LinearController
+    from cocktail.verify.reach import inside_X
+
+    cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]", "system.init={low: [0.5, 0.5], high: [0.6, 0.6]}",
+                   f"system.halfspaces=[{{a: [0.0, -1.0], b: {bound}}}]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    assert plant.in_safe_set(torch.tensor([[0.0, -bound + 0.01], [0.0, -bound - 0.01]]))[:, 0].tolist() == [True, False]
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    lo, hi = torch.tensor([0.5, 0.5], dtype=torch.float64), torch.tensor([0.6, 0.6], dtype=torch.float64)
+    r = reach(layers, plant, lo, hi, 60, max_splits=2, samples=2000)
+    assert r.verdict == expected
+    s = lo + (hi - lo) * torch.rand(4000, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    safe = torch.ones(4000, dtype=torch.bool)
+    for _ in range(60):
+        s = plant.next_state(s.float(), plant.clip_control(-(s @ torch.tensor([2.0, 3.0], dtype=torch.float64))[:, None]
+                                                            .float())).double()
+        safe &= plant.in_safe_set(s.float())[:, 0]
+    assert bool(safe.all()) == (expected == "Safe")
+    if expected == "Unsafe":
+        assert r.violation == "leaves X" and r.counterexample[:, 1].min() < -bound
+    # the support function is exact on a zonotope: a thin tilted set whose box crosses the half-space is inside
+    Z = Affine(torch.tensor([[0.0, 0.0]], dtype=torch.float64), torch.tensor([[[0.3], [0.3]]], dtype=torch.float64),
+               torch.zeros(1, 2, dtype=torch.float64))  # the segment s1 = s2 in [-0.3, 0.3]
+    tilted = make_cfg("system=oscillator", "system.init={low: [0.0, 0.0], high: [0.05, 0.05]}",
+                      "system.halfspaces=[{a: [1.0, -1.0], b: 0.1}]")
+    tilted_plant = ControlSystem(tilted.system, batch_size=1)
+    assert inside_X(tilted_plant, *Z.box(), Z).item() and not inside_X(tilted_plant, *Z.box()).item()
+
+
+def test_a_halfspace_of_the_wrong_size_or_cutting_X0_is_refused():
+    from cocktail.config import ConfigError
+    from cocktail.validate import validate
+
+    with pytest.raises(ConfigError, match=r"system.halfspaces\[0\].a: expected 2 values, got 3"):
+        validate(make_cfg("system=oscillator", "system.halfspaces=[{a: [1.0, 0.0, 0.0], b: 1.0}]"))
+    with pytest.raises(ConfigError, match=r"system.halfspaces\[0\]: X0 must lie inside X: a . x reaches 2 > b = 1"):
+        validate(make_cfg("system=oscillator", "system.halfspaces=[{a: [1.0, 0.0], b: 1.0}]"))

@@ -20,6 +20,14 @@ class Box:
     high: list[float] = MISSING
 
 
+@dataclass
+class HalfSpace:
+    """``{x : a . x <= b}``: a linear constraint on the state (a safe distance that grows with speed, say)."""
+
+    a: list[float] = MISSING
+    b: float = MISSING
+
+
 
 def require(ok: bool, key: str, message: str) -> None:
     """Raise :class:`ConfigError` ``"key: message"`` unless ``ok``."""
@@ -27,10 +35,11 @@ def require(ok: bool, key: str, message: str) -> None:
         raise ConfigError(f"{key}: {message}")
 
 
-def require_box(box: Box, key: str, dim: int) -> None:
-    """A box of ``dim`` values per side, no NaN, low < high in every dimension."""
+def require_box(box: Box, key: str, dim: int, flat: bool = False) -> None:
+    """A box of ``dim`` values per side, no NaN, low < high in every dimension (low <= high with ``flat``: an
+    initial set may fix a state, as ACC's does its cars' internal states)."""
     require(len(box.low) == dim, f"{key}.low", f"expected {dim} values, got {len(box.low)}")
     require(len(box.high) == dim, f"{key}.high", f"expected {dim} values, got {len(box.high)}")
     for i, (lo, hi) in enumerate(zip(box.low, box.high, strict=True)):
         require(not (math.isnan(lo) or math.isnan(hi)), key, f"dimension {i} is NaN")
-        require(lo < hi, key, f"empty in dimension {i}: low={lo} >= high={hi}")
+        require(lo < hi or (flat and lo == hi), key, f"empty in dimension {i}: low={lo} {'>' if flat else '>='} high={hi}")

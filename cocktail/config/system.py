@@ -7,7 +7,7 @@ from typing import Any, Optional
 
 from omegaconf import MISSING
 
-from cocktail.config.base import Box
+from cocktail.config.base import Box, HalfSpace
 
 
 @dataclass
@@ -53,7 +53,8 @@ class SystemConfig:
     state_names: list[str] = MISSING
     tau: float = MISSING
     horizon: int = MISSING  # T: trajectories are truncated after T steps
-    safe: Box = field(default_factory=Box)  # X
+    safe: Box = field(default_factory=Box)  # X: this box, and every half-space below
+    halfspaces: list[HalfSpace] = field(default_factory=list)  # X's further constraints a . x <= b
     init: Box = field(default_factory=Box)  # X0
     control: Box = field(default_factory=Box)  # U
     disturbance: list[float] = MISSING

@@ -61,7 +61,7 @@ def validate_system(system: SystemConfig | DictConfig) -> None:
     require(system.tau > 0, "system.tau", f"must be > 0, got {system.tau}")
     require(system.horizon > 0, "system.horizon", f"must be > 0, got {system.horizon}")
     require_box(system.safe, "system.safe", n)
-    require_box(system.init, "system.init", n)
+    require_box(system.init, "system.init", n, flat=True)
     require(len(system.control.low) > 0, "system.control", "needs at least one control")
     require_box(system.control, "system.control", len(system.control.low))
     for i in range(n):
@@ -81,6 +81,12 @@ def validate_system(system: SystemConfig | DictConfig) -> None:
             "system.control",
             f"U must be bounded, dimension {i} is not",
         )
+    for k, h in enumerate(getattr(system, "halfspaces", [])):
+        key = f"system.halfspaces[{k}]"
+        require(len(h.a) == n, f"{key}.a", f"expected {n} values, got {len(h.a)}")
+        require(all(math.isfinite(v) for v in [*h.a, h.b]), key, "a and b must be finite")
+        worst = sum(max(a * lo, a * hi) for a, lo, hi in zip(h.a, system.init.low, system.init.high))
+        require(worst <= h.b, key, f"X0 must lie inside X: a . x reaches {worst:g} > b = {h.b:g} on X0")
     require(len(system.disturbance) == n, "system.disturbance", f"expected {n} values")
     require(all(d >= 0 for d in system.disturbance), "system.disturbance", "half-widths must be >= 0")
     if getattr(system, "observation", None) is not None:  # attacks perturb observations, not states
@@ -236,6 +242,9 @@ class ControlSystem(EnvBase):
         # The optional state term of the reward measures the distance to the centre of X in units of X's
         # half-width, over the dimensions where X is bounded (inf elsewhere, so those terms vanish).
         self.register_buffer("state_scale", (self.safe_high - self.safe_low) / 2)
+        halfspaces = list(getattr(cfg, "halfspaces", []))
+        self.register_buffer("halfspace_a", _tensor([list(h.a) for h in halfspaces]).reshape(-1, self.state_dim))
+        self.register_buffer("halfspace_b", _tensor([h.b for h in halfspaces]))
         self.u_scale = max(self.u_high.abs().max().item(), 1e-12)
         self._make_specs()
         self.set_seed(seed)
@@ -272,9 +281,12 @@ class ControlSystem(EnvBase):
     # -- plant -------------------------------------------------------------
 
     def in_safe_set(self, state: torch.Tensor) -> torch.Tensor:
-        """Whether each state is inside X (and finite), shape ``[..., 1]``."""
-        inside = (state >= self.safe_low) & (state <= self.safe_high)
-        return inside.all(-1, keepdim=True)
+        """Whether each state is inside X (its box and half-spaces), shape ``[..., 1]``."""
+        inside = ((state >= self.safe_low) & (state <= self.safe_high)).all(-1, keepdim=True)
+        if not len(self.halfspace_b):
+            return inside
+        a, b = self.halfspace_a.to(state.dtype), self.halfspace_b.to(state.dtype)
+        return inside & (state @ a.T <= b).all(-1, keepdim=True)
 
     def observation_box(self, samples: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
         """The box of what controllers read from X0: X0 itself, or the hull of the observations of seeded samples of

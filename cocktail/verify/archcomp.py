@@ -11,13 +11,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
+from torch import nn
 
-from cocktail.config import Box, SystemConfig
+from cocktail.config import Box, HalfSpace, SystemConfig
 from cocktail.systems.base import ControlSystem
 from cocktail.verify.reach import Target
+from cocktail.verify.readers import layers_from_onnx
 
 
 def tora(s, u):
@@ -50,6 +53,13 @@ def unicycle(s, u):
     return torch.stack((x4 * torch.cos(x3), x4 * torch.sin(x3), u[..., 1] - 20, u[..., 0] - 20), dim=-1)
 
 
+def acc(s, u):
+    """ACC/dynamicsACC.m (a_lead = -2, mu = 1e-4): the lead car's position, speed and internal state x1-x3, the ego
+    car's x4-x6; u is the ego car's acceleration."""
+    x1, x2, x3, x4, x5, x6 = s.unbind(-1)
+    return torch.stack((x2, x3, -2 * x3 - 4 - 1e-4 * x2**2, x5, x6, -2 * x6 + 2 * u[..., 0] - 1e-4 * x5**2), dim=-1)
+
+
 @dataclass(frozen=True)
 class Instance:
     """One benchmark instance: from the box ``init``, ``steps`` control periods of ``tau`` (u held); every state in
@@ -73,6 +83,22 @@ class Instance:
     when: str = "final"
     first: int = 1
     substeps: int = 10  # flow-enclosure substeps per period
+    halfspaces: tuple[tuple[tuple[float, ...], float], ...] = ()  # X's further constraints (a, b): a . x <= b
+    # what the network reads, if not the state: W x + offset (ACC's controller reads speeds and a distance)
+    observe: tuple[tuple[float, ...], ...] | None = None
+    observe_offset: tuple[float, ...] | None = None
+
+    def layers(self, suite: Path) -> list[nn.Module]:
+        """The instance's network from a checkout of the suite, as layers on the state (its observation map, if any,
+        as a first linear layer: exact, so the verifiers bound the same function)."""
+        layers = layers_from_onnx(suite / "benchmarks" / self.folder / self.network)
+        if self.observe is None:
+            return layers
+        first = nn.Linear(len(self.observe[0]), len(self.observe)).double()
+        with torch.no_grad():
+            first.weight.copy_(torch.tensor(self.observe, dtype=torch.float64))
+            first.bias.copy_(torch.tensor(self.observe_offset, dtype=torch.float64))
+        return [first, *layers]
 
     def plant(self, substeps: int | None = None) -> ControlSystem:
         """As a continuous-time plant: no disturbance, no control bound (the suite has none)."""
@@ -82,7 +108,8 @@ class Instance:
             substeps=substeps or self.substeps, state_names=[f"x{i + 1}" for i in range(n)], tau=self.tau,
             horizon=self.steps, safe=Box(list(self.safe_low), list(self.safe_high)),
             init=Box(list(self.init_low), list(self.init_high)),
-            control=Box([-1e6] * self.controls, [1e6] * self.controls), disturbance=[0.0] * n))
+            control=Box([-1e6] * self.controls, [1e6] * self.controls), disturbance=[0.0] * n,
+            halfspaces=[HalfSpace(list(a), b) for a, b in self.halfspaces]))
         return ControlSystem(cfg, batch_size=1)
 
     def target(self) -> Target | None:
@@ -97,9 +124,11 @@ INSTANCES = [
     Instance("tora", "Benchmark9-Tora", "controllerTora.onnx", "tora", 1.0, 20, (0.6, -0.7, -0.4, 0.5),
              (0.7, -0.6, -0.3, 0.6), (-2.0,) * 4, (2.0,) * 4, "Verified"),
     Instance("double_pendulum_less_robust", "Double_Pendulum", "controller_double_pendulum_less_robust.onnx",
-             "double_pendulum", 0.05, 20, (1.0,) * 4, (1.3,) * 4, (-1.7,) * 4, (2.0,) * 4, "Verified", controls=2),
+             "double_pendulum", 0.05, 20, (1.0,) * 4, (1.3,) * 4, (-1.7,) * 4, (2.0,) * 4, "Verified", controls=2,
+             substeps=5),
     Instance("double_pendulum_more_robust", "Double_Pendulum", "controller_double_pendulum_more_robust.onnx",
-             "double_pendulum", 0.02, 20, (1.0,) * 4, (1.3,) * 4, (-1.5,) * 4, (1.5,) * 4, "Falsified", controls=2),
+             "double_pendulum", 0.02, 20, (1.0,) * 4, (1.3,) * 4, (-1.5,) * 4, (1.5,) * 4, "Falsified", controls=2,
+             substeps=5),
     # x1 in [0, 1] for 0.5 <= t <= 1: steps 10 to 20 of 0.05 s
     Instance("single_pendulum", "Single_Pendulum", "controller_single_pendulum.onnx", "single_pendulum", 0.05, 20,
              (1.0, 0.0), (1.175, 0.2), (-FREE,) * 2, (FREE,) * 2, "Verified", target_low=(0.0, -math.inf),
@@ -107,4 +136,11 @@ INSTANCES = [
     Instance("unicycle", "Benchmark10-Unicycle", "controllerB.onnx", "unicycle", 0.2, 50, (9.5, -4.5, 2.1, 1.5),
              (9.55, -4.45, 2.11, 1.51), (-FREE,) * 4, (FREE,) * 4, "Verified", controls=2,
              target_low=(-0.6, -0.2, -0.06, -0.3), target_high=(0.6, 0.2, 0.06, 0.3)),
+    # ACC/Specifications.txt: x_lead - x_ego >= 10 + 1.4 v_ego for 5 s; the network reads (v_set = 30, T_gap = 1.4,
+    # v_ego, x_lead - x_ego, v_lead - v_ego)
+    Instance("acc", "ACC", "controller_5_20.onnx", "acc", 0.1, 50, (90.0, 32.0, 0.0, 10.0, 30.0, 0.0),
+             (110.0, 32.2, 0.0, 11.0, 30.2, 0.0), (-FREE,) * 6, (FREE,) * 6, "Verified",
+             halfspaces=(((-1.0, 0.0, 0.0, 1.0, 1.4, 0.0), -10.0),),
+             observe=((0.0,) * 6, (0.0,) * 6, (0, 0, 0, 0, 1.0, 0), (1.0, 0, 0, -1.0, 0, 0), (0, 1.0, 0, 0, -1.0, 0)),
+             observe_offset=(30.0, 1.4, 0.0, 0.0, 0.0)),
 ]

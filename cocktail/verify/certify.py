@@ -14,6 +14,7 @@ from cocktail.verify.reach import (
     bisect,
     closed_loop_step,
     exact_bounds,
+    in_X,
     inside_X,
     propagate,
     sample_trajectories,
@@ -129,7 +130,7 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
                                      record=boxes * counterexamples + first, attack=attack, only_recorded=True)
             # the replay steps these samples in a smaller batch, whose float rounding may differ: a box is falsified
             # only by a recorded path that does leave X (one that grazes X's boundary may not, and stays undecided)
-            shown = ~((p >= safe_lo) & (p <= safe_hi)).all(-1).all(-1)
+            shown = ~in_X(plant, p).all(-1)
             falsified[boxes[~shown]] = False
             paths.append(p[shown])
             disturbances.append(w[shown])

@@ -25,12 +25,16 @@ from cocktail.verify.bounds import crown, forward
 
 
 def exact_bounds(plant: ControlSystem) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
-    """X0 (``init``), X (``safe``) and U (``control``) as the config states them, in float64: the plant's float32
-    buffers round 0.8 up to 0.8000000119 and 0.209 up to 0.2090000063, which would enlarge X and shrink X0."""
+    """X0 (``init``), X (``safe``, its box, and ``halfspaces``: A [m, n], b [m] with A x <= b) and U (``control``)
+    as the config states them, in float64: the plant's float32 buffers round 0.8 up to 0.8000000119 and 0.209 up to
+    0.2090000063, which would enlarge X and shrink X0."""
     cfg = plant.cfg
     as64 = lambda box: (torch.tensor(list(box.low), dtype=torch.float64),  # noqa: E731
                         torch.tensor(list(box.high), dtype=torch.float64))
-    return {"init": as64(cfg.init), "safe": as64(cfg.safe), "control": as64(cfg.control)}
+    halfspaces = list(cfg.get("halfspaces", None) or [])
+    A = torch.tensor([list(h.a) for h in halfspaces], dtype=torch.float64).reshape(-1, plant.state_dim)
+    b = torch.tensor([h.b for h in halfspaces], dtype=torch.float64)
+    return {"init": as64(cfg.init), "safe": as64(cfg.safe), "control": as64(cfg.control), "halfspaces": (A, b)}
 
 
 def controller_enclosure(layers: list[nn.Module], Z: Affine, u_low: torch.Tensor, u_high: torch.Tensor) -> Affine:
@@ -152,9 +156,25 @@ def saveable_bound(plant: ControlSystem, states: torch.Tensor,
             "proof": "intervals" + (f" and {plant.cfg.unsaveable}" if plant.cfg.get("unsaveable") else "")}
 
 
-def inside_X(plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-    safe_lo, safe_hi = exact_bounds(plant)["safe"]  # a set with a non-finite bound is never inside (X unbounded)
-    return ((lo >= safe_lo) & (hi <= safe_hi) & lo.isfinite() & hi.isfinite()).all(-1)
+def inside_X(plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor, Z: Affine | None = None) -> torch.Tensor:
+    """[K]: whether each set lies in X: its box [lo, hi] in X's box, and the set (the zonotope ``Z`` if given, else
+    the box) in every half-space, by its support function ``max a . x = a . c + |a G|_1 + |a| . r`` (exact on Z)."""
+    bounds = exact_bounds(plant)
+    (safe_lo, safe_hi), (A, b) = bounds["safe"], bounds["halfspaces"]
+    inside = ((lo >= safe_lo) & (hi <= safe_hi) & lo.isfinite() & hi.isfinite()).all(-1)  # never an unbounded set
+    if len(b):
+        Z = Affine.from_box(lo, hi) if Z is None else Z
+        support = (Z.c @ A.T + (A @ Z.G).abs().sum(-1) + Z.r @ A.abs().T)
+        inside &= (support <= b).all(-1)
+    return inside
+
+
+def in_X(plant: ControlSystem, states: torch.Tensor) -> torch.Tensor:
+    """[...]: whether each state ([..., n]) lies in X, box and half-spaces, in float64 (:func:`exact_bounds`)."""
+    bounds = exact_bounds(plant)
+    (safe_lo, safe_hi), (A, b) = bounds["safe"], bounds["halfspaces"]
+    x = states.double()
+    return ((x >= safe_lo) & (x <= safe_hi)).all(-1) & (x @ A.T <= b).all(-1)
 
 
 @dataclass
@@ -265,7 +285,7 @@ def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attac
             else:
                 b_lo, b_hi = Z.box()
                 cur_lo[active], cur_hi[active] = b_lo, b_hi
-                inside = inside_X(plant, b_lo, b_hi)
+                inside = inside_X(plant, b_lo, b_hi, Z)
                 ok[active[~inside]] = False
                 if influence is not None and not inside.all():
                     safe_lo, safe_hi = exact_bounds(plant)["safe"]
@@ -312,8 +332,7 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
     # falsify first: a simulated trajectory that leaves X or misses the target settles the verdict (Unsafe), and the
     # property no longer drives splitting
     sims = sample_trajectories(layers, plant, lo, hi, steps, samples, seed)
-    safe_lo, safe_hi = exact_bounds(plant)["safe"]
-    left = ~((sims >= safe_lo) & (sims <= safe_hi)).all(-1).all(-1)  # [N]
+    left = ~in_X(plant, sims).all(-1)  # [N]
     missed = ~target.met(sims) & ~left if target is not None else torch.zeros_like(left)
     falsified = bool((left | missed).any())
     sim_lo, sim_hi = sims[:, -1].amin(0), sims[:, -1].amax(0)
@@ -379,7 +398,6 @@ def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: in
     u01 = torch.rand((len(lo), per_box, n), generator=g, dtype=torch.float64)
     s = (lo.double().unsqueeze(1) + (hi - lo).double().unsqueeze(1) * u01).reshape(-1, n)
     left = torch.zeros(len(s), dtype=torch.bool)
-    safe_lo, safe_hi = exact_bounds(plant)["safe"]
     record = torch.zeros(0, dtype=torch.long) if record is None else record
     recorded = torch.zeros(len(s), dtype=torch.bool)
     recorded[record] = True
@@ -396,7 +414,7 @@ def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: in
             u = plant.clip_control(forward(layers, x if attack is None else x + wx[:, n:]))
             x = torch.nan_to_num(plant.next_state(x, u, wx[:, :n], step=t), nan=1e9)  # NaN in X: named there
             s[live] = x.double()
-            left[live] |= ~((x >= safe_lo) & (x <= safe_hi)).all(-1)
+            left[live] |= ~in_X(plant, x)
             path.append(s[record])
             disturbance.append(w[record])
     disturbance = torch.stack(disturbance, 1) if disturbance else torch.zeros(len(record), 0, width,

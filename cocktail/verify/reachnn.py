@@ -61,7 +61,7 @@ class Benchmark:
     init_high: tuple[float, ...]
     target_low: tuple[float, float]
     target_high: tuple[float, float]
-    substeps: int  # flow-enclosure substeps per period: the enclosure's error is first order in tau / substeps
+    substeps: int = 4  # flow-enclosure substeps per period (order 2: its error is third order in tau / substeps)
 
     def plant(self, substeps: int | None = None) -> ControlSystem:
         """As a continuous-time plant: no disturbance, no control bound, and an X wide enough never to bind."""
@@ -81,10 +81,10 @@ class Benchmark:
 
 # the initial sets, periods, steps and targets of POLAR's examples/benchmark<N>/reachnn_benchmark_<N>.cpp
 BENCHMARKS = [
-    Benchmark(1, 0.2, 35, (0.8, 0.5), (0.9, 0.6), (0.0, 0.05), (0.2, 0.3), 15),
-    Benchmark(2, 0.2, 10, (0.7, 0.7), (0.9, 0.9), (-0.3, -0.35), (0.1, 0.5), 10),
-    Benchmark(3, 0.1, 60, (0.8, 0.4), (0.9, 0.5), (0.2, -0.3), (0.3, -0.05), 10),
-    Benchmark(4, 0.1, 10, (0.25, 0.08, 0.25), (0.27, 0.10, 0.27), (-0.2, 0.0), (-0.1, 0.05), 10),
-    Benchmark(5, 0.2, 10, (0.38, 0.45, 0.25), (0.40, 0.47, 0.27), (-0.43, 0.05), (-0.15, 0.22), 40),
-    Benchmark(6, 0.5, 10, (-0.77, -0.45, 0.51, -0.30), (-0.75, -0.43, 0.53, -0.28), (-0.1, -0.9), (0.2, -0.6), 25),
+    Benchmark(1, 0.2, 35, (0.8, 0.5), (0.9, 0.6), (0.0, 0.05), (0.2, 0.3)),
+    Benchmark(2, 0.2, 10, (0.7, 0.7), (0.9, 0.9), (-0.3, -0.35), (0.1, 0.5)),
+    Benchmark(3, 0.1, 60, (0.8, 0.4), (0.9, 0.5), (0.2, -0.3), (0.3, -0.05)),
+    Benchmark(4, 0.1, 10, (0.25, 0.08, 0.25), (0.27, 0.10, 0.27), (-0.2, 0.0), (-0.1, 0.05)),
+    Benchmark(5, 0.2, 10, (0.38, 0.45, 0.25), (0.40, 0.47, 0.27), (-0.43, 0.05), (-0.15, 0.22)),
+    Benchmark(6, 0.5, 10, (-0.77, -0.45, 0.51, -0.30), (-0.75, -0.43, 0.53, -0.28), (-0.1, -0.9), (0.2, -0.6)),
 ]
