@@ -310,3 +310,21 @@ def test_each_part_of_X0_is_proved_alone_and_the_parts_share_the_grid_and_the_bo
     assert r.certified_fraction == pytest.approx(volume[r.certified].sum().item())
     assert 0.5 < r.certified_fraction and volume.sum().item() == pytest.approx(1.0)
     assert r.rounds == max(p.rounds for p in whole.results) > 1
+
+
+def test_the_invariant_grid_is_capped_and_stepped_within_the_memory_budget():
+    """max_cells lowers the cells per dimension (32^2 -> 22^2 under 500 cells); a tiny memory budget steps the cells
+    in many batches and finds the same set as one batch."""
+    from cocktail.verify.reach import memory_budget
+
+    plant = ControlSystem(make_cfg("system=oscillator").system, batch_size=1)
+    lin = nn.Linear(2, 1).double()
+    with torch.no_grad():
+        lin.weight.copy_(torch.tensor([[-4.0, -6.0]]))
+        lin.bias.zero_()
+    capped = invariant_set([lin], plant, cells_per_dim=32, max_cells=500)
+    assert capped.cells.shape == (22, 22)
+    whole = invariant_set([lin], plant, cells_per_dim=16)
+    with memory_budget(1e-4):  # ~100 kB: a few boxes a batch
+        batched = invariant_set([lin], plant, cells_per_dim=16)
+    assert torch.equal(whole.cells, batched.cells) and whole.area_fraction > 0.2

@@ -50,6 +50,7 @@ class BernsteinConfig:
 @dataclass
 class InvariantConfig:
     cells: int = 64  # grid cells per dimension of X
+    max_cells: int = 2**18  # fewer cells per dimension where ``cells`` would exceed this in all (64^3: a 4-D X gets 22)
 
 
 @dataclass

@@ -8,17 +8,16 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from cocktail.affine import Affine
 from cocktail.systems import ControlSystem
 from cocktail.verify.reach import (
     bisect,
-    closed_loop_step,
     exact_bounds,
     in_X,
     inside_X,
     propagate,
     sample_trajectories,
     simulate_boxes,
+    step_in_batches,
 )
 
 
@@ -226,23 +225,26 @@ def return_box(layers, plant: ControlSystem, steps: int, fractions=(0.5, 0.25, 0
 
 @torch.no_grad()
 def invariant_set(layers, plant: ControlSystem, cells_per_dim: int, max_generators: int = 40,
-                  max_iterations: int = 1000, attack: torch.Tensor | None = None) -> InvariantResult:
+                  max_iterations: int = 1000, attack: torch.Tensor | None = None,
+                  max_cells: int = 2**18) -> InvariantResult:
     """The largest union of grid cells of X whose one-step successors (all disturbances) stay inside the union.
 
-    Each cell's successor box is over-approximated once; then cells whose successor box is not covered by the
-    remaining cells are removed until nothing changes. The remaining union S satisfies successors(S) within S,
-    so it is positively invariant (and inside X) for the closed loop (under ``attack``, if given).
+    Each cell's successor box is over-approximated once (in batches within the memory budget); then cells whose
+    successor box is not covered by the remaining cells are removed until nothing changes. The remaining union S
+    satisfies successors(S) within S, so it is positively invariant (and inside X) for the closed loop (under
+    ``attack``, if given). The grid has ``cells_per_dim`` cells a dimension, fewer where that would exceed
+    ``max_cells`` in all (64 a dimension is 2^18 cells in 3-D, 2^24 in 4-D).
     """
     start = time.perf_counter()
     n = plant.state_dim
     lo_x, hi_x = exact_bounds(plant)["safe"]
     if not (lo_x.isfinite().all() and hi_x.isfinite().all()):
         raise ValueError("an invariant set needs a bounded safe set X")
+    cells_per_dim = min(cells_per_dim, int(max_cells ** (1 / n) + 1e-9))
     size = (hi_x - lo_x) / cells_per_dim
     index = torch.stack(torch.meshgrid(*[torch.arange(cells_per_dim)] * n, indexing="ij"), -1).reshape(-1, n)
     c_lo = lo_x + index * size
-    Z = closed_loop_step(layers, plant, Affine.from_box(c_lo, c_lo + size), max_generators, attack)
-    s_lo, s_hi = Z.box()
+    s_lo, s_hi = step_in_batches(layers, plant, c_lo, c_lo + size, max_generators, attack)
     inside = inside_X(plant, s_lo, s_hi)
     # index range of the cells a successor box touches
     first = torch.floor((s_lo - lo_x) / size).long().clamp(0, cells_per_dim - 1)
@@ -346,7 +348,8 @@ def certified_parts(layers, plant: ControlSystem, v, seed: int = 0, attack: torc
     start = time.perf_counter()
     generators = v.reach.max_generators if attack is None or c.attack_generators is None else c.attack_generators
     bounded = bool(plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all())
-    grid = invariant_set(layers, plant, v.invariant.cells, generators, attack=attack) if bounded else None
+    grid = invariant_set(layers, plant, v.invariant.cells, generators, attack=attack,
+                         max_cells=v.invariant.max_cells) if bounded else None
     box = return_box(layers, plant, steps, max_generators=generators, seed=seed, attack=attack)
     absorbers = tuple(a for a in (grid, box) if a is not None)  # an empty grid covers nothing
     summary = {"invariant_set": "grid" if grid is not None and grid.area_fraction > 0 else "none",

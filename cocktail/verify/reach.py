@@ -244,6 +244,21 @@ def box_bytes(layers, n: int, max_generators: int) -> int:
     return 8 * 8 * (w * w + w * (max_generators + 2 * n + 8))
 
 
+def batch_boxes(layers, n: int, max_generators: int) -> int:
+    """How many boxes one step may take at once within the :func:`memory_budget`."""
+    return max(1, int(MEMORY_GB.get() * 2**30 // box_bytes(layers, n, max_generators)))
+
+
+def step_in_batches(layers, plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor, max_generators: int,
+                    attack: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The boxes of :func:`closed_loop_step`'s successors of the boxes [lo, hi] ([K, n]), in batches that fit the
+    :func:`memory_budget`."""
+    step = batch_boxes(layers, lo.shape[-1], max_generators)
+    parts = [closed_loop_step(layers, plant, Affine.from_box(lo[i:i + step], hi[i:i + step]), max_generators,
+                              attack).box() for i in range(0, len(lo), step)]
+    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+
+
 @torch.no_grad()  # set computations need no autograd graph (about 40% faster)
 def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attack=None, until=None, influence=None):
     """Per-step boxes of every initial box; a box whose reachable set leaves X is frozen there (inconclusive).
@@ -258,7 +273,7 @@ def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attac
     half-width reaches along the coordinates that leave X at that step (the initial state's symbols are kept through
     the order reduction for this), which says along which dimension halving the box narrows the set where it fails.
     """
-    batch = max(1, int(MEMORY_GB.get() * 2**30 // box_bytes(layers, lo.shape[-1], max_generators)))
+    batch = batch_boxes(layers, lo.shape[-1], max_generators)
     if until is None and len(lo) > batch:
         parts = [propagate(layers, plant, lo[i:i + batch], hi[i:i + batch], steps, max_generators, absorbed, attack,
                            None, None if influence is None else influence[i:i + batch])  # a view: filled in place

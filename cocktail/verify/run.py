@@ -123,7 +123,7 @@ def verify_invariant(layers, plant, v: DictConfig, job: Job) -> dict:
     names = list(plant.cfg.state_names)
     if not (plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all()):
         return {"skipped": "X is unbounded"}
-    r = invariant_set(layers, plant, v.invariant.cells, v.reach.max_generators)
+    r = invariant_set(layers, plant, v.invariant.cells, v.reach.max_generators, max_cells=v.invariant.max_cells)
     if plant.state_dim == 2:
         lo, size = r.grid_lo, r.cell_size
         extent = [lo[0].item(), (lo[0] + size[0] * r.cells.shape[0]).item(),
@@ -131,7 +131,7 @@ def verify_invariant(layers, plant, v: DictConfig, job: Job) -> dict:
         fig = grid_image(r.cells, extent, names,
                          f"{plant.cfg.name}: {job.name}, invariant {100 * r.area_fraction:.1f}% of X")
         save_bytes(png_bytes(fig), job.out_dir / f"invariant_{job.name}.png")
-    return {"area_fraction_of_X": r.area_fraction, "cells_per_dim": v.invariant.cells,
+    return {"area_fraction_of_X": r.area_fraction, "cells_per_dim": r.cells.shape[0],
             "iterations": r.iterations, "time_s": r.time_s, "certified": r.area_fraction > 0}
 
 
