@@ -50,6 +50,19 @@ def cartpole_by_hand(s, u, tau=0.02, m_p=0.1, m_t=1.1, g=9.8, l=1.0):
     x_acc = (psi - m_p * l * math.cos(th) * th_acc) / m_t
     return [x + tau * xd, xd + tau * x_acc, th + tau * thd, thd + tau * th_acc]
 
+def tora_by_hand(s, u, tau=1.0, steps=1000):
+    """Benchmark9-Tora's ODE (x4' = u - 10) over one period, RK4 with 1,000 steps (the exact flow to ~1e-12)."""
+    def f(x):
+        return np.array([x[1], -x[0] + 0.1 * math.sin(x[2]), x[3], u - 10.0])
+    x, h = np.array(s, dtype=np.float64), tau / steps
+    for _ in range(steps):
+        k1 = f(x)
+        k2 = f(x + h / 2 * k1)
+        k3 = f(x + h / 2 * k2)
+        k4 = f(x + h * k3)
+        x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return list(x)
+
 
 CASES = {
     "oscillator": (oscillator_by_hand, [[0.5, -1.2], [1.9, 1.9], [-1.0, 0.3]], [3.0, -20.0, 0.0]),
@@ -57,17 +70,19 @@ CASES = {
     "threed_release": (threed_release_by_hand, [[0.1, -0.2, 0.3], [0.4, 0.4, -0.45], [0.0, 0.0, 0.0]],
                        [2.5, -10.0, 0.0]),
     "cartpole": (cartpole_by_hand, [[0.1, -0.1, 0.05, 0.2], [-0.2, 0.15, -0.19, -0.2], [0.0] * 4], [10.0, -30.0, 0.0]),
+    # continuous time: the plant's RK4 (10 substeps, float32) against the exact flow
+    "tora": (tora_by_hand, [[0.65, -0.65, -0.35, 0.55], [1.0, 0.5, -1.5, 0.0], [0.0] * 4], [10.0, 12.5, 0.0], 1e-5),
 }
 
 
 @pytest.mark.parametrize("system", SYSTEMS)
 def test_step_matches_paper_equations(system):
-    by_hand, states, controls = CASES[system]
+    by_hand, states, controls, *tolerance = CASES[system]
     n = len(states[0])
     env = plant(system, len(states), 0, f"system.disturbance=[{','.join(['0.0'] * n)}]")
     nxt = step_from(env, states, [[u] for u in controls])
     expected = np.array([by_hand(s, u) for s, u in zip(states, controls, strict=True)])
-    np.testing.assert_allclose(nxt["state"].numpy(), expected, atol=1e-6, rtol=0)
+    np.testing.assert_allclose(nxt["state"].numpy(), expected, atol=tolerance[0] if tolerance else 1e-6, rtol=0)
     np.testing.assert_allclose(nxt["u"].numpy()[:, 0], controls, atol=0)
 
 
