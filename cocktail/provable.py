@@ -25,13 +25,13 @@ from cocktail.verify.certify import certified_safe_rate
 
 def linear_start(plant: ControlSystem) -> MLPController:
     """The linear candidate's start: the plant's LQR (Q = I, R = I, linearised at the origin) as a network with no
-    hidden layer, ``u = W s + b`` with ``W = -K``, ``b = 0``. A linear start must stabilise the loop: A_W's own
+    hidden layer, ``u = W s + b`` with ``W = -K`` and ``b`` its offset (0 but where u = 0 does not hold the origin). A linear start must stabilise the loop: A_W's own
     linearisation need not (cartpole's has an eigenvalue of 1.0036, a cart that drifts, and no return box)."""
-    gain = lqr_controller(plant, [], []).gain
+    lqr = lqr_controller(plant, [], [])
     net = MLPController(MLPSpec(plant.obs_dim, plant.control_dim, []))
     with torch.no_grad():
-        net.net[0].weight.copy_(-gain)
-        net.net[0].bias.zero_()
+        net.net[0].weight.copy_(-lqr.gain)
+        net.net[0].bias.copy_(lqr.offset)
     return net
 
 

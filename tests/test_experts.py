@@ -296,3 +296,20 @@ def test_a_wrong_expert_file_stops_the_run_before_any_stage(tmp_path):
     with pytest.raises(ArtefactError, match="ONNX file not found"):
         run(make_cfg("system=oscillator", "expert=[ddpg_a,onnx]", f"expert.onnx.path={tmp_path / 'nope.onnx'}",
                      "stage=mix"), tmp_path / "run")
+
+
+def test_the_lqr_holds_the_origin_where_u_0_does_not():
+    """TORA's specification writes x4' = u - 10: its LQR is trimmed to u = 10 at the origin (a fixed point of the
+    step), and it keeps the specification's initial states in X; on the other plants the trim is 0."""
+    from cocktail.experts import lqr_controller
+
+    tora = ControlSystem(make_cfg("system=tora").system, batch_size=1)
+    lqr = lqr_controller(tora, [], [])
+    torch.testing.assert_close(lqr(torch.zeros(1, 4)), torch.tensor([[10.0]]))
+    assert tora.next_state(torch.zeros(1, 4), lqr(torch.zeros(1, 4))).abs().max() < 1e-5
+    s = tora.init_low + (tora.init_high - tora.init_low) * torch.rand(256, 4, generator=torch.Generator().manual_seed(0))
+    for _ in range(tora.horizon):
+        s = tora.next_state(s, tora.clip_control(lqr(s)))
+        assert tora.in_safe_set(s).all()
+    oscillator = ControlSystem(make_cfg("system=oscillator").system, batch_size=1)
+    assert torch.equal(lqr_controller(oscillator, [], []).trim, torch.zeros(1))

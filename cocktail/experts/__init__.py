@@ -41,23 +41,27 @@ class PolynomialController(nn.Module):
 
 
 class LinearController(nn.Module):
-    """``u = -K (s - centre)``: ``centre`` is 0, or, where a Gymnasium plant observes ``h(s)``, ``h(0)``."""
+    """``u = trim - K (s - centre)``: ``centre`` is 0, or, where a Gymnasium plant observes ``h(s)``, ``h(0)``;
+    ``trim`` is the control that holds the plant at the origin (0 where u = 0 does, as on every shipped plant but
+    TORA, whose specification writes x4' = u - 10)."""
 
     differentiable = True
 
-    def __init__(self, gain: torch.Tensor, centre: torch.Tensor | None = None):
+    def __init__(self, gain: torch.Tensor, centre: torch.Tensor | None = None, trim: torch.Tensor | None = None):
         super().__init__()
         self.register_buffer("gain", gain.to(torch.float32))
         self.register_buffer("centre", torch.zeros(gain.shape[1]) if centre is None else centre.to(torch.float32))
-        self.register_buffer("offset", self.gain @ self.centre)  # a constant of the export, not a MatMul in it
+        self.register_buffer("trim", torch.zeros(gain.shape[0]) if trim is None else trim.to(torch.float32))
+        # a constant of the export, not a MatMul in it
+        self.register_buffer("offset", self.gain @ self.centre + self.trim)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         return nn.functional.linear(state, -self.gain, self.offset)  # exports as one Gemm
 
     def layers(self) -> list[nn.Module]:
-        """One float64 Linear layer, ``-K`` with bias ``K centre``: the verifiers bound it like a network."""
+        """One float64 Linear layer, ``-K`` with bias ``K centre + trim``: the verifiers bound it like a network."""
         K = self.gain.double()
-        return [linear_layer(-K, K @ self.centre.double())]
+        return [linear_layer(-K, K @ self.centre.double() + self.trim.double())]
 
 
 def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.ndarray:
@@ -66,8 +70,22 @@ def lqr_gain(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray) -> np.n
     return np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
 
 
+def trim_control(plant: ControlSystem) -> torch.Tensor:
+    """The control that makes the origin a fixed point of the disturbance-free step: 0 where it already is, else a
+    few Gauss-Newton steps from 0 (the first exact for a plant affine in u, up to float32)."""
+    zero_s, u = torch.zeros(1, plant.state_dim), torch.zeros(plant.control_dim)
+    for _ in range(3):
+        drift = plant.next_state(zero_s, u[None])[0]
+        if not bool(drift.abs().max() > 1e-6):
+            break
+        _, B = plant.linearize(u=u)
+        u = u - (torch.linalg.pinv(B.double()) @ drift.double()).float()
+    return u
+
+
 def lqr_controller(plant: ControlSystem, q, r) -> LinearController:
-    A, B = plant.linearize()
+    trim = trim_control(plant)
+    A, B = plant.linearize(u=trim)
     for name, M in (("A", A), ("B", B)):
         bad = (~torch.isfinite(M)).nonzero().tolist()
         if bad:
@@ -77,11 +95,11 @@ def lqr_controller(plant: ControlSystem, q, r) -> LinearController:
     R = np.diag(r) if len(r) else np.eye(plant.control_dim)
     K = torch.from_numpy(lqr_gain(A.double().numpy(), B.double().numpy(), Q, R))
     if not plant.maps_observation:
-        return LinearController(K)
+        return LinearController(K, trim=trim)
     # controllers read o = h(s): the state gain through the pseudo-inverse of h's Jacobian at the origin, about h(0)
     zero = torch.zeros(plant.state_dim, dtype=torch.float64)
     C = torch.autograd.functional.jacobian(lambda s: plant.observe(s[None])[0], zero)
-    return LinearController(K @ torch.linalg.pinv(C), plant.observe(zero[None])[0])
+    return LinearController(K @ torch.linalg.pinv(C), plant.observe(zero[None])[0], trim)
 
 
 # kind -> builder(name, cfg, plant, run_dir) -> the expert module; extra["check"](cfg, key, system) refuses impossible
