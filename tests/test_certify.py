@@ -36,7 +36,8 @@ def test_certified_boxes_are_safe_on_every_simulated_trajectory():
     """Every verdict re-checked: 10,000+ trajectories from the certified boxes never leave X."""
     from cocktail.experts import LinearController
     from cocktail.verify.certify import certify, invariant_set
-    from cocktail.verify.reach import exact_bounds, sample_trajectories
+    from cocktail.verify.sets import exact_bounds
+    from cocktail.verify.simulate import sample_trajectories
 
     cfg = make_cfg("system=oscillator")
     plant = ControlSystem(cfg.system, batch_size=1)
@@ -97,7 +98,7 @@ def test_a_return_box_is_returned_to_by_10000_simulated_trajectories(system):
     and is inside B again after each of three periods. Cartpole's X is unbounded: no grid invariant set exists."""
     from cocktail.experts import LinearController, build_experts
     from cocktail.verify.certify import return_box
-    from cocktail.verify.reach import sample_trajectories
+    from cocktail.verify.simulate import sample_trajectories
 
     cfg = make_cfg(f"system={system}", "expert=[lqr]")
     plant = ControlSystem(cfg.system, batch_size=1)
@@ -119,7 +120,7 @@ def test_a_box_that_does_not_return_holds_for_the_certificates_horizon_only():
     certificate of 3 steps if they stay in X that long: 10,000 re-simulated trajectories from B do."""
     from cocktail.experts import build_experts
     from cocktail.verify.certify import return_box
-    from cocktail.verify.reach import sample_trajectories
+    from cocktail.verify.simulate import sample_trajectories
 
     cfg = make_cfg("system=cartpole", "expert=[lqr]")
     plant = ControlSystem(cfg.system, batch_size=1)
@@ -261,7 +262,8 @@ def test_a_failing_box_is_halved_along_the_initial_dimension_that_reaches_furthe
     set leaves X is the sum of |(M^t G)_{j i}| over the coordinates j out of X: what ``propagate`` reports, and what
     the bisection then halves (a box that is proved reports none)."""
     from cocktail.experts import LinearController
-    from cocktail.verify.reach import bisect, inside_X, propagate
+    from cocktail.verify.reach import bisect, propagate
+    from cocktail.verify.sets import inside_X
 
     cfg = make_cfg("system=oscillator", "system.dynamics=conftest.double_integrator", "system.disturbance=[0.0,0.0]")
     plant = ControlSystem(cfg.system, batch_size=1)

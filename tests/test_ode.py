@@ -56,7 +56,7 @@ def test_the_flow_enclosure_contains_the_exact_flow(width, order):
 
 def test_reach_on_an_ode_plant_contains_the_exact_trajectories():
     from cocktail.experts import LinearController
-    from cocktail.verify.reach import exact_bounds
+    from cocktail.verify.sets import exact_bounds
 
     _, plant = ode_oscillator("system.disturbance=[0.0,0.0]")
     layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))

@@ -46,7 +46,7 @@ def test_simulated_trajectories_stay_inside_the_reachable_sets(system):
 
 
 def test_stated_bounds_are_used_exactly_not_their_float32_roundings():
-    from cocktail.verify.reach import exact_bounds
+    from cocktail.verify.sets import exact_bounds
 
     cfg = make_cfg("system=cartpole", "system.init.low=[-0.2,-0.2,-0.2,-0.2]")
     plant = ControlSystem(cfg.system, batch_size=1)
@@ -74,7 +74,8 @@ REACH_AVOID = [  # (target low, high, when, expected verdict) for a stabilising 
 @pytest.mark.parametrize("low, high, when, expected", REACH_AVOID)
 def test_reach_avoid_verdicts_hold_on_10000_simulated_trajectories(low, high, when, expected):
     from cocktail.experts import LinearController
-    from cocktail.verify.reach import Target, exact_bounds, sample_trajectories
+    from cocktail.verify.sets import Target, exact_bounds
+    from cocktail.verify.simulate import sample_trajectories
 
     cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]")
     plant = ControlSystem(cfg.system, batch_size=1)
@@ -169,7 +170,7 @@ def test_the_counterexample_search_stops_stepping_what_left_x_and_changes_no_ver
     each trajectory's verdict equals that of the same batch with every trajectory recorded (all stepped to the end),
     and a replay of a few recorded samples alone gives their paths and disturbances (the paths to float rounding: a
     smaller batch may round the network's products otherwise)."""
-    from cocktail.verify.reach import simulate_boxes
+    from cocktail.verify.simulate import simulate_boxes
 
     cfg = make_cfg("system=threed")
     plant = ControlSystem(cfg.system, batch_size=1)
@@ -193,7 +194,7 @@ def test_the_counterexample_search_stops_stepping_what_left_x_and_changes_no_ver
 def test_a_float32_search_finds_what_the_float64_one_finds():
     """The certified verifier searches for counterexamples in float32 (about twice as fast) and confirms each find by
     a float64 replay: the two precisions agree on which trajectories leave X, bar a rare one grazing X's boundary."""
-    from cocktail.verify.reach import simulate_boxes
+    from cocktail.verify.simulate import simulate_boxes
 
     cfg = make_cfg("system=threed")
     plant = ControlSystem(cfg.system, batch_size=1)
@@ -286,7 +287,7 @@ def test_propagation_in_batches_within_the_memory_budget_is_the_same():
 
 
 def test_a_target_throughout_a_window_of_steps():
-    from cocktail.verify.reach import Target
+    from cocktail.verify.sets import Target
 
     target = Target(torch.tensor([0.0]), torch.tensor([1.0]), when="always", first=2)
     paths = torch.tensor([[[5.0], [5.0], [0.5], [0.9]],   # outside before the window only: met
@@ -302,7 +303,7 @@ def test_a_halfspace_of_X_is_one_constraint_for_the_plant_the_falsifier_and_the_
     """X = the box and s2 >= -bound (a half-space). The plant's own safe flag (what S_r and training count), the
     verifier's simulations and its proof agree: from [0.5, 0.6]^2 the stabilised loop dips to s2 = -0.58."""
     from cocktail.experts import LinearController
-    from cocktail.verify.reach import inside_X
+    from cocktail.verify.sets import inside_X
 
     cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]", "system.init={low: [0.5, 0.5], high: [0.6, 0.6]}",
                    f"system.halfspaces=[{{a: [0.0, -1.0], b: {bound}}}]")

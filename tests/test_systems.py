@@ -269,7 +269,8 @@ def test_a_plant_written_with_tensor_methods_is_enclosed_and_verified(tmp_path):
 
 def test_a_plant_that_returns_nan_inside_X_is_named():
     from cocktail.config import ConfigError
-    from cocktail.verify.reach import inside_X, sample_trajectories
+    from cocktail.verify.sets import inside_X
+    from cocktail.verify.simulate import sample_trajectories
 
     cfg = make_cfg("system=oscillator", "system.dynamics=conftest.nan_oscillator")
     env = ControlSystem(cfg.system, batch_size=2)

@@ -19,8 +19,8 @@ from torch import nn
 
 from cocktail.config import Box, HalfSpace, SystemConfig
 from cocktail.systems.base import ControlSystem
-from cocktail.verify.reach import Target
 from cocktail.verify.readers import layers_from_onnx
+from cocktail.verify.sets import Target
 
 
 def tora(s, u):

@@ -9,16 +9,9 @@ from dataclasses import asdict, dataclass
 import torch
 
 from cocktail.systems import ControlSystem
-from cocktail.verify.reach import (
-    bisect,
-    exact_bounds,
-    in_X,
-    inside_X,
-    propagate,
-    sample_trajectories,
-    simulate_boxes,
-    step_in_batches,
-)
+from cocktail.verify.reach import bisect, propagate, step_in_batches
+from cocktail.verify.sets import exact_bounds, in_X, inside_X
+from cocktail.verify.simulate import sample_trajectories, simulate_boxes
 
 
 @dataclass

@@ -9,7 +9,6 @@ lower and upper line becomes a remainder), the plant's own dynamics function is 
 from __future__ import annotations
 
 import contextlib
-import copy
 import time
 from contextvars import ContextVar
 from dataclasses import dataclass, field
@@ -20,21 +19,10 @@ from torch import nn
 
 from cocktail.affine import Affine, NotEnclosable
 from cocktail.systems import ControlSystem
-from cocktail.systems.base import import_function
-from cocktail.verify.bounds import crown, forward
-
-
-def exact_bounds(plant: ControlSystem) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
-    """X0 (``init``), X (``safe``, its box, and ``halfspaces``: A [m, n], b [m] with A x <= b) and U (``control``)
-    as the config states them, in float64: the plant's float32 buffers round 0.8 up to 0.8000000119 and 0.209 up to
-    0.2090000063, which would enlarge X and shrink X0."""
-    cfg = plant.cfg
-    as64 = lambda box: (torch.tensor(list(box.low), dtype=torch.float64),  # noqa: E731
-                        torch.tensor(list(box.high), dtype=torch.float64))
-    halfspaces = list(cfg.get("halfspaces", None) or [])
-    A = torch.tensor([list(h.a) for h in halfspaces], dtype=torch.float64).reshape(-1, plant.state_dim)
-    b = torch.tensor([h.b for h in halfspaces], dtype=torch.float64)
-    return {"init": as64(cfg.init), "safe": as64(cfg.safe), "control": as64(cfg.control), "halfspaces": (A, b)}
+from cocktail.systems.checks import import_function
+from cocktail.verify.bounds import crown
+from cocktail.verify.sets import Target, exact_bounds, in_X, inside_X
+from cocktail.verify.simulate import sample_trajectories
 
 
 def controller_enclosure(layers: list[nn.Module], Z: Affine, u_low: torch.Tensor, u_high: torch.Tensor) -> Affine:
@@ -154,54 +142,6 @@ def saveable_bound(plant: ControlSystem, states: torch.Tensor,
     proved = int(dead.sum())
     return {"safe_rate": (len(dead) - proved) / len(dead), "proved_unsaveable": proved, "states": len(dead),
             "proof": "intervals" + (f" and {plant.cfg.unsaveable}" if plant.cfg.get("unsaveable") else "")}
-
-
-def inside_X(plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor, Z: Affine | None = None) -> torch.Tensor:
-    """[K]: whether each set lies in X: its box [lo, hi] in X's box, and the set (the zonotope ``Z`` if given, else
-    the box) in every half-space, by its support function ``max a . x = a . c + |a G|_1 + |a| . r`` (exact on Z)."""
-    bounds = exact_bounds(plant)
-    (safe_lo, safe_hi), (A, b) = bounds["safe"], bounds["halfspaces"]
-    inside = ((lo >= safe_lo) & (hi <= safe_hi) & lo.isfinite() & hi.isfinite()).all(-1)  # never an unbounded set
-    if len(b):
-        Z = Affine.from_box(lo, hi) if Z is None else Z
-        support = (Z.c @ A.T + (A @ Z.G).abs().sum(-1) + Z.r @ A.abs().T)
-        inside &= (support <= b).all(-1)
-    return inside
-
-
-def in_X(plant: ControlSystem, states: torch.Tensor) -> torch.Tensor:
-    """[...]: whether each state ([..., n]) lies in X, box and half-spaces, in float64 (:func:`exact_bounds`)."""
-    bounds = exact_bounds(plant)
-    (safe_lo, safe_hi), (A, b) = bounds["safe"], bounds["halfspaces"]
-    x = states.double()
-    return ((x >= safe_lo) & (x <= safe_hi)).all(-1) & (x @ A.T <= b).all(-1)
-
-
-@dataclass
-class Target:
-    """The reach part of a reach-avoid property: be inside [lo, hi] at the last step (``when="final"``), at some
-    step (``"any"``) or at every step (``"always"``) from step ``first`` on; the avoid part is always leaving X."""
-
-    lo: torch.Tensor
-    hi: torch.Tensor
-    when: str = "final"
-    first: int = 1
-
-    def _required(self, inside: torch.Tensor) -> torch.Tensor:
-        """``inside`` [T + 1, ...] per step -> whether the property holds, as ``when`` asks."""
-        if self.when == "final":
-            return inside[-1]
-        window = inside[self.first:]
-        return window.any(0) if self.when == "any" else window.all(0)
-
-    def proved(self, boxes: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
-        """[K]: whether each initial box's reachable boxes (per step, [K, n]) are inside the target as required."""
-        lo, hi = torch.stack([b[0] for b in boxes]), torch.stack([b[1] for b in boxes])  # [T + 1, K, n]
-        return self._required(((lo >= self.lo) & (hi <= self.hi)).all(-1))
-
-    def met(self, paths: torch.Tensor) -> torch.Tensor:
-        """[N]: whether each simulated path ([N, T + 1, n]) meets the target as required."""
-        return self._required(((paths >= self.lo) & (paths <= self.hi)).all(-1).T)
 
 
 @dataclass
@@ -327,12 +267,6 @@ def bisect(lo, hi, influence=None):
     return torch.cat([lo, lo_right]), torch.cat([hi_left, hi])
 
 
-def sample_trajectories(layers, plant: ControlSystem, lo, hi, steps: int, samples: int, seed: int = 0) -> torch.Tensor:
-    """Closed-loop trajectories from uniform samples of the box [lo, hi] ([n]), disturbance sampled:
-    [samples, steps + 1, n]."""
-    return simulate_boxes(layers, plant, lo[None], hi[None], steps, samples, seed, record=torch.arange(samples))[1]
-
-
 def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6, max_generators: int = 40,
           samples: int = 10_000, seed: int = 0, target: Target | None = None, tightness: float | None = None,
           max_boxes: int = 4096) -> ReachResult:
@@ -387,51 +321,3 @@ def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6,
     return result
 
 
-def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: int, seed: int = 0,
-                   record: torch.Tensor | None = None, attack: torch.Tensor | None = None, only_recorded: bool = False,
-                   dtype: torch.dtype = torch.float64):
-    """``per_box`` closed-loop trajectories from uniform random states of each box ([K, n]), disturbance sampled, all
-    in one batch. Returns ``left`` [K, per_box] (whether each leaves X within ``steps``) and, for the samples
-    ``record`` (flat indices ``box * per_box + sample``), their paths [R, steps + 1, n] and disturbances [R, steps, n]:
-    the same seed replays the same trajectories, so a counterexample found once is recorded by a second call, which
-    with ``only_recorded`` steps those samples alone (its ``left`` then holds for them only).
-
-    A trajectory that has left X is no longer stepped (its verdict is settled; about half the certified verifier's
-    time on threed went to them), but every random number is still drawn for it, so the streams, and with them
-    every other trajectory, are those of a batch that steps everything.
-
-    With ``attack`` (half-widths [n]) the controller reads ``s + delta``, every delta_i a random sign times attack_i
-    (a corner of the box, where a bounded attack is strongest); the disturbances returned then hold
-    ``[w, delta]`` [R, steps, 2n], so an attacked counterexample replays exactly too.
-
-    ``dtype=torch.float32`` steps the trajectories (not the random draws) in single precision, about twice as fast:
-    for a search whose finds a float64 replay (``record``) then confirms, as the certified verifier's are."""
-    if dtype != torch.float64:
-        layers = [copy.deepcopy(layer).to(dtype) for layer in layers]
-    g = torch.Generator().manual_seed(seed)
-    n = lo.shape[-1]
-    u01 = torch.rand((len(lo), per_box, n), generator=g, dtype=torch.float64)
-    s = (lo.double().unsqueeze(1) + (hi - lo).double().unsqueeze(1) * u01).reshape(-1, n)
-    left = torch.zeros(len(s), dtype=torch.bool)
-    record = torch.zeros(0, dtype=torch.long) if record is None else record
-    recorded = torch.zeros(len(s), dtype=torch.bool)
-    recorded[record] = True
-    path, disturbance = [s[record]], []
-    width = n if attack is None else 2 * n
-    with torch.no_grad():
-        for t in range(steps if len(s) else 0):
-            w = (torch.rand(s.shape, generator=g, dtype=s.dtype) * 2 - 1) * plant.disturbance.double()
-            if attack is not None:
-                w = torch.cat([w, torch.sign(torch.rand(s.shape, generator=g, dtype=s.dtype) - 0.5) * attack.double()],
-                              -1)
-            live = (recorded if only_recorded else ~left | recorded).nonzero()[:, 0]
-            x, wx = s[live].to(dtype), w[live].to(dtype)
-            u = plant.clip_control(forward(layers, x if attack is None else x + wx[:, n:]))
-            x = torch.nan_to_num(plant.next_state(x, u, wx[:, :n], step=t), nan=1e9)  # NaN in X: named there
-            s[live] = x.double()
-            left[live] |= ~in_X(plant, x)
-            path.append(s[record])
-            disturbance.append(w[record])
-    disturbance = torch.stack(disturbance, 1) if disturbance else torch.zeros(len(record), 0, width,
-                                                                              dtype=torch.float64)
-    return left.reshape(len(lo), per_box), torch.stack(path, 1), disturbance

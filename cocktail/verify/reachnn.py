@@ -15,7 +15,7 @@ from omegaconf import OmegaConf
 
 from cocktail.config import Box, SystemConfig
 from cocktail.systems.base import ControlSystem
-from cocktail.verify.reach import Target
+from cocktail.verify.sets import Target
 
 
 def b1(s, u):

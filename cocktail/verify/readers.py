@@ -22,6 +22,44 @@ from cocktail.nets import (
 from cocktail.systems import ControlSystem
 from cocktail.verify.polar import read_polar
 
+AFFINE_OPS = ("Gemm", "MatMul", "Conv", "Add", "Sub", "Mul", "Div", "Neg")
+
+
+def _affine_node(op, node, attrs, consts, computed, shape, n, refuse):
+    """An affine ONNX node as ``(M, c, shape)``: its values are ``M x + c`` of the ``n`` values ``x`` before it, and
+    ``shape`` what they are as an image afterwards (None once flat)."""
+    if op == "Gemm":
+        M = consts[node.input[1]]
+        M = (M if attrs.get("transB") else M.T) * attrs.get("alpha", 1.0)
+        c = consts[node.input[2]].reshape(-1) * attrs.get("beta", 1.0) if len(node.input) > 2 else 0.0
+        return M, np.broadcast_to(c, M.shape[:1]), None
+    if op == "MatMul":
+        if node.input[1] not in consts:
+            refuse("ONNX operator MatMul of a computed right-hand side")
+        M = consts[node.input[1]].T
+        return M, np.zeros(M.shape[0]), None
+    if op == "Conv":
+        K = consts[node.input[1]]  # [out, C, kh, kw]
+        if shape is None or tuple(K.shape[1:]) != tuple(shape) or any(attrs.get("pads", [0])) or attrs.get("group", 1) != 1:
+            refuse(f"ONNX operator Conv with kernel {list(K.shape)} on values {shape} (only a kernel as large as its "
+                   "input, a dense layer, is)")
+        return K.reshape(K.shape[0], -1), consts[node.input[2]] if len(node.input) > 2 else np.zeros(len(K)), (
+            K.shape[0], 1, 1)
+    if op == "Neg":
+        return -np.eye(n), np.zeros(n), shape
+    const = next(consts[i] for i in node.input if i in consts)  # Add, Sub, Mul, Div by a constant
+    c = np.broadcast_to(const.reshape(-1), (n,)).astype(np.float64)
+    first = node.input[0] == computed
+    if op == "Add":
+        return np.eye(n), c, shape
+    if op == "Sub":
+        return np.eye(n) * (1 if first else -1), -c if first else c, shape
+    if op == "Mul":
+        return np.diag(c), np.zeros(n), shape
+    if not first:
+        refuse("ONNX operator Div of a constant by a computed value")
+    return np.diag(1 / c), np.zeros(n), shape
+
 
 def layers_from_onnx(path: Path) -> list[nn.Module]:
     """Read a feed-forward ONNX controller as float64 layers, as MATLAB, Keras and PyTorch export them: Gemm,
@@ -77,45 +115,13 @@ def layers_from_onnx(path: Path) -> list[nn.Module]:
         if computed != [current]:  # a chain: every node reads the one value the node before it made
             refuse(f"ONNX operator {op} of {'two computed values' if len(computed) > 1 else 'an earlier value'}")
         current = node.output[0]
-        if op == "Gemm":
-            M = consts[node.input[1]]
-            M = M if attrs.get("transB") else M.T
-            M = M * attrs.get("alpha", 1.0)
-            c = consts[node.input[2]].reshape(-1) * attrs.get("beta", 1.0) if len(node.input) > 2 else 0.0
-            affine(M, np.broadcast_to(c, M.shape[:1]))
-            shape = None
-        elif op == "MatMul" and node.input[1] in consts:
-            M = consts[node.input[1]].T
-            affine(M, np.zeros(M.shape[0]))
-            shape = None
-        elif op == "Conv":
-            K = consts[node.input[1]]  # [out, C, kh, kw]
-            if shape is None or tuple(K.shape[1:]) != tuple(shape) or any(attrs.get("pads", [0])) \
-                    or attrs.get("group", 1) != 1:
-                refuse(f"ONNX operator Conv with kernel {list(K.shape)} on values {shape} (only a kernel as large "
-                       "as its input, a dense layer, is)")
-            affine(K.reshape(K.shape[0], -1), consts[node.input[2]] if len(node.input) > 2 else np.zeros(len(K)))
-            shape = (K.shape[0], 1, 1)
-        elif op in ("Add", "Sub", "Mul", "Div"):
-            const = next(consts[i] for i in node.input if i in consts)
-            c = np.broadcast_to(const.reshape(-1), (len(b),)).astype(np.float64)
-            first = node.input[0] == computed[0]
-            if op == "Add":
-                affine(np.eye(len(b)), c)
-            elif op == "Sub":
-                affine(np.eye(len(b)) * (1 if first else -1), -c if first else c)
-            elif op == "Mul":
-                affine(np.diag(c), np.zeros(len(b)))
-            elif first:
-                affine(np.diag(1 / c), np.zeros(len(b)))
-            else:
-                refuse("ONNX operator Div of a constant by a computed value")
+        if op in AFFINE_OPS:
+            M, c, shape = _affine_node(op, node, attrs, consts, computed[0], shape, len(b), refuse)
+            affine(M, c)
         elif op in ("Relu", "Tanh", "Sigmoid"):
             layers += [linear_layer(torch.from_numpy(W), torch.from_numpy(b)), {"Relu": nn.ReLU, "Tanh": nn.Tanh,
                                                                                  "Sigmoid": nn.Sigmoid}[op]()]
             W, b = np.eye(len(b)), np.zeros(len(b))
-        elif op == "Neg":
-            affine(-np.eye(len(b)), np.zeros(len(b)))
         elif op in ("Flatten", "Reshape", "Squeeze", "Unsqueeze", "Identity"):
             if shape is not None and op != "Identity" and shape[1:] != (1, 1) and shape[0] != 1:
                 refuse(f"ONNX operator {op} of values shaped {shape}")

@@ -31,8 +31,9 @@ from cocktail.systems import ControlSystem, make_plant
 from cocktail.verify.bernstein import approximate
 from cocktail.verify.certify import PartsProof, certified_parts, invariant_set
 from cocktail.verify.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
-from cocktail.verify.reach import Target, exact_bounds, memory_budget, reach
+from cocktail.verify.reach import memory_budget, reach
 from cocktail.verify.readers import check_input_size, load_layers
+from cocktail.verify.sets import Target, exact_bounds
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,75 @@
+"""The property a verifier proves, in float64: X (a box and half-spaces), X0, U, and a reach target.
+
+The config's numbers are used exactly (:func:`exact_bounds`), never the plant's float32 buffers; every verifier and
+the falsifier ask :func:`inside_X` (a set) and :func:`in_X` (states) the same question.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from cocktail.affine import Affine
+from cocktail.systems import ControlSystem
+
+
+def exact_bounds(plant: ControlSystem) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """X0 (``init``), X (``safe``, its box, and ``halfspaces``: A [m, n], b [m] with A x <= b) and U (``control``)
+    as the config states them, in float64: the plant's float32 buffers round 0.8 up to 0.8000000119 and 0.209 up to
+    0.2090000063, which would enlarge X and shrink X0."""
+    cfg = plant.cfg
+    as64 = lambda box: (torch.tensor(list(box.low), dtype=torch.float64),  # noqa: E731
+                        torch.tensor(list(box.high), dtype=torch.float64))
+    halfspaces = list(cfg.get("halfspaces", None) or [])
+    A = torch.tensor([list(h.a) for h in halfspaces], dtype=torch.float64).reshape(-1, plant.state_dim)
+    b = torch.tensor([h.b for h in halfspaces], dtype=torch.float64)
+    return {"init": as64(cfg.init), "safe": as64(cfg.safe), "control": as64(cfg.control), "halfspaces": (A, b)}
+
+
+def inside_X(plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor, Z: Affine | None = None) -> torch.Tensor:
+    """[K]: whether each set lies in X: its box [lo, hi] in X's box, and the set (the zonotope ``Z`` if given, else
+    the box) in every half-space, by its support function ``max a . x = a . c + |a G|_1 + |a| . r`` (exact on Z)."""
+    bounds = exact_bounds(plant)
+    (safe_lo, safe_hi), (A, b) = bounds["safe"], bounds["halfspaces"]
+    inside = ((lo >= safe_lo) & (hi <= safe_hi) & lo.isfinite() & hi.isfinite()).all(-1)  # never an unbounded set
+    if len(b):
+        Z = Affine.from_box(lo, hi) if Z is None else Z
+        support = (Z.c @ A.T + (A @ Z.G).abs().sum(-1) + Z.r @ A.abs().T)
+        inside &= (support <= b).all(-1)
+    return inside
+
+
+def in_X(plant: ControlSystem, states: torch.Tensor) -> torch.Tensor:
+    """[...]: whether each state ([..., n]) lies in X, box and half-spaces, in float64 (:func:`exact_bounds`)."""
+    bounds = exact_bounds(plant)
+    (safe_lo, safe_hi), (A, b) = bounds["safe"], bounds["halfspaces"]
+    x = states.double()
+    return ((x >= safe_lo) & (x <= safe_hi)).all(-1) & (x @ A.T <= b).all(-1)
+
+
+@dataclass
+class Target:
+    """The reach part of a reach-avoid property: be inside [lo, hi] at the last step (``when="final"``), at some
+    step (``"any"``) or at every step (``"always"``) from step ``first`` on; the avoid part is always leaving X."""
+
+    lo: torch.Tensor
+    hi: torch.Tensor
+    when: str = "final"
+    first: int = 1
+
+    def _required(self, inside: torch.Tensor) -> torch.Tensor:
+        """``inside`` [T + 1, ...] per step -> whether the property holds, as ``when`` asks."""
+        if self.when == "final":
+            return inside[-1]
+        window = inside[self.first:]
+        return window.any(0) if self.when == "any" else window.all(0)
+
+    def proved(self, boxes: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+        """[K]: whether each initial box's reachable boxes (per step, [K, n]) are inside the target as required."""
+        lo, hi = torch.stack([b[0] for b in boxes]), torch.stack([b[1] for b in boxes])  # [T + 1, K, n]
+        return self._required(((lo >= self.lo) & (hi <= self.hi)).all(-1))
+
+    def met(self, paths: torch.Tensor) -> torch.Tensor:
+        """[N]: whether each simulated path ([N, T + 1, n]) meets the target as required."""
+        return self._required(((paths >= self.lo) & (paths <= self.hi)).all(-1).T)
