@@ -25,7 +25,6 @@ import contextlib
 import copy
 import hashlib
 import logging
-import math
 import time
 from pathlib import Path
 from typing import Callable
@@ -35,11 +34,10 @@ from omegaconf import OmegaConf
 from torch import nn
 from torchrl.record.loggers import Logger
 
-from cocktail.checkpoint import Checkpoint, HeldLog, seeded
+from cocktail.checkpoint import Checkpoint, seeded
 from cocktail.io import ArtefactError, load_torch, save_torch
-from cocktail.metrics import Selection
-from cocktail.progress import progress_bar
 from cocktail.systems import ControlSystem, sample_box
+from cocktail.trainer import TrainLoop
 from cocktail.verify.bounds import ibp
 from cocktail.verify.lipschitz import differentiable_spectral_product
 from cocktail.verify.reach import proved_unsaveable
@@ -150,8 +148,7 @@ def train_closed_loop(
 
 def _train(controller, plant, train, select, tag, teacher, teacher_states, attack_box, lipschitz_budget, logger,
            checkpoint, progress, witnesses, proof_cache):
-    held = HeldLog(logger)  # logged once the checkpoint covers it
-    loop = ClosedLoop(plant, train.margin, train.sharpness, truncate=train.truncate, exit_weight=train.exit_weight)
+    closed = ClosedLoop(plant, train.margin, train.sharpness, truncate=train.truncate, exit_weight=train.exit_weight)
     controller = copy.deepcopy(controller).train()
     trainable = [p for p in controller.parameters() if p.requires_grad]  # a mixture's experts are frozen
     optim = torch.optim.Adam(trainable, lr=train.lr)
@@ -180,38 +177,36 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
         metrics = select(controller.eval())
         if stability and probe is not None:
             with torch.no_grad():
-                loop.rollout(controller, probe, torch.zeros(horizon, *probe.shape))
-                metrics["relu_instability"] = relu_instability(controller.net, loop.visited, radius).item()
+                closed.rollout(controller, probe, torch.zeros(horizon, *probe.shape))
+                metrics["relu_instability"] = relu_instability(controller.net, closed.visited, radius).item()
         return metrics
 
-    start_metrics = score(controller)
-    selection = Selection()
-    selection.offer("start", start_metrics, copy.deepcopy(controller.state_dict()))
-    history = [{"iteration": 0, **start_metrics}]
-    done, skipped = 0, 0
-    ckpt = Checkpoint(checkpoint, CHECKPOINT_KIND) if checkpoint is not None else None
-    if ckpt is not None and ckpt.exists():  # an interrupted run continues where it was
-        state = ckpt.load(generators={"train": g})
-        controller.load_state_dict(state["controller"])
-        optim.load_state_dict(state["optim"])
-        scheduler.load_state_dict(state["scheduler"])
-        selection, history, done = Selection(state["selection"]), state["history"], state["iteration"]
-        log.info("%s: resuming at iteration %d of %d", tag, done, train.iterations)
+    loop = TrainLoop(tag, train.iterations, train.eval_every,
+                     checkpoint=Checkpoint(checkpoint, CHECKPOINT_KIND) if checkpoint is not None else None,
+                     state=lambda: {"controller": controller.state_dict(), "optim": optim.state_dict(),
+                                    "scheduler": scheduler.state_dict()},
+                     load=lambda saved: (controller.load_state_dict(saved["controller"]),
+                                         optim.load_state_dict(saved["optim"]),
+                                         scheduler.load_state_dict(saved["scheduler"])),
+                     generators={"train": g}, logger=logger, progress=progress)
+    loop.offer("start", 0, score(controller), copy.deepcopy(controller.state_dict()))
+    loop.resume()  # an interrupted run continues where it was
     if teacher is not None and teacher_states is not None:
         with torch.no_grad():
             teacher_u = teacher(teacher_states)
-    start = time.perf_counter()
     energy_from = int(train.energy_start * train.iterations)
-    for it in progress_bar(range(done, train.iterations), desc=tag, show=progress, initial=done,
-                           total=train.iterations):
+    skipped = 0
+
+    def step(it: int) -> None:
+        nonlocal skipped
         controller.train()
         s0 = (sample_box(plant.init_low, plant.init_high, train.batch_size, g) if pool is None
               else pool[torch.randint(len(pool), (train.batch_size,), generator=g)])
         w = (2 * torch.rand((horizon, train.batch_size, n), generator=g) - 1) * plant.disturbance
         delta = None
         if attack_box is not None and torch.rand((), generator=g) < train.adversarial:
-            delta = closed_loop_fgsm(loop, controller, s0, w, attack_box)
-        penalty, energy, settle = loop.rollout(controller, s0, w, delta)
+            delta = closed_loop_fgsm(closed, controller, s0, w, attack_box)
+        penalty, energy, settle = closed.rollout(controller, s0, w, delta)
         lam = train.energy_weight if it >= energy_from else 0.0
         loss = penalty.mean() + lam * energy.mean() / horizon + train.settle_weight * settle.mean()
         terms = {"safety": penalty.mean().item(), "energy": energy.mean().item(), "settle": settle.mean().item()}
@@ -221,7 +216,7 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
             loss = loss + train.teacher_weight * fit
             terms["teacher_mse"] = fit.item()
         if stability:
-            states = loop.visited[torch.randint(len(loop.visited), (train.batch_size,), generator=g)]
+            states = closed.visited[torch.randint(len(closed.visited), (train.batch_size,), generator=g)]
             unstable = relu_instability(controller.net, states, radius)
             loss = loss + train.stability_weight * unstable
             terms["relu_instability"] = unstable.item()
@@ -243,27 +238,17 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
             skipped += 1
             log.warning("%s: non-finite %s at iteration %d; step skipped", tag,
                         "gradient" if torch.isfinite(loss) else "loss", it)
-        if logger is not None and it % 10 == 0:
+        if it % 10 == 0:
             for k, v in {"loss": loss.item(), **terms}.items():
-                held.log_scalar(f"{tag}/{k}", v, step=it)
-        if (it + 1) % train.eval_every == 0 or it + 1 == train.iterations:
-            metrics = score(controller)
-            history.append({"iteration": it + 1, **metrics})
-            if logger is not None:
-                for k, v in metrics.items():
-                    if isinstance(v, float) and math.isfinite(v):
-                        held.log_scalar(f"{tag}/validation/{k}", v, step=it + 1)
-            selection.offer(f"iteration {it + 1}", metrics, copy.deepcopy(controller.state_dict()))
-            if ckpt is not None:
-                ckpt.save({"controller": controller.state_dict(), "optim": optim.state_dict(),
-                           "scheduler": scheduler.state_dict(), "selection": selection.kept,
-                           "history": history, "iteration": it + 1}, generators={"train": g})
-                held.flush()
-    held.flush()
-    selected, best, best_state = selection.chosen
+                loop.held.log_scalar(f"{tag}/{k}", v, step=it)
+
+    seconds = loop.run(step, lambda at: loop.offer(f"iteration {at}", at, score(controller),
+                                                   copy.deepcopy(controller.state_dict())))
+    selected, best, best_state = loop.selection.chosen
     controller.load_state_dict(best_state)
+    history = loop.history
     card = {"selected": selected, "best": best, "history": history, "skipped_steps": skipped,
-            "wall_time_s": time.perf_counter() - start, "iterations": int(train.iterations),
+            "wall_time_s": seconds, "iterations": int(train.iterations),
             **({"saveable_pool": len(pool), "saveable_pool_s": pool_s} if pool is not None else {})}
     return controller.eval(), card
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import copy
 import logging
 import math
-import time
 from pathlib import Path
 from typing import Callable
 
@@ -27,15 +26,14 @@ from torchrl.objectives import ClipPPOLoss, KLPENPPOLoss
 from torchrl.objectives.value import GAE
 from torchrl.record.loggers import Logger
 
-from cocktail.checkpoint import Checkpoint, HeldLog, seeded
+from cocktail.checkpoint import Checkpoint, seeded
 from cocktail.io import ArtefactError, load_torch, save_torch
 from cocktail.keys import KEYS
-from cocktail.metrics import Selection
 from cocktail.mixing import MixedController, MixingTransform
 from cocktail.nets import ACTIVATIONS
-from cocktail.progress import progress_bar
 from cocktail.registry import Registry
 from cocktail.systems import ControlSystem
+from cocktail.trainer import TrainLoop
 
 log = logging.getLogger(__name__)
 POLICY_KIND = "cocktail.mixing_policy"  # A_W or A_S as PPO (or a selection among its candidates) made it
@@ -116,7 +114,6 @@ def train_policy(
 
 def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress, resume, init_weights):
     tag = "mix" if mode == "weights" else "switch"
-    held = HeldLog(logger)  # logged once the checkpoint covers it
     env = TransformedEnv(plant, MixingTransform(experts, plant.u_low, plant.u_high, mode, train.bound))
     weights_net = make_weights_net(plant.obs_dim, len(experts), mode, train, init_weights)
     actor = make_actor(weights_net, env, mode, train)
@@ -136,51 +133,34 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
         batch_size=train.minibatch_size,
     )
     controller = MixedController(weights_net, experts, mode, train.bound, plant.u_low, plant.u_high)
-    selection, history, done_iterations = Selection(), [], 0
-    checkpoint = Checkpoint(out_dir / "checkpoint.pt", CHECKPOINT_KIND)
-    if resume and checkpoint.exists():  # a run killed mid-training resumes from its last checkpoint
-        ckpt = checkpoint.load(generators={"plant": plant.rng})
-        loss.load_state_dict(ckpt["loss"])
-        optim.load_state_dict(ckpt["optim"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        selection, history = Selection(ckpt["selection"]), ckpt["history"]
-        done_iterations = ckpt["iteration"]
-        log.info("%s: resuming from iteration %d of %d (%s)", tag, done_iterations, iterations, checkpoint.path)
+    loop = TrainLoop(tag, iterations, train.eval_every, checkpoint=Checkpoint(out_dir / "checkpoint.pt", CHECKPOINT_KIND),
+                     state=lambda: {"loss": loss.state_dict(), "optim": optim.state_dict(),
+                                    "scheduler": scheduler.state_dict()},
+                     load=lambda saved: (loss.load_state_dict(saved["loss"]), optim.load_state_dict(saved["optim"]),
+                                         scheduler.load_state_dict(saved["scheduler"])),
+                     generators={"plant": plant.rng}, logger=logger, progress=progress, history_key="frames")
+    done_iterations = loop.resume() if resume else 0  # a run killed mid-training resumes from its last checkpoint
     collector = Collector(env, actor, frames_per_batch=train.frames_per_batch,
                           total_frames=max(1, iterations - done_iterations) * train.frames_per_batch,
                           auto_register_policy_transforms=False)
+    batches = iter(collector)
 
-    def save_checkpoint(iteration: int) -> None:
-        checkpoint.save({"iteration": iteration, "loss": loss.state_dict(), "optim": optim.state_dict(),
-                         "scheduler": scheduler.state_dict(), "selection": selection.kept,
-                         "history": history}, generators={"plant": plant.rng})
-        held.flush()
-
-    def evaluate(frames: int) -> None:
+    def evaluate(iteration: int) -> None:
+        frames = iteration * train.frames_per_batch
         metrics = select(controller)
-        history.append({"frames": frames, **metrics})
-        if logger is not None:
-            for k, v in metrics.items():
-                if isinstance(v, float):
-                    held.log_scalar(f"{tag}/validation/{k}", v, step=frames)
-            if hasattr(select, "states"):  # the deterministic weights, as distillation and evaluation see them
-                with torch.no_grad():
-                    mean = controller.weights(select.plant.observe(select.states)).mean(0)
-                for name, w in zip(experts, mean.tolist(), strict=True):
-                    held.log_scalar(f"{tag}/validation/weight/{name}", w, step=frames)
-        if selection.offer(f"frames {frames}", metrics, {k: v.clone() for k, v in weights_net.state_dict().items()}):
-            _, chosen, state = selection.chosen  # not always this iterate: an earlier one may be chosen again
+        if hasattr(select, "states"):  # the deterministic weights, as distillation and evaluation see them
+            with torch.no_grad():
+                mean = controller.weights(select.plant.observe(select.states)).mean(0)
+            for name, w in zip(experts, mean.tolist(), strict=True):
+                loop.held.log_scalar(f"{tag}/validation/weight/{name}", w, step=frames)
+        if loop.offer(f"frames {frames}", frames, metrics, {k: v.clone() for k, v in weights_net.state_dict().items()}):
+            _, chosen, state = loop.selection.chosen  # not always this iterate: an earlier one may be chosen again
             net = copy.deepcopy(weights_net)
             net.load_state_dict(state)
             save_policy(net, mode, train, list(experts), out_dir / "best.pt", chosen)
 
-    start = time.perf_counter()
-    if done_iterations == 0:
-        evaluate(0)  # the initial policy is a candidate too (every weight init_weight, or a uniform choice)
-    bar = progress_bar(total=iterations, initial=done_iterations, desc=f"PPO {tag}", show=progress)
-    for it, data in enumerate(collector, start=done_iterations):
-        if it >= iterations:
-            break
+    def step(it: int) -> None:
+        data = next(batches)
         with torch.no_grad():
             advantage(data)
         buffer.extend(data.reshape(-1))
@@ -194,26 +174,23 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
                 optim.step()
         scheduler.step()
         collector.update_policy_weights_()
-        bar.update()
         frames = (it + 1) * train.frames_per_batch
-        if logger is not None:
-            held.log_scalar(f"{tag}/reward", data["next", "reward"].mean().item(), step=frames)
-            for k, v in losses.items():
-                if v.numel() == 1:
-                    held.log_scalar(f"{tag}/{k}", v.item(), step=frames)
-            for i, name in enumerate(experts):
-                held.log_scalar(f"{tag}/weight/{name}", data[KEYS.action][..., i].float().mean().item(), step=frames)
-            held.log_scalar(f"{tag}/lr", scheduler.get_last_lr()[0], step=frames)
-        if (it + 1) % train.eval_every == 0 or it + 1 == iterations:
-            evaluate(frames)
-            save_checkpoint(it + 1)
-    bar.close()
+        loop.held.log_scalar(f"{tag}/reward", data["next", "reward"].mean().item(), step=frames)
+        for k, v in losses.items():
+            if v.numel() == 1:
+                loop.held.log_scalar(f"{tag}/{k}", v.item(), step=frames)
+        for i, name in enumerate(experts):
+            loop.held.log_scalar(f"{tag}/weight/{name}", data[KEYS.action][..., i].float().mean().item(), step=frames)
+        loop.held.log_scalar(f"{tag}/lr", scheduler.get_last_lr()[0], step=frames)
+
+    if done_iterations == 0:
+        evaluate(0)  # the initial policy is a candidate too (every weight init_weight, or a uniform choice)
+    seconds = loop.run(step, evaluate)
     collector.shutdown()
-    held.flush()
-    selected, best, best_state = selection.chosen
+    selected, best, best_state = loop.selection.chosen
     weights_net.load_state_dict(best_state)
-    stats = {"wall_time_s": time.perf_counter() - start, "frames": iterations * train.frames_per_batch,
-             "best": best, "iterate": selected, "history": history, "resumed_from_iteration": done_iterations}
+    stats = {"wall_time_s": seconds, "frames": iterations * train.frames_per_batch,
+             "best": best, "iterate": selected, "history": loop.history, "resumed_from_iteration": done_iterations}
     return controller.eval(), stats
 
 
