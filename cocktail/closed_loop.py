@@ -26,6 +26,7 @@ import copy
 import hashlib
 import logging
 import time
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -146,6 +147,52 @@ def train_closed_loop(
                       logger, checkpoint, progress, witnesses, proof_cache)
 
 
+# the optional terms of the closed-loop loss, as they enter it (the Lipschitz excess squared)
+_TERMS = {"teacher_mse": lambda t, v: t.teacher_weight * v, "relu_instability": lambda t, v: t.stability_weight * v,
+          "lipschitz_excess": lambda t, v: t.lipschitz_weight * v.square()}
+
+
+def _apply(loss: torch.Tensor, optim, scheduler, params, grad_clip: float) -> bool:
+    """One optimiser step on ``loss``, or none: a diverging step is dropped, never applied (a non-finite loss, or a
+    gradient that overflows, backpropagated through a long unstable loop: its norm grows to inf, and clipping makes
+    it NaN). Returns whether it was applied."""
+    optim.zero_grad()
+    norm = torch.tensor(float("nan"))
+    if torch.isfinite(loss):
+        loss.backward()
+        norm = nn.utils.clip_grad_norm_(params, grad_clip)
+    if torch.isfinite(norm):
+        optim.step()
+        scheduler.step()
+        return True
+    return False
+
+
+def _saveable_pool(plant, train, controller, g, tag, witnesses, proof_cache) -> tuple[torch.Tensor, float]:
+    """The training states of ``saveable_only``: ``train.saveable_pool`` draws from X0 less those proved unsaveable,
+    and the seconds the proofs took."""
+    start = time.perf_counter()
+    drawn = sample_box(plant.init_low, plant.init_high, train.saveable_pool, g)
+    pool = saveable_states(plant, drawn, controller.eval(), *witnesses, cache=proof_cache)
+    if not len(pool):
+        raise ValueError(f"{tag}: all {len(drawn)} states of the saveable_only pool are proved unsaveable: no "
+                         "controller can keep any of them in X, so there is nothing to train on")
+    log.info("%s: training on %d of %d states of X0, the rest proved unsaveable", tag, len(pool), len(drawn))
+    return pool, time.perf_counter() - start
+
+
+def _score(controller: nn.Module, select, closed: ClosedLoop, probe: torch.Tensor | None, radius) -> dict:
+    """The validation metrics; with ``probe`` (the stability term's validation states), also the ReLUs' instability
+    along the trajectories from them, which :func:`~cocktail.metrics.choose` weighs among equally safe, as cheap
+    iterates."""
+    metrics = select(controller.eval())
+    if probe is not None:
+        with torch.no_grad():
+            closed.rollout(controller, probe, torch.zeros(closed.plant.horizon, *probe.shape))
+            metrics["relu_instability"] = relu_instability(controller.net, closed.visited, radius).item()
+    return metrics
+
+
 def _train(controller, plant, train, select, tag, teacher, teacher_states, attack_box, lipschitz_budget, logger,
            checkpoint, progress, witnesses, proof_cache):
     closed = ClosedLoop(plant, train.margin, train.sharpness, truncate=train.truncate, exit_weight=train.exit_weight)
@@ -159,28 +206,12 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     if train.stability_weight > 0 and not stability:
         log.warning("%s: stability_weight has no effect: the controller is not a network with ReLU layers", tag)
     radius = train.stability_frac * plant.attack_scale
-    probe = getattr(select, "states", None)  # the validation states, whose trajectories the selection measures
-    pool = None  # saveable_only: the training states come from X0 less its proved-unsaveable states
-    if train.saveable_only:
-        pool_start = time.perf_counter()
-        drawn = sample_box(plant.init_low, plant.init_high, train.saveable_pool, g)
-        pool = saveable_states(plant, drawn, controller.eval(), *witnesses, cache=proof_cache)
-        pool_s = time.perf_counter() - pool_start
-        if not len(pool):
-            raise ValueError(f"{tag}: all {len(drawn)} states of the saveable_only pool are proved unsaveable: no "
-                             "controller can keep any of them in X, so there is nothing to train on")
-        log.info("%s: training on %d of %d states of X0, the rest proved unsaveable", tag, len(pool), len(drawn))
+    # the validation states, whose trajectories the selection measures (with the stability term)
+    probe = getattr(select, "states", None) if stability else None
+    pool, pool_s = _saveable_pool(plant, train, controller, g, tag, witnesses, proof_cache) if train.saveable_only \
+        else (None, 0.0)  # saveable_only: the training states come from X0 less its proved-unsaveable states
 
-    def score(controller: nn.Module) -> dict:
-        """The validation metrics; with the stability term, also the ReLUs' instability along the trajectories from
-        the validation states, which :func:`~cocktail.metrics.choose` weighs among equally safe, as cheap iterates."""
-        metrics = select(controller.eval())
-        if stability and probe is not None:
-            with torch.no_grad():
-                closed.rollout(controller, probe, torch.zeros(horizon, *probe.shape))
-                metrics["relu_instability"] = relu_instability(controller.net, closed.visited, radius).item()
-        return metrics
-
+    score = partial(_score, select=select, closed=closed, probe=probe, radius=radius)
     loop = TrainLoop(tag, train.iterations, train.eval_every,
                      checkpoint=Checkpoint(checkpoint, CHECKPOINT_KIND) if checkpoint is not None else None,
                      state=lambda: {"controller": controller.state_dict(), "optim": optim.state_dict(),
@@ -212,29 +243,19 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
         terms = {"safety": penalty.mean().item(), "energy": energy.mean().item(), "settle": settle.mean().item()}
         if teacher is not None and train.teacher_weight > 0:
             idx = torch.randint(len(teacher_states), (train.batch_size,), generator=g)
-            fit = nn.functional.mse_loss(controller(teacher_states[idx]), teacher_u[idx]) / plant.u_scale**2
-            loss = loss + train.teacher_weight * fit
-            terms["teacher_mse"] = fit.item()
+            terms["teacher_mse"] = nn.functional.mse_loss(controller(teacher_states[idx]), teacher_u[idx]) / \
+                plant.u_scale**2
         if stability:
             states = closed.visited[torch.randint(len(closed.visited), (train.batch_size,), generator=g)]
-            unstable = relu_instability(controller.net, states, radius)
-            loss = loss + train.stability_weight * unstable
-            terms["relu_instability"] = unstable.item()
+            terms["relu_instability"] = relu_instability(controller.net, states, radius)
         if lipschitz_budget is not None:
-            excess = nn.functional.relu(differentiable_spectral_product(controller) / lipschitz_budget - 1)
-            loss = loss + train.lipschitz_weight * excess.square()
-            terms["lipschitz_excess"] = excess.item()
-        # a diverging step is dropped, never applied: a non-finite loss, or a gradient that overflows (backpropagated
-        # through a long unstable loop, cartpole's paper mixture: its norm grows to inf, and clipping makes it NaN)
-        optim.zero_grad()
-        norm = torch.tensor(float("nan"))
-        if torch.isfinite(loss):
-            loss.backward()
-            norm = nn.utils.clip_grad_norm_(trainable, train.grad_clip)
-        if torch.isfinite(norm):
-            optim.step()
-            scheduler.step()
-        else:
+            terms["lipschitz_excess"] = nn.functional.relu(
+                differentiable_spectral_product(controller) / lipschitz_budget - 1)
+        for k, v in terms.items():  # in this order: a sum's rounding depends on it
+            if k in _TERMS:
+                loss = loss + _TERMS[k](train, v)
+        terms = {k: float(v) for k, v in terms.items()}
+        if not _apply(loss, optim, scheduler, trainable, train.grad_clip):
             skipped += 1
             log.warning("%s: non-finite %s at iteration %d; step skipped", tag,
                         "gradient" if torch.isfinite(loss) else "loss", it)
