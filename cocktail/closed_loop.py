@@ -254,7 +254,7 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
         for k, v in terms.items():  # in this order: a sum's rounding depends on it
             if k in _TERMS:
                 loss = loss + _TERMS[k](train, v)
-        terms = {k: float(v) for k, v in terms.items()}
+        terms = {k: float(v.detach()) if isinstance(v, torch.Tensor) else v for k, v in terms.items()}
         if not _apply(loss, optim, scheduler, trainable, train.grad_clip):
             skipped += 1
             log.warning("%s: non-finite %s at iteration %d; step skipped", tag,
