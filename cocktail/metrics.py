@@ -148,6 +148,11 @@ def _unpack(packed: str) -> np.ndarray:
     return flags[:int(count)] if count else flags
 
 
+def brief(metrics: dict) -> str:
+    """A summary's float figures on one line, for the log."""
+    return ", ".join(f"{k} {v:.3f}" for k, v in metrics.items() if isinstance(v, float))
+
+
 class Selection:
     """:func:`choose` over candidates offered one at a time (a trainer's iterates), with their payload (weights). Every
     candidate is kept, as the paired test is not transitive: one shown less safe than today's best may be equally

@@ -19,7 +19,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
-from cocktail.checkpoint import load_buffer, save_buffer, seeded
+from cocktail.checkpoint import load_buffer, save_buffer
 from cocktail.closed_loop import NotDifferentiable, check_differentiable, saved_by, train_closed_loop
 from cocktail.config import ZOO, Stage, register
 from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context
@@ -31,13 +31,12 @@ from cocktail.io import ArtefactError, load_json, load_torch, save_bytes, save_j
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
 from cocktail.machine import machine
-from cocktail.methods import METHODS, artefact, load_methods, selections, teacher_path
-from cocktail.metrics import choose, equally_safe
+from cocktail.methods import artefact, load_methods, selections, teacher_path
+from cocktail.metrics import brief, choose
 from cocktail.mixing import MixedController
-from cocktail.nets import MLPController, MLPSpec
+from cocktail.nets import MLPController
 from cocktail.ppo import POLICY_KIND, load_policy, save_policy, single_expert_policy, train_policy
-from cocktail.provable import certified_share, linear_settings, linear_start, most_provable
-from cocktail.systems import ControlSystem
+from cocktail.refine import stage_direct, stage_refine
 from cocktail.verify.lipschitz import controller_spectral_product
 from cocktail.verify.reach import saveable_bound
 from cocktail.verify.run import verify_controllers
@@ -45,16 +44,12 @@ from cocktail.verify.run import verify_controllers
 log = logging.getLogger("cocktail")
 
 
-def _fmt(metrics: dict) -> str:
-    return ", ".join(f"{k} {v:.3f}" for k, v in metrics.items() if isinstance(v, float))
-
-
 def stage_plant(ctx: Context) -> dict:
     """Build the plant and roll out the zero controller: a smoke check of a (new) plant."""
     m = len(ctx.cfg.system.control.low)
     summary = ctx.validation(lambda s: torch.zeros(s.shape[0], m))
     log.info("%s: zero controller on %d validation states: %s", ctx.cfg.system.name, len(ctx.validation.states),
-             _fmt(summary))
+             brief(summary))
     return summary
 
 
@@ -92,7 +87,7 @@ def stage_experts(ctx: Context) -> dict:
         if cfg.experts.install_dir:
             save_expert(actor, card, Path(cfg.experts.install_dir))
             log.info("expert %s also written to %s", name, cfg.experts.install_dir)
-        log.info("expert %s: %s (%.0f s)", name, _fmt(metrics), stats["wall_time_s"])
+        log.info("expert %s: %s (%.0f s)", name, brief(metrics), stats["wall_time_s"])
         results[name] = metrics
     return results
 
@@ -112,7 +107,7 @@ def _mixing(ctx: Context, mode: str, init_weights: list[float] | None = None) ->
     plant = ctx.plant(train.num_envs)
     policy, stats = train_policy(plant, ctx.experts, mode, train, ctx.run_dir / key, ctx.validation,
                                  seed=ctx.cfg.seed, logger=ctx.logger, resume=ctx.resume, init_weights=init_weights)
-    log.info("%s: best PPO iterate on validation %s (%.0f s)", key, _fmt(stats["best"]), stats["wall_time_s"])
+    log.info("%s: best PPO iterate on validation %s (%.0f s)", key, brief(stats["best"]), stats["wall_time_s"])
     return policy, stats
 
 
@@ -135,7 +130,7 @@ def stage_mix(ctx: Context) -> dict:
     if train.warm_start:
         best_single = choose(candidates)
         init_weights = [1.0 if n == best_single else 0.0 for n in candidates]
-        log.info("mix: warm start from %s (%s)", best_single, _fmt(candidates[best_single]))
+        log.info("mix: warm start from %s (%s)", best_single, brief(candidates[best_single]))
     ppo, stats = _mixing(ctx, "weights", init_weights)
     ctx.wait_for(Stage.switch)
     if artefact(ctx.run_dir, "A_S").is_file():
@@ -151,7 +146,7 @@ def stage_mix(ctx: Context) -> dict:
         else:
             save_policy(policy.weights_net, "weights", train, list(ctx.experts), artefact(ctx.run_dir, "A_W"),
                         candidates[winner])
-    log.info("mix: A_W is %s on validation (%s)", winner, _fmt(candidates[winner]))
+    log.info("mix: A_W is %s on validation (%s)", winner, brief(candidates[winner]))
     _weight_figure(ctx, load_policy(artefact(ctx.run_dir, "A_W"), ctx.experts, ctx.plant()), winner)
     # the gradient needs weights, not A_S's choice: it starts from the chosen one among PPO's A_W and each expert alone
     start = choose({n: m for n, m in candidates.items() if n != "A_S"})
@@ -184,7 +179,7 @@ def _gradient_mixture(ctx: Context, policy: MixedController, start: str) -> dict
                                       checkpoint=ctx.run_dir / "mix" / "gradient_checkpoint.pt", resume=ctx.resume)
     save_policy(trained.weights_net, "weights", ctx.cfg.mix, list(ctx.experts), artefact(ctx.run_dir, "A_W_grad"),
                 card["best"], gradient=g)
-    log.info("mix: A_W∇ from %s: %s (%s, %.0f s)", start, _fmt(card["best"]), card["selected"], card["wall_time_s"])
+    log.info("mix: A_W∇ from %s: %s (%s, %.0f s)", start, brief(card["best"]), card["selected"], card["wall_time_s"])
     return {**card, "start": start}
 
 
@@ -251,100 +246,9 @@ def stage_distill(ctx: Context) -> dict:
                 "training": stats, "validation": metrics, "machine": machine()}
         student.save(out / f"{method}.pt", card=card)
         save_json(card, out / f"{method}.json")
-        log.info("%s: %s (%.0f s)", method, _fmt(metrics), stats["wall_time_s"])
+        log.info("%s: %s (%.0f s)", method, brief(metrics), stats["wall_time_s"])
         results[method], students[method] = {**metrics, "wall_time_s": stats["wall_time_s"]}, student
     return results
-
-
-def _differentiable_plant(ctx: Context, stage: str) -> tuple[ControlSystem | None, str]:
-    """The plant, or None and why no gradient flows through it (the stage's skip reason)."""
-    plant = ctx.plant()
-    try:
-        check_differentiable(plant)
-    except NotDifferentiable as e:
-        log.warning("%s: skipped, %s", stage, e)
-        return None, str(e)
-    return plant, ""
-
-
-def stage_refine(ctx: Context) -> dict:
-    """Fine-tune kappa* through the differentiable closed loop; it replaces the distilled kappa* only if it is
-    chosen on validation (:func:`cocktail.metrics.choose`). With ``refine.linear.enabled`` a linear kappa* (from the
-    plant's LQR) is refined beside it, and the two are chosen between with the certified share of the validation states
-    among the criteria (:mod:`cocktail.provable`)."""
-    cfg, r, out = ctx.cfg, ctx.cfg.refine, ctx.run_dir / "refine"
-    if not r.enabled:
-        return {"skipped": "refine.enabled=false"}
-    if ctx.resume and (out / "card.json").is_file():
-        return load_json(out / "card.json")["summary"]
-    plant, why = _differentiable_plant(ctx, "refine")
-    if plant is None:
-        return {"skipped": why}
-    distilled_path = ctx.run_dir / METHODS["kappa_star"].extra["path"]
-    runs = {"network": (MLPController.load(distilled_path), r)}  # candidate -> (start, training settings)
-    teacher = load_policy(teacher_path(ctx.run_dir), ctx.experts, plant)
-    states = load_buffer(ctx.run_dir / "distill" / "buffer.pt", cfg.distill.batch_size)[:]["state"]
-    if r.linear.enabled:
-        runs["linear"] = (linear_start(plant), linear_settings(r))
-    plain = MLPController.load(artefact(ctx.run_dir, "kappa_D"))
-    budget = r.lipschitz_budget * controller_spectral_product(plain) if r.lipschitz_budget else None
-    refined, cards = {}, {}
-    for name, (start, train) in runs.items():
-        tag, checkpoint = ("refine", "checkpoint.pt") if name == "network" else (f"refine_{name}", f"{name}.pt")
-        refined[name], card = train_closed_loop(
-            start, plant, train, ctx.validation, tag, teacher=teacher, teacher_states=states,
-            attack_box=train.attack_frac * plant.attack_scale, lipschitz_budget=budget, logger=ctx.logger,
-            checkpoint=out / checkpoint, resume=ctx.resume, witnesses=(teacher, *ctx.experts.values()),
-            proof_cache=ctx.run_dir / "saveable")
-        card["lipschitz"] = {"kappa_D": controller_spectral_product(plain), "start": controller_spectral_product(start),
-                             "budget": budget, "end": controller_spectral_product(refined[name])}
-        cards[name] = card
-    candidates = {name: dict(card["best"]) for name, card in cards.items()}
-    if len(equally_safe(candidates)) > 1:  # the proof decides only between equally safe ones
-        for name in candidates:
-            candidates[name]["certified"] = certified_share(refined[name], plant, cfg.verifier,
-                                                            ctx.validation.states, int(cfg.seed))
-    chosen = most_provable(candidates, r.certified_tolerance)
-    card = {**cards[chosen], "candidates": {n: {"validation": candidates[n], "selected": c["selected"],
-                                                "wall_time_s": c["wall_time_s"]} for n, c in cards.items()}}
-    target = ctx.run_dir / METHODS["kappa_star"].extra["refined"]
-    accepted = chosen != "network" or card["selected"] != "start"
-    card["selected"] = ("distilled" if not accepted else f"refined ({card['selected']})") + (
-        f", {chosen}" if r.linear.enabled else "")
-    card["wall_time_s"] = sum(c["wall_time_s"] for c in cards.values())
-    if accepted:
-        refined[chosen].save(target, card={"method": "kappa_star", "refined_from": str(distilled_path), **card})
-    else:
-        target.unlink(missing_ok=True)  # a stale refinement from an earlier run must not stand in for kappa*
-        log.info("refine: no iterate beat the distilled kappa* on validation; it is kept")
-    summary = {**candidates[chosen], "selected": card["selected"], "wall_time_s": card["wall_time_s"]}
-    save_json({**card, "summary": summary, "refine": OmegaConf.to_container(r, resolve=True), "machine": machine()},
-              out / "card.json")
-    log.info("refine: kappa* is %s (%s, %.0f s)", card["selected"], _fmt(candidates[chosen]), card["wall_time_s"])
-    return summary
-
-
-def stage_direct(ctx: Context) -> dict:
-    """The frontier baseline: a controller of ``direct``'s own architecture trained from scratch through the closed
-    loop, with no expert."""
-    d, out = ctx.cfg.direct, ctx.run_dir / "direct"
-    if not d.enabled:
-        return {"skipped": "direct.enabled=false"}
-    plant, why = _differentiable_plant(ctx, "direct")
-    if plant is None:
-        return {"skipped": why}
-    with seeded(d.seed):
-        u_max = torch.maximum(plant.u_low.abs(), plant.u_high.abs()).tolist()
-        student = MLPController(MLPSpec(plant.obs_dim, plant.control_dim, list(d.hidden), d.activation, d.output,
-                                        u_max if d.output == "tanh" else None))
-    trained, card = train_closed_loop(  # the experts spare saveable_only's LPs; direct's training never sees them
-        student, plant, d, ctx.validation, "direct", attack_box=d.attack_frac * plant.attack_scale, logger=ctx.logger,
-        checkpoint=out / "checkpoint.pt", resume=ctx.resume, witnesses=tuple(ctx.experts.values()),
-        proof_cache=ctx.run_dir / "saveable")  # refine draws the same pool: its proofs are read, not made again
-    trained.save(artefact(ctx.run_dir, "direct"), card={"method": "direct", **card})
-    save_json({**card, "direct": OmegaConf.to_container(d, resolve=True), "machine": machine()}, out / "card.json")
-    log.info("direct: %s (%.0f s)", _fmt(card["best"]), card["wall_time_s"])
-    return {**card["best"], "wall_time_s": card["wall_time_s"]}
 
 
 def stage_evaluate(ctx: Context) -> dict:

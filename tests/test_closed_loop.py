@@ -11,7 +11,7 @@ from cocktail.config import ConfigError
 from cocktail.context import Context
 from cocktail.metrics import Scorer, validation_states
 from cocktail.nets import MLPController, MLPSpec
-from cocktail.stages import stage_direct
+from cocktail.refine import stage_direct
 from cocktail.systems import make_plant
 from cocktail.validate import validate
 

@@ -192,8 +192,10 @@ def test_user_env_example_runs_the_whole_pipeline_with_its_own_sb3_expert(tmp_pa
     results = json.loads((run / "results.json").read_text())
     assert {"expert:td3", "expert:lqr", "A_S", "A_W", "kappa_D", "kappa_star"} == set(results["methods"])
     assert "Gymnasium env" in results["attacks_skipped"]["safety"]
-    for stage in ("refine", "direct"):
-        assert "Gymnasium env" in json.loads((run / "stages" / f"{stage}.json").read_text())["skipped"]
+    refine = json.loads((run / "refine" / "card.json").read_text())  # no gradient: CMA-ES refines kappa*
+    assert "Gymnasium env" in refine["why_gradient_free"] and refine["generations"] == 2
+    assert [h["generation"] for h in refine["history"]] == [0, 1, 2]
+    assert "Gymnasium env" in json.loads((run / "stages" / "direct.json").read_text())["skipped"]
     verified = json.loads((run / "verification.json").read_text())["controllers"]["kappa_star"]
     assert "Gymnasium env" in verified["certified"]["not_verifiable"] and "spectral_product" in verified["lipschitz"]
     assert (run / "controllers" / "A_W.onnx").is_file()  # a mixture of an SB3 actor and the LQR exports

@@ -27,6 +27,7 @@ from cocktail.config.training import (  # noqa: F401 (re-exported)
     DistillConfig,
     ExpertConfig,
     ExpertsStageConfig,
+    GradientFreeConfig,
     LinearCandidateConfig,
     MixGradientConfig,
     PPOConfig,

@@ -163,6 +163,21 @@ class LinearCandidateConfig:
 
 
 @dataclass
+class GradientFreeConfig:
+    """Refinement without gradients where the plant gives none (a Gymnasium env, a non-differentiable user plant):
+    CMA-ES (separable) over kappa*'s weights through the plant's batched step (``cocktail/evolve.py``)."""
+
+    enabled: bool = True
+    generations: int = 30
+    population: int = 12  # candidates per generation, rolled out together
+    states: int = 64  # training states per candidate, drawn afresh from X0 each generation (never validation's)
+    sigma: float = 0.05  # the initial step size, in units of the weights' root mean square
+    energy_weight: float = 0.01  # the cost: the share of the horizon spent outside X, plus this x the energy / (T u_max)
+    eval_every: int = 5  # generations between offers of the distribution's mean to the selection on validation
+    seed: int = 0
+
+
+@dataclass
 class RefineConfig(ClosedLoopConfig):
     lr: float = 1e-2  # a fine-tuning step, below direct's from-scratch one
     energy_start: float = 0.0  # the distilled student is already safe: no safety-only phase
@@ -173,6 +188,7 @@ class RefineConfig(ClosedLoopConfig):
     linear: LinearCandidateConfig = field(default_factory=LinearCandidateConfig)
     # certified shares of the validation states within which two equally safe kappa* candidates count as equal
     certified_tolerance: float = 0.003
+    gradient_free: GradientFreeConfig = field(default_factory=GradientFreeConfig)  # where no gradient flows
 
 
 @dataclass

@@ -50,6 +50,11 @@ refine:
   saveable_pool: 256   # threed's refinement proves its pool's states (an LP each where no witness saves one)
   linear:
     iterations: 10
+  gradient_free:   # a black-box plant's refine: two generations of four candidates
+    generations: 2
+    population: 4
+    states: 16
+    eval_every: 1
 direct:
   iterations: 10
   batch_size: 128

@@ -1,0 +1,97 @@
+"""Refinement without gradients, for plants no gradient flows through (a Gymnasium env, a non-differentiable plant).
+
+CMA-ES (the ``cma`` package, separable: a diagonal covariance, linear in the number of weights) searches kappa*'s
+weights. Every candidate of a generation is rolled out through the plant's own batched step in one batch, from the
+same training states and disturbances (common random numbers: candidates are compared on equal terms); the cost is
+the share of the horizon each trajectory spends outside X plus a small energy term. As the gradient refine does,
+every ``eval_every`` generations the distribution's mean is offered to the selection on the validation states
+(:class:`~cocktail.trainer.TrainLoop`), the start among the candidates: nothing less safe than the distilled kappa*
+comes back. A killed run restarts the stage (the strategy's state is not a tensors-only checkpoint).
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+
+import numpy as np
+import torch
+from torch import nn
+from torch.func import functional_call
+from torch.nn.utils import parameters_to_vector, vector_to_parameters
+
+from cocktail.systems import ControlSystem, sample_box
+from cocktail.trainer import TrainLoop
+
+log = logging.getLogger("cocktail")
+
+
+def with_weights(base: nn.Module, flat: torch.Tensor) -> nn.Module:
+    """A copy of ``base`` with its parameters set from the vector ``flat``."""
+    out = copy.deepcopy(base)
+    vector_to_parameters(flat.to(parameters_to_vector(base.parameters()).dtype), out.parameters())
+    return out.eval()
+
+
+def population_cost(base: nn.Module, candidates: torch.Tensor, plant: ControlSystem, s0: torch.Tensor,
+                    noise: torch.Tensor, energy_weight: float) -> torch.Tensor:
+    """The cost of each of the ``candidates`` (weight vectors [K, P] of ``base``'s architecture) from the states
+    ``s0`` [B, n] under the disturbances ``noise`` [T, B, n]: the mean over the states of the share of the horizon
+    spent outside X, plus ``energy_weight`` x the energy until then / (T u_max). All K x B trajectories step together;
+    one that has left X stays where it left."""
+    K, B = len(candidates), len(s0)
+    names = [name for name, _ in base.named_parameters()]
+    shapes = [p.shape for _, p in base.named_parameters()]
+    chunks = torch.split(candidates.float(), [int(np.prod(s)) for s in shapes], dim=-1)
+    params = {name: c.reshape(K, *shape) for name, c, shape in zip(names, chunks, shapes, strict=True)}
+    act = torch.vmap(lambda p, obs: functional_call(base, p, (obs,)))
+    states, alive = s0.repeat(K, 1), torch.ones(K * B, dtype=torch.bool)
+    inside, energy = torch.zeros(K * B), torch.zeros(K * B)
+    for t in range(len(noise)):
+        obs = plant.observe(states).reshape(K, B, -1)
+        u = plant.clip_control(act(params, obs).reshape(K * B, -1))
+        energy += alive * u.abs().sum(-1)
+        nxt = plant.next_state(states, u, noise[t].repeat(K, 1), step=t)
+        states = torch.where(alive[:, None], nxt, states)
+        alive &= plant.in_safe_set(states)[:, 0]
+        inside += alive
+    horizon = len(noise)
+    cost = 1 - inside / horizon + energy_weight * energy / (horizon * plant.u_scale)
+    return cost.reshape(K, B).mean(-1)
+
+
+def train_without_gradients(controller: nn.Module, plant: ControlSystem, es, select, tag: str = "refine_es",
+                            logger=None, progress: bool = False) -> tuple[nn.Module, dict]:
+    """CMA-ES from ``controller``'s weights (``es`` is a :class:`~cocktail.config.GradientFreeConfig`); ``select``
+    scores a controller on validation. Returns the chosen controller (the start, if no mean beat it) and its card."""
+    import cma  # only where a plant gives no gradient
+
+    base = copy.deepcopy(controller).eval()
+    x0 = parameters_to_vector(base.parameters()).detach().double()
+    sigma = es.sigma * float(x0.square().mean().sqrt())
+    # cma's seed 0 means "from the clock"
+    strategy = cma.CMAEvolutionStrategy(x0.numpy(), sigma, {"seed": int(es.seed) + 1, "popsize": int(es.population),
+                                                            "CMA_diagonal": True, "verbose": -9})
+    g = torch.Generator().manual_seed(int(es.seed))
+    loop = TrainLoop(tag, es.generations, es.eval_every, logger=logger, progress=progress, history_key="generation")
+    loop.offer("start", 0, select(base), x0)
+
+    def step(it: int) -> None:
+        xs = strategy.ask()
+        s0 = sample_box(plant.init_low, plant.init_high, es.states, g)
+        noise = (2 * torch.rand((plant.horizon, es.states, plant.state_dim), generator=g) - 1) * plant.disturbance
+        with torch.no_grad():
+            cost = population_cost(base, torch.from_numpy(np.stack(xs)), plant, s0, noise, es.energy_weight)
+        strategy.tell(xs, cost.double().tolist())
+        loop.held.log_scalar(f"{tag}/cost", float(cost.min()), step=it)
+
+    def evaluate(at: int) -> None:
+        mean = torch.from_numpy(np.array(strategy.mean, dtype=np.float64))
+        loop.offer(f"generation {at}", at, select(with_weights(base, mean)), mean)
+
+    seconds = loop.run(step, evaluate)
+    selected, best, flat = loop.selection.chosen
+    card = {"selected": selected, "best": best, "history": loop.history, "wall_time_s": seconds,
+            "generations": int(es.generations), "population": int(es.population),
+            "rollouts": int(es.generations) * int(es.population) * int(es.states)}
+    return with_weights(base, flat), card

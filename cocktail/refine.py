@@ -1,0 +1,139 @@
+"""The stages that train through the closed loop: ``refine`` (kappa* fine-tuned by gradient, or by CMA-ES where the
+plant gives no gradient) and ``direct`` (the baseline trained from scratch, with no expert)."""
+
+from __future__ import annotations
+
+import logging
+
+import torch
+from omegaconf import OmegaConf
+
+from cocktail.checkpoint import load_buffer, seeded
+from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
+from cocktail.context import Context
+from cocktail.evolve import train_without_gradients
+from cocktail.io import load_json, save_json
+from cocktail.machine import machine
+from cocktail.methods import METHODS, artefact, teacher_path
+from cocktail.metrics import brief, equally_safe
+from cocktail.nets import MLPController, MLPSpec
+from cocktail.ppo import load_policy
+from cocktail.provable import certified_share, linear_settings, linear_start, most_provable
+from cocktail.systems import ControlSystem
+from cocktail.verify.lipschitz import controller_spectral_product
+
+log = logging.getLogger("cocktail")
+
+
+def _differentiable_plant(ctx: Context, stage: str) -> tuple[ControlSystem | None, str]:
+    """The plant, or None and why no gradient flows through it (the stage's skip reason)."""
+    plant = ctx.plant()
+    try:
+        check_differentiable(plant)
+    except NotDifferentiable as e:
+        log.warning("%s: %s, %s", stage, "without gradients" if stage == "refine" and ctx.cfg.refine.gradient_free.enabled
+                    else "skipped", e)
+        return None, str(e)
+    return plant, ""
+
+
+def stage_refine(ctx: Context) -> dict:
+    """Fine-tune kappa* through the differentiable closed loop; it replaces the distilled kappa* only if it is
+    chosen on validation (:func:`cocktail.metrics.choose`). With ``refine.linear.enabled`` a linear kappa* (from the
+    plant's LQR) is refined beside it, and the two are chosen between with the certified share of the validation states
+    among the criteria (:mod:`cocktail.provable`)."""
+    cfg, r, out = ctx.cfg, ctx.cfg.refine, ctx.run_dir / "refine"
+    if not r.enabled:
+        return {"skipped": "refine.enabled=false"}
+    if ctx.resume and (out / "card.json").is_file():
+        return load_json(out / "card.json")["summary"]
+    plant, why = _differentiable_plant(ctx, "refine")
+    if plant is None:
+        return _refine_without_gradients(ctx, why) if r.gradient_free.enabled else {"skipped": why}
+    distilled_path = ctx.run_dir / METHODS["kappa_star"].extra["path"]
+    runs = {"network": (MLPController.load(distilled_path), r)}  # candidate -> (start, training settings)
+    teacher = load_policy(teacher_path(ctx.run_dir), ctx.experts, plant)
+    states = load_buffer(ctx.run_dir / "distill" / "buffer.pt", cfg.distill.batch_size)[:]["state"]
+    if r.linear.enabled:
+        runs["linear"] = (linear_start(plant), linear_settings(r))
+    plain = MLPController.load(artefact(ctx.run_dir, "kappa_D"))
+    budget = r.lipschitz_budget * controller_spectral_product(plain) if r.lipschitz_budget else None
+    refined, cards = {}, {}
+    for name, (start, train) in runs.items():
+        tag, checkpoint = ("refine", "checkpoint.pt") if name == "network" else (f"refine_{name}", f"{name}.pt")
+        refined[name], card = train_closed_loop(
+            start, plant, train, ctx.validation, tag, teacher=teacher, teacher_states=states,
+            attack_box=train.attack_frac * plant.attack_scale, lipschitz_budget=budget, logger=ctx.logger,
+            checkpoint=out / checkpoint, resume=ctx.resume, witnesses=(teacher, *ctx.experts.values()),
+            proof_cache=ctx.run_dir / "saveable")
+        card["lipschitz"] = {"kappa_D": controller_spectral_product(plain), "start": controller_spectral_product(start),
+                             "budget": budget, "end": controller_spectral_product(refined[name])}
+        cards[name] = card
+    candidates = {name: dict(card["best"]) for name, card in cards.items()}
+    if len(equally_safe(candidates)) > 1:  # the proof decides only between equally safe ones
+        for name in candidates:
+            candidates[name]["certified"] = certified_share(refined[name], plant, cfg.verifier,
+                                                            ctx.validation.states, int(cfg.seed))
+    chosen = most_provable(candidates, r.certified_tolerance)
+    card = {**cards[chosen], "candidates": {n: {"validation": candidates[n], "selected": c["selected"],
+                                                "wall_time_s": c["wall_time_s"]} for n, c in cards.items()}}
+    target = ctx.run_dir / METHODS["kappa_star"].extra["refined"]
+    accepted = chosen != "network" or card["selected"] != "start"
+    card["selected"] = ("distilled" if not accepted else f"refined ({card['selected']})") + (
+        f", {chosen}" if r.linear.enabled else "")
+    card["wall_time_s"] = sum(c["wall_time_s"] for c in cards.values())
+    if accepted:
+        refined[chosen].save(target, card={"method": "kappa_star", "refined_from": str(distilled_path), **card})
+    else:
+        target.unlink(missing_ok=True)  # a stale refinement from an earlier run must not stand in for kappa*
+        log.info("refine: no iterate beat the distilled kappa* on validation; it is kept")
+    summary = {**candidates[chosen], "selected": card["selected"], "wall_time_s": card["wall_time_s"]}
+    save_json({**card, "summary": summary, "refine": OmegaConf.to_container(r, resolve=True), "machine": machine()},
+              out / "card.json")
+    log.info("refine: kappa* is %s (%s, %.0f s)", card["selected"], brief(candidates[chosen]), card["wall_time_s"])
+    return summary
+
+
+def stage_direct(ctx: Context) -> dict:
+    """The frontier baseline: a controller of ``direct``'s own architecture trained from scratch through the closed
+    loop, with no expert."""
+    d, out = ctx.cfg.direct, ctx.run_dir / "direct"
+    if not d.enabled:
+        return {"skipped": "direct.enabled=false"}
+    plant, why = _differentiable_plant(ctx, "direct")
+    if plant is None:
+        return {"skipped": why}
+    with seeded(d.seed):
+        u_max = torch.maximum(plant.u_low.abs(), plant.u_high.abs()).tolist()
+        student = MLPController(MLPSpec(plant.obs_dim, plant.control_dim, list(d.hidden), d.activation, d.output,
+                                        u_max if d.output == "tanh" else None))
+    trained, card = train_closed_loop(  # the experts spare saveable_only's LPs; direct's training never sees them
+        student, plant, d, ctx.validation, "direct", attack_box=d.attack_frac * plant.attack_scale, logger=ctx.logger,
+        checkpoint=out / "checkpoint.pt", resume=ctx.resume, witnesses=tuple(ctx.experts.values()),
+        proof_cache=ctx.run_dir / "saveable")  # refine draws the same pool: its proofs are read, not made again
+    trained.save(artefact(ctx.run_dir, "direct"), card={"method": "direct", **card})
+    save_json({**card, "direct": OmegaConf.to_container(d, resolve=True), "machine": machine()}, out / "card.json")
+    log.info("direct: %s (%.0f s)", brief(card["best"]), card["wall_time_s"])
+    return {**card["best"], "wall_time_s": card["wall_time_s"]}
+
+
+def _refine_without_gradients(ctx: Context, why: str) -> dict:
+    """refine on a plant no gradient flows through: CMA-ES from the distilled kappa* (:mod:`cocktail.evolve`), kept
+    only if chosen over it on validation."""
+    es, out = ctx.cfg.refine.gradient_free, ctx.run_dir / "refine"
+    distilled_path = ctx.run_dir / METHODS["kappa_star"].extra["path"]
+    refined, card = train_without_gradients(MLPController.load(distilled_path), ctx.plant(), es, ctx.validation,
+                                            logger=ctx.logger, progress=False)
+    target = ctx.run_dir / METHODS["kappa_star"].extra["refined"]
+    accepted = card["selected"] != "start"
+    card["selected"] = f"refined without gradients ({card['selected']})" if accepted else "distilled"
+    card["why_gradient_free"] = why
+    if accepted:
+        refined.save(target, card={"method": "kappa_star", "refined_from": str(distilled_path), **card})
+    else:
+        target.unlink(missing_ok=True)  # a stale refinement from an earlier run must not stand in for kappa*
+    summary = {**card["best"], "selected": card["selected"], "wall_time_s": card["wall_time_s"]}
+    save_json({**card, "summary": summary, "refine": OmegaConf.to_container(ctx.cfg.refine, resolve=True),
+               "machine": machine()}, out / "card.json")
+    log.info("refine: kappa* is %s (%s, %.0f s)", card["selected"], brief(card["best"]), card["wall_time_s"])
+    return summary

@@ -1,0 +1,64 @@
+"""Refinement without gradients (cocktail/evolve.py): the batched population cost and CMA-ES's selection."""
+
+import torch
+from conftest import make_cfg
+from omegaconf import OmegaConf
+from torch.nn.utils import parameters_to_vector
+
+from cocktail.config import GradientFreeConfig
+from cocktail.evolve import population_cost, train_without_gradients, with_weights
+from cocktail.metrics import Scorer
+from cocktail.nets import MLPController, MLPSpec
+from cocktail.systems import ControlSystem
+
+
+def oscillator():
+    cfg = make_cfg("system=oscillator")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    states = plant.init_low + (plant.init_high - plant.init_low) * torch.rand(
+        200, 2, generator=torch.Generator().manual_seed(5))
+    return plant, Scorer(cfg.system, cfg.reward, states, seed=3, same_safety_level=0.05)
+
+
+def test_each_candidate_s_cost_is_its_own_rollout():
+    """Three candidates stepped in one batch cost what each costs rolled out alone, step by step by hand."""
+    plant, _ = oscillator()
+    torch.manual_seed(0)
+    base = MLPController(MLPSpec(2, 1, [8]))
+    x0 = parameters_to_vector(base.parameters()).detach()
+    candidates = torch.stack([x0, x0 + 0.3 * torch.randn_like(x0), x0 - 0.3 * torch.randn_like(x0)])
+    g = torch.Generator().manual_seed(1)
+    s0 = plant.init_low + (plant.init_high - plant.init_low) * torch.rand(16, 2, generator=g)
+    noise = (2 * torch.rand(plant.horizon, 16, 2, generator=g) - 1) * plant.disturbance
+    batched = population_cost(base, candidates, plant, s0, noise, 0.01)
+    for k, flat in enumerate(candidates):
+        controller, s = with_weights(base, flat), s0.clone()
+        alive, inside, energy = torch.ones(16, dtype=torch.bool), torch.zeros(16), torch.zeros(16)
+        with torch.no_grad():
+            for t in range(plant.horizon):
+                u = plant.clip_control(controller(s))
+                energy += alive * u.abs().sum(-1)
+                s = torch.where(alive[:, None], plant.next_state(s, u, noise[t]), s)
+                alive &= plant.in_safe_set(s)[:, 0]
+                inside += alive
+        alone = (1 - inside / plant.horizon + 0.01 * energy / (plant.horizon * plant.u_scale)).mean()
+        torch.testing.assert_close(batched[k], alone, rtol=1e-5, atol=1e-6)
+    assert batched.std() > 0  # the candidates really differ
+
+
+def test_cma_es_improves_a_weak_start_and_never_returns_a_worse_one():
+    """From a random network (S_r 11.5 % on these validation states) ten generations find one far safer; with a
+    step size that only destroys, the start is what comes back."""
+    plant, select = oscillator()
+    torch.manual_seed(0)
+    start = MLPController(MLPSpec(2, 1, [8]))
+    before = select(start)["safe_rate"]
+    es = OmegaConf.structured(GradientFreeConfig(generations=10, population=8, states=32, eval_every=2, sigma=0.5))
+    refined, card = train_without_gradients(start, plant, es, select)
+    assert before < 0.2 and select(refined)["safe_rate"] > before + 0.5
+    assert card["selected"] != "start" and [h["generation"] for h in card["history"]] == [0, 2, 4, 6, 8, 10]
+    good = refined
+    wild = OmegaConf.structured(GradientFreeConfig(generations=2, population=4, states=16, eval_every=1, sigma=50.0))
+    kept, card = train_without_gradients(good, plant, wild, select)
+    assert card["selected"] == "start" and max(h["safe_rate"] for h in card["history"][1:]) < select(good)["safe_rate"]
+    torch.testing.assert_close(parameters_to_vector(kept.parameters()), parameters_to_vector(good.parameters()))
