@@ -51,6 +51,29 @@ class CertifiedResult:
                    sum(r.time_s for r in parts), cat("counterexample_paths"), cat("counterexample_disturbances"))
 
 
+def _stuck(layers, plant, lo, hi, steps, max_generators, absorbed, attack) -> torch.Tensor:
+    """[K]: the boxes whose centre alone is not proved under the attack: the attack's own width defeats the proof
+    there, and halving the box (which only narrows the initial set) would not remove it. Worth a round's propagation
+    in the first round only: the halves of boxes whose centre was proved mostly have theirs proved too."""
+    centre = (lo + hi) / 2
+    _, centre_ok = propagate(layers, plant, centre, centre, steps, max_generators, absorbed, attack)
+    return ~centre_ok
+
+
+def _replay(layers, plant, lo, hi, steps, counterexamples, seed, left, falsified, attack):
+    """Each falsified box's first sample that leaves X, replayed in float64 and recorded: ``(paths, disturbances)``.
+    The replay steps these samples in a smaller batch, whose float rounding may differ: a box stays falsified (in
+    ``falsified``, updated in place) only by a recorded path that does leave X (one that grazes X's boundary may
+    not, and stays undecided)."""
+    boxes = falsified.nonzero()[:, 0]
+    first = left[boxes].long().argmax(-1)
+    _, p, w = simulate_boxes(layers, plant, lo, hi, steps, counterexamples, seed,
+                             record=boxes * counterexamples + first, attack=attack, only_recorded=True)
+    shown = ~in_X(plant, p).all(-1)
+    falsified[boxes[~shown]] = False
+    return p[shown], w[shown]
+
+
 def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_splits: int = 4,
             max_boxes: int = 20_000, max_generators: int = 40, absorbers: tuple = (),
             counterexamples: int = 16, seed: int = 0, attack: torch.Tensor | None = None,
@@ -102,30 +125,18 @@ def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_sp
                                     attack=attack, dtype=torch.float32)
         hopeless = left.all(-1) & (counterexamples > 0)  # every sample leaves X: splitting would find little
         stuck = torch.zeros_like(hopeless)
-        if attack is not None and depth == 0 and (~hopeless).any():
-            # a box whose centre alone is not proved under the attack: the attack's own width defeats the proof
-            # there, and halving the box (which only narrows the initial set) would not remove it. Asked in the
-            # first round only: it costs a round's propagation, and the halves of boxes whose centre was proved
-            # mostly have theirs proved too (90 % on threed's direct at eps 0.05)
-            centre = (todo_lo + todo_hi) / 2
-            _, centre_ok = propagate(layers, plant, centre[~hopeless], centre[~hopeless], steps, max_generators,
-                                     absorbed if absorbers else None, attack)
-            stuck[~hopeless] = ~centre_ok
+        if attack is not None and depth == 0 and (~hopeless).any():  # asked in the first round only: see _stuck
+            stuck[~hopeless] = _stuck(layers, plant, todo_lo[~hopeless], todo_hi[~hopeless], steps, max_generators,
+                                      absorbed if absorbers else None, attack)
         rest = ~(hopeless | stuck)
         last = not rest.any() or depth == max_splits or 2 * int(rest.sum()) > max_boxes
         leaving = ~rest | last  # the boxes that leave the loop now, falsified if one of their samples left X
         falsified = left.any(-1) & leaving
-        boxes = falsified.nonzero()[:, 0]
-        if len(boxes):  # each one's first sample that leaves X, replayed and recorded
-            first = left[boxes].long().argmax(-1)
-            _, p, w = simulate_boxes(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth,
-                                     record=boxes * counterexamples + first, attack=attack, only_recorded=True)
-            # the replay steps these samples in a smaller batch, whose float rounding may differ: a box is falsified
-            # only by a recorded path that does leave X (one that grazes X's boundary may not, and stays undecided)
-            shown = ~in_X(plant, p).all(-1)
-            falsified[boxes[~shown]] = False
-            paths.append(p[shown])
-            disturbances.append(w[shown])
+        if falsified.any():
+            p, w = _replay(layers, plant, todo_lo, todo_hi, steps, counterexamples, seed + depth, left, falsified,
+                           attack)
+            paths.append(p)
+            disturbances.append(w)
         parts.append((todo_lo[leaving], todo_hi[leaving], False, falsified[leaving]))
         todo_lo, todo_hi, influence = todo_lo[~leaving], todo_hi[~leaving], influence[~leaving]
         if last:
