@@ -1,5 +1,6 @@
 """The package's floors (docs/design.md, "Where code goes"): no import circle (imports inside functions count too),
-no import from a higher floor, the config package on the ground, and no module longer than 450 lines."""
+no import from a higher floor, the config package on the ground, no module longer than 400 lines and no function
+longer than 80."""
 
 import ast
 import re
@@ -7,7 +8,11 @@ import re
 from conftest import ROOT
 
 PACKAGE = ROOT / "cocktail"
-MAX_LINES = 450
+MAX_LINES = 400
+MAX_FUNCTION_LINES = 80
+# the one function still over the cap: DDPG's loop, whose snapshot and checkpoint cadence count trained batches,
+# which the shared TrainLoop does not (cocktail/trainer.py)
+LONG_FUNCTIONS = {"cocktail.experts.ddpg._train_ddpg"}
 
 
 def module_name(path) -> str:
@@ -124,6 +129,13 @@ def test_config_is_the_ground_floor():
 def test_no_module_is_longer_than_the_limit():
     long = {name: n for name, p in MODULES.items() if (n := len(p.read_text().splitlines())) > MAX_LINES}
     assert long == {}
+
+
+def test_no_function_is_longer_than_the_limit():
+    long = {f"{name}.{node.name}": node.end_lineno - node.lineno + 1 for name, p in MODULES.items()
+            for node in ast.walk(ast.parse(p.read_text())) if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+            and node.end_lineno - node.lineno + 1 > MAX_FUNCTION_LINES}
+    assert set(long) == LONG_FUNCTIONS, long
 
 
 def test_every_module_has_a_floor_and_imports_only_downwards():
