@@ -12,8 +12,9 @@ import pytest
 from conftest import ROOT, SYSTEMS
 
 # threed_release differs from threed by its step function alone (tests/test_systems.py checks it): three runs cover
-# every path of the pipeline on torch plants; tests/test_gym.py runs it on a Gymnasium one
-SMOKE_SYSTEMS = [s for s in SYSTEMS if s != "threed_release"]
+# every path of the pipeline on torch plants; tests/test_gym.py runs it on a Gymnasium one. tora (an ARCH-COMP
+# verification plant, one expert) adds no path: its ODE step and trimmed LQR are tested in test_systems / test_experts
+SMOKE_SYSTEMS = [s for s in SYSTEMS if s not in ("threed_release", "tora")]
 
 from cocktail.methods import METHODS as REGISTRY
 from cocktail.verify.lipschitz import ROUND_UP
