@@ -2,24 +2,22 @@
 
 The schema (:mod:`cocktail.config`) refuses unknown keys and wrong types; this module refuses well-typed but
 impossible values and names the key. It sits above the registries it checks choices against (expert kinds, attacks,
-losses, verifiers), so that none of them has to import it: the pipeline (:mod:`cocktail.schedule`) and the
-``cocktail.verify`` entry point call :func:`validate`.
+losses, verifiers), so that none of them has to import it: the pipeline (:mod:`cocktail.schedule`) calls
+:func:`validate`; the ``cocktail.verify`` entry point the part of it that it reads
+(:func:`cocktail.verify.run.validate_for_verification`), so it needs nothing from above its floor.
 """
 
 from __future__ import annotations
 
-import dataclasses
-
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig
 
 from cocktail.attacks import ATTACKS
-from cocktail.config import ConfigError, RewardConfig, require, require_box
+from cocktail.config import ConfigError, RewardConfig, require
 from cocktail.distill import LOSSES as DISTILL_LOSSES
 from cocktail.experts import EXPERTS
 from cocktail.ppo import LOSSES as PPO_LOSSES
 from cocktail.provable import linear_settings
-from cocktail.systems import check_plant_function, validate_system
-from cocktail.verify.run import VERIFIERS
+from cocktail.verify.run import validate_for_verification
 
 
 def validate(cfg: DictConfig) -> None:
@@ -28,15 +26,8 @@ def validate(cfg: DictConfig) -> None:
     Choices (expert kinds, attack kinds, losses, verifiers) are checked against their registries, the one list of
     each.
     """
-    unknown = unknown_keys(cfg)
-    require(not unknown, unknown[0] if unknown else "", "not a setting (a typo?); Hydra's '+key=value' adds keys the "
-            "schema does not have, and nothing would read this one")
-    validate_system(cfg.system)
-    check_plant_function(cfg.system)
-    require(cfg.num_threads > 0, "num_threads", "must be > 0")
-    require(0 <= cfg.seed < 2**32, "seed", f"must be in [0, 2^32) (numpy's seeds), got {cfg.seed}")
+    validate_for_verification(cfg)  # the keys, the plant, seed and threads, the evaluation set, the verifiers
     require(len(cfg.expert) > 0, "expert", "names no expert: give at least one, e.g. expert=[ddpg_a,ddpg_b]")
-    require(cfg.eval.num_initial_states > 0, "eval.num_initial_states", "must be > 0")
     require(cfg.report.region_cells >= 2, "report.region_cells", "must be >= 2 (cells per side of Fig. 4's grid)")
     require(cfg.eval.num_validation_states > 0, "eval.num_validation_states", "must be > 0")
     require(cfg.eval.validation_seed != cfg.eval.seed, "eval.validation_seed",
@@ -56,55 +47,12 @@ def validate(cfg: DictConfig) -> None:
     require(cfg.direct.activation in ("relu", "tanh", "sigmoid"), "direct.activation", "must be relu, tanh or sigmoid")
     require(cfg.direct.output in ("linear", "tanh"), "direct.output", "must be linear or tanh")
     require(all(h > 0 for h in cfg.direct.hidden), "direct.hidden", "layer widths must be > 0")
-    for kind in cfg.verifier.kinds:
-        VERIFIERS.check(kind, "verifier.kinds", ConfigError)
-    require(cfg.verifier.reach.steps > 0, "verifier.reach.steps", "must be > 0")
-    require(cfg.verifier.memory_gb > 0, "verifier.memory_gb", "must be > 0 (GB a verifier run may allocate)")
-    require(0 <= cfg.verifier.reach.target_first <= cfg.verifier.reach.steps, "verifier.reach.target_first",
-            "must be a step of the horizon, in [0, verifier.reach.steps]")
-    n = len(cfg.system.state_names)
-    require(cfg.verifier.reach.max_generators >= n, "verifier.reach.max_generators",
-            f"must be >= the state dimension ({n}): order reduction keeps at least one generator per state")
-    c = cfg.verifier.certified
-    require(c.cells > 0 and c.max_boxes > 0 and c.max_splits >= 0 and c.counterexamples >= 0,
-            "verifier.certified", "cells and max_boxes must be > 0, max_splits and counterexamples >= 0")
-    require(all(e >= 0 for e in c.eps), "verifier.certified.eps", "attack budgets must be >= 0")
-    require(1 <= c.parts <= c.cells ** n, "verifier.certified.parts", f"must be in [1, cells^n = {c.cells ** n}]")
-    require(c.attack_generators is None or c.attack_generators >= n, "verifier.certified.attack_generators",
-            f"must be null or >= the state dimension ({n})")
-    require(0 < cfg.verifier.reach.init_frac <= 1, "verifier.reach.init_frac", "must be in (0, 1]")
-    require(cfg.verifier.bernstein.degree > 0, "verifier.bernstein.degree", "must be > 0")
-    require(cfg.verifier.bernstein.region in ("init", "safe"), "verifier.bernstein.region", "is 'init' or 'safe'")
-    require(cfg.verifier.invariant.cells > 1, "verifier.invariant.cells", "must be > 1")
-    for key in ("init", "target"):
-        box = cfg.verifier.reach[key]
-        if len(box.low) or len(box.high):
-            require_box(box, f"verifier.reach.{key}", len(cfg.system.state_names))
-    require(cfg.verifier.reach.target_when in ("final", "any", "always"), "verifier.reach.target_when",
-            "is 'final', 'any' or 'always'")
-    require(cfg.verifier.reach.tightness is None or cfg.verifier.reach.tightness > 1, "verifier.reach.tightness",
-            "must be > 1 (a multiple of the simulated hull's width) or null")
     for name, attack in cfg.attack.items():
         key = f"attack.{name}"
         ATTACKS.check(attack.kind, f"{key}.kind", ConfigError)
         require(len(attack.eps) > 0 and all(e >= 0 for e in attack.eps), f"{key}.eps", "needs budgets >= 0")
         require(attack.steps > 0 and attack.horizon > 0, f"{key}.steps", "steps and horizon must be > 0")
         require(0 <= attack.start <= 1, f"{key}.start", "is a fraction of the box, in [0, 1]")
-
-
-def unknown_keys(node: DictConfig, prefix: str = "") -> list[str]:
-    """Keys under ``node`` that its schema (the dataclass of each structured node) does not declare: what
-    ``+system.taux=1`` or ``+distill.pp=3`` adds. Values of free-form dicts (``system.params``, ``expert``) are
-    checked against their own element schema where they have one."""
-    out = []
-    schema = OmegaConf.get_type(node)
-    declared = {f.name for f in dataclasses.fields(schema)} if dataclasses.is_dataclass(schema) else None
-    for key in node.keys():
-        if declared is not None and key not in declared:
-            out.append(f"{prefix}{key}")
-        elif isinstance(node[key], DictConfig):  # a section (a None-valued optional one has no keys)
-            out += unknown_keys(node[key], f"{prefix}{key}.")
-    return out
 
 
 def validate_distill(d, n: int) -> None:

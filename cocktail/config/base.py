@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
-from omegaconf import MISSING
+from omegaconf import MISSING, DictConfig, OmegaConf
 
 
 class ConfigError(ValueError):
@@ -43,3 +44,25 @@ def require_box(box: Box, key: str, dim: int, flat: bool = False) -> None:
     for i, (lo, hi) in enumerate(zip(box.low, box.high, strict=True)):
         require(not (math.isnan(lo) or math.isnan(hi)), key, f"dimension {i} is NaN")
         require(lo < hi or (flat and lo == hi), key, f"empty in dimension {i}: low={lo} {'>' if flat else '>='} high={hi}")
+
+
+def unknown_keys(node: DictConfig, prefix: str = "") -> list[str]:
+    """Keys under ``node`` that its schema (the dataclass of each structured node) does not declare: what
+    ``+system.taux=1`` or ``+distill.pp=3`` adds. Values of free-form dicts (``system.params``, ``expert``) are
+    checked against their own element schema where they have one."""
+    out = []
+    schema = OmegaConf.get_type(node)
+    declared = {f.name for f in dataclasses.fields(schema)} if dataclasses.is_dataclass(schema) else None
+    for key in node.keys():
+        if declared is not None and key not in declared:
+            out.append(f"{prefix}{key}")
+        elif isinstance(node[key], DictConfig):  # a section (a None-valued optional one has no keys)
+            out += unknown_keys(node[key], f"{prefix}{key}.")
+    return out
+
+
+def refuse_unknown_keys(cfg: DictConfig) -> None:
+    """Refuse the first key the schema does not declare, naming it."""
+    unknown = unknown_keys(cfg)
+    require(not unknown, unknown[0] if unknown else "", "not a setting (a typo?); Hydra's '+key=value' adds keys the "
+            "schema does not have, and nothing would read this one")

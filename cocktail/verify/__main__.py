@@ -15,8 +15,7 @@ from omegaconf import DictConfig
 from cocktail.cli import check_group_options, plain_errors
 from cocktail.config import register
 from cocktail.io import exclusive
-from cocktail.validate import validate
-from cocktail.verify.run import verify_controllers
+from cocktail.verify.run import validate_for_verification, verify_controllers
 
 register()
 
@@ -24,7 +23,7 @@ register()
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="config")
 def main(cfg: DictConfig) -> None:
     with plain_errors("cocktail.verify"):
-        validate(cfg)
+        validate_for_verification(cfg)
         torch.set_num_threads(cfg.num_threads)  # as the pipeline: small batched ops gain nothing from more threads
         run_dir = Path(HydraConfig.get().runtime.output_dir)
         with exclusive(run_dir):

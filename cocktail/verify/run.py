@@ -18,7 +18,7 @@ from omegaconf import DictConfig
 from torch import nn
 
 from cocktail.affine import NotEnclosable
-from cocktail.config import ConfigError, register
+from cocktail.config import ConfigError, refuse_unknown_keys, register, require, require_box
 from cocktail.io import ArtefactError, load_json, load_torch, save_bytes, save_json, save_torch
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
@@ -27,7 +27,7 @@ from cocktail.methods import artefact, skipped_on_purpose
 from cocktail.metrics import evaluation_states
 from cocktail.plots import grid_image, partition, png_bytes, reach_sets
 from cocktail.registry import Registry
-from cocktail.systems import ControlSystem, make_plant
+from cocktail.systems import ControlSystem, check_plant_function, make_plant, validate_system
 from cocktail.verify.bernstein import approximate
 from cocktail.verify.certify import PartsProof, certified_parts, invariant_set
 from cocktail.verify.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
@@ -36,6 +36,50 @@ from cocktail.verify.readers import check_input_size, load_layers
 from cocktail.verify.sets import Target, exact_bounds
 
 log = logging.getLogger(__name__)
+
+
+def validate_for_verification(cfg: DictConfig) -> None:
+    """What ``python -m cocktail.verify`` reads, refused before anything is written where impossible, naming the key:
+    the schema's keys, the plant, seed and threads, the evaluation set, the verifiers. The pipeline's
+    :func:`cocktail.validate.validate` checks these and the rest."""
+    refuse_unknown_keys(cfg)
+    validate_system(cfg.system)
+    check_plant_function(cfg.system)
+    require(cfg.num_threads > 0, "num_threads", "must be > 0")
+    require(0 <= cfg.seed < 2**32, "seed", f"must be in [0, 2^32) (numpy's seeds), got {cfg.seed}")
+    require(cfg.eval.num_initial_states > 0, "eval.num_initial_states", "must be > 0")
+    validate_verifier(cfg.verifier, len(cfg.system.state_names))
+
+
+def validate_verifier(v: DictConfig, n: int) -> None:
+    """Refuse impossible ``verifier`` settings for a plant of ``n`` states, naming the key."""
+    for kind in v.kinds:
+        VERIFIERS.check(kind, "verifier.kinds", ConfigError)
+    require(v.reach.steps > 0, "verifier.reach.steps", "must be > 0")
+    require(v.memory_gb > 0, "verifier.memory_gb", "must be > 0 (GB a verifier run may allocate)")
+    require(0 <= v.reach.target_first <= v.reach.steps, "verifier.reach.target_first",
+            "must be a step of the horizon, in [0, verifier.reach.steps]")
+    require(v.reach.max_generators >= n, "verifier.reach.max_generators",
+            f"must be >= the state dimension ({n}): order reduction keeps at least one generator per state")
+    c = v.certified
+    require(c.cells > 0 and c.max_boxes > 0 and c.max_splits >= 0 and c.counterexamples >= 0,
+            "verifier.certified", "cells and max_boxes must be > 0, max_splits and counterexamples >= 0")
+    require(all(e >= 0 for e in c.eps), "verifier.certified.eps", "attack budgets must be >= 0")
+    require(1 <= c.parts <= c.cells ** n, "verifier.certified.parts", f"must be in [1, cells^n = {c.cells ** n}]")
+    require(c.attack_generators is None or c.attack_generators >= n, "verifier.certified.attack_generators",
+            f"must be null or >= the state dimension ({n})")
+    require(0 < v.reach.init_frac <= 1, "verifier.reach.init_frac", "must be in (0, 1]")
+    require(v.bernstein.degree > 0, "verifier.bernstein.degree", "must be > 0")
+    require(v.bernstein.region in ("init", "safe"), "verifier.bernstein.region", "is 'init' or 'safe'")
+    require(v.invariant.cells > 1, "verifier.invariant.cells", "must be > 1")
+    for key in ("init", "target"):
+        box = v.reach[key]
+        if len(box.low) or len(box.high):
+            require_box(box, f"verifier.reach.{key}", n)
+    require(v.reach.target_when in ("final", "any", "always"), "verifier.reach.target_when",
+            "is 'final', 'any' or 'always'")
+    require(v.reach.tightness is None or v.reach.tightness > 1, "verifier.reach.tightness",
+            "must be > 1 (a multiple of the simulated hull's width) or null")
 
 
 def initial_box(r: DictConfig, plant: ControlSystem) -> tuple[torch.Tensor, torch.Tensor]:
