@@ -127,10 +127,10 @@ class SafetyAttack(Attack):
     def __init__(self, box, plant, seed=0, steps: int = 5, horizon: int = 5, start: float = 0.5):
         super().__init__(box, seed)
         self.plant, self.steps, self.horizon, self.start = plant, int(steps), int(horizon), float(start)
-        half = (plant.safe_high - plant.safe_low) / 2
-        self.register_buffer("bounded", half.isfinite())
-        self.register_buffer("halfwidth", torch.where(self.bounded, half, 1.0))
-        self.register_buffer("centre", torch.where(self.bounded, (plant.safe_high + plant.safe_low) / 2, 0.0))
+        X = plant.safe
+        self.register_buffer("bounded", X.bounded)
+        self.register_buffer("halfwidth", X.scale)
+        self.register_buffer("centre", X.centre)
 
     def boundary_distance(self, state: torch.Tensor) -> torch.Tensor:
         return (((state - self.centre).abs() / self.halfwidth) * self.bounded).amax(-1)
@@ -193,5 +193,5 @@ def runnable(attacks, plant) -> tuple[dict, dict[str, str]]:
 def make_attack(cfg, eps: float | list[float], plant, seed: int = 0) -> Attack:
     """An attack from its config (``conf/attack/*.yaml``) at budget ``eps`` (a fraction of the attack scale), or at
     several budgets at once, one per block of the batch (see :class:`Attack`)."""
-    box = torch.as_tensor(eps, dtype=torch.float32).reshape(-1, 1) * plant.attack_scale
-    return ATTACKS[cfg.kind].entry(box if isinstance(eps, (list, tuple)) else box[0], plant, seed, cfg)
+    box = plant.attack_box(list(eps) if isinstance(eps, (list, tuple)) else float(eps))
+    return ATTACKS[cfg.kind].entry(box, plant, seed, cfg)

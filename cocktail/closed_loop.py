@@ -37,7 +37,7 @@ from torchrl.record.loggers import Logger
 
 from cocktail.checkpoint import Checkpoint, seeded
 from cocktail.io import ArtefactError, load_torch, save_torch
-from cocktail.systems import ControlSystem, sample_box
+from cocktail.systems import ControlSystem
 from cocktail.trainer import TrainLoop
 from cocktail.verify.bounds import ibp
 from cocktail.verify.lipschitz import differentiable_spectral_product
@@ -55,7 +55,7 @@ def check_differentiable(plant: ControlSystem) -> None:
     """Raise :class:`NotDifferentiable` with the reason if gradients do not flow through ``plant.next_state``."""
     if plant.black_box is not None:
         raise NotDifferentiable(plant.black_box)
-    s = ((plant.init_low + plant.init_high) / 2).expand(4, -1).clone()
+    s = plant.init.centre.expand(4, -1).clone()
     u = torch.zeros(4, plant.control_dim, requires_grad=True)
     try:
         nxt = plant.next_state(s, u)
@@ -74,17 +74,13 @@ class ClosedLoop:
         self.plant, self.margin, self.sharpness = plant, float(margin), float(sharpness)
         self.exit_weight = float(exit_weight)  # the exit step's penalty, again for each step lost, times this
         self.truncate = truncate  # backpropagate through at most this many steps (None: the whole horizon)
-        half = (plant.safe_high - plant.safe_low) / 2
-        self.bounded = half.isfinite()
-        self.halfwidth = torch.where(self.bounded, half, 1.0)
-        self.centre = torch.where(self.bounded, (plant.safe_high + plant.safe_low) / 2, 0.0)
+        self.X, self.X0 = plant.safe, plant.init
         self.settle_from = int(settle_from * plant.horizon)
-        self.init_centre, self.init_half = (plant.init_high + plant.init_low) / 2, (plant.init_high - plant.init_low) / 2
 
     def penalty(self, s: torch.Tensor) -> torch.Tensor:
         """Smooth penalty on how far each state goes past ``1 - margin`` of X's half-width, ``[B]``."""
-        d = (s - self.centre).abs() / self.halfwidth - (1 - self.margin)
-        return (nn.functional.softplus(self.sharpness * d) / self.sharpness * self.bounded).sum(-1)
+        d = (s - self.X.centre).abs() / self.X.scale - (1 - self.margin)
+        return (nn.functional.softplus(self.sharpness * d) / self.sharpness * self.X.bounded).sum(-1)
 
     def rollout(self, controller: nn.Module, s0: torch.Tensor, noise: torch.Tensor,
                 delta: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -105,8 +101,7 @@ class ClosedLoop:
             alive = alive & plant.in_safe_set(nxt)[..., 0] & torch.isfinite(nxt).all(-1)
             # a trajectory that left X is frozen (detached): it no longer contributes and cannot blow up
             s = torch.where(alive.unsqueeze(-1), nxt, torch.nan_to_num(s.detach()))
-        # the terms over the whole horizon at once: a few large ops, not many small ones per step (on cartpole 9-22 %
-        # less time per iteration, docs/verification.md)
+        # the terms over the whole horizon at once: a few large ops, not many small ones per step
         nxt, u, live = (torch.stack(x) for x in zip(*steps))
         self.visited = nxt.detach()[live]  # the states the trajectories reached inside X, for relu_instability
         self.safe = alive  # which trajectories stayed in X for the whole horizon
@@ -117,7 +112,7 @@ class ClosedLoop:
         penalty = (weight * torch.nan_to_num(self.penalty(nxt), nan=0.0, posinf=0.0)).sum(0)
         energy = (live * u.abs().sum(-1)).sum(0) / plant.u_scale
         late = slice(self.settle_from, None)
-        away = ((nxt[late] - self.init_centre) / self.init_half).square().mean(-1)
+        away = ((nxt[late] - self.X0.centre) / self.X0.half).square().mean(-1)
         settle = (live[late] * torch.nan_to_num(away, nan=0.0, posinf=0.0)).sum(0) / max(len(away), 1)
         return penalty, energy, settle
 
@@ -172,7 +167,7 @@ def _saveable_pool(plant, train, controller, g, tag, witnesses, proof_cache) -> 
     """The training states of ``saveable_only``: ``train.saveable_pool`` draws from X0 less those proved unsaveable,
     and the seconds the proofs took."""
     start = time.perf_counter()
-    drawn = sample_box(plant.init_low, plant.init_high, train.saveable_pool, g)
+    drawn = plant.init.sample(train.saveable_pool, g)
     pool = saveable_states(plant, drawn, controller.eval(), *witnesses, cache=proof_cache)
     if not len(pool):
         raise ValueError(f"{tag}: all {len(drawn)} states of the saveable_only pool are proved unsaveable: no "
@@ -205,7 +200,7 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     stability = train.stability_weight > 0 and any(isinstance(m, nn.ReLU) for m in getattr(controller, "net", ()))
     if train.stability_weight > 0 and not stability:
         log.warning("%s: stability_weight has no effect: the controller is not a network with ReLU layers", tag)
-    radius = train.stability_frac * plant.attack_scale
+    radius = plant.attack_box(train.stability_frac)
     # the validation states, whose trajectories the selection measures (with the stability term)
     probe = getattr(select, "states", None) if stability else None
     pool, pool_s = _saveable_pool(plant, train, controller, g, tag, witnesses, proof_cache) if train.saveable_only \
@@ -231,7 +226,7 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     def step(it: int) -> None:
         nonlocal skipped
         controller.train()
-        s0 = (sample_box(plant.init_low, plant.init_high, train.batch_size, g) if pool is None
+        s0 = (plant.init.sample(train.batch_size, g) if pool is None
               else pool[torch.randint(len(pool), (train.batch_size,), generator=g)])
         w = (2 * torch.rand((horizon, train.batch_size, n), generator=g) - 1) * plant.disturbance
         delta = None

@@ -1,13 +1,15 @@
-"""What every stage gets (:class:`Context`), and the run dir's markers the stages and the scheduler share."""
+"""What every stage gets (:class:`Context`), what each declares (:func:`stage`), and the run dir's markers the stages
+and the scheduler share."""
 
 from __future__ import annotations
 
+import fnmatch
 import shutil
 from dataclasses import dataclass, field
-from functools import cached_property
 from pathlib import Path
+from typing import Callable
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torchrl.record.loggers import TensorboardLogger
 
@@ -15,6 +17,7 @@ from cocktail.config import Stage
 from cocktail.experts import build_experts
 from cocktail.io import load_json
 from cocktail.lanes import SideLane
+from cocktail.layout import RunDir
 from cocktail.metrics import Scorer, evaluation_states, validation_states
 from cocktail.systems import ControlSystem, make_plant
 
@@ -24,14 +27,50 @@ SIDE_LANE = (Stage.switch, Stage.direct)
 # then the side lane evaluates every method but those "changed_later" (by refine), once the main process has finished
 # the stages "after" (A_W, kappa_D), while refine runs; evaluate itself is left with kappa*
 EARLY_EVALUATION = {"after": (Stage.mix, Stage.distill), "changed_later": ("kappa_star",)}
+# the settings (of eval) each set of states is drawn with
+STATE_SETTINGS = {"validation": ("num_validation_states", "validation_seed"), "evaluation": ("num_initial_states", "seed")}
 
 
 READS = "reads"  # a marker's record of every setting its stage read, with its value (cocktail.reads.ReadLog)
+PLANT_SETTINGS = ("system", "reward", "seed")  # every stage builds the plant, and seeds from the run's seed
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """A stage: the function that runs it, the settings it may read (dotted prefixes of the config's keys; those of
+    the plant are always among them) and what it writes in the run dir (glob patterns relative to it)."""
+
+    run: Callable[[Context], dict]
+    reads: tuple[str, ...]
+    writes: tuple[str, ...]
+
+    def undeclared(self, read: dict) -> list[str]:
+        """The settings of ``read`` (a :class:`cocktail.reads.ReadLog`'s record) outside the declared ones; a section
+        on the way to a declared setting (``verifier`` to ``verifier.reach``) is not one."""
+        return [k for k in read if not any(k == r or k.startswith(f"{r}.") or r.startswith(f"{k}.") for r in self.reads)]
+
+    def owns(self, relative: str) -> bool:
+        """Whether the run dir's file ``relative`` (a POSIX path) is one the stage declares."""
+        return any(fnmatch.fnmatch(relative, pattern) for pattern in self.writes)
+
+
+STAGES: dict[Stage, StageSpec] = {}  # filled by @stage where each stage is written (cocktail.stages, cocktail.refine)
+
+
+def stage(which: Stage, reads: tuple[str, ...] = (), writes: tuple[str, ...] = ()):
+    """Declare the function below as stage ``which``, reading the plant's settings and ``reads``, writing ``writes``.
+    The scheduler refuses a stage that read a setting it did not declare (after keeping what it made)."""
+
+    def declare(run: Callable[[Context], dict]) -> Callable[[Context], dict]:
+        STAGES[which] = StageSpec(run, PLANT_SETTINGS + tuple(reads), tuple(writes))
+        return run
+
+    return declare
 
 
 def marker(run_dir: Path, stage: Stage) -> Path:
     """``stages/<stage>.json``: the stage finished (its summary, and under :data:`READS` the settings it read)."""
-    return run_dir / "stages" / f"{stage.value}.json"
+    return RunDir(run_dir).marker(stage)
 
 
 def summary(run_dir: Path, stage: Stage) -> dict:
@@ -62,7 +101,7 @@ class StageLog:
     """
 
     def __init__(self, run_dir: Path, stage: Stage, afresh: bool = False):
-        directory = Path(run_dir) / "tensorboard" / stage.value
+        directory = RunDir(Path(run_dir)).tensorboard(stage)
         if afresh:
             shutil.rmtree(directory, ignore_errors=True)
         self.seen = logged_points(directory)
@@ -107,6 +146,11 @@ class Context:
     lane_stages: tuple[Stage, ...] = ()
     lane_evaluates: bool = False  # the side lane also evaluates every method refine cannot change (EARLY_EVALUATION)
     _scorers: dict = field(default_factory=dict)
+    _experts: nn.ModuleDict | None = None
+
+    @property
+    def paths(self) -> RunDir:
+        return RunDir(self.run_dir)
 
     def log_for(self, stage: Stage, afresh: bool) -> StageLog:
         """Make ``stage``'s TensorBoard run the logger of what follows (the previous stage's is closed)."""
@@ -127,23 +171,30 @@ class Context:
         return make_plant(cfg.system, cfg.reward if reward is None else reward, batch_size,
                           cfg.seed if seed is None else seed)
 
-    @cached_property
+    @property
     def experts(self) -> nn.ModuleDict:
-        return build_experts(self.cfg.expert, self.plant(), self.run_dir)
+        # built once, but their settings read on every access: each stage that uses them records them as read
+        OmegaConf.to_container(self.cfg.expert)
+        if self._experts is None:
+            self._experts = build_experts(self.cfg.expert, self.plant(), self.run_dir)
+        return self._experts
 
     @property
     def validation(self) -> Scorer:
         """The validation states: every model selection (PPO iterates, students, refinement) is made on them."""
-        return self._scorer(validation_states, self.cfg.eval.same_safety_level)
+        return self._scorer("validation", self.cfg.eval.same_safety_level)
 
     @property
     def evaluation(self) -> Scorer:
         """The reported evaluation set: read by the evaluate and report stages only."""
-        return self._scorer(evaluation_states)
+        return self._scorer("evaluation")
 
-    def _scorer(self, states_of, same_safety_level: float | None = None) -> Scorer:
-        if states_of not in self._scorers:
-            cfg = self.cfg
-            self._scorers[states_of] = Scorer(cfg.system, cfg.reward, states_of(self.plant(), cfg.eval), seed=cfg.seed,
-                                              same_safety_level=same_safety_level)
-        return self._scorers[states_of]
+    def _scorer(self, which: str, same_safety_level: float | None = None) -> Scorer:
+        cfg = self.cfg
+        for key in STATE_SETTINGS[which]:  # read on every access, as the experts' settings are
+            cfg.eval[key]
+        if which not in self._scorers:
+            states_of = validation_states if which == "validation" else evaluation_states
+            self._scorers[which] = Scorer(cfg.system, cfg.reward, states_of(self.plant(), cfg.eval), seed=cfg.seed,
+                                          same_safety_level=same_safety_level)
+        return self._scorers[which]

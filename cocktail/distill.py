@@ -33,7 +33,7 @@ from cocktail.nets import MLPController, MLPSpec
 from cocktail.progress import progress_bar
 from cocktail.registry import Registry
 from cocktail.rollout import alive_mask, simulate
-from cocktail.systems import ControlSystem, sample_box
+from cocktail.systems import ControlSystem
 
 log = logging.getLogger(__name__)
 # A loss is the inputs a minibatch is fitted on (clean or adversarial) and whether the L2 term is added.
@@ -56,7 +56,7 @@ def perturbation_box(d: DictConfig, plant: ControlSystem) -> torch.Tensor:
     """Delta: ``distill.delta`` if given, else ``distill.delta_frac`` times the attack scale, per dimension."""
     if d.delta is not None:
         return torch.tensor(list(d.delta), dtype=torch.float32)
-    return d.delta_frac * plant.attack_scale
+    return plant.attack_box(d.delta_frac)
 
 
 def collect_teacher_data(teacher: nn.Module, d: DictConfig, plant: ControlSystem) -> ReplayBuffer:
@@ -82,7 +82,7 @@ def labelled_visits(behaviour: nn.Module, teacher: nn.Module, d: DictConfig, pla
         behaviours.append(ObservationNoise(behaviour, perturbation_box(d, plant), g))
     states = []
     for b in behaviours:
-        traj = simulate(plant, as_policy(b), sample_box(plant.init_low, plant.init_high, d.num_rollouts, g))
+        traj = simulate(plant, as_policy(b), plant.init.sample(d.num_rollouts, g))
         states.append(traj[KEYS.state][alive_mask(traj)])
     states = torch.cat(states)
     with torch.no_grad():

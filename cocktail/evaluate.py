@@ -11,7 +11,9 @@ import torch
 from torch import nn
 
 from cocktail.attacks import make_attack, runnable
+from cocktail.config import Stage
 from cocktail.io import save_json
+from cocktail.layout import RunDir
 from cocktail.machine import machine
 from cocktail.metrics import Scorer
 from cocktail.progress import progress_bar
@@ -79,7 +81,8 @@ class EvaluationShare:
     ``evaluate/methods/<method>.json``. So the two finish together, whatever each was busy with when it started."""
 
     def __init__(self, run_dir: Path):
-        self.claims, self.entries = run_dir / "evaluate" / "claims", run_dir / "evaluate" / "methods"
+        own = RunDir(run_dir).of(Stage.evaluate)
+        self.claims, self.entries = own / "claims", own / "methods"
 
     def clear(self) -> None:
         """Forget an interrupted run's claims and entries: they must not be read as this one's."""

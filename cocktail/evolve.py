@@ -20,7 +20,7 @@ from torch import nn
 from torch.func import functional_call
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
-from cocktail.systems import ControlSystem, sample_box
+from cocktail.systems import ControlSystem
 from cocktail.trainer import TrainLoop
 
 log = logging.getLogger("cocktail")
@@ -78,7 +78,7 @@ def train_without_gradients(controller: nn.Module, plant: ControlSystem, es, sel
 
     def step(it: int) -> None:
         xs = strategy.ask()
-        s0 = sample_box(plant.init_low, plant.init_high, es.states, g)
+        s0 = plant.init.sample(es.states, g)
         noise = (2 * torch.rand((plant.horizon, es.states, plant.state_dim), generator=g) - 1) * plant.disturbance
         with torch.no_grad():
             cost = population_cost(base, torch.from_numpy(np.stack(xs)), plant, s0, noise, es.energy_weight)

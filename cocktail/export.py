@@ -20,6 +20,7 @@ from torch.nn.utils import parametrize
 
 from cocktail.config import to_container
 from cocktail.io import load_torch, save_bytes, save_torch
+from cocktail.layout import RunDir
 from cocktail.nets import EXPORT_KIND, MLPController, as_layers, layers_record
 from cocktail.systems import clip_box
 from cocktail.verify.polar import write_polar
@@ -85,7 +86,7 @@ def export_controller(method: str, controller: nn.Module, cfg: DictConfig, plant
         log.info("%s contains a non-torch expert; not exported", method)
         return None
     clipped = Clipped(controller, plant.u_low, plant.u_high).eval()
-    out = run_dir / "controllers"
+    out = RunDir(run_dir).controllers
     export_onnx(clipped, plant.obs_dim, out / f"{method}.onnx")
     # a single network (a student, a neural or linear expert) also carries its layers, so that it can be verified from
     # this file, and goes to POLAR / ReachNN's format (the clip to U is the verifier's, as in POLAR); a mixture has none

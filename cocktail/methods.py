@@ -15,7 +15,9 @@ from pathlib import Path
 
 from torch import nn
 
+from cocktail.config import Stage
 from cocktail.io import ArtefactError, load_json
+from cocktail.layout import RunDir
 from cocktail.nets import MLPController
 from cocktail.ppo import load_policy
 from cocktail.registry import Registry
@@ -61,17 +63,17 @@ def artefact(run_dir: Path, name: str) -> Path:
 
 def teacher_path(run_dir: Path) -> Path:
     """The distillation's teacher: A_W or A_W∇, whichever the mix stage chose (``mix/card.json``)."""
-    card = run_dir / "mix" / "card.json"
+    card = RunDir(run_dir).card(Stage.mix)
     return artefact(run_dir, load_json(card).get("teacher", "A_W") if card.is_file() else "A_W")
 
 
 def selections(run_dir: Path) -> dict[str, str]:
     """Which candidate each selecting stage returned (e.g. A_W: "ppo", "expert:lqr" or "A_S")."""
-    cards = {"A_W": run_dir / "mix" / "card.json", "kappa_star": run_dir / "refine" / "card.json"}
+    cards = {"A_W": RunDir(run_dir).card(Stage.mix), "kappa_star": RunDir(run_dir).card(Stage.refine)}
     out = {m: load_json(p)["selected"] for m, p in cards.items() if p.is_file() and "selected" in load_json(p)}
     if cards["A_W"].is_file() and "teacher" in load_json(cards["A_W"]):  # A_W or A_W∇: what the students learned from
         out["teacher"] = load_json(cards["A_W"])["teacher"]
-    robust = run_dir / "distill" / "kappa_star.json"  # the robust strength that kept the teacher's safety
+    robust = RunDir(run_dir).of(Stage.distill) / "kappa_star.json"  # the robust strength that kept the teacher's safety
     strength = load_json(robust)["training"].get("robustness", {}).get("strength") if robust.is_file() else None
     if strength is not None:
         out["robust_strength"] = f"{strength:g}" if strength else "0 (kappa_D's weights: none kept the teacher's safety)"
@@ -84,7 +86,7 @@ _reported_missing: set[Path] = set()  # once per run, not once per stage
 def skipped_on_purpose(run_dir: Path, name: str) -> bool:
     """Whether the stage that makes the method (its artefact's directory) finished by skipping it (A_S with one
     expert; A_W∇, refine and direct on a plant without gradients): nothing is missing then."""
-    done = run_dir / "stages" / f"{Path(METHODS[name].extra['path']).parts[0]}.json"
+    done = RunDir(run_dir).marker(Stage(Path(METHODS[name].extra["path"]).parts[0]))
     try:
         record = load_json(done) if done.is_file() else {}
         return "skipped" in record or "skipped" in record.get(name, {})

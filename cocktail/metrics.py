@@ -27,7 +27,7 @@ from torch import nn
 
 from cocktail.keys import KEYS
 from cocktail.rollout import simulate, summarize, trajectory_metrics
-from cocktail.systems import ControlSystem, make_plant, sample_box
+from cocktail.systems import ControlSystem, make_plant
 
 
 def evaluation_states(plant: ControlSystem, eval_cfg) -> torch.Tensor:
@@ -37,13 +37,13 @@ def evaluation_states(plant: ControlSystem, eval_cfg) -> torch.Tensor:
     evaluated from the same initial states.
     """
     g = torch.Generator().manual_seed(eval_cfg.seed)
-    return sample_box(plant.init_low, plant.init_high, eval_cfg.num_initial_states, g)
+    return plant.init.sample(eval_cfg.num_initial_states, g)
 
 
 def validation_states(plant: ControlSystem, eval_cfg) -> torch.Tensor:
     """The validation set: ``eval.num_validation_states`` points of X0 drawn with ``eval.validation_seed``."""
     g = torch.Generator().manual_seed(eval_cfg.validation_seed)
-    return sample_box(plant.init_low, plant.init_high, eval_cfg.num_validation_states, g)
+    return plant.init.sample(eval_cfg.num_validation_states, g)
 
 
 def as_policy(controller: nn.Module) -> TensorDictModule:
@@ -63,7 +63,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 
 # among the equally safe, energies within this share of the least count as equal, and the safest of those wins: a
-# 4-state lead is not given up for 0.2 % of energy (A_W∇ on the oscillator, ddpg_a + lqr, seed 2)
+# lead in safety is not given up for a sliver of energy
 ENERGY_TIE = 0.05
 
 

@@ -10,7 +10,8 @@ from omegaconf import OmegaConf
 
 from cocktail.checkpoint import load_buffer, seeded
 from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
-from cocktail.context import Context
+from cocktail.config import Stage
+from cocktail.context import Context, stage
 from cocktail.evolve import train_without_gradients
 from cocktail.io import load_json, save_json
 from cocktail.machine import machine
@@ -37,12 +38,15 @@ def _differentiable_plant(ctx: Context, stage: str) -> tuple[ControlSystem | Non
     return plant, ""
 
 
+@stage(Stage.refine, reads=("eval", "expert", "refine", "distill.batch_size",  # and the certified verifier's settings:
+                            "verifier.certified", "verifier.reach", "verifier.invariant", "verifier.memory_gb"),
+       writes=("refine/*", "saveable/*"))  # it chooses between candidates by their certified shares
 def stage_refine(ctx: Context) -> dict:
     """Fine-tune kappa* through the differentiable closed loop; it replaces the distilled kappa* only if it is
     chosen on validation (:func:`cocktail.metrics.choose`). With ``refine.linear.enabled`` a linear kappa* (from the
     plant's LQR) is refined beside it, and the two are chosen between with the certified share of the validation states
     among the criteria (:mod:`cocktail.provable`)."""
-    cfg, r, out = ctx.cfg, ctx.cfg.refine, ctx.run_dir / "refine"
+    cfg, r, out = ctx.cfg, ctx.cfg.refine, ctx.paths.of(Stage.refine)
     if not r.enabled:
         return {"skipped": "refine.enabled=false"}
     if ctx.resume and (out / "card.json").is_file():
@@ -53,7 +57,7 @@ def stage_refine(ctx: Context) -> dict:
     distilled_path = ctx.run_dir / METHODS["kappa_star"].extra["path"]
     runs = {"network": (MLPController.load(distilled_path), r)}  # candidate -> (start, training settings)
     teacher = load_policy(teacher_path(ctx.run_dir), ctx.experts, plant)
-    states = load_buffer(ctx.run_dir / "distill" / "buffer.pt", cfg.distill.batch_size)[:]["state"]
+    states = load_buffer(ctx.paths.teacher_pairs(), cfg.distill.batch_size)[:]["state"]
     if r.linear.enabled:
         runs["linear"] = (linear_start(plant), linear_settings(r))
     plain = MLPController.load(artefact(ctx.run_dir, "kappa_D"))
@@ -63,9 +67,9 @@ def stage_refine(ctx: Context) -> dict:
         tag, checkpoint = ("refine", "checkpoint.pt") if name == "network" else (f"refine_{name}", f"{name}.pt")
         refined[name], card = train_closed_loop(
             start, plant, train, ctx.validation, tag, teacher=teacher, teacher_states=states,
-            attack_box=train.attack_frac * plant.attack_scale, lipschitz_budget=budget, logger=ctx.logger,
+            attack_box=plant.attack_box(train.attack_frac), lipschitz_budget=budget, logger=ctx.logger,
             checkpoint=out / checkpoint, resume=ctx.resume, witnesses=(teacher, *ctx.experts.values()),
-            proof_cache=ctx.run_dir / "saveable")
+            proof_cache=ctx.paths.saveable)
         card["lipschitz"] = {"kappa_D": controller_spectral_product(plain), "start": controller_spectral_product(start),
                              "budget": budget, "end": controller_spectral_product(refined[name])}
         cards[name] = card
@@ -94,10 +98,11 @@ def stage_refine(ctx: Context) -> dict:
     return summary
 
 
+@stage(Stage.direct, reads=("eval", "direct"), writes=("direct/*", "saveable/*"))
 def stage_direct(ctx: Context) -> dict:
     """The frontier baseline: a controller of ``direct``'s own architecture trained from scratch through the closed
     loop, with no expert."""
-    d, out = ctx.cfg.direct, ctx.run_dir / "direct"
+    d, out = ctx.cfg.direct, ctx.paths.of(Stage.direct)
     if not d.enabled:
         return {"skipped": "direct.enabled=false"}
     plant, why = _differentiable_plant(ctx, "direct")
@@ -108,9 +113,9 @@ def stage_direct(ctx: Context) -> dict:
         student = MLPController(MLPSpec(plant.obs_dim, plant.control_dim, list(d.hidden), d.activation, d.output,
                                         u_max if d.output == "tanh" else None))
     trained, card = train_closed_loop(  # the experts spare saveable_only's LPs; direct's training never sees them
-        student, plant, d, ctx.validation, "direct", attack_box=d.attack_frac * plant.attack_scale, logger=ctx.logger,
+        student, plant, d, ctx.validation, "direct", attack_box=plant.attack_box(d.attack_frac), logger=ctx.logger,
         checkpoint=out / "checkpoint.pt", resume=ctx.resume, witnesses=tuple(ctx.experts.values()),
-        proof_cache=ctx.run_dir / "saveable")  # refine draws the same pool: its proofs are read, not made again
+        proof_cache=ctx.paths.saveable)  # refine draws the same pool: its proofs are read, not made again
     trained.save(artefact(ctx.run_dir, "direct"), card={"method": "direct", **card})
     save_json({**card, "direct": OmegaConf.to_container(d, resolve=True), "machine": machine()}, out / "card.json")
     log.info("direct: %s (%.0f s)", brief(card["best"]), card["wall_time_s"])
@@ -120,7 +125,7 @@ def stage_direct(ctx: Context) -> dict:
 def _refine_without_gradients(ctx: Context, why: str) -> dict:
     """refine on a plant no gradient flows through: CMA-ES from the distilled kappa* (:mod:`cocktail.evolve`), kept
     only if chosen over it on validation."""
-    es, out = ctx.cfg.refine.gradient_free, ctx.run_dir / "refine"
+    es, out = ctx.cfg.refine.gradient_free, ctx.paths.of(Stage.refine)
     distilled_path = ctx.run_dir / METHODS["kappa_star"].extra["path"]
     refined, card = train_without_gradients(MLPController.load(distilled_path), ctx.plant(), es, ctx.validation,
                                             logger=ctx.logger, progress=False)

@@ -20,20 +20,20 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from cocktail.config import AttackConfig, Config, ConfigError, ExpertConfig, Stage, SystemConfig, register, to_container
-from cocktail.context import EARLY_EVALUATION, READS, SIDE_LANE, Context, marker, reads, summary
+from cocktail.context import EARLY_EVALUATION, READS, SIDE_LANE, STAGES, Context, marker, reads, summary
 from cocktail.evaluate import EvaluationShare
 from cocktail.experts import build_expert
 from cocktail.io import exclusive, json_safe, load_json, save_json
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
+from cocktail.layout import RunDir
 from cocktail.reads import ReadLog, changed, current, shown
 from cocktail.report.tables import attacked_rates, certified_rates, markdown
-from cocktail.stages import STAGES, evaluate_some
+from cocktail.stages import evaluate_some  # also declares the stages (STAGES)
 from cocktail.systems import make_plant
 from cocktail.validate import validate
 
 log = logging.getLogger("cocktail")
-RESULTS = ("results.json", "results.md", "verification.json")  # what a run dir reports, written by its last stages
 
 
 def pipeline(cfg: DictConfig) -> list[Stage]:
@@ -91,7 +91,7 @@ def read_and_changed(cfg: DictConfig, run_dir: Path, stages: list[Stage]) -> dic
 def differing(cfg: DictConfig, run_dir: Path) -> list[str]:
     """The settings in which ``cfg`` differs from ``stages/config.json`` (the run dir's), the likeliest mistakes
     first; a setting added to the schema since the run dir was made counts as the same if it keeps its default."""
-    path = run_dir / "stages" / "config.json"
+    path = RunDir(run_dir).config
     if not path.is_file():
         return []
     before, now = load_json(path), fingerprint(cfg)
@@ -111,10 +111,11 @@ def check_resumable(cfg: DictConfig, run_dir: Path) -> None:
     under the run dir's own settings only; a stage named explicitly may change any setting that no earlier finished
     stage read (derived from what each read, :mod:`cocktail.reads`), and is refused naming the stage that did."""
     if cfg.fresh:  # markers, results and curves only: the other artefacts are overwritten as their stages rerun
-        shutil.rmtree(run_dir / "stages", ignore_errors=True)
-        shutil.rmtree(run_dir / "tensorboard", ignore_errors=True)
-        for stale in RESULTS:  # a fresh run that fails must not show the old run's results
-            (run_dir / stale).unlink(missing_ok=True)
+        paths = RunDir(run_dir)
+        shutil.rmtree(paths.config.parent, ignore_errors=True)
+        shutil.rmtree(paths.tensorboard(), ignore_errors=True)
+        for stale in paths.results_files:  # a fresh run that fails must not show the old run's results
+            stale.unlink(missing_ok=True)
         return
     requested = Stage(cfg.stage)
     if requested is not Stage.all:
@@ -127,7 +128,7 @@ def check_resumable(cfg: DictConfig, run_dir: Path) -> None:
         return
     keys = differing(cfg, run_dir)
     if keys:
-        before, now = load_json(run_dir / "stages" / "config.json"), fingerprint(cfg)
+        before, now = load_json(RunDir(run_dir).config), fingerprint(cfg)
         read = read_and_changed(cfg, run_dir, ORDER)
         since = next(iter(read), None) or next((s for s in pipeline(cfg) if not marker(run_dir, s).is_file()),
                                               Stage.plant)
@@ -141,7 +142,7 @@ def _change(cfg: DictConfig, run_dir: Path, stage: Stage, key: str) -> str:
     """``key (was -> now)`` for a setting ``stage`` read."""
     recorded = reads(run_dir, stage)
     if recorded is None:  # an old marker: the run dir's config.json holds the value
-        return f"{key} ({load_json(run_dir / 'stages' / 'config.json').get(key)!r} -> {fingerprint(cfg).get(key)!r})"
+        return f"{key} ({load_json(RunDir(run_dir).config).get(key)!r} -> {fingerprint(cfg).get(key)!r})"
     return f"{key} ({shown(recorded[key])} -> {shown(current(cfg, key))})"
 
 
@@ -150,7 +151,7 @@ def drop_later_markers(run_dir: Path, stage: Stage) -> None:
     their old curves gone (the stage's own go when it starts: :class:`cocktail.context.StageLog`)."""
     for later in ORDER[ORDER.index(stage) + 1:]:
         marker(run_dir, later).unlink(missing_ok=True)
-        shutil.rmtree(run_dir / "tensorboard" / later.value, ignore_errors=True)
+        shutil.rmtree(RunDir(run_dir).tensorboard(later), ignore_errors=True)
 
 
 def check_experts(cfg: DictConfig, run_dir: Path) -> None:
@@ -181,7 +182,7 @@ def _run_locked(cfg: DictConfig, run_dir: Path) -> dict:
     check_resumable(cfg, run_dir)
     if requested is not Stage.all:
         drop_later_markers(run_dir, requested)
-    save_json(fingerprint(cfg), run_dir / "stages" / "config.json")
+    save_json(fingerprint(cfg), RunDir(run_dir).config)
     ctx = Context(cfg, run_dir, resume=requested is Stage.all and not cfg.fresh)
     stages = pipeline(cfg) if requested is Stage.all else [requested]
     side = [s for s in stages if s in SIDE_LANE and not marker(run_dir, s).is_file()]
@@ -194,10 +195,14 @@ def _run_locked(cfg: DictConfig, run_dir: Path) -> dict:
             ctx.lane.close()
         if ctx.logger is not None:
             ctx.logger.close()
-    if (run_dir / "results.json").is_file() and Stage.evaluate.value in out:
-        print(markdown(load_json(run_dir / "results.json"), tables=("I", "II"), certified=certified_rates(run_dir),
+    if RunDir(run_dir).results.is_file() and Stage.evaluate.value in out:
+        print(markdown(load_json(RunDir(run_dir).results), tables=("I", "II"), certified=certified_rates(run_dir),
                        certified_attacked=attacked_rates(run_dir)))
     return out
+
+
+class UndeclaredRead(RuntimeError):
+    """A stage read a setting outside its declaration: a bug in the stage, which resuming would not see."""
 
 
 def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage] = ()) -> dict:
@@ -213,7 +218,7 @@ def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage]
                 label = ", ".join(s.value for s in side) + (", then evaluate (every method but kappa* it claims)"
                                                             if evaluates else "")
                 ctx.lane = SideLane(side_lane, (ctx.cfg, ctx.run_dir, list(side), evaluates), label,
-                                    ctx.run_dir / "main.log")
+                                    ctx.paths.log)
                 ctx.lane_stages, ctx.lane_evaluates = tuple(side), evaluates
             continue
         done = marker(ctx.run_dir, stage)
@@ -224,8 +229,12 @@ def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage]
         # inside stage=all a stage resumes its own partial work (checkpoints); a stage named explicitly starts afresh
         ctx.log_for(stage, afresh=not reuse)
         with ReadLog(ctx.cfg) as read:
-            out[stage.value] = STAGES[stage](ctx)
+            out[stage.value] = STAGES[stage].run(ctx)
         save_json({**out[stage.value], READS: read.values}, done)
+        undeclared = STAGES[stage].undeclared(read.values)
+        if undeclared:  # what it made is kept (its marker is written): a re-run goes on from there
+            raise UndeclaredRead(f"stage {stage.value} read settings it does not declare: {_listed(undeclared)}; "
+                                 "add them to the reads of its @stage declaration")
     for stage in side:
         ctx.wait_for(stage)
         out[stage.value] = summary(ctx.run_dir, stage)

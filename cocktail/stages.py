@@ -13,7 +13,6 @@ import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
-from typing import Callable
 
 import torch
 from omegaconf import DictConfig, OmegaConf
@@ -22,7 +21,7 @@ from torch import nn
 from cocktail.checkpoint import load_buffer, save_buffer
 from cocktail.closed_loop import NotDifferentiable, check_differentiable, saved_by, train_closed_loop
 from cocktail.config import ZOO, Stage, register
-from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context
+from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, stage
 from cocktail.distill import collect_teacher_data, distil, robust_without_loss
 from cocktail.evaluate import SIDE, EvaluationShare, evaluate_claimed, evaluate_methods, evaluation_set_record
 from cocktail.experts.ddpg import expert_reward, save_expert, snapshot_score, train_card, train_ddpg
@@ -36,7 +35,7 @@ from cocktail.metrics import brief, choose
 from cocktail.mixing import MixedController
 from cocktail.nets import MLPController
 from cocktail.ppo import POLICY_KIND, load_policy, save_policy, single_expert_policy, train_policy
-from cocktail.refine import stage_direct, stage_refine
+from cocktail.refine import stage_direct, stage_refine  # noqa: F401 (declared there: refine, direct)
 from cocktail.verify.lipschitz import controller_spectral_product
 from cocktail.verify.reach import saveable_bound
 from cocktail.verify.run import verify_controllers
@@ -44,6 +43,7 @@ from cocktail.verify.run import verify_controllers
 log = logging.getLogger("cocktail")
 
 
+@stage(Stage.plant, reads=("eval",), writes=())
 def stage_plant(ctx: Context) -> dict:
     """Build the plant and roll out the zero controller: a smoke check of a (new) plant."""
     m = len(ctx.cfg.system.control.low)
@@ -53,13 +53,14 @@ def stage_plant(ctx: Context) -> dict:
     return summary
 
 
+@stage(Stage.experts, reads=("eval", "expert", "experts"), writes=("experts/*",))
 def stage_experts(ctx: Context) -> dict:
     """Train every selected expert that has a ``train`` section (DDPG) into ``run_dir/experts``."""
     cfg, results = ctx.cfg, {}
     for name, expert in cfg.expert.items():
         if expert.train is None:
             continue
-        out = ctx.run_dir / "experts"
+        out = ctx.paths.of(Stage.experts)
         card_path = out / f"{name}.json"
         if ctx.resume and card_path.is_file():  # trained before the run was interrupted
             MLPController.load(out / f"{name}.pt")  # refuses a corrupt checkpoint, naming it
@@ -94,10 +95,10 @@ def stage_experts(ctx: Context) -> dict:
 
 def trained_expert(ctx: Context, name: str) -> MLPController:
     """A DDPG expert by name: this run's retrained one if there is one, else the zoo's."""
-    for directory in (ctx.run_dir / "experts", ZOO / ctx.cfg.system.name):
+    for directory in (ctx.paths.of(Stage.experts), ZOO / ctx.cfg.system.name):
         if (directory / f"{name}.pt").is_file():
             return MLPController.load(directory / f"{name}.pt").eval()
-    raise ArtefactError(f"expert {name!r} (named as a complement) is neither trained in {ctx.run_dir / 'experts'} "
+    raise ArtefactError(f"expert {name!r} (named as a complement) is neither trained in {ctx.paths.of(Stage.experts)} "
                         f"nor in the zoo of {ctx.cfg.system.name}: train it first, e.g. stage=experts expert=[{name}]")
 
 
@@ -105,7 +106,7 @@ def _mixing(ctx: Context, mode: str, init_weights: list[float] | None = None) ->
     key = "mix" if mode == "weights" else "switch"
     train = ctx.cfg[key]
     plant = ctx.plant(train.num_envs)
-    policy, stats = train_policy(plant, ctx.experts, mode, train, ctx.run_dir / key, ctx.validation,
+    policy, stats = train_policy(plant, ctx.experts, mode, train, ctx.paths.of(Stage(key)), ctx.validation,
                                  seed=ctx.cfg.seed, logger=ctx.logger, resume=ctx.resume, init_weights=init_weights)
     log.info("%s: best PPO iterate on validation %s (%.0f s)", key, brief(stats["best"]), stats["wall_time_s"])
     return policy, stats
@@ -118,11 +119,12 @@ def _single_expert(ctx: Context, i: int) -> MixedController:
     return MixedController(net, ctx.experts, "weights", train.bound, plant.u_low, plant.u_high).eval()
 
 
+@stage(Stage.mix, reads=("eval", "expert", "mix", "mix_gradient"), writes=("mix/*", "figures/mix_weights.png"))
 def stage_mix(ctx: Context) -> dict:
     """Learn A_W with PPO into ``run_dir/mix`` (with ``mix.warm_start``, from the best single expert) and keep the
     best on validation among the PPO iterates and the special cases: each expert alone and A_S (which the side lane
     may still be training while PPO runs: it is waited for only here, at the selection)."""
-    train, out = ctx.cfg.mix, ctx.run_dir / "mix"
+    train = ctx.cfg.mix
     cases: dict[str, tuple[nn.Module, Path | None]] = {  # name -> (policy, the file it comes from)
         f"expert:{name}": (_single_expert(ctx, i), None) for i, name in enumerate(ctx.experts)}
     candidates = {name: ctx.validation(policy) for name, (policy, _) in cases.items()}
@@ -154,7 +156,7 @@ def stage_mix(ctx: Context) -> dict:
     teacher = "A_W" if "best" not in gradient else choose({"A_W": candidates[winner], "A_W_grad": gradient["best"]})
     log.info("mix: the teacher of the distillation is %s", teacher)
     save_json({"method": "A_W", "experts": list(ctx.experts), "selected": winner, "candidates": candidates,
-               "teacher": teacher, "gradient": gradient, **stats, "machine": machine()}, out / "card.json")
+               "teacher": teacher, "gradient": gradient, **stats, "machine": machine()}, ctx.paths.card(Stage.mix))
     return {**candidates[winner], "selected": winner, "teacher": teacher, "wall_time_s": stats["wall_time_s"],
             **({"A_W_grad": {"skipped": gradient["skipped"]}} if "skipped" in gradient else {})}
 
@@ -176,7 +178,7 @@ def _gradient_mixture(ctx: Context, policy: MixedController, start: str) -> dict
     policy = copy.deepcopy(policy)  # the run's experts stay as they are: this copy's are frozen, its weights learned
     policy.experts.requires_grad_(False)
     trained, card = train_closed_loop(policy, plant, g, ctx.validation, "mix_gradient", logger=ctx.logger,
-                                      checkpoint=ctx.run_dir / "mix" / "gradient_checkpoint.pt", resume=ctx.resume)
+                                      checkpoint=ctx.paths.of(Stage.mix) / "gradient_checkpoint.pt", resume=ctx.resume)
     save_policy(trained.weights_net, "weights", ctx.cfg.mix, list(ctx.experts), artefact(ctx.run_dir, "A_W_grad"),
                 card["best"], gradient=g)
     log.info("mix: A_W∇ from %s: %s (%s, %.0f s)", start, brief(card["best"]), card["selected"], card["wall_time_s"])
@@ -196,9 +198,10 @@ def _weight_figure(ctx: Context, a_w: MixedController, winner: str) -> None:
                f"{ctx.cfg.system.name}: A_W weights over X0 (selected: {winner})", vmin=-bound, vmax=bound)
     if ctx.logger is not None:
         ctx.logger.experiment.add_figure("mix/weights_over_X0", fig, close=False)
-    save_bytes(png_bytes(fig), ctx.run_dir / "figures" / "mix_weights.png")
+    save_bytes(png_bytes(fig), ctx.paths.figure("mix_weights"))
 
 
+@stage(Stage.switch, reads=("eval", "expert", "switch"), writes=("switch/*",))
 def stage_switch(ctx: Context) -> dict:
     """Learn A_S with PPO into ``run_dir/switch`` (needs two experts or more)."""
     if len(ctx.cfg.expert) < 2:
@@ -206,10 +209,11 @@ def stage_switch(ctx: Context) -> dict:
         return {"skipped": "fewer than two experts"}
     _, stats = _mixing(ctx, "switch")
     save_json({"method": "A_S", "experts": list(ctx.experts), **stats, "machine": machine()},
-              ctx.run_dir / "switch" / "card.json")
+              ctx.paths.card(Stage.switch))
     return {**stats["best"], "wall_time_s": stats["wall_time_s"]}
 
 
+@stage(Stage.distill, reads=("eval", "expert", "distill"), writes=("distill/*",))
 def stage_distill(ctx: Context) -> dict:
     """Distil A_W into kappa_D (MSE) and kappa* (``distill.robust``) from a saved replay buffer."""
     cfg, d = ctx.cfg, ctx.cfg.distill
@@ -217,8 +221,7 @@ def stage_distill(ctx: Context) -> dict:
     if not path.is_file():
         raise ArtefactError(f"the teacher (A_W or A_W∇) was not found at {path}: run stage=mix into this run dir first")
     teacher = load_policy(path, ctx.experts, ctx.plant())
-    out = ctx.run_dir / "distill"
-    buffer_path = out / "buffer.pt"
+    out, buffer_path = ctx.paths.of(Stage.distill), ctx.paths.teacher_pairs()
     if buffer_path.exists():
         buffer = load_buffer(buffer_path, d.batch_size)
         log.info("distill: reusing %d teacher pairs from %s", len(buffer), buffer_path)
@@ -251,6 +254,8 @@ def stage_distill(ctx: Context) -> dict:
     return results
 
 
+@stage(Stage.evaluate, reads=("eval", "expert", "attack", "parallel", "num_threads"),
+       writes=("evaluate/*", "results.json", "evaluation_states.pt"))
 def stage_evaluate(ctx: Context) -> dict:
     """Every method, clean and under every attack, into ``results.json``. With ``parallel=true`` the side lane has
     been evaluating every method but kappa* while ``refine`` ran (in a resumed run, one is started now); this process
@@ -258,7 +263,7 @@ def stage_evaluate(ctx: Context) -> dict:
     evaluation is seeded on its own: the split changes no number."""
     ctx.wait_for(*SIDE_LANE)
     cfg, start = ctx.cfg, time.perf_counter()
-    save_torch(evaluation_set_record(ctx.evaluation.states, cfg.eval), ctx.run_dir / "evaluation_states.pt")
+    save_torch(evaluation_set_record(ctx.evaluation.states, cfg.eval), ctx.paths.evaluation_states)
     plant = ctx.plant()
     methods = load_methods(ctx.experts, plant, ctx.run_dir)
     share, lane = EvaluationShare(ctx.run_dir), ctx.lane if ctx.lane_evaluates else None
@@ -267,7 +272,7 @@ def stage_evaluate(ctx: Context) -> dict:
         share.clear()
         if cfg.parallel and lanes_available() and len(methods) > 1:
             lane = started = SideLane(evaluate_some, (cfg, ctx.run_dir, list(methods)), "evaluate (the methods it "
-                                      "claims first)", ctx.run_dir / "main.log")
+                                      "claims first)", ctx.paths.log)
     later = EARLY_EVALUATION["changed_later"]  # first: the side lane leaves them to this process
     order = [n for n in methods if n in later] + [n for n in methods if n not in later]
     try:
@@ -287,7 +292,7 @@ def stage_evaluate(ctx: Context) -> dict:
                "energy_unit": cfg.system.energy_unit, "selected": selections(ctx.run_dir), **out,
                # the S_r no controller beats on these states; a state some method saves needs no LP
                "saveable": saveable_bound(plant, ctx.evaluation.states, saved_by(plant, *methods.values()))}
-    save_json(results, ctx.run_dir / "results.json")
+    save_json(results, ctx.paths.results)
     log.info("evaluate: %d methods x %d settings in %.0f s (%d of them in the side lane)", len(out["methods"]),
              1 + len(out["attacks"]), out["wall_time_s"], sum(share.by(n) == SIDE for n in methods))
     return {"wall_time_s": out["wall_time_s"]}
@@ -307,6 +312,7 @@ def evaluate_some(cfg: DictConfig, run_dir: Path, names: list[str] | None = None
                      int(cfg.seed), SIDE, ctx.logger)
 
 
+@stage(Stage.export, reads=("expert",), writes=("controllers/*",))
 def stage_export(ctx: Context) -> dict:
     """Every method's controller to ``controllers/<method>.onnx`` and ``.pt`` (clipped to U), for external tools."""
     plant = ctx.plant()
@@ -317,6 +323,9 @@ def stage_export(ctx: Context) -> dict:
     return {"exported": written}
 
 
+@stage(Stage.verify, reads=("eval", "expert", "verifier", "parallel", "num_threads"),
+       writes=("verification.json", "verify/*", "figures/certified_*", "figures/reach_*", "figures/invariant_*",
+               "figures/counterexample_*"))
 def stage_verify(ctx: Context) -> dict:
     """The selected verifiers (``verifier=...``) on the students, into ``verification.json``."""
     if not ctx.cfg.verifier.kinds:
@@ -326,6 +335,7 @@ def stage_verify(ctx: Context) -> dict:
     return {name: {k: v.get("time_s") for k, v in r.items()} for name, r in out["controllers"].items()}
 
 
+@stage(Stage.report, reads=("eval", "expert", "attack", "report"), writes=("results.md", "figures/*"))
 def stage_report(ctx: Context) -> dict:
     """results.md and the figures, from results.json and the run's controllers."""
     from cocktail.report.figures import run_figures
@@ -333,21 +343,6 @@ def stage_report(ctx: Context) -> dict:
 
     methods = load_methods(ctx.experts, ctx.plant(), ctx.run_dir)
     figures = run_figures(ctx.cfg, methods, ctx.evaluation.states)
-    path = write_report(load_json(ctx.run_dir / "results.json"), figures, ctx.run_dir, ctx.logger)
+    path = write_report(load_json(ctx.paths.results), figures, ctx.run_dir, ctx.logger)
     log.info("report: %s", path)
     return {"report": str(path)}
-
-
-STAGES: dict[Stage, Callable[[Context], dict]] = {
-    Stage.plant: stage_plant,
-    Stage.experts: stage_experts,
-    Stage.switch: stage_switch,
-    Stage.mix: stage_mix,
-    Stage.distill: stage_distill,
-    Stage.refine: stage_refine,
-    Stage.direct: stage_direct,
-    Stage.evaluate: stage_evaluate,
-    Stage.export: stage_export,
-    Stage.verify: stage_verify,
-    Stage.report: stage_report,
-}

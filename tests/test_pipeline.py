@@ -76,6 +76,8 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
         assert (run_dir / "controllers" / f"{method}.onnx").is_file()
         assert (run_dir / "controllers" / f"{method}.pt").is_file()
     assert (run_dir / "results.md").read_text().startswith(f"# Results: {system}")
+    written = [p.relative_to(run_dir).as_posix() for p in run_dir.rglob("*") if p.is_file()]
+    assert [p for p in written if not owned(p)] == []  # every file is one a stage (or the scheduler) declares
     assert (run_dir / "figures" / "attack_control.png").stat().st_size > 1000
     assert (run_dir / "figures" / "phase_kappa_star.png").stat().st_size > 1000
     assert any((run_dir / "tensorboard").rglob("events.out.tfevents.*"))
@@ -138,6 +140,17 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
         read = {stage: json.loads((run_dir / "stages" / f"{stage}.json").read_text())["reads"] for stage in stages}
         assert read["mix"]["eval.same_safety_level"] == 0.05 and read["distill"]["distill.steps"] > 0
         assert not any(key.startswith("verifier") for r in read.values() for key in r)
+
+
+def owned(relative: str) -> bool:
+    import fnmatch
+
+    from cocktail.context import STAGES
+    from cocktail.layout import SCHEDULER_FILES
+    from cocktail.stages import stage_plant  # noqa: F401 (declares the stages)
+
+    return any(spec.owns(relative) for spec in STAGES.values()) or any(
+        fnmatch.fnmatch(relative, pattern) for pattern in SCHEDULER_FILES)
 
 
 def results_without_timings(path: Path) -> dict:

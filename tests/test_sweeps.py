@@ -1,5 +1,6 @@
 """Sweeps through Hydra's launchers, reproducibility, and detection of corrupt artefacts."""
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -190,8 +191,8 @@ def test_tensorboard_holds_one_point_per_step_after_a_resume_and_a_rerun(tmp_pat
             ctx.logger.log_scalar("distill/kappa_D/mse", value["v"] - step / 100, step=step)
         return {}
 
-    monkeypatch.setitem(schedule.STAGES, Stage.distill, fake_stage)
-    monkeypatch.setitem(schedule.STAGES, Stage.evaluate, fake_stage)
+    for stage in (Stage.distill, Stage.evaluate):
+        monkeypatch.setitem(schedule.STAGES, stage, dataclasses.replace(schedule.STAGES[stage], run=fake_stage))
     cfg = make_cfg("system=oscillator")
     for _ in range(2):  # the second: a run killed before distill's marker was written, resumed
         ctx = Context(cfg, tmp_path, resume=True)
@@ -206,6 +207,24 @@ def test_tensorboard_holds_one_point_per_step_after_a_resume_and_a_rerun(tmp_pat
     schedule.run_stages(ctx, [Stage.distill], reuse=False)
     ctx.logger.close()  # as the pipeline does at its end: an open writer may not have written its events yet
     assert curves() == {("distill", "distill/kappa_D/mse"): [(0, 5.0), (200, 3.0)]}  # evaluate's stale curve gone
+
+
+def test_a_stage_that_reads_a_setting_it_does_not_declare_is_refused_after_keeping_its_work(tmp_path, monkeypatch):
+    from cocktail import schedule
+    from cocktail.config import Stage
+    from cocktail.context import Context, marker, summary
+
+    assert set(schedule.STAGES) == set(Stage) - {Stage.all}  # importing the scheduler declares every stage
+
+    def reads_the_mixing(ctx):  # distill declares distill, not mix
+        return {"lr": float(ctx.cfg.distill.lr) + float(ctx.cfg.mix.lr)}
+
+    monkeypatch.setitem(schedule.STAGES, Stage.distill,
+                        dataclasses.replace(schedule.STAGES[Stage.distill], run=reads_the_mixing))
+    ctx = Context(make_cfg("system=oscillator"), tmp_path)
+    with pytest.raises(schedule.UndeclaredRead, match=r"stage distill read settings it does not declare: mix, mix\.lr;"):
+        schedule.run_stages(ctx, [Stage.distill], reuse=False)
+    assert "lr" in summary(tmp_path, Stage.distill) and marker(tmp_path, Stage.distill).is_file()
 
 
 def test_a_side_lane_that_cannot_start_falls_back_or_leaves_its_error_in_the_log(tmp_path, monkeypatch, caplog):

@@ -159,7 +159,7 @@ class LinearCandidateConfig:
     iterations: int = 150
     lr: float = 1.0  # an Adam step moves each weight by up to lr, and the LQR's weights reach 34 (docs/verification.md)
     energy_weight: float = 10.0
-    attack_frac: float = 0.05  # FGSM at the certificate's budget (docs/verification.md: 3 N-steps less than at 0.1)
+    attack_frac: float = 0.05  # FGSM at the certificate's budget: robust where it is proved, not beyond
 
 
 @dataclass

@@ -19,6 +19,7 @@ from torch import nn
 from cocktail.config import ZOO, ConfigError, require
 from cocktail.experts.imported import OnnxNetwork, OnnxRuntimeController, onnx_expert, sb3_expert, torchrl_expert
 from cocktail.io import ArtefactError
+from cocktail.layout import RunDir
 from cocktail.nets import MLPController, linear_layer
 from cocktail.registry import Registry
 from cocktail.systems import ControlSystem
@@ -110,7 +111,7 @@ EXPERTS = Registry("expert kind")
 def _checkpoint(name: str, cfg: DictConfig, plant: ControlSystem, run_dir: Path | None) -> Path:
     """The file of an mlp / onnx expert: a checkpoint retrained in ``run_dir/experts`` wins over ``cfg.path``."""
     path = Path(cfg.path)
-    retrained = run_dir / "experts" / f"{name}.pt" if run_dir is not None else None
+    retrained = RunDir(run_dir).expert(name) if run_dir is not None else None
     if retrained is not None and retrained.is_file():
         return retrained
     if not path.is_file() and path.parent.parent == ZOO:  # a zoo expert this system does not ship

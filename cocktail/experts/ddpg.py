@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -18,15 +17,15 @@ from torchrl.modules import MLP, AdditiveGaussianModule, ValueOperator
 from torchrl.objectives import DDPGLoss, SoftUpdate, ValueEstimators
 from torchrl.record.loggers import Logger
 
-from cocktail.checkpoint import Checkpoint, HeldLog, load_buffer, save_buffer, seeded
+from cocktail.checkpoint import Checkpoint, load_buffer, save_buffer, seeded
 from cocktail.config import DDPGConfig, RewardConfig, SnapshotConfig
 from cocktail.io import save_json
 from cocktail.keys import KEYS
 from cocktail.machine import machine
 from cocktail.metrics import Scorer
 from cocktail.nets import MLPController, MLPSpec
-from cocktail.progress import progress_bar
 from cocktail.systems import ControlSystem
+from cocktail.trainer import TrainLoop
 
 log = logging.getLogger(__name__)
 CHECKPOINT_KIND = "cocktail.ddpg_checkpoint"
@@ -73,7 +72,6 @@ def train_ddpg(
 
 
 def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
-    held = HeldLog(logger)  # logged once the checkpoint covers it
     n, m = plant.obs_dim, plant.control_dim
     actor_net = MLPController(
         MLPSpec(n, m, list(train.hidden), train.activation, output="tanh", out_scale=plant.u_high.tolist())
@@ -100,50 +98,40 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
     opt_critic = torch.optim.Adam(loss.value_network_params.values(True, True), lr=train.lr_critic)
 
     buffer = ReplayBuffer(storage=LazyTensorStorage(train.buffer_size), batch_size=train.batch_size)
-    frames, resumed_from, batches = 0, 0, 0
-    best, scored_snapshots = None, []  # with a score: the best snapshot so far (with its weights), and every score
-    # the buffer is a directory of its own; the state file, written last, marks the pair complete
+    fpb = train.frames_per_batch
+    best = None  # with a score: the best snapshot so far, with its weights
+    # the buffer is a directory of its own, written before the state file, which marks the pair complete
     state_file = Checkpoint(checkpoint / "state.pt", CHECKPOINT_KIND) if checkpoint is not None else None
-    if state_file is not None and state_file.exists():
-        state = state_file.load(generators={"plant": plant.rng})
-        loss.load_state_dict(state["loss"])
-        opt_actor.load_state_dict(state["opt_actor"])
-        opt_critic.load_state_dict(state["opt_critic"])
-        noise.sigma.copy_(state["sigma"])
-        buffer = load_buffer(checkpoint / "buffer.pt", train.batch_size)
-        best, scored_snapshots, batches = state["best"], state["scored_snapshots"], state["batches"]
-        frames = resumed_from = state["frames"]
-        log.info("DDPG %s: resuming at frame %d of %d (%s)", name, frames, train.total_frames, checkpoint)
 
-    def save_checkpoint() -> None:
+    def state() -> dict:
         save_buffer(buffer, checkpoint / "buffer.pt")
-        state_file.save({"frames": frames, "loss": loss.state_dict(), "opt_actor": opt_actor.state_dict(),
-                         "opt_critic": opt_critic.state_dict(), "sigma": noise.sigma.clone(), "best": best,
-                         "scored_snapshots": scored_snapshots, "batches": batches},
-                        generators={"plant": plant.rng})
-        held.flush()
+        return {"loss": loss.state_dict(), "opt_actor": opt_actor.state_dict(), "opt_critic": opt_critic.state_dict(),
+                "sigma": noise.sigma.clone(), "best": best}
 
-    collector = Collector(
-        plant,
-        explore,
-        frames_per_batch=train.frames_per_batch,
-        total_frames=max(train.frames_per_batch, train.total_frames - frames),
-        init_random_frames=max(0, train.init_random_frames - frames),
-        auto_register_policy_transforms=False,  # the policy is state-feedback: it needs no InitTracker
-    )
-    start = time.perf_counter()
-    bar = progress_bar(total=train.total_frames, initial=frames, desc=f"DDPG {name}", show=progress)
-    for data in collector:
-        if frames >= train.total_frames:
-            break
-        frames += data.numel()
-        bar.update(data.numel())
+    def load(saved: dict) -> None:
+        nonlocal buffer, best
+        loss.load_state_dict(saved["loss"])
+        opt_actor.load_state_dict(saved["opt_actor"])
+        opt_critic.load_state_dict(saved["opt_critic"])
+        noise.sigma.copy_(saved["sigma"])
+        buffer, best = load_buffer(checkpoint / "buffer.pt", train.batch_size), saved["best"]
+
+    loop = TrainLoop(f"DDPG {name}", -(-train.total_frames // fpb), train.snapshot.every, checkpoint=state_file,
+                     state=state, load=load, generators={"plant": plant.rng}, logger=logger, progress=progress,
+                     checkpoint_every=train.checkpoint_every, history_key="frames")
+    resumed_from = loop.resume() * fpb
+    collector = Collector(plant, explore, frames_per_batch=fpb, total_frames=max(fpb, train.total_frames - resumed_from),
+                          init_random_frames=max(0, train.init_random_frames - resumed_from),
+                          auto_register_policy_transforms=False)  # the policy is state-feedback: no InitTracker
+    batches = iter(collector)
+
+    def step(it: int) -> None:
+        data = next(batches)
         buffer.extend(data.reshape(-1))
-        if frames < train.init_random_frames:
-            continue
+        if (it + 1) * fpb < train.init_random_frames:  # random actions only fill the buffer
+            return
         for _ in range(train.updates_per_batch):
-            batch = buffer.sample()
-            losses = loss(batch)
+            losses = loss(buffer.sample())
             opt_critic.zero_grad()
             opt_actor.zero_grad()
             # DDPGLoss detaches the critic inside the actor loss, so one backward serves both.
@@ -152,33 +140,31 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
             opt_actor.step()
             target.step()
         noise.step()
-        if logger is not None:
-            step_reward = data["next", "reward"].mean().item()
-            held.log_scalar(f"experts/{name}/reward", step_reward, step=frames)
-            held.log_scalar(f"experts/{name}/loss_actor", losses["loss_actor"].item(), step=frames)
-            held.log_scalar(f"experts/{name}/loss_value", losses["loss_value"].item(), step=frames)
+        frames = (it + 1) * fpb
+        loop.held.log_scalar(f"experts/{name}/reward", data["next", "reward"].mean().item(), step=frames)
+        for key in ("loss_actor", "loss_value"):
+            loop.held.log_scalar(f"experts/{name}/{key}", losses[key].item(), step=frames)
         collector.update_policy_weights_()
-        batches += 1
-        if score is not None and batches % train.snapshot.every == 0:
-            scored = {"frames": frames, **score(actor_net)}
-            scored_snapshots.append(scored)
-            if logger is not None:
-                for key in ("safe_rate", "shared_failures"):
-                    held.log_scalar(f"experts/{name}/snapshot_{key}", scored[key], step=frames)
-            if best is None or scored["score"] < best["score"]:
-                best = {**scored, "actor": {k: v.clone() for k, v in actor_net.state_dict().items()}}
-        if state_file is not None and batches % train.checkpoint_every == 0:
-            save_checkpoint()
-    bar.close()
+
+    def evaluate(iteration: int) -> None:
+        nonlocal best
+        frames = iteration * fpb
+        if score is None or frames < train.init_random_frames:
+            return
+        scored = {"frames": frames, **score(actor_net)}
+        loop.history.append(scored)
+        for key in ("safe_rate", "shared_failures"):
+            loop.held.log_scalar(f"experts/{name}/snapshot_{key}", scored[key], step=frames)
+        if best is None or scored["score"] < best["score"]:
+            best = {**scored, "actor": {k: v.clone() for k, v in actor_net.state_dict().items()}}
+
+    wall = loop.run(step, evaluate)
     collector.shutdown()
-    if state_file is not None:
-        save_checkpoint()
-    held.flush()
-    stats = {"frames": frames, "wall_time_s": time.perf_counter() - start, "resumed_from_frame": resumed_from}
+    stats = {"frames": loop.iterations * fpb, "wall_time_s": wall, "resumed_from_frame": resumed_from}
     if best is not None:
         actor_net.load_state_dict(best.pop("actor"))
         stats["snapshot"] = best  # which snapshot was kept, at what validation S_r
-        stats["scored_snapshots"] = scored_snapshots
+        stats["scored_snapshots"] = loop.history
     return actor_net.eval(), stats
 
 

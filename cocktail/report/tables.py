@@ -7,6 +7,7 @@ import logging
 from pathlib import Path
 
 from cocktail.io import ArtefactError, load_json, save_bytes
+from cocktail.layout import RunDir
 from cocktail.methods import label as _label
 from cocktail.methods import order as _order
 
@@ -94,14 +95,14 @@ def write_report(results: dict, figures: dict, run_dir: Path, logger=None) -> Pa
     for key, fig in figures.items():
         if logger is not None:
             logger.experiment.add_figure(f"report/{key}", fig, close=False)
-        save_bytes(png_bytes(fig), run_dir / "figures" / f"{key}.png")
-    return save_bytes(text.encode(), run_dir / "results.md")
+        save_bytes(png_bytes(fig), RunDir(run_dir).figure(key))
+    return save_bytes(text.encode(), RunDir(run_dir).report)
 
 
 def attacked_rates(run_dir: Path) -> dict[str, dict[str, float]]:
     """Attack budget -> method -> the certified S_r under that observation attack, for every budget certified."""
     budgets = set()
-    for path in [run_dir / "verification.json", *sorted(run_dir.glob("certified/*/verification.json"))]:
+    for path in RunDir(run_dir).verifications:
         try:
             budgets |= {eps for res in load_json(path)["controllers"].values()
                         for eps in res.get("certified", {}).get("under_attack", {})} if path.is_file() else set()
@@ -115,7 +116,7 @@ def certified_rates(run_dir: Path, eps: str | None = None) -> dict[str, float]:
     under that observation attack budget), from the run's own ``verification.json`` or
     ``certified/<method>/verification.json`` (one ``python -m cocktail.verify`` per controller into the run dir)."""
     out = {}
-    for path in [run_dir / "verification.json", *sorted(run_dir.glob("certified/*/verification.json"))]:
+    for path in RunDir(run_dir).verifications:
         if not path.is_file():
             continue
         try:

@@ -22,6 +22,7 @@ from torchrl.envs import EnvBase
 from cocktail.affine import NotEnclosable
 from cocktail.config import ConfigError, RewardConfig, SystemConfig
 from cocktail.keys import KEYS
+from cocktail.systems.box import Interval, clip_box
 from cocktail.systems.checks import observation_map, validate_system
 from cocktail.systems.gym import gym_step
 from cocktail.systems.ode import flow_enclosure, rk4_step
@@ -33,17 +34,6 @@ OVERFLOW = 1e6
 
 def _tensor(values, dtype=torch.float32) -> torch.Tensor:
     return torch.tensor(list(values), dtype=dtype)
-
-
-def clip_box(x: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
-    """``x`` clipped to the box ``[low, high]`` elementwise: the one clip to U every module uses."""
-    return torch.maximum(torch.minimum(x, high), low)
-
-
-def sample_box(low: torch.Tensor, high: torch.Tensor, n: int, generator: torch.Generator) -> torch.Tensor:
-    """``n`` points uniform in the box ``[low, high]``, shape ``[n, dim]``."""
-    u = torch.rand((n, low.numel()), generator=generator, dtype=low.dtype)
-    return low + (high - low) * u
 
 
 class ControlSystem(EnvBase):
@@ -135,9 +125,6 @@ class ControlSystem(EnvBase):
             ("attack_scale", self._attack_scale(cfg)),
         ]:
             self.register_buffer(name, _tensor(values))
-        # The optional state term of the reward measures the distance to the centre of X in units of X's
-        # half-width, over the dimensions where X is bounded (inf elsewhere, so those terms vanish).
-        self.register_buffer("state_scale", (self.safe_high - self.safe_low) / 2)
         halfspaces = list(getattr(cfg, "halfspaces", []))
         self.register_buffer("halfspace_a", _tensor([list(h.a) for h in halfspaces]).reshape(-1, self.state_dim))
         self.register_buffer("halfspace_b", _tensor([h.b for h in halfspaces]))
@@ -176,9 +163,28 @@ class ControlSystem(EnvBase):
 
     # -- plant -------------------------------------------------------------
 
+    @property
+    def safe(self) -> Interval:
+        """X's box (its half-spaces, if any, are :attr:`halfspace_a` and :attr:`halfspace_b`)."""
+        return Interval(self.safe_low, self.safe_high)
+
+    @property
+    def init(self) -> Interval:
+        """X0."""
+        return Interval(self.init_low, self.init_high)
+
+    def attack_box(self, eps, dtype: torch.dtype = torch.float32) -> torch.Tensor | None:
+        """The observation attack of budget ``eps`` (a fraction of ``system.attack_scale``, or a sequence of them) as
+        the per-dimension bound on ``|delta|``: shape ``[obs_dim]``, or ``[len(eps), obs_dim]``; None for no attack
+        (``eps`` None)."""
+        if eps is None:
+            return None
+        eps = torch.as_tensor(eps, dtype=dtype)
+        return (eps if eps.dim() == 0 else eps.reshape(-1, 1)) * self.attack_scale.to(dtype)
+
     def in_safe_set(self, state: torch.Tensor) -> torch.Tensor:
         """Whether each state is inside X (its box and half-spaces), shape ``[..., 1]``."""
-        inside = ((state >= self.safe_low) & (state <= self.safe_high)).all(-1, keepdim=True)
+        inside = self.safe.contains(state)
         if not len(self.halfspace_b):
             return inside
         a, b = self.halfspace_a.to(state.dtype), self.halfspace_b.to(state.dtype)
@@ -189,7 +195,7 @@ class ControlSystem(EnvBase):
         X0 where ``system.observation`` maps states (what the sampled Lipschitz bound samples)."""
         if not self.maps_observation:
             return self.init_low, self.init_high
-        obs = self.observe(sample_box(self.init_low, self.init_high, samples, torch.Generator().manual_seed(0)))
+        obs = self.observe(self.init.sample(samples, torch.Generator().manual_seed(0)))
         return obs.min(0).values, obs.max(0).values
 
     def clip_control(self, u: torch.Tensor) -> torch.Tensor:
@@ -258,9 +264,9 @@ class ControlSystem(EnvBase):
         # that with equal safety, less energy always means a higher return
         h = r.alive - r.control_weight * u.abs().sum(-1, keepdim=True) / self.u_scale
         if r.state_weight:
-            centre = torch.where(self.state_scale.isfinite(), (self.safe_high + self.safe_low) / 2, 0.0)
-            bounded = self.state_scale.isfinite().sum()
-            h = h - r.state_weight * ((next_state - centre) / self.state_scale).square().sum(-1, keepdim=True) / bounded
+            # the distance to X's centre in X's half-widths, over its bounded dimensions (inf elsewhere: no term)
+            X = self.safe
+            h = h - r.state_weight * ((next_state - X.centre) / X.half).square().sum(-1, keepdim=True) / X.bounded.sum()
         return torch.where(safe, h, torch.full_like(h, r.punishment))
 
     # -- EnvBase -----------------------------------------------------------
@@ -299,7 +305,7 @@ class ControlSystem(EnvBase):
                     f"initial states must have shape {(*self.batch_size, self.state_dim)}, got {tuple(state.shape)}"
                 )
         else:
-            state = sample_box(self.init_low, self.init_high, self.batch_size.numel(), self.rng)
+            state = self.init.sample(self.batch_size.numel(), self.rng)
         return TensorDict(
             {
                 KEYS.state: state,

@@ -351,7 +351,7 @@ def certified_parts(layers, plant: ControlSystem, v, seed: int = 0, attack: torc
                           None, 0.0)
     start = time.perf_counter()
     generators = v.reach.max_generators if attack is None or c.attack_generators is None else c.attack_generators
-    bounded = bool(plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all())
+    bounded = bool(plant.safe.bounded.all())
     grid = invariant_set(layers, plant, v.invariant.cells, generators, attack=attack,
                          max_cells=v.invariant.max_cells) if bounded else None
     box = return_box(layers, plant, steps, max_generators=generators, seed=seed, attack=attack)

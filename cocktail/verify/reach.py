@@ -199,7 +199,7 @@ def step_in_batches(layers, plant: ControlSystem, lo: torch.Tensor, hi: torch.Te
     return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
 
 
-@torch.no_grad()  # set computations need no autograd graph (about 40% faster)
+@torch.no_grad()  # set computations need no autograd graph, which would cost time and memory
 def propagate(layers, plant, lo, hi, steps, max_generators, absorbed=None, attack=None, until=None, influence=None):
     """Per-step boxes of every initial box; a box whose reachable set leaves X is frozen there (inconclusive).
     ``attack``: the observation perturbation's half-widths (:func:`closed_loop_step`). The boxes go through in

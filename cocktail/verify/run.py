@@ -18,10 +18,11 @@ from omegaconf import DictConfig
 from torch import nn
 
 from cocktail.affine import NotEnclosable
-from cocktail.config import ConfigError, refuse_unknown_keys, register, require, require_box
+from cocktail.config import ConfigError, Stage, refuse_unknown_keys, register, require, require_box
 from cocktail.io import ArtefactError, load_json, load_torch, save_bytes, save_json, save_torch
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
+from cocktail.layout import RunDir
 from cocktail.machine import machine
 from cocktail.methods import artefact, skipped_on_purpose
 from cocktail.metrics import evaluation_states
@@ -166,7 +167,7 @@ def verify_reach(layers, plant, v: DictConfig, job: Job) -> dict:
 def verify_invariant(layers, plant, v: DictConfig, job: Job) -> dict:
     """A grid union of cells of X that the closed loop maps into itself."""
     names = list(plant.cfg.state_names)
-    if not (plant.safe_low.isfinite().all() and plant.safe_high.isfinite().all()):
+    if not plant.safe.bounded.all():
         return {"skipped": "X is unbounded"}
     r = invariant_set(layers, plant, v.invariant.cells, v.reach.max_generators, max_cells=v.invariant.max_cells)
     if plant.state_dim == 2:
@@ -218,7 +219,8 @@ def prove_budgets(layers, plant, v: DictConfig, seed: int, which=None) -> list[P
     proofs = [certified_parts(layers, plant, v, seed, None, which)]
     for eps in sorted(v.certified.eps):
         initial = [(r.boxes_lo[r.certified], r.boxes_hi[r.certified]) for r in proofs[-1].results]
-        proofs.append(certified_parts(layers, plant, v, seed, eps * plant.attack_scale.double(), which, initial))
+        proofs.append(certified_parts(layers, plant, v, seed, plant.attack_box(eps, torch.float64), which,
+                                      initial))
     return proofs
 
 
@@ -227,7 +229,7 @@ def certified_rate(plant, v: DictConfig, job: Job, eps: float | None, proof: Par
     parts, joined; its partition and counterexamples are written for the user to load. ``time_s`` is the proof's
     seconds summed over the parts (in one process or two)."""
     c, suffix = v.certified, "" if eps is None else f"_eps{eps:g}"
-    attack = None if eps is None else eps * plant.attack_scale.double()
+    attack = plant.attack_box(eps, torch.float64)
     steps = plant.horizon if c.steps is None else c.steps
     start = time.perf_counter()
     r = proof.result
@@ -311,18 +313,18 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
     # a second process pays where certification takes longer than starting one (about 5 s): a grid of 64 cells or more
     costly = "certified" in cfg.verifier.kinds and not_applicable("certified", plant) is None and c.parts > 1 and \
         c.cells ** plant.state_dim >= 64
-    share = run_dir / "verify" / "side_lane"
+    share = RunDir(run_dir).of(Stage.verify) / "side_lane"
     lane = None
     if cfg.parallel and costly and lanes_available():
         shutil.rmtree(share, ignore_errors=True)  # an interrupted run's
         lane = SideLane(prove_share, (cfg, targets, share), f"verify: every other part of X0 for {', '.join(targets)}",
-                        run_dir / "main.log")
+                        RunDir(run_dir).log)
     try:
         results = verify_some(cfg, plant, run_dir, layers, lane, share)
     finally:
         if lane is not None:
             lane.close()
-    path = run_dir / "verification.json"
+    path = RunDir(run_dir).verification
     before = load_json(path) if path.is_file() else {}
     if (before.get("system"), before.get("seed")) == (cfg.system.name, int(cfg.seed)):  # the same run's: merged
         for name, entry in before.get("controllers", {}).items():
@@ -346,7 +348,7 @@ def verify_some(cfg: DictConfig, plant: ControlSystem, run_dir: Path, controller
         parts, others = None, None
         if lane is not None:
             parts, others = tuple(range(0, cfg.verifier.certified.parts, 2)), partial(their_share, lane, share, name)
-        job = Job(name, run_dir / "figures", int(cfg.seed), states, parts, others)
+        job = Job(name, RunDir(run_dir).figures, int(cfg.seed), states, parts, others)
         results[name] = verify_layers(layers, plant, cfg.verifier, job)
         log.info("verify %s: %s", name, {k: v.get("total_time_s", v.get("time_s")) for k, v in results[name].items()})
     return results

@@ -7,29 +7,24 @@ distill:
 verifier:
   certified:   # 6^n cells of X0: the 16^n default is too many boxes in 4-D
     cells: 6
-    # no split round: on cartpole it certified no further cell for any controller (kappa* is certified in the first
-    # round, kappa_D and direct in neither), and it doubled the 2x64 tanh direct's 107 s
+    # no split round: a split cell of X0 is no easier to certify here, and a round costs as much as the first one
     max_splits: 0
-    # the slow cart mode keeps every attack symbol for ~200 steps: 40 generators box them and certify nothing at
-    # eps 0.05, 200 certify all of X0; 400 keep 92 % of it at eps 0.1 against 86 %, for 7 s more (docs/verification.md)
+    # the slow cart mode keeps every attack symbol for ~200 steps: fewer generators box them and certify nothing
     attack_generators: 400
   reach:
     steps: 20
   bernstein:
-    max_partitions: 1024   # 4096 takes 40 s per controller and still misses the 5% target
-# Each closed-loop iteration costs 200 steps here (0.3 s at batch 1024, 2 cores): fewer iterations, a stronger
-# energy term (chosen on validation, seed 0: energy 1.90 vs 2.01 per 30 N at 100% safe).
+    max_partitions: 1024   # the 4096 default costs more than it gains in 4-D
+# Each closed-loop iteration costs 200 steps here: fewer iterations, and a stronger energy term (chosen on validation).
 refine:
   iterations: 150
   energy_weight: 3.0
-  # the ReLU kappa* is as safe as A_W but certified from none of X0 (its loop, like A_W's, lets the cart drift: no
-  # return box); a linear kappa* from the plant's LQR is certified from all of it (docs/verification.md)
+  # a ReLU kappa* lets the cart drift as A_W does (no return box to prove); a linear kappa* from the plant's LQR is
+  # the candidate the verifier can certify (docs/verification.md)
   linear:
     enabled: true
-# The 2x64 tanh direct baseline, seed 0, validation: 250 iterations at lr 3e-3 100 % / 85 N-steps; 500 at lr 1e-2 with
-# energy weight 3 / 10 / 30: 100 % / 41.1 / 34.3 / 32.5; batch 256 instead of 1,024: 32.0 against 31.9 N-steps, in
-# 53-62 % of the time (docs/results.md, "An honest direct on cartpole"). Weight 50: 100 % at 2.9 % less energy on the
-# validation states of every seed 0-2; 100 is not lower on every seed, 300 loses safety ("direct's energy weight")
+# The 2x64 tanh direct baseline: more iterations at a higher rate and a strong energy term, each chosen on the
+# validation states by the selection rule; a smaller batch gives the same controller in half the time.
 direct:
   iterations: 500
   lr: 1.0e-2

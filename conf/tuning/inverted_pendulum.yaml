@@ -2,4 +2,4 @@
 # Hyper-parameters that differ for inverted_pendulum (selected automatically: conf/config.yaml lists `optional tuning: ${system}`).
 verifier:
   bernstein:
-    max_partitions: 1024   # 4-D, as cartpole: the 4096 default took 56 s for kappa_D
+    max_partitions: 1024   # 4-D, as cartpole: the 4096 default costs more than it gains
