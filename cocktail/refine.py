@@ -98,7 +98,7 @@ def stage_refine(ctx: Context) -> dict:
     return summary
 
 
-@stage(Stage.direct, reads=("eval", "direct"), writes=("direct/*", "saveable/*"))
+@stage(Stage.direct, reads=("eval", "expert", "direct"), writes=("direct/*", "saveable/*"))  # experts: witnesses only
 def stage_direct(ctx: Context) -> dict:
     """The frontier baseline: a controller of ``direct``'s own architecture trained from scratch through the closed
     loop, with no expert."""

@@ -28,7 +28,7 @@ from cocktail.systems import ControlSystem
 from cocktail.trainer import TrainLoop
 
 log = logging.getLogger(__name__)
-CHECKPOINT_KIND = "cocktail.ddpg_checkpoint"
+CHECKPOINT_KIND = "cocktail.ddpg_checkpoint.v2"  # v2: the TrainLoop's layout (selection, history, iteration)
 
 
 def expert_reward(reward: DictConfig, train: DDPGConfig) -> RewardConfig:
