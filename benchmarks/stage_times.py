@@ -18,7 +18,7 @@ def seconds(stage: dict, name: str) -> float | None:
     if name == "distill":  # one entry per student
         return sum(v.get("wall_time_s", 0) for v in stage.values() if isinstance(v, dict)) or None
     if name == "verify":  # controller -> verifier -> time
-        return sum(t or 0 for c in stage.values() for t in c.values()) or None
+        return sum(t or 0 for k, c in stage.items() if k != "reads" for t in c.values()) or None
     return stage.get("wall_time_s")
 
 

@@ -29,8 +29,8 @@ from cocktail.config import ZOO, register
 from cocktail.experts import build_expert
 from cocktail.io import save_json
 from cocktail.machine import machine
-from cocktail.metrics import Scorer, evaluation_states
-from cocktail.systems import make_plant
+from cocktail.metrics import Scorer
+from cocktail.systems import evaluation_states, make_plant
 from cocktail.verify.lipschitz import controller_spectral_product
 
 

@@ -18,8 +18,8 @@ from cocktail.experts import build_experts
 from cocktail.io import load_json
 from cocktail.lanes import SideLane
 from cocktail.layout import RunDir
-from cocktail.metrics import Scorer, evaluation_states, validation_states
-from cocktail.systems import ControlSystem, make_plant
+from cocktail.metrics import Scorer
+from cocktail.systems import ControlSystem, evaluation_states, make_plant, validation_states
 
 # the stages that need nothing the chain mix -> distill -> refine makes: with parallel=true they run in a second
 # process (cocktail/lanes.py); mix waits for A_S at its selection, evaluate for both

@@ -19,9 +19,8 @@ from cocktail.config import Stage
 from cocktail.io import ArtefactError, load_json
 from cocktail.layout import RunDir
 from cocktail.nets import MLPController
-from cocktail.ppo import load_policy
 from cocktail.registry import Registry
-from cocktail.systems import ControlSystem
+from cocktail.systems import PlantModel
 
 log = logging.getLogger(__name__)
 EXPERT_PREFIX = "expert:"
@@ -94,10 +93,12 @@ def skipped_on_purpose(run_dir: Path, name: str) -> bool:
         return False
 
 
-def load_methods(experts: nn.ModuleDict, plant: ControlSystem, run_dir: Path,
+def load_methods(experts: nn.ModuleDict, plant: PlantModel, run_dir: Path,
                  report_missing: bool = True) -> dict[str, nn.Module]:
     """Each expert alone, then every learned method whose artefact exists in ``run_dir`` (a missing one is reported
     once per process; the side lane, which loads them too, passes ``report_missing=False``)."""
+    from cocktail.ppo import load_policy  # here: PPO's module imports TorchRL's losses, which verification never needs
+
     methods: dict[str, nn.Module] = {f"{EXPERT_PREFIX}{name}": e for name, e in experts.items()}
     for name in METHODS:
         path = artefact(run_dir, name)

@@ -30,22 +30,6 @@ from cocktail.rollout import simulate, summarize, trajectory_metrics
 from cocktail.systems import ControlSystem, make_plant
 
 
-def evaluation_states(plant: ControlSystem, eval_cfg) -> torch.Tensor:
-    """The fixed evaluation set: ``eval.num_initial_states`` points of X0, seeded by ``eval.seed``.
-
-    It depends only on the plant and ``eval``, never on the run seed, so every method and every seed is
-    evaluated from the same initial states.
-    """
-    g = torch.Generator().manual_seed(eval_cfg.seed)
-    return plant.init.sample(eval_cfg.num_initial_states, g)
-
-
-def validation_states(plant: ControlSystem, eval_cfg) -> torch.Tensor:
-    """The validation set: ``eval.num_validation_states`` points of X0 drawn with ``eval.validation_seed``."""
-    g = torch.Generator().manual_seed(eval_cfg.validation_seed)
-    return plant.init.sample(eval_cfg.num_validation_states, g)
-
-
 def as_policy(controller: nn.Module) -> TensorDictModule:
     """A state-feedback controller as a TorchRL policy: ``observation -> action``."""
     return TensorDictModule(controller, in_keys=[KEYS.observation], out_keys=[KEYS.action])

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import torch
 from torch import nn
-from torchrl.modules import MLP
 
 from cocktail.io import ArtefactError, load_torch, save_torch
 
@@ -49,6 +48,8 @@ class MLPController(nn.Module):
     differentiable = True
 
     def __init__(self, spec: MLPSpec):
+        from torchrl.modules import MLP  # here: TorchRL's import is most of a verifier's start, and ONNX needs none
+
         super().__init__()
         self.spec = spec
         self.net = MLP(

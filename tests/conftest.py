@@ -7,9 +7,9 @@ from hydra.core.global_hydra import GlobalHydra
 from torch import nn
 
 from cocktail.config import register
-from cocktail.metrics import Scorer, evaluation_states
+from cocktail.metrics import Scorer
 from cocktail.nets import as_layers
-from cocktail.systems import make_plant
+from cocktail.systems import evaluation_states, make_plant
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = ROOT / "conf"

@@ -9,10 +9,10 @@ from conftest import make_cfg
 from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
 from cocktail.config import ConfigError
 from cocktail.context import Context
-from cocktail.metrics import Scorer, validation_states
+from cocktail.metrics import Scorer
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.refine import stage_direct
-from cocktail.systems import make_plant
+from cocktail.systems import make_plant, validation_states
 from cocktail.validate import validate
 
 QUICK = ["direct.iterations=60", "direct.batch_size=256", "direct.eval_every=20", "eval.num_validation_states=200"]

@@ -10,9 +10,7 @@ from conftest import ROOT
 PACKAGE = ROOT / "cocktail"
 MAX_LINES = 400
 MAX_FUNCTION_LINES = 80
-# the one function still over the cap: DDPG's loop, whose snapshot and checkpoint cadence count trained batches,
-# which the shared TrainLoop does not (cocktail/trainer.py)
-LONG_FUNCTIONS = {"cocktail.experts.ddpg._train_ddpg"}
+LONG_FUNCTIONS: set[str] = set()  # functions allowed over the cap: none
 
 
 def module_name(path) -> str:

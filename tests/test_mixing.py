@@ -139,8 +139,9 @@ def test_a_w_is_never_below_its_special_cases_on_validation(tmp_path):
         assert chosen["energy"] <= card["candidates"][name]["energy"], name
     # the saved A_W is the selected policy: re-scored on validation it reproduces the card
     from cocktail.experts import build_experts
-    from cocktail.metrics import Scorer, validation_states
+    from cocktail.metrics import Scorer
     from cocktail.ppo import load_policy
+    from cocktail.systems import validation_states
 
     cfg = make_cfg(*overrides)
     plant = make_plant(cfg.system, cfg.reward)

@@ -245,6 +245,14 @@ def test_help_is_the_projects_own():
     assert "expert: ddpg_a" in proc.stdout and "powered by Hydra" not in proc.stdout
 
 
+def test_the_verifier_starts_without_importing_torchrl():
+    """python -m cocktail.verify needs no env: TorchRL and TensorDict (about 2 s) and matplotlib load only where used."""
+    probe = ("import sys, cocktail.verify.__main__, cocktail.verify.archcomp, cocktail.verify.reachnn; "
+             "print(sorted(m for m in ('torchrl', 'tensordict', 'matplotlib') if m in sys.modules))")
+    proc = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "[]", proc.stdout + proc.stderr[-2000:]
+
+
 def test_the_command_line_parses_without_importing_torch():
     """--help and --cfg answer in about a second: the pipeline, and torch (5 s to import), load only to run it."""
     probe = "import sys, cocktail.main; print(sorted(m for m in ('torch', 'matplotlib') if m in sys.modules))"

@@ -6,10 +6,9 @@ import pytest
 from conftest import make_cfg
 
 import cocktail.context
-import cocktail.metrics
-from cocktail.metrics import evaluation_states, validation_states
+import cocktail.systems.plant
 from cocktail.schedule import run
-from cocktail.systems import make_plant
+from cocktail.systems import evaluation_states, make_plant, validation_states
 
 TRAINING_STAGES = ["plant", "mix", "switch", "distill", "refine"]
 
@@ -22,8 +21,8 @@ def forbid_evaluation_states(monkeypatch):
     def refuse(*args, **kwargs):
         raise EvaluationStatesRead("a stage read the reported evaluation states")
 
-    monkeypatch.setattr(cocktail.metrics, "evaluation_states", refuse)
-    monkeypatch.setattr(cocktail.context, "evaluation_states", refuse)
+    for module in (cocktail.systems, cocktail.systems.plant, cocktail.context):  # where it is defined, and imported
+        monkeypatch.setattr(module, "evaluation_states", refuse)
 
 
 def test_training_stages_never_touch_the_evaluation_states(tmp_path, monkeypatch):

@@ -71,7 +71,9 @@ def train_ddpg(
         return _train_ddpg(name, plant, train, logger, progress, checkpoint, score)
 
 
-def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
+def _ddpg_parts(plant: ControlSystem, train: DDPGConfig):
+    """The actor (``u_max tanh``), the exploring policy (Gaussian noise annealed over the update batches), TorchRL's
+    ``DDPGLoss`` with its target update, and one Adam per network."""
     n, m = plant.obs_dim, plant.control_dim
     actor_net = MLPController(
         MLPSpec(n, m, list(train.hidden), train.activation, output="tanh", out_scale=plant.u_high.tolist())
@@ -82,21 +84,18 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
         in_keys=[KEYS.observation, KEYS.action],
     )
     num_batches = max(1, (train.total_frames - train.init_random_frames) // train.frames_per_batch)
-    noise = AdditiveGaussianModule(
-        spec=plant.action_spec,
-        sigma_init=1.0,
-        sigma_end=0.1,
-        annealing_num_steps=num_batches,
-        std=(train.noise_sigma * plant.u_high).tolist(),
-    )
-    explore = TensorDictSequential(actor, noise)
-
+    noise = AdditiveGaussianModule(spec=plant.action_spec, sigma_init=1.0, sigma_end=0.1,
+                                   annealing_num_steps=num_batches, std=(train.noise_sigma * plant.u_high).tolist())
     loss = DDPGLoss(actor, critic, loss_function="l2", delay_actor=True, delay_value=True)
     loss.make_value_estimator(ValueEstimators.TD0, gamma=train.gamma)
-    target = SoftUpdate(loss, tau=train.target_update)
     opt_actor = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=train.lr_actor)
     opt_critic = torch.optim.Adam(loss.value_network_params.values(True, True), lr=train.lr_critic)
+    return actor_net, TensorDictSequential(actor, noise), noise, loss, SoftUpdate(loss, tau=train.target_update), \
+        opt_actor, opt_critic
 
+
+def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
+    actor_net, explore, noise, loss, target, opt_actor, opt_critic = _ddpg_parts(plant, train)
     buffer = ReplayBuffer(storage=LazyTensorStorage(train.buffer_size), batch_size=train.batch_size)
     fpb = train.frames_per_batch
     best = None  # with a score: the best snapshot so far, with its weights

@@ -18,7 +18,7 @@ from omegaconf import OmegaConf
 from torch import nn
 
 from cocktail.config import Box, HalfSpace, SystemConfig
-from cocktail.systems.base import ControlSystem
+from cocktail.systems.plant import Plant
 from cocktail.verify.readers import layers_from_onnx
 from cocktail.verify.sets import Target
 
@@ -100,7 +100,7 @@ class Instance:
             first.bias.copy_(torch.tensor(self.observe_offset, dtype=torch.float64))
         return [first, *layers]
 
-    def plant(self, substeps: int | None = None) -> ControlSystem:
+    def plant(self, substeps: int | None = None) -> Plant:
         """As a continuous-time plant: no disturbance, no control bound (the suite has none)."""
         n = len(self.init_low)
         cfg = OmegaConf.structured(SystemConfig(
@@ -110,7 +110,7 @@ class Instance:
             init=Box(list(self.init_low), list(self.init_high)),
             control=Box([-1e6] * self.controls, [1e6] * self.controls), disturbance=[0.0] * n,
             halfspaces=[HalfSpace(list(a), b) for a, b in self.halfspaces]))
-        return ControlSystem(cfg, batch_size=1)
+        return Plant(cfg)
 
     def target(self) -> Target | None:
         if self.target_low is None:

@@ -8,7 +8,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from cocktail.systems import ControlSystem
+from cocktail.systems import PlantModel
 from cocktail.verify.reach import bisect, propagate, step_in_batches
 from cocktail.verify.sets import exact_bounds, in_X, inside_X
 from cocktail.verify.simulate import sample_trajectories, simulate_boxes
@@ -74,7 +74,7 @@ def _replay(layers, plant, lo, hi, steps, counterexamples, seed, left, falsified
     return p[shown], w[shown]
 
 
-def certify(layers, plant: ControlSystem, cells_per_dim: int, steps: int, max_splits: int = 4,
+def certify(layers, plant: PlantModel, cells_per_dim: int, steps: int, max_splits: int = 4,
             max_boxes: int = 20_000, max_generators: int = 40, absorbers: tuple = (),
             counterexamples: int = 16, seed: int = 0, attack: torch.Tensor | None = None,
             initial: tuple[torch.Tensor, torch.Tensor] | None = None) -> CertifiedResult:
@@ -196,7 +196,7 @@ class ReturnBox:
         return ((lo >= self.lo) & (hi <= self.hi)).all(-1)
 
 
-def return_box(layers, plant: ControlSystem, steps: int, fractions=(0.5, 0.25, 0.125, 0.0625, 0.03125, 0.015625),
+def return_box(layers, plant: PlantModel, steps: int, fractions=(0.5, 0.25, 0.125, 0.0625, 0.03125, 0.015625),
                cells: int = 3, max_generators: int = 40, samples: int = 1000, seed: int = 0,
                attack: torch.Tensor | None = None) -> ReturnBox | None:
     """The largest box B found that absorbs a certificate over ``steps`` steps (:class:`ReturnBox`): centred where
@@ -228,7 +228,7 @@ def return_box(layers, plant: ControlSystem, steps: int, fractions=(0.5, 0.25, 0
 
 
 @torch.no_grad()
-def invariant_set(layers, plant: ControlSystem, cells_per_dim: int, max_generators: int = 40,
+def invariant_set(layers, plant: PlantModel, cells_per_dim: int, max_generators: int = 40,
                   max_iterations: int = 1000, attack: torch.Tensor | None = None,
                   max_cells: int = 2**18) -> InvariantResult:
     """The largest union of grid cells of X whose one-step successors (all disturbances) stay inside the union.
@@ -287,7 +287,7 @@ def _all_kept(grid: torch.Tensor, first: torch.Tensor, last: torch.Tensor) -> to
     return total >= count - 0.5
 
 
-def grid_parts(plant: ControlSystem, cells_per_dim: int, parts: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
+def grid_parts(plant: PlantModel, cells_per_dim: int, parts: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
     """X0 cut into ``cells_per_dim^n`` equal boxes (lo, hi [K, n]), dealt by their flat index into ``parts`` parts:
     neighbouring cells go to different parts, so the costly ones (along the safe region's boundary) are shared
     about evenly."""
@@ -332,7 +332,7 @@ class PartsProof:
         return CertifiedResult.join(self.results)
 
 
-def certified_parts(layers, plant: ControlSystem, v, seed: int = 0, attack: torch.Tensor | None = None,
+def certified_parts(layers, plant: PlantModel, v, seed: int = 0, attack: torch.Tensor | None = None,
                     which=None, initial: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> PartsProof:
     """The certified verifier as ``v`` (``cfg.verifier``) configures it on the parts ``which`` (default: all) of
     X0's grid dealt into ``v.certified.parts`` parts (:func:`grid_parts`), or on ``initial`` (one (lo, hi) per part
@@ -365,7 +365,7 @@ def certified_parts(layers, plant: ControlSystem, v, seed: int = 0, attack: torc
     return PartsProof(which, results, summary, absorbers_s)
 
 
-def certified_safe_rate(layers, plant: ControlSystem, v, seed: int = 0,
+def certified_safe_rate(layers, plant: PlantModel, v, seed: int = 0,
                         attack: torch.Tensor | None = None) -> CertifiedResult:
     """The certified verifier on all of X0 (:func:`certified_parts`, joined), as the verify stage runs it."""
     return certified_parts(layers, plant, v, seed, attack).result

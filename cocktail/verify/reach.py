@@ -18,7 +18,7 @@ import torch
 from torch import nn
 
 from cocktail.affine import Affine, NotEnclosable
-from cocktail.systems import ControlSystem
+from cocktail.systems import PlantModel
 from cocktail.systems.checks import import_function
 from cocktail.verify.bounds import crown
 from cocktail.verify.sets import Target, exact_bounds, in_X, inside_X
@@ -65,7 +65,7 @@ def clip_enclosure(u: Affine, u_low: torch.Tensor, u_high: torch.Tensor) -> Affi
     return _scaled(u, lam, offset, torch.where(cross, lam * (u_low - b_lo) / 2, 0.0))
 
 
-def closed_loop_step(layers, plant: ControlSystem, Z: Affine, max_generators: int,
+def closed_loop_step(layers, plant: PlantModel, Z: Affine, max_generators: int,
                      attack: torch.Tensor | None = None, pinned: int = 0) -> Affine:
     """A zonotope containing every successor of every state of Z (every disturbance). With ``attack`` (half-widths
     [n]), the controller reads the state perturbed by any delta with |delta_i| <= attack_i, chosen anew at every
@@ -84,7 +84,7 @@ def closed_loop_step(layers, plant: ControlSystem, Z: Affine, max_generators: in
     return nxt.absorb_remainder().reduce(max_generators, pinned)
 
 
-def unsaveable(plant: ControlSystem, states: torch.Tensor, steps: int | None = None) -> torch.Tensor:
+def unsaveable(plant: PlantModel, states: torch.Tensor, steps: int | None = None) -> torch.Tensor:
     """Which initial ``states`` ``[B, n]`` no control sequence in U keeps in X for ``steps`` (default: the horizon),
     for any disturbance: a proof, so no controller can save them.
 
@@ -116,7 +116,7 @@ def unsaveable(plant: ControlSystem, states: torch.Tensor, steps: int | None = N
     return dead
 
 
-def proved_unsaveable(plant: ControlSystem, states: torch.Tensor,
+def proved_unsaveable(plant: PlantModel, states: torch.Tensor,
                       saved: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
     """Which ``states`` are proved unsaveable: by intervals (:func:`unsaveable`), then, where the plant has one
     (``system.unsaveable``), by its own tighter proof of the states intervals leave. ``saved(states) -> [B]`` flags
@@ -131,7 +131,7 @@ def proved_unsaveable(plant: ControlSystem, states: torch.Tensor,
     return dead
 
 
-def saveable_bound(plant: ControlSystem, states: torch.Tensor,
+def saveable_bound(plant: PlantModel, states: torch.Tensor,
                    saved: Callable[[torch.Tensor], torch.Tensor] | None = None) -> dict | None:
     """The highest S_r any controller can have from ``states``: the share not :func:`proved_unsaveable` (``saved`` as
     there), and which proofs were used. None for a plant that cannot be evaluated on affine forms (a Gymnasium env)."""
@@ -189,7 +189,7 @@ def batch_boxes(layers, n: int, max_generators: int) -> int:
     return max(1, int(MEMORY_GB.get() * 2**30 // box_bytes(layers, n, max_generators)))
 
 
-def step_in_batches(layers, plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor, max_generators: int,
+def step_in_batches(layers, plant: PlantModel, lo: torch.Tensor, hi: torch.Tensor, max_generators: int,
                     attack: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The boxes of :func:`closed_loop_step`'s successors of the boxes [lo, hi] ([K, n]), in batches that fit the
     :func:`memory_budget`."""
@@ -267,7 +267,7 @@ def bisect(lo, hi, influence=None):
     return torch.cat([lo, lo_right]), torch.cat([hi_left, hi])
 
 
-def reach(layers, plant: ControlSystem, lo, hi, steps: int, max_splits: int = 6, max_generators: int = 40,
+def reach(layers, plant: PlantModel, lo, hi, steps: int, max_splits: int = 6, max_generators: int = 40,
           samples: int = 10_000, seed: int = 0, target: Target | None = None, tightness: float | None = None,
           max_boxes: int = 4096) -> ReachResult:
     """Reachable sets for ``steps`` steps from the box [lo, hi] ([n]): does every trajectory stay in X (and, with a

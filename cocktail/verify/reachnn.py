@@ -14,7 +14,7 @@ import torch
 from omegaconf import OmegaConf
 
 from cocktail.config import Box, SystemConfig
-from cocktail.systems.base import ControlSystem
+from cocktail.systems.plant import Plant
 from cocktail.verify.sets import Target
 
 
@@ -63,7 +63,7 @@ class Benchmark:
     target_high: tuple[float, float]
     substeps: int = 4  # flow-enclosure substeps per period (order 2: its error is third order in tau / substeps)
 
-    def plant(self, substeps: int | None = None) -> ControlSystem:
+    def plant(self, substeps: int | None = None) -> Plant:
         """As a continuous-time plant: no disturbance, no control bound, and an X wide enough never to bind."""
         n = len(self.init_low)
         cfg = OmegaConf.structured(SystemConfig(
@@ -71,7 +71,7 @@ class Benchmark:
             substeps=substeps or self.substeps, state_names=[f"x{i}" for i in range(n)], tau=self.tau,
             horizon=self.steps, safe=Box([-1e3] * n, [1e3] * n), init=Box(list(self.init_low), list(self.init_high)),
             control=Box([-1e6], [1e6]), disturbance=[0.0] * n))
-        return ControlSystem(cfg, batch_size=1)
+        return Plant(cfg)
 
     def target(self) -> Target:
         free = [math.inf] * (len(self.init_low) - 2)

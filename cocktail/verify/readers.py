@@ -19,7 +19,7 @@ from cocktail.nets import (
     layers_from_record,
     linear_layer,
 )
-from cocktail.systems import ControlSystem
+from cocktail.systems import PlantModel
 from cocktail.verify.polar import read_polar
 
 AFFINE_OPS = ("Gemm", "MatMul", "Conv", "Add", "Sub", "Mul", "Div", "Neg")
@@ -165,7 +165,7 @@ def load_layers(path: Path) -> list[nn.Module]:
                         f"or {EXPORT_KIND!r})")
 
 
-def check_input_size(layers: list[nn.Module], plant: ControlSystem, what: str) -> None:
+def check_input_size(layers: list[nn.Module], plant: PlantModel, what: str) -> None:
     """A network whose input size is not what the plant's controllers read is refused with both numbers."""
     first = next(layer for layer in layers if isinstance(layer, nn.Linear))
     if first.in_features != plant.obs_dim:

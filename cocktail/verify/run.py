@@ -25,10 +25,8 @@ from cocktail.lanes import available as lanes_available
 from cocktail.layout import RunDir
 from cocktail.machine import machine
 from cocktail.methods import artefact, skipped_on_purpose
-from cocktail.metrics import evaluation_states
-from cocktail.plots import grid_image, partition, png_bytes, reach_sets
 from cocktail.registry import Registry
-from cocktail.systems import ControlSystem, check_plant_function, make_plant, validate_system
+from cocktail.systems import PlantModel, check_plant_function, evaluation_states, make_model, validate_system
 from cocktail.verify.bernstein import approximate
 from cocktail.verify.certify import PartsProof, certified_parts, invariant_set
 from cocktail.verify.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
@@ -83,7 +81,7 @@ def validate_verifier(v: DictConfig, n: int) -> None:
             "must be > 1 (a multiple of the simulated hull's width) or null")
 
 
-def initial_box(r: DictConfig, plant: ControlSystem) -> tuple[torch.Tensor, torch.Tensor]:
+def initial_box(r: DictConfig, plant: PlantModel) -> tuple[torch.Tensor, torch.Tensor]:
     """The reach verifier's initial box: ``r.init`` (``verifier.reach``), or X0 shrunk to ``r.init_frac``."""
     if len(r.init.low):
         return torch.tensor(list(r.init.low), dtype=torch.float64), torch.tensor(list(r.init.high), dtype=torch.float64)
@@ -147,6 +145,8 @@ def verify_reach(layers, plant, v: DictConfig, job: Job) -> dict:
     r = reach(layers, plant, lo, hi, v.reach.steps, v.reach.max_splits, v.reach.max_generators, v.reach.samples,
               seed=job.seed, target=target, tightness=v.reach.tightness)
     final_lo, final_hi = r.hull(r.steps)
+    from cocktail.plots import png_bytes, reach_sets  # here, as in every verifier that draws: matplotlib's import
+
     fig = reach_sets(r.simulated, [r.hull(t) for t in range(len(r.boxes))], names,
                      f"{plant.cfg.name}: {job.name}, {r.steps} steps, {r.verdict}")
     save_bytes(png_bytes(fig), job.out_dir / f"reach_{job.name}.png")
@@ -174,6 +174,8 @@ def verify_invariant(layers, plant, v: DictConfig, job: Job) -> dict:
         lo, size = r.grid_lo, r.cell_size
         extent = [lo[0].item(), (lo[0] + size[0] * r.cells.shape[0]).item(),
                   lo[1].item(), (lo[1] + size[1] * r.cells.shape[1]).item()]
+        from cocktail.plots import grid_image, png_bytes
+
         fig = grid_image(r.cells, extent, names,
                          f"{plant.cfg.name}: {job.name}, invariant {100 * r.area_fraction:.1f}% of X")
         save_bytes(png_bytes(fig), job.out_dir / f"invariant_{job.name}.png")
@@ -242,6 +244,8 @@ def certified_rate(plant, v: DictConfig, job: Job, eps: float | None, proof: Par
                                 job.out_dir / f"certified_{job.name}{suffix}.pt")
     if plant.state_dim == 2:
         under = "" if attack is None else f" under attack {suffix.removeprefix('_eps')}"
+        from cocktail.plots import partition, png_bytes
+
         fig = partition(r.boxes_lo, r.boxes_hi, r.certified, r.falsified, job.states, list(plant.cfg.state_names),
                         f"{plant.cfg.name}: {job.name}{under}, evaluation states certified {100 * certified_states:.1f}%")
         save_bytes(png_bytes(fig), job.out_dir / f"certified_{job.name}{suffix}.png")
@@ -252,7 +256,7 @@ def certified_rate(plant, v: DictConfig, job: Job, eps: float | None, proof: Par
             "partition_file": str(partition_file), "time_s": elapsed}
 
 
-def not_applicable(kind: str, plant: ControlSystem) -> str | None:
+def not_applicable(kind: str, plant: PlantModel) -> str | None:
     """Why verifier ``kind`` cannot run on this plant at all (None if it can): a closed-loop verifier needs the
     plant's dynamics in torch, and a bound over X0 needs controllers that read X0's states."""
     extra = VERIFIERS[kind].extra
@@ -263,7 +267,7 @@ def not_applicable(kind: str, plant: ControlSystem) -> str | None:
     return None
 
 
-def verify_layers(layers: list[nn.Module], plant: ControlSystem, v: DictConfig, job: Job) -> dict:
+def verify_layers(layers: list[nn.Module], plant: PlantModel, v: DictConfig, job: Job) -> dict:
     """Run every verifier in ``v.kinds`` (``cfg.verifier``; in registry order) on one network.
 
     A plant whose dynamics use an operation the affine arithmetic cannot enclose makes that verifier report
@@ -305,7 +309,7 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
             if not skipped_on_purpose(run_dir, m):
                 log.info("verify: %s not found (%s); skipped", m, path)
             del targets[m]
-    plant = make_plant(cfg.system, cfg.reward)
+    plant = make_model(cfg.system, cfg.reward)
     layers = {name: load_layers(path) for name, path in targets.items()}  # a bad file is refused before any work
     for name, path in targets.items():
         check_input_size(layers[name], plant, f"controller {path}")
@@ -338,7 +342,7 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
     return out
 
 
-def verify_some(cfg: DictConfig, plant: ControlSystem, run_dir: Path, controllers: dict[str, list],
+def verify_some(cfg: DictConfig, plant: PlantModel, run_dir: Path, controllers: dict[str, list],
                 lane: SideLane | None = None, share: Path | None = None) -> dict:
     """Every verifier of ``cfg.verifier.kinds`` on each controller of ``controllers`` (name -> layers); with a side
     ``lane`` proving every other part of X0 into ``share`` (:func:`prove_share`), the parts of the others here."""
@@ -362,7 +366,7 @@ def prove_share(cfg: DictConfig, targets: dict[str, Path], share: Path) -> None:
     X0 (clean and under each budget), written to ``share/<name>.pt`` as soon as it is done."""
     register()  # a new process: the config's resolvers and the thread count, as in the main one
     torch.set_num_threads(cfg.num_threads)
-    plant = make_plant(cfg.system, cfg.reward)
+    plant = make_model(cfg.system, cfg.reward)
     which = range(1, cfg.verifier.certified.parts, 2)
     for name, path in targets.items():
         try:

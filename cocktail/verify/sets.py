@@ -11,10 +11,10 @@ from dataclasses import dataclass
 import torch
 
 from cocktail.affine import Affine
-from cocktail.systems import ControlSystem
+from cocktail.systems import PlantModel
 
 
-def exact_bounds(plant: ControlSystem) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+def exact_bounds(plant: PlantModel) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     """X0 (``init``), X (``safe``, its box, and ``halfspaces``: A [m, n], b [m] with A x <= b) and U (``control``)
     as the config states them, in float64: the plant's float32 buffers round 0.8 up to 0.8000000119 and 0.209 up to
     0.2090000063, which would enlarge X and shrink X0."""
@@ -27,7 +27,7 @@ def exact_bounds(plant: ControlSystem) -> dict[str, tuple[torch.Tensor, torch.Te
     return {"init": as64(cfg.init), "safe": as64(cfg.safe), "control": as64(cfg.control), "halfspaces": (A, b)}
 
 
-def inside_X(plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor, Z: Affine | None = None) -> torch.Tensor:
+def inside_X(plant: PlantModel, lo: torch.Tensor, hi: torch.Tensor, Z: Affine | None = None) -> torch.Tensor:
     """[K]: whether each set lies in X: its box [lo, hi] in X's box, and the set (the zonotope ``Z`` if given, else
     the box) in every half-space, by its support function ``max a . x = a . c + |a G|_1 + |a| . r`` (exact on Z)."""
     bounds = exact_bounds(plant)
@@ -40,7 +40,7 @@ def inside_X(plant: ControlSystem, lo: torch.Tensor, hi: torch.Tensor, Z: Affine
     return inside
 
 
-def in_X(plant: ControlSystem, states: torch.Tensor) -> torch.Tensor:
+def in_X(plant: PlantModel, states: torch.Tensor) -> torch.Tensor:
     """[...]: whether each state ([..., n]) lies in X, box and half-spaces, in float64 (:func:`exact_bounds`)."""
     bounds = exact_bounds(plant)
     (safe_lo, safe_hi), (A, b) = bounds["safe"], bounds["halfspaces"]

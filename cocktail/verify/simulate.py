@@ -7,18 +7,18 @@ import copy
 
 import torch
 
-from cocktail.systems import ControlSystem
+from cocktail.systems import PlantModel
 from cocktail.verify.bounds import forward
 from cocktail.verify.sets import in_X
 
 
-def sample_trajectories(layers, plant: ControlSystem, lo, hi, steps: int, samples: int, seed: int = 0) -> torch.Tensor:
+def sample_trajectories(layers, plant: PlantModel, lo, hi, steps: int, samples: int, seed: int = 0) -> torch.Tensor:
     """Closed-loop trajectories from uniform samples of the box [lo, hi] ([n]), disturbance sampled:
     [samples, steps + 1, n]."""
     return simulate_boxes(layers, plant, lo[None], hi[None], steps, samples, seed, record=torch.arange(samples))[1]
 
 
-def simulate_boxes(layers, plant: ControlSystem, lo, hi, steps: int, per_box: int, seed: int = 0,
+def simulate_boxes(layers, plant: PlantModel, lo, hi, steps: int, per_box: int, seed: int = 0,
                    record: torch.Tensor | None = None, attack: torch.Tensor | None = None, only_recorded: bool = False,
                    dtype: torch.dtype = torch.float64):
     """``per_box`` closed-loop trajectories from uniform random states of each box ([K, n]), disturbance sampled, all
