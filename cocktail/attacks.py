@@ -14,6 +14,7 @@ from __future__ import annotations
 from typing import Callable
 
 import torch
+from omegaconf import OmegaConf
 from torch import nn
 
 from cocktail.registry import Registry
@@ -188,6 +189,13 @@ def runnable(attacks, plant) -> tuple[dict, dict[str, str]]:
                for name, a in attacks.items()
                if ATTACKS[a.kind].extra.get("needs_plant_gradient") and plant.black_box is not None}
     return {name: a for name, a in attacks.items() if name not in blocked}, blocked
+
+
+def capped(attacks, max_steps: int | None) -> dict:
+    """``attacks`` (``cfg.attack``) with at most ``max_steps`` gradient steps each (``eval.max_attack_steps``)."""
+    if max_steps is None:
+        return dict(attacks)
+    return {name: OmegaConf.merge(a, {"steps": min(int(a.steps), int(max_steps))}) for name, a in attacks.items()}
 
 
 def make_attack(cfg, eps: float | list[float], plant, seed: int = 0) -> Attack:

@@ -113,6 +113,20 @@ def test_a_saturated_mixture_takes_the_attack_its_expert_takes(kind):
     assert mixed.abs().mean() > 0.5 * 0.1 * plant.attack_scale.mean()  # a real perturbation, not the random start
 
 
+def test_max_attack_steps_caps_the_optimised_attacks_only():
+    from cocktail.attacks import capped
+
+    attacks = make_cfg("eval.max_attack_steps=1", "attack.pgd.steps=5", "attack.safety.steps=3").attack
+    steps = {name: a.steps for name, a in capped(attacks, 1).items()}
+    assert steps["pgd"] == steps["safety"] == 1 and list(steps) == list(attacks)
+    assert {name: a.steps for name, a in capped(attacks, None).items()} == {n: a.steps for n, a in attacks.items()}
+    assert attacks.pgd.steps == 5  # the run's config is left as it was
+    _, plant, controller, states = setup()
+    one = make_attack(capped(attacks, 1)["pgd"], 0.1, plant, seed=0).perturb(controller, states)
+    assert torch.equal(one, make_attack(make_cfg("attack.pgd.steps=1").attack.pgd, 0.1, plant, seed=0).perturb(
+        controller, states))
+
+
 def test_unknown_attack_kind_is_refused():
     from cocktail.config import ConfigError
     from cocktail.validate import validate

@@ -27,6 +27,7 @@ def test_shipped_systems_validate(system):
         ("refine.linear.iterations=0", "refine.linear.iterations"),
         ("refine.linear.attack_frac=-0.1", "refine.linear.attack_frac"),
         ("refine.linear.lr=0", "refine.linear.lr"),
+        ("eval.max_attack_steps=0", "eval.max_attack_steps"),
     ],
 )
 def test_impossible_values_name_the_key(override, key):

@@ -100,6 +100,9 @@ class EvalConfig:
     # as safe as the safest unless a sign test on the validation states where one of the two fails rejects at this
     # level; of those, within 5 % of the least energy, the safest wins (metrics.choose); 1.0: validation S_r first
     same_safety_level: float = 0.05
+    # at most this many gradient steps for the optimised attacks (pgd, safety) in the evaluation; None: each attack's
+    # own. The smoke budget's 1 checks their code paths in seconds; results keep each attack's strength
+    max_attack_steps: Optional[int] = None
 
 
 @dataclass

@@ -1,12 +1,13 @@
 # @package _global_
-# A tiny budget that runs the whole pipeline in about a minute: for end-to-end tests, not for results.
+# A tiny budget that runs the whole pipeline in well under a minute: for end-to-end tests, not for results.
 experts:
   max_frames: 4096   # experts.retrain=true / stage=experts: DDPG experts train for seconds
 eval:
   num_initial_states: 100
   num_validation_states: 100
+  max_attack_steps: 1   # PGD and the closed-loop attack at one gradient step: their code runs, not their strength
 report:
-  region_cells: 12   # Fig. 4 from 144 states, not 2,500
+  region_cells: 6   # Fig. 4 from 36 states, not 2,500
 mix:
   total_frames: 6400
   num_envs: 32
@@ -25,6 +26,7 @@ distill:
   num_rollouts: 100
   steps: 300
   dagger_steps: 100
+  dagger_rounds: 1   # DAgger's code runs once
   strengths: [1.0]   # an untrained kappa* loses its teacher's safety at every strength: the fallback is what runs
 verifier:
   bernstein:
