@@ -1,6 +1,8 @@
-"""Wall time of each pipeline stage, per run, from the run dirs of a (multi)run.
+"""Wall time of each pipeline stage, per run, from the run dirs of a (multi)run; with --patience, what early stopping
+would have done to each PPO trainer (mix, switch) of those runs.
 
     python benchmarks/stage_times.py outputs/sweep_default
+    python benchmarks/stage_times.py outputs/sweep_default --patience 3 5 8
 
 Stage times come from ``stages/<stage>.json`` (``wall_time_s`` where the stage records it); ``total`` is the span of
 the run's log (first to last line of ``main.log``), which includes plant, report and start-up.
@@ -43,5 +45,38 @@ def main(root: Path) -> None:
               + " | ".join("-" if c is None else f"{c:.0f}" for c in [*cells, total]) + " |")
 
 
+def patience_table(root: Path, patiences: list[int]) -> None:
+    """A trainer stopped by ``patience`` runs the full run's iterates up to the stop, so replaying a card's validation
+    history through the selection (``cocktail.metrics.Selection``) gives exactly the iterate it would have chosen."""
+    import math
+
+    from cocktail.metrics import Selection
+
+    def replay(history: list[dict], patience: int | None) -> tuple[str, int | None]:
+        selection, stale = Selection(), 0
+        for i, h in enumerate(history):
+            metrics = {k: math.nan if v is None else v for k, v in h.items() if k != "frames"}
+            stale = 0 if selection.offer(f"frames {h['frames']}", metrics, None) else stale + 1
+            if patience is not None and stale >= patience and i < len(history) - 1:
+                return selection.chosen[0], h["frames"]
+        return selection.chosen[0], None
+
+    print("| run | trainer | chosen at | " + " | ".join(f"patience {p}" for p in patiences) + " |")
+    print("|---|---|---|" + "---|" * len(patiences))
+    for card in sorted([*root.rglob("mix/card.json"), *root.rglob("switch/card.json")]):
+        history = json.loads(card.read_text())["history"]
+        chosen, _ = replay(history, None)
+        cells = []
+        for p in patiences:
+            kept, stop = replay(history, p)
+            saved = 0 if stop is None else 1 - stop / history[-1]["frames"]
+            cells.append(f"{'same' if kept == chosen else '**other**'}, {100 * saved:.0f} % of the frames saved")
+        print(f"| {card.parents[1].relative_to(root)} | {card.parent.name} | {chosen} | " + " | ".join(cells) + " |")
+
+
 if __name__ == "__main__":
-    main(Path(sys.argv[1]))
+    if "--patience" in sys.argv:
+        at = sys.argv.index("--patience")
+        patience_table(Path(sys.argv[1]), [int(p) for p in sys.argv[at + 1:]])
+    else:
+        main(Path(sys.argv[1]))

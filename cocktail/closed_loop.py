@@ -214,7 +214,7 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
                      load=lambda saved: (controller.load_state_dict(saved["controller"]),
                                          optim.load_state_dict(saved["optim"]),
                                          scheduler.load_state_dict(saved["scheduler"])),
-                     generators={"train": g}, logger=logger, progress=progress)
+                     generators={"train": g}, logger=logger, progress=progress, patience=train.patience)
     loop.offer("start", 0, score(controller), copy.deepcopy(controller.state_dict()))
     loop.resume()  # an interrupted run continues where it was
     if teacher is not None and teacher_states is not None:
@@ -264,7 +264,7 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     controller.load_state_dict(best_state)
     history = loop.history
     card = {"selected": selected, "best": best, "history": history, "skipped_steps": skipped,
-            "wall_time_s": seconds, "iterations": int(train.iterations),
+            "wall_time_s": seconds, "iterations": int(train.iterations), "stopped_at": loop.stopped_at,
             **({"saveable_pool": len(pool), "saveable_pool_s": pool_s} if pool is not None else {})}
     return controller.eval(), card
 

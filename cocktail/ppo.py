@@ -112,6 +112,15 @@ def train_policy(
         return _train_policy(plant, experts, mode, train, out_dir, select, logger, progress, resume, init_weights)
 
 
+def _log_weights(loop: TrainLoop, controller: MixedController, select, experts: list[str], tag: str, at: int) -> None:
+    """The mean weight of each expert over the validation states, as distillation and evaluation see them."""
+    if hasattr(select, "states"):
+        with torch.no_grad():
+            mean = controller.weights(select.plant.observe(select.states)).mean(0)
+        for name, w in zip(experts, mean.tolist(), strict=True):
+            loop.held.log_scalar(f"{tag}/validation/weight/{name}", w, step=at)
+
+
 def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress, resume, init_weights):
     tag = "mix" if mode == "weights" else "switch"
     env = TransformedEnv(plant, MixingTransform(experts, plant.u_low, plant.u_high, mode, train.bound))
@@ -138,7 +147,8 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
                                     "scheduler": scheduler.state_dict()},
                      load=lambda saved: (loss.load_state_dict(saved["loss"]), optim.load_state_dict(saved["optim"]),
                                          scheduler.load_state_dict(saved["scheduler"])),
-                     generators={"plant": plant.rng}, logger=logger, progress=progress, history_key="frames")
+                     generators={"plant": plant.rng}, logger=logger, progress=progress, history_key="frames",
+                     patience=train.patience)
     done_iterations = loop.resume() if resume else 0  # a run killed mid-training resumes from its last checkpoint
     collector = Collector(env, actor, frames_per_batch=train.frames_per_batch,
                           total_frames=max(1, iterations - done_iterations) * train.frames_per_batch,
@@ -148,11 +158,7 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
     def evaluate(iteration: int) -> None:
         frames = iteration * train.frames_per_batch
         metrics = select(controller)
-        if hasattr(select, "states"):  # the deterministic weights, as distillation and evaluation see them
-            with torch.no_grad():
-                mean = controller.weights(select.plant.observe(select.states)).mean(0)
-            for name, w in zip(experts, mean.tolist(), strict=True):
-                loop.held.log_scalar(f"{tag}/validation/weight/{name}", w, step=frames)
+        _log_weights(loop, controller, select, list(experts), tag, frames)
         if loop.offer(f"frames {frames}", frames, metrics, {k: v.clone() for k, v in weights_net.state_dict().items()}):
             _, chosen, state = loop.selection.chosen  # not always this iterate: an earlier one may be chosen again
             net = copy.deepcopy(weights_net)
@@ -189,8 +195,9 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
     collector.shutdown()
     selected, best, best_state = loop.selection.chosen
     weights_net.load_state_dict(best_state)
-    stats = {"wall_time_s": seconds, "frames": iterations * train.frames_per_batch,
-             "best": best, "iterate": selected, "history": loop.history, "resumed_from_iteration": done_iterations}
+    stats = {"wall_time_s": seconds, "frames": (loop.stopped_at or iterations) * train.frames_per_batch,
+             "best": best, "iterate": selected, "history": loop.history, "resumed_from_iteration": done_iterations,
+             "stopped_at": loop.stopped_at}
     return controller.eval(), stats
 
 

@@ -46,17 +46,20 @@ class TrainLoop:
             restore the trainer's own part (optimisers, schedulers, networks), ``generators`` its random streams.
         checkpoint_every: checkpoint after every this many steps (None: after each evaluation), and after the last.
         history_key: the name of the step counter in each validation record (``"iteration"``, or PPO's ``"frames"``).
+        patience: stop after this many evaluations in a row that did not change the selection's choice (None: run
+            every step); the run then ends as at its last step, checkpointed, with ``stopped_at`` set.
     """
 
     def __init__(self, tag: str, iterations: int, eval_every: int, *, checkpoint: Checkpoint | None = None,
                  state: Callable[[], dict] = dict, load: Callable[[dict], None] = lambda saved: None,
                  generators: dict[str, torch.Generator] | None = None, logger=None, progress: bool = False,
-                 checkpoint_every: int | None = None, history_key: str = "iteration"):
+                 checkpoint_every: int | None = None, history_key: str = "iteration", patience: int | None = None):
         self.tag, self.iterations, self.eval_every = tag, int(iterations), max(1, int(eval_every))
         self.checkpoint, self.state, self.load, self.generators = checkpoint, state, load, generators or {}
         self.checkpoint_every, self.history_key, self.progress = checkpoint_every, history_key, progress
         self.held = HeldLog(logger)  # logged once the checkpoint covers it
         self.selection, self.history, self.done = Selection(), [], 0
+        self.patience, self.stale, self.stopped_at = patience, 0, None  # stale: evaluations since the choice changed
 
     def resume(self) -> int:
         """Restore the last checkpoint, if there is one; returns the steps it had done (0 without one)."""
@@ -65,6 +68,7 @@ class TrainLoop:
         saved = self.checkpoint.load(generators=self.generators)
         self.load(saved)
         self.selection, self.history, self.done = Selection(saved["selection"]), saved["history"], saved["iteration"]
+        self.stale, self.stopped_at = saved.get("stale", 0), saved.get("stopped_at")
         log.info("%s: resuming at iteration %d of %d (%s)", self.tag, self.done, self.iterations, self.checkpoint.path)
         return self.done
 
@@ -72,7 +76,8 @@ class TrainLoop:
         """Checkpoint after ``iteration`` steps, then release the log it covers."""
         if self.checkpoint is not None:
             self.checkpoint.save({**self.state(), "selection": self.selection.kept, "history": self.history,
-                                  "iteration": iteration}, generators=self.generators)
+                                  "iteration": iteration, "stale": self.stale,
+                                  "stopped_at": self.stopped_at}, generators=self.generators)
         self.held.flush()
 
     def offer(self, label: str, at: int, metrics: dict, candidate) -> bool:
@@ -82,23 +87,31 @@ class TrainLoop:
         for k, v in metrics.items():
             if isinstance(v, float) and math.isfinite(v):
                 self.held.log_scalar(f"{self.tag}/validation/{k}", v, step=at)
-        return self.selection.offer(label, metrics, candidate)
+        changed = self.selection.offer(label, metrics, candidate)
+        self.stale = 0 if changed else self.stale + 1
+        return changed
 
     def run(self, step: Callable[[int], None], evaluate: Callable[[int], None]) -> float:
         """``step(it)`` for every step not done yet; ``evaluate(it + 1)`` and checkpoints at their cadence. Returns
         the seconds it took."""
         start = time.perf_counter()
         bar = progress_bar(total=self.iterations, initial=self.done, desc=self.tag, show=self.progress)
-        for it in range(self.done, self.iterations):
+        for it in range(self.done, self.iterations if self.stopped_at is None else self.done):  # a stopped run is done
             step(it)
             bar.update()
             last = it + 1 == self.iterations
             evaluated = (it + 1) % self.eval_every == 0 or last
             if evaluated:
                 evaluate(it + 1)
+                if not last and self.patience is not None and self.stale >= self.patience:
+                    self.stopped_at, last = it + 1, True
+                    log.info("%s: stopped at iteration %d of %d: no better iterate on validation in %d evaluations",
+                             self.tag, it + 1, self.iterations, self.stale)
             if (self.checkpoint_every is None and evaluated) or last or (
                     self.checkpoint_every is not None and (it + 1) % self.checkpoint_every == 0):
                 self.save(it + 1)
+            if self.stopped_at is not None:
+                break
         bar.close()
         self.held.flush()
         return time.perf_counter() - start

@@ -77,6 +77,7 @@ def validate_closed_loop(c, key: str) -> None:
     for name in ("iterations", "batch_size", "eval_every", "lr", "sharpness", "grad_clip", "stability_frac",
                  "saveable_pool"):
         require(c[name] > 0, f"{key}.{name}", "must be > 0")
+    _require_patience(c, key)
     for name in ("energy_weight", "teacher_weight", "lipschitz_weight", "attack_frac", "settle_weight",
                  "stability_weight", "exit_weight"):
         require(c[name] >= 0, f"{key}.{name}", "must be >= 0")
@@ -86,8 +87,14 @@ def validate_closed_loop(c, key: str) -> None:
         require(c[name] is None or c[name] > 0, f"{key}.{name}", "must be > 0 (or null for none)")
 
 
+def _require_patience(c, key: str) -> None:
+    require(c.patience is None or c.patience >= 1, f"{key}.patience",
+            "must be >= 1 (evaluations without a better iterate), or null to run every iteration")
+
+
 def validate_ppo(t, key: str) -> None:
     PPO_LOSSES.check(t.loss, f"{key}.loss", ConfigError)
+    _require_patience(t, key)
     require(t.lr_schedule in ("linear", "constant"), f"{key}.lr_schedule", "must be 'linear' or 'constant'")
     require(t.activation in ("relu", "tanh", "sigmoid"), f"{key}.activation", "must be relu, tanh or sigmoid")
     require(t.bound > 0, f"{key}.bound", "A_B must be > 0")

@@ -28,6 +28,8 @@ def test_shipped_systems_validate(system):
         ("refine.linear.attack_frac=-0.1", "refine.linear.attack_frac"),
         ("refine.linear.lr=0", "refine.linear.lr"),
         ("eval.max_attack_steps=0", "eval.max_attack_steps"),
+        ("refine.patience=0", "refine.patience"),
+        ("mix.patience=0", "mix.patience"),
     ],
 )
 def test_impossible_values_name_the_key(override, key):

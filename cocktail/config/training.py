@@ -92,7 +92,8 @@ class PPOConfig:
     entropy_coeff: float = 1e-3
     critic_coeff: float = 0.5
     max_grad_norm: float = 1.0
-    eval_every: int = 10  # iterations between evaluations on the fixed evaluation set
+    eval_every: int = 10  # iterations between evaluations on the validation states
+    patience: Optional[int] = None  # stop after this many evaluations without a better iterate (None: all iterations)
 
 
 @dataclass
@@ -148,6 +149,7 @@ class ClosedLoopConfig:
     saveable_only: bool = False  # train on a pool of X0's states less those proved unsaveable (docs/results.md)
     saveable_pool: int = 8192  # its size, drawn once (threed: as good as 20,000); proofs cost most where start fails
     eval_every: int = 25  # iterations between validations (the starting controller is candidate 0)
+    patience: Optional[int] = None  # stop after this many validations without a better iterate (None: all iterations)
     seed: int = II("seed")  # the run's seed, so that seeds 0-2 show the training's own spread
 
 
