@@ -28,7 +28,8 @@ SIDE_LANE = (Stage.switch, Stage.direct)
 # the stages "after" (A_W, kappa_D), while refine runs; evaluate itself is left with kappa*
 EARLY_EVALUATION = {"after": (Stage.mix, Stage.distill), "changed_later": ("kappa_star",)}
 # the settings (of eval) each set of states is drawn with
-STATE_SETTINGS = {"validation": ("num_validation_states", "validation_seed"), "evaluation": ("num_initial_states", "seed")}
+STATE_SETTINGS = {"validation": ("num_validation_states", "validation_seed"),
+                  "evaluation": ("num_initial_states", "seed")}
 
 
 READS = "reads"  # a marker's record of every setting its stage read, with its value (cocktail.reads.ReadLog)
@@ -47,7 +48,10 @@ class StageSpec:
     def undeclared(self, read: dict) -> list[str]:
         """The settings of ``read`` (a :class:`cocktail.reads.ReadLog`'s record) outside the declared ones; a section
         on the way to a declared setting (``verifier`` to ``verifier.reach``) is not one."""
-        return [k for k in read if not any(k == r or k.startswith(f"{r}.") or r.startswith(f"{k}.") for r in self.reads)]
+        def declared(key: str) -> bool:
+            return any(key == r or key.startswith(f"{r}.") or r.startswith(f"{key}.") for r in self.reads)
+
+        return [k for k in read if not declared(k)]
 
     def owns(self, relative: str) -> bool:
         """Whether the run dir's file ``relative`` (a POSIX path) is one the stage declares."""

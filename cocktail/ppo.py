@@ -142,7 +142,8 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
         batch_size=train.minibatch_size,
     )
     controller = MixedController(weights_net, experts, mode, train.bound, plant.u_low, plant.u_high)
-    loop = TrainLoop(tag, iterations, train.eval_every, checkpoint=Checkpoint(out_dir / "checkpoint.pt", CHECKPOINT_KIND),
+    loop = TrainLoop(tag, iterations, train.eval_every,
+                     checkpoint=Checkpoint(out_dir / "checkpoint.pt", CHECKPOINT_KIND),
                      state=lambda: {"loss": loss.state_dict(), "optim": optim.state_dict(),
                                     "scheduler": scheduler.state_dict()},
                      load=lambda saved: (loss.load_state_dict(saved["loss"]), optim.load_state_dict(saved["optim"]),

@@ -222,7 +222,8 @@ def test_a_stage_that_reads_a_setting_it_does_not_declare_is_refused_after_keepi
     monkeypatch.setitem(schedule.STAGES, Stage.distill,
                         dataclasses.replace(schedule.STAGES[Stage.distill], run=reads_the_mixing))
     ctx = Context(make_cfg("system=oscillator"), tmp_path)
-    with pytest.raises(schedule.UndeclaredRead, match=r"stage distill read settings it does not declare: mix, mix\.lr;"):
+    declared = r"stage distill read settings it does not declare: mix, mix\.lr;"
+    with pytest.raises(schedule.UndeclaredRead, match=declared):
         schedule.run_stages(ctx, [Stage.distill], reuse=False)
     assert "lr" in summary(tmp_path, Stage.distill) and marker(tmp_path, Stage.distill).is_file()
 

@@ -18,7 +18,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 # re-exported: ``from cocktail.config import X`` reaches every schema
-from cocktail.config.base import Box, ConfigError, HalfSpace, refuse_unknown_keys, require, require_box, unknown_keys  # noqa: F401 (re-exported)  # noqa: F401 (re-exported)
+from cocktail.config.base import Box, ConfigError, HalfSpace, refuse_unknown_keys, require, require_box, unknown_keys  # noqa: F401 (re-exported)
 from cocktail.config.system import GymConfig, RewardConfig, SystemConfig  # noqa: F401 (re-exported)
 from cocktail.config.training import (  # noqa: F401 (re-exported)
     ClosedLoopConfig,

@@ -119,7 +119,8 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
                      state=state, load=load, generators={"plant": plant.rng}, logger=logger, progress=progress,
                      checkpoint_every=train.checkpoint_every, history_key="frames")
     resumed_from = loop.resume() * fpb
-    collector = Collector(plant, explore, frames_per_batch=fpb, total_frames=max(fpb, train.total_frames - resumed_from),
+    collector = Collector(plant, explore, frames_per_batch=fpb,
+                          total_frames=max(fpb, train.total_frames - resumed_from),
                           init_random_frames=max(0, train.init_random_frames - resumed_from),
                           auto_register_policy_transforms=False)  # the policy is state-feedback: no InitTracker
     batches = iter(collector)
