@@ -35,9 +35,53 @@ def linear_start(plant: ControlSystem) -> MLPController:
     return net
 
 
-def linear_settings(refine: DictConfig) -> DictConfig:
-    """The linear candidate's training settings: ``refine``'s, but those ``refine.linear`` sets itself."""
-    own = {k: v for k, v in refine.linear.items() if k != "enabled"}
+def lqr_network(plant: ControlSystem, hidden: list[int], seed: int, samples: int = 1024,
+                margin: float = 1.5) -> MLPController:
+    """The plant's LQR (:func:`linear_start`) as a ReLU network of widths ``hidden``, every neuron active on a box
+    ``margin`` x as wide as the observations the LQR's trajectories from X0 visit (seeded samples, until they leave
+    X): on that box the network *is* the LQR, so it starts as safe and as provable as the linear candidate, and its
+    refinement bends it only where that pays. A network distilled from a high-gain teacher starts with unstable
+    neurons wherever the trajectories go, each a relaxation gap at every step of a proof; these start with none.
+
+    The first layer has random directions scaled so that ``|W1 (o - centre)| <= 1`` on the box, with bias 1.05 (so
+    every pre-activation is >= 0.05 there); later layers are nonnegative maps of nonnegative inputs plus 0.05; the
+    output layer inverts the composition (its pseudo-inverse, exact as every width is at least the input's)."""
+    if min(hidden, default=0) < plant.obs_dim:
+        raise ValueError(f"lqr_network: every hidden width must be >= the observation's {plant.obs_dim}, got {hidden}")
+    lqr = linear_start(plant)
+    g = torch.Generator().manual_seed(seed)
+    observe = plant.observe if plant.maps_observation else (lambda s: s)
+    with torch.no_grad():
+        s = plant.init.sample(samples, g)
+        seen, alive = [observe(s)], torch.ones(samples, dtype=torch.bool)
+        for t in range(plant.horizon):
+            s = plant.next_state(s, plant.clip_control(lqr(observe(s))), step=t)
+            alive &= plant.in_safe_set(s)[:, 0] & torch.isfinite(s).all(-1)
+            seen.append(observe(s)[alive])
+        seen = torch.cat(seen)
+    lo, hi = plant.observation_box()
+    centre = (lo + hi) / 2
+    reach = margin * (seen - centre).abs().amax(0).clamp_min(1e-6)
+    net = MLPController(MLPSpec(plant.obs_dim, plant.control_dim, list(hidden)))
+    layers = [m for m in net.net if isinstance(m, nn.Linear)]
+    with torch.no_grad():
+        W = torch.randn(hidden[0], plant.obs_dim, generator=g)
+        W = W / (W.abs() @ reach).unsqueeze(-1)
+        M, m = W, 1.05 - W @ centre  # the hidden layer's pre-activation is M o + m (>= 0.05 on the box)
+        layers[0].weight.copy_(W), layers[0].bias.copy_(m)
+        for layer, width in zip(layers[1:-1], hidden[1:]):
+            P = torch.rand(width, M.shape[0], generator=g) / M.shape[0]
+            M, m = P @ M, P @ m + 0.05
+            layer.weight.copy_(P), layer.bias.copy_(torch.full((width,), 0.05))
+        K, b = lqr.net[0].weight, lqr.net[0].bias
+        out = K @ torch.linalg.pinv(M)
+        layers[-1].weight.copy_(out), layers[-1].bias.copy_(b - out @ m)
+    return net
+
+
+def candidate_settings(refine: DictConfig, key: str) -> DictConfig:
+    """A refine candidate's training settings: ``refine``'s, but those ``refine.<key>`` sets itself."""
+    own = {k: v for k, v in refine[key].items() if k not in ("enabled", "hidden")}
     return OmegaConf.merge(OmegaConf.to_container(refine, resolve=True), own)
 
 

@@ -19,7 +19,7 @@ from cocktail.methods import METHODS, artefact, teacher_path
 from cocktail.metrics import brief, equally_safe
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.ppo import load_policy
-from cocktail.provable import certified_share, linear_settings, linear_start, most_provable
+from cocktail.provable import candidate_settings, certified_share, linear_start, lqr_network, most_provable
 from cocktail.systems import ControlSystem
 from cocktail.verify.lipschitz import controller_spectral_product
 
@@ -38,14 +38,15 @@ def _differentiable_plant(ctx: Context, stage: str) -> tuple[ControlSystem | Non
     return plant, ""
 
 
-@stage(Stage.refine, reads=("eval", "expert", "refine", "distill.batch_size",  # and the certified verifier's settings:
+@stage(Stage.refine, reads=("eval", "expert", "refine", "distill.batch_size", "distill.hidden",  # and the verifier's:
                             "verifier.certified", "verifier.reach", "verifier.invariant", "verifier.memory_gb"),
        writes=("refine/*", "saveable/*"))  # it chooses between candidates by their certified shares
 def stage_refine(ctx: Context) -> dict:
     """Fine-tune kappa* through the differentiable closed loop; it replaces the distilled kappa* only if it is
     chosen on validation (:func:`cocktail.metrics.choose`). With ``refine.linear.enabled`` a linear kappa* (from the
-    plant's LQR) is refined beside it, and the two are chosen between with the certified share of the validation states
-    among the criteria (:mod:`cocktail.provable`)."""
+    plant's LQR), with ``refine.lqr_network.enabled`` a ReLU network started at the LQR, is refined beside it, and the
+    candidates are chosen between with the certified share of the validation states among the criteria
+    (:mod:`cocktail.provable`)."""
     cfg, r, out = ctx.cfg, ctx.cfg.refine, ctx.paths.of(Stage.refine)
     if not r.enabled:
         return {"skipped": "refine.enabled=false"}
@@ -59,7 +60,10 @@ def stage_refine(ctx: Context) -> dict:
     teacher = load_policy(teacher_path(ctx.run_dir), ctx.experts, plant)
     states = load_buffer(ctx.paths.teacher_pairs(), cfg.distill.batch_size)[:]["state"]
     if r.linear.enabled:
-        runs["linear"] = (linear_start(plant), linear_settings(r))
+        runs["linear"] = (linear_start(plant), candidate_settings(r, "linear"))
+    if r.lqr_network.enabled:
+        hidden = cfg.distill.hidden if r.lqr_network.hidden is None else r.lqr_network.hidden
+        runs["lqr_network"] = (lqr_network(plant, list(hidden), int(cfg.seed)), candidate_settings(r, "lqr_network"))
     plain = MLPController.load(artefact(ctx.run_dir, "kappa_D"))
     budget = r.lipschitz_budget * controller_spectral_product(plain) if r.lipschitz_budget else None
     refined, cards = {}, {}
@@ -84,7 +88,7 @@ def stage_refine(ctx: Context) -> dict:
     target = ctx.run_dir / METHODS["kappa_star"].extra["refined"]
     accepted = chosen != "network" or card["selected"] != "start"
     card["selected"] = ("distilled" if not accepted else f"refined ({card['selected']})") + (
-        f", {chosen}" if r.linear.enabled else "")
+        f", {chosen}" if len(runs) > 1 else "")
     card["wall_time_s"] = sum(c["wall_time_s"] for c in cards.values())
     if accepted:
         refined[chosen].save(target, card={"method": "kappa_star", "refined_from": str(distilled_path), **card})

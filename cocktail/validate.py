@@ -16,7 +16,7 @@ from cocktail.config import ConfigError, RewardConfig, require
 from cocktail.distill import LOSSES as DISTILL_LOSSES
 from cocktail.experts import EXPERTS
 from cocktail.ppo import LOSSES as PPO_LOSSES
-from cocktail.provable import linear_settings
+from cocktail.provable import candidate_settings
 from cocktail.verify.run import validate_for_verification
 
 
@@ -44,8 +44,13 @@ def validate(cfg: DictConfig) -> None:
     validate_distill(cfg.distill, len(cfg.system.state_names))
     for key in ("refine", "direct", "mix_gradient"):
         validate_closed_loop(cfg[key], key)
-    # the linear candidate's own settings over refine's (already checked), by the same rules
-    validate_closed_loop(linear_settings(cfg.refine), "refine.linear")
+    # the LQR-started candidates' own settings over refine's (already checked), by the same rules
+    for key in ("linear", "lqr_network"):
+        validate_closed_loop(candidate_settings(cfg.refine, key), f"refine.{key}")
+    hidden = cfg.refine.lqr_network.hidden
+    require(not cfg.refine.lqr_network.enabled or
+            min(cfg.distill.hidden if hidden is None else hidden, default=0) >= len(cfg.system.state_names),
+            "refine.lqr_network.hidden", "every width must be >= the state's dimension (the LQR is inverted through)")
     require(cfg.direct.activation in ("relu", "tanh", "sigmoid"), "direct.activation", "must be relu, tanh or sigmoid")
     require(cfg.direct.output in ("linear", "tanh"), "direct.output", "must be linear or tanh")
     require(all(h > 0 for h in cfg.direct.hidden), "direct.hidden", "layer widths must be > 0")

@@ -169,6 +169,32 @@ def test_the_linear_candidate_starts_at_the_plants_lqr_and_is_certified_on_cartp
     assert certified_share(start, plant, cfg.verifier, states, seed=0) == 1.0
 
 
+@pytest.mark.parametrize("hidden", [[64], [8, 6]])
+def test_the_lqr_network_is_the_lqr_with_every_neuron_active_where_the_lqr_goes(hidden):
+    """On every state the LQR's trajectories from X0 visit, the network's output is the LQR's and none of its ReLUs
+    is inactive (so a proof meets no relaxation gap there); a hidden layer narrower than the input is refused."""
+    from cocktail.closed_loop import ClosedLoop
+    from cocktail.experts import lqr_controller
+    from cocktail.provable import lqr_network
+
+    cfg = make_cfg("system=cartpole")
+    plant = make_plant(cfg.system, cfg.reward)
+    net, lqr = lqr_network(plant, hidden, seed=1), lqr_controller(plant, [], [])
+    assert net.spec.hidden == hidden and net.spec.activation == "relu"
+    loop = ClosedLoop(plant, 0.1, 20.0)
+    s0 = plant.init.sample(256, torch.Generator().manual_seed(5))  # other states than the network's own samples
+    loop.rollout(lqr, s0, torch.zeros(plant.horizon, 256, 4))
+    visited = torch.cat([s0, loop.visited])
+    torch.testing.assert_close(net(visited), lqr(visited), atol=1e-3, rtol=1e-4)
+    h = visited
+    for layer in net.net:
+        h = layer(h)
+        if isinstance(layer, torch.nn.Linear) and h.shape[-1] != 1:
+            assert (h > 0).all(), "a neuron is inactive on a state the LQR visits"
+    with pytest.raises(ValueError, match="hidden width"):
+        lqr_network(plant, [3], seed=0)
+
+
 def test_the_settling_term_is_larger_for_a_loop_that_does_not_come_to_rest():
     """Cartpole's LQR comes to rest; A_W's linearisation (a drifting cart, measured in docs/verification.md) does not,
     though both stay in X: the settling term tells them apart, the safety penalty does not."""

@@ -65,10 +65,10 @@ def test_plant_stage_runs(tmp_path):
 
 
 def test_the_linear_candidate_trains_with_refines_settings_but_those_it_sets_itself():
-    from cocktail.provable import linear_settings
+    from cocktail.provable import candidate_settings
 
     cfg = make_cfg("system=cartpole", "seed=3", "refine.margin=0.2", "refine.iterations=11", "refine.linear.iterations=7")
-    settings = linear_settings(cfg.refine)
+    settings = candidate_settings(cfg.refine, "linear")
     assert settings.iterations == 7 and cfg.refine.iterations == 11  # its own, and refine's left alone
     assert settings.margin == 0.2 and settings.teacher_weight == cfg.refine.teacher_weight  # refine's where it sets none
     assert settings.energy_weight == cfg.refine.linear.energy_weight != cfg.refine.energy_weight

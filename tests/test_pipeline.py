@@ -94,14 +94,14 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
         assert 0 <= c["under_attack"]["0.05"]["certified_fraction_of_X0"] <= c["certified_fraction_of_X0"] <= 1
         # the stage's time for the certified verifier counts its attack budgets too (they can cost more than the proof)
         assert c["total_time_s"] == pytest.approx(c["time_s"] + sum(a["time_s"] for a in c["under_attack"].values()))
-    if system == "cartpole":  # refine.linear.enabled: both candidates on validation, chosen with their certified shares
+    if system == "cartpole":  # refine.linear, refine.lqr_network: the candidates chosen with their certified shares
         card = json.loads((run_dir / "refine" / "card.json").read_text())
         if any("certified" in c["validation"] for c in card["candidates"].values()):  # refine read the verifier's cells
             refine_read = json.loads((run_dir / "stages" / "refine.json").read_text())["reads"]
             assert refine_read["verifier.certified.cells"] == json.loads(
                 (run_dir / "stages" / "config.json").read_text())["verifier.certified.cells"]
-        assert set(card["candidates"]) == {"network", "linear"}
-        assert card["selected"].endswith((", network", ", linear"))
+        assert set(card["candidates"]) == {"network", "linear", "lqr_network"}
+        assert card["selected"].endswith((", network", ", linear", ", lqr_network"))
         from cocktail.metrics import equally_safe
 
         validation = {n: c["validation"] for n, c in card["candidates"].items()}

@@ -29,6 +29,7 @@ from cocktail.config.training import (  # noqa: F401 (re-exported)
     ExpertsStageConfig,
     GradientFreeConfig,
     LinearCandidateConfig,
+    LqrNetworkConfig,
     MixGradientConfig,
     PPOConfig,
     RefineConfig,

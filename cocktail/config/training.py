@@ -165,6 +165,20 @@ class LinearCandidateConfig:
 
 
 @dataclass
+class LqrNetworkConfig:
+    """refine's neural candidate started at the plant's LQR: a ReLU network equal to the LQR on every observation the
+    LQR's trajectories from X0 visit (``cocktail.provable.lqr_network``), refined with refine's settings but these.
+    Its neurons start stable, which a reachable-set proof pays nothing for; the stability term keeps most of them so
+    where the trajectories go, while the energy term bends it (docs/verification.md, "Cartpole")."""
+
+    enabled: bool = False
+    hidden: Optional[list[int]] = None  # its widths; None: kappa*'s (distill.hidden)
+    lr: float = 3e-2
+    energy_weight: float = 30.0
+    stability_weight: float = 30.0
+
+
+@dataclass
 class GradientFreeConfig:
     """Refinement without gradients where the plant gives none (a Gymnasium env, a non-differentiable user plant):
     CMA-ES (separable) over kappa*'s weights through the plant's batched step (``cocktail/evolve.py``)."""
@@ -188,6 +202,7 @@ class RefineConfig(ClosedLoopConfig):
     # below kappa_D's L: kappa* stays the smoother, more verifiable of the two (the paper's claim)
     lipschitz_budget: Optional[float] = 0.95
     linear: LinearCandidateConfig = field(default_factory=LinearCandidateConfig)
+    lqr_network: LqrNetworkConfig = field(default_factory=LqrNetworkConfig)
     # certified shares of the validation states within which two equally safe kappa* candidates count as equal
     certified_tolerance: float = 0.003
     gradient_free: GradientFreeConfig = field(default_factory=GradientFreeConfig)  # where no gradient flows

@@ -23,6 +23,13 @@ refine:
   # the candidate the verifier can certify (docs/verification.md)
   linear:
     enabled: true
+  # a ReLU network started at the LQR (every neuron active where the LQR goes) and bent by the energy term while the
+  # stability term keeps its neurons stable: a neural kappa* the verifier certifies (docs/verification.md)
+  lqr_network:
+    enabled: true
+  # certified shares within 5 points of the most certified candidate's count as equal, so energy decides between the
+  # neural candidate (97 % certified at 41 N-steps on validation, seed 0) and the linear one (100 % at 53)
+  certified_tolerance: 0.05
 # The 2x64 tanh direct baseline: more iterations at a higher rate and a strong energy term, each chosen on the
 # validation states by the selection rule; a smaller batch gives the same controller in half the time.
 direct:
