@@ -48,6 +48,9 @@ def resimulate(inst, layers, samples: int, substeps: int = 100) -> int:
     ok = ((paths >= safe_lo) & (paths <= safe_hi)).all(-1).all(-1)
     for a, b in inst.halfspaces:
         ok &= (paths @ torch.tensor(a, dtype=torch.float64) <= b).all(-1)
+    for a_lo, a_hi in inst.avoid:
+        inside = (paths >= torch.tensor(a_lo, dtype=torch.float64)) & (paths <= torch.tensor(a_hi, dtype=torch.float64))
+        ok &= ~inside.all(-1).any(-1)
     target = inst.target()
     return int((~(ok & target.met(paths) if target is not None else ok)).sum())
 

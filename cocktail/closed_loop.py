@@ -78,9 +78,18 @@ class ClosedLoop:
         self.settle_from = int(settle_from * plant.horizon)
 
     def penalty(self, s: torch.Tensor) -> torch.Tensor:
-        """Smooth penalty on how far each state goes past ``1 - margin`` of X's half-width, ``[B]``."""
+        """Smooth penalty on how far each state goes past ``1 - margin`` of X's half-width, ``[B]``, and on how deep
+        it goes into each avoid box, from ``margin`` of the box's half-width before its face."""
         d = (s - self.X.centre).abs() / self.X.scale - (1 - self.margin)
-        return (nn.functional.softplus(self.sharpness * d) / self.sharpness * self.X.bounded).sum(-1)
+        out = (nn.functional.softplus(self.sharpness * d) / self.sharpness * self.X.bounded).sum(-1)
+        low, high = self.plant.avoid_low, self.plant.avoid_high
+        if len(low):
+            half = (high - low) / 2
+            scale = torch.where(half.isfinite(), half, 1.0)  # a side open to infinity: depth in the state's units
+            x = s.unsqueeze(-2)  # [..., 1, n] against the boxes [k, n]
+            depth = (torch.minimum(x - low, high - x) / scale).amin(-1)  # > 0 inside (inside along every dimension)
+            out = out + (nn.functional.softplus(self.sharpness * (depth + self.margin)) / self.sharpness).sum(-1)
+        return out
 
     def rollout(self, controller: nn.Module, s0: torch.Tensor, noise: torch.Tensor,
                 delta: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -104,7 +104,7 @@ def test_the_reachnn_benchmark_plants_enclose_their_exact_flow(number):
 
 
 @pytest.mark.parametrize("name", ["tora", "double_pendulum_less_robust", "double_pendulum_more_robust",
-                                  "single_pendulum", "unicycle", "acc"])
+                                  "single_pendulum", "unicycle", "acc", "attitude_control", "nav_robust", "cartpole"])
 def test_the_archcomp_plants_enclose_their_exact_flow(name):
     """The ARCH-COMP AINNCS plants (benchmarks/archcomp.py), on their own initial boxes and a control interval about
     where their networks act: the exact successors of 10,000 sampled (state, control) pairs lie in the enclosure."""

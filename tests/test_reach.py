@@ -331,6 +331,49 @@ def test_a_halfspace_of_X_is_one_constraint_for_the_plant_the_falsifier_and_the_
     assert inside_X(tilted_plant, *Z.box(), Z).item() and not inside_X(tilted_plant, *Z.box()).item()
 
 
+@pytest.mark.parametrize("corner, expected", [(0.12, "Safe"), (0.05, "Unsafe")])
+def test_an_avoid_box_is_one_constraint_for_the_plant_the_falsifier_the_proof_and_training(corner, expected):
+    """X less an obstacle [-inf, -corner] x [-inf, 0.45] (open to one side): the plant's safe flag (S_r), the
+    falsifier and the proof agree on the stabilised oscillator from [0.5, 0.6]^2, whose s1 dips to -0.077 with s2 near
+    0; the training penalty grows into the box and is ~0 far from it."""
+    from cocktail.closed_loop import ClosedLoop
+    from cocktail.experts import LinearController
+    from cocktail.verify.sets import in_X, inside_X
+
+    cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]", "system.init={low: [0.5, 0.5], high: [0.6, 0.6]}",
+                   f"system.avoid=[{{low: [-inf, -inf], high: [{-corner}, 0.45]}}]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    probe = torch.tensor([[-corner - 0.01, 0.0], [-corner + 0.01, 0.0], [-corner - 0.01, 0.46]])
+    assert plant.in_safe_set(probe)[:, 0].tolist() == [False, True, True] == in_X(plant, probe).tolist()
+    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
+    lo, hi = torch.tensor([0.5, 0.5], dtype=torch.float64), torch.tensor([0.6, 0.6], dtype=torch.float64)
+    r = reach(layers, plant, lo, hi, 60, max_splits=2, samples=2000)
+    s = lo + (hi - lo) * torch.rand(4000, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    safe = torch.ones(4000, dtype=torch.bool)
+    for _ in range(60):
+        s = plant.next_state(s.float(), plant.clip_control(-(s @ torch.tensor([2.0, 3.0], dtype=torch.float64))[:, None]
+                                                            .float())).double()
+        safe &= plant.in_safe_set(s.float())[:, 0]
+    assert r.verdict == expected and bool(safe.all()) == (expected == "Safe")
+    if expected == "Unsafe":
+        assert r.violation == "leaves X" and not in_X(plant, r.counterexample).all()
+    boxes = torch.tensor([[-1.0, -1.0], [-corner + 0.01, -1.0]], dtype=torch.float64)  # [lo] of 0.5-wide boxes
+    assert inside_X(plant, boxes, boxes + 0.5).tolist() == [False, True]  # apart from it along s1 only
+    penalty = ClosedLoop(plant, 0.1, 20.0).penalty(torch.tensor([[-corner - 0.5, 0.0], [-corner - 0.01, 0.4],
+                                                                 [1.0, 1.0]]))
+    assert penalty[0] > penalty[1] > 0.1 > 0.01 > penalty[2] >= 0
+
+
+def test_an_avoid_box_of_the_wrong_size_or_meeting_X0_is_refused():
+    from cocktail.config import ConfigError
+    from cocktail.validate import validate
+
+    with pytest.raises(ConfigError, match=r"system.avoid\[0\].low: expected 2 values, got 3"):
+        validate(make_cfg("system=oscillator", "system.avoid=[{low: [0.0, 0.0, 0.0], high: [1.0, 1.0]}]"))
+    with pytest.raises(ConfigError, match=r"system.avoid\[0\]: X0 must lie inside X: it meets this avoid box"):
+        validate(make_cfg("system=oscillator", "system.avoid=[{low: [0.0, 0.0], high: [1.0, 1.0]}]"))
+
+
 def test_a_halfspace_of_the_wrong_size_or_cutting_X0_is_refused():
     from cocktail.config import ConfigError
     from cocktail.validate import validate

@@ -55,6 +55,7 @@ class SystemConfig:
     horizon: int = MISSING  # T: trajectories are truncated after T steps
     safe: Box = field(default_factory=Box)  # X: this box, and every half-space below
     halfspaces: list[HalfSpace] = field(default_factory=list)  # X's further constraints a . x <= b
+    avoid: list[Box] = field(default_factory=list)  # boxes X leaves out (obstacles): a state in one is unsafe
     init: Box = field(default_factory=Box)  # X0
     control: Box = field(default_factory=Box)  # U
     disturbance: list[float] = MISSING

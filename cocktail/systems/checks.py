@@ -57,6 +57,12 @@ def validate_system(system: SystemConfig | DictConfig) -> None:
         require(all(math.isfinite(v) for v in [*h.a, h.b]), key, "a and b must be finite")
         worst = sum(max(a * lo, a * hi) for a, lo, hi in zip(h.a, system.init.low, system.init.high))
         require(worst <= h.b, key, f"X0 must lie inside X: a . x reaches {worst:g} > b = {h.b:g} on X0")
+    for k, box in enumerate(getattr(system, "avoid", [])):
+        key = f"system.avoid[{k}]"
+        require_box(box, key, n, flat=True)
+        apart = any(hi < a_lo or lo > a_hi for lo, hi, a_lo, a_hi in zip(system.init.low, system.init.high, box.low,
+                                                                         box.high))
+        require(apart, key, "X0 must lie inside X: it meets this avoid box")
     require(len(system.disturbance) == n, "system.disturbance", f"expected {n} values")
     require(all(d >= 0 for d in system.disturbance), "system.disturbance", "half-widths must be >= 0")
     if getattr(system, "observation", None) is not None:  # attacks perturb observations, not states

@@ -96,6 +96,9 @@ class PlantModel:
         halfspaces = list(getattr(cfg, "halfspaces", []))
         self.register_buffer("halfspace_a", _tensor([list(h.a) for h in halfspaces]).reshape(-1, self.state_dim))
         self.register_buffer("halfspace_b", _tensor([h.b for h in halfspaces]))
+        avoid = list(getattr(cfg, "avoid", []))
+        self.register_buffer("avoid_low", _tensor([list(b.low) for b in avoid]).reshape(-1, self.state_dim))
+        self.register_buffer("avoid_high", _tensor([list(b.high) for b in avoid]).reshape(-1, self.state_dim))
         self.u_scale = max(self.u_high.abs().max().item(), 1e-12)
 
 
@@ -107,7 +110,8 @@ class PlantModel:
 
     @property
     def safe(self) -> Interval:
-        """X's box (its half-spaces, if any, are :attr:`halfspace_a` and :attr:`halfspace_b`)."""
+        """X's box (its half-spaces, if any, are :attr:`halfspace_a` and :attr:`halfspace_b`, the boxes it leaves
+        out :attr:`avoid_low` and :attr:`avoid_high`)."""
         return Interval(self.safe_low, self.safe_high)
 
     @property
@@ -125,12 +129,16 @@ class PlantModel:
         return (eps if eps.dim() == 0 else eps.reshape(-1, 1)) * self.attack_scale.to(dtype)
 
     def in_safe_set(self, state: torch.Tensor) -> torch.Tensor:
-        """Whether each state is inside X (its box and half-spaces), shape ``[..., 1]``."""
+        """Whether each state is inside X (its box and half-spaces, outside its avoid boxes), shape ``[..., 1]``."""
         inside = self.safe.contains(state)
-        if not len(self.halfspace_b):
-            return inside
-        a, b = self.halfspace_a.to(state.dtype), self.halfspace_b.to(state.dtype)
-        return inside & (state @ a.T <= b).all(-1, keepdim=True)
+        if len(self.halfspace_b):
+            a, b = self.halfspace_a.to(state.dtype), self.halfspace_b.to(state.dtype)
+            inside = inside & (state @ a.T <= b).all(-1, keepdim=True)
+        if len(self.avoid_low):
+            s = state.unsqueeze(-2)  # [..., 1, n] against [k, n]
+            hit = ((s >= self.avoid_low.to(state.dtype)) & (s <= self.avoid_high.to(state.dtype))).all(-1)
+            inside = inside & ~hit.any(-1, keepdim=True)
+        return inside
 
     def observation_box(self, samples: int = 4096) -> tuple[torch.Tensor, torch.Tensor]:
         """The box of what controllers read from X0: X0 itself, or the hull of the observations of seeded samples of

@@ -60,11 +60,37 @@ def acc(s, u):
     return torch.stack((x2, x3, -2 * x3 - 4 - 1e-4 * x2**2, x5, x6, -2 * x6 + 2 * u[..., 0] - 1e-4 * x5**2), dim=-1)
 
 
+def attitude_control(s, u):
+    """Attitude-Control/dynamics.m: a rigid body's angular velocities x1-x3 and its attitude (Rodrigues parameters)
+    x4-x6, three torques."""
+    w1, w2, w3, p1, p2, p3 = s.unbind(-1)
+    u1, u2, u3 = u.unbind(-1)
+    sq = p1**2 + p2**2 + p3**2
+    return torch.stack((0.25 * (u1 + w2 * w3), 0.5 * (u2 - 3 * w1 * w3), u3 + 2 * w1 * w2,
+                        0.5 * (w2 * (sq - p3) + w3 * (sq + p2) + w1 * (sq + 1)),
+                        0.5 * (w1 * (sq + p3) + w3 * (sq - p1) + w2 * (sq + 1)),
+                        0.5 * (w1 * (sq - p2) + w2 * (sq + p1) + w3 * (sq + 1))), dim=-1)
+
+
+def nav(s, u):
+    """NAV/dynamics.m: a robot's position x1, x2, speed x3 and heading x4; u is (acceleration, turn rate)."""
+    x1, x2, x3, x4 = s.unbind(-1)
+    return torch.stack((x3 * torch.cos(x4), x3 * torch.sin(x4), u[..., 0], u[..., 1]), dim=-1)
+
+
+def cartpole(s, u):
+    """CartPole/dynamics.m: the cart's position x1 and speed x2, the pole's angle x3 (0 upright) and its rate x4."""
+    x1, x2, x3, x4 = s.unbind(-1)
+    f = u[..., 0]
+    return torch.stack((x2, 2 * f, x4, (0.08 * 0.41 * (9.8 * torch.sin(x3) - 2 * f * torch.cos(x3)) - 0.0021 * x4)
+                        / 0.0105), dim=-1)
+
+
 @dataclass(frozen=True)
 class Instance:
     """One benchmark instance: from the box ``init``, ``steps`` control periods of ``tau`` (u held); every state in
-    the box ``safe`` throughout, and, with a ``target``, in it at the last step (``final``) or at every step from
-    ``first`` to the last (``always``)."""
+    the box ``safe`` and outside every ``avoid`` box throughout, and, with a ``target``, in it at the last step
+    (``final``) or at every step from ``first`` to the last (``always``)."""
 
     name: str
     folder: str  # in the suite's benchmarks/
@@ -84,6 +110,7 @@ class Instance:
     first: int = 1
     substeps: int = 10  # flow-enclosure substeps per period
     halfspaces: tuple[tuple[tuple[float, ...], float], ...] = ()  # X's further constraints (a, b): a . x <= b
+    avoid: tuple[tuple[tuple[float, ...], tuple[float, ...]], ...] = ()  # boxes (low, high) never to enter
     # what the network reads, if not the state: W x + offset (ACC's controller reads speeds and a distance)
     observe: tuple[tuple[float, ...], ...] | None = None
     observe_offset: tuple[float, ...] | None = None
@@ -109,7 +136,8 @@ class Instance:
             horizon=self.steps, safe=Box(list(self.safe_low), list(self.safe_high)),
             init=Box(list(self.init_low), list(self.init_high)),
             control=Box([-1e6] * self.controls, [1e6] * self.controls), disturbance=[0.0] * n,
-            halfspaces=[HalfSpace(list(a), b) for a, b in self.halfspaces]))
+            halfspaces=[HalfSpace(list(a), b) for a, b in self.halfspaces],
+            avoid=[Box(list(lo), list(hi)) for lo, hi in self.avoid]))
         return Plant(cfg)
 
     def target(self) -> Target | None:
@@ -143,4 +171,21 @@ INSTANCES = [
              halfspaces=(((-1.0, 0.0, 0.0, 1.0, 1.4, 0.0), -10.0),),
              observe=((0.0,) * 6, (0.0,) * 6, (0, 0, 0, 0, 1.0, 0), (1.0, 0, 0, -1.0, 0, 0), (0, 1.0, 0, 0, -1.0, 0)),
              observe_offset=(30.0, 1.4, 0.0, 0.0, 0.0)),
+    # Attitude-Control/Specifications.txt: never in the unsafe box Xu within 3 s (30 steps of 0.1 s)
+    Instance("attitude_control", "Attitude-Control", "attitude_control_3_64_torch.onnx", "attitude_control", 0.1, 30,
+             (-0.45, -0.55, 0.65, -0.75, 0.85, -0.65), (-0.44, -0.54, 0.66, -0.74, 0.86, -0.64), (-FREE,) * 6,
+             (FREE,) * 6, "Verified", controls=3,
+             avoid=(((-0.2, -0.5, 0.0, -0.7, 0.7, -0.4), (0.0, -0.4, 0.2, -0.6, 0.8, -0.2)),)),
+    # NAV/README.md: in the goal box at t = 6 s (30 steps of 0.2 s), never in the obstacle; two networks, trained
+    # point-based ("standard") and set-based ("robust")
+    *(Instance(f"nav_{kind}", "NAV", f"networks/nn-nav-{net}.onnx", "nav", 0.2, 30, (2.9, 2.9, 0.0, 0.0),
+               (3.1, 3.1, 0.0, 0.0), (-FREE,) * 4, (FREE,) * 4, "Verified", controls=2,
+               target_low=(-0.5, -0.5, -math.inf, -math.inf), target_high=(0.5, 0.5, math.inf, math.inf),
+               avoid=(((1.0, 1.0, -math.inf, -math.inf), (2.0, 2.0, math.inf, math.inf)),))
+      for kind, net in (("standard", "point"), ("robust", "set"))),
+    # CartPole/specifications.txt: x1, x3, x4 in [-0.001, 0.001] for t > 8 s (steps 401-500 of 0.02 s)
+    Instance("cartpole", "CartPole", "model.onnx", "cartpole", 0.02, 500, (-0.1, -0.05, -0.1, -0.05),
+             (0.1, 0.05, 0.1, 0.05), (-FREE,) * 4, (FREE,) * 4, "Verified", substeps=1,
+             target_low=(-0.001, -math.inf, -0.001, -0.001), target_high=(0.001, math.inf, 0.001, 0.001),
+             when="always", first=401),
 ]
