@@ -53,10 +53,14 @@ class LinearBounds:
         """The bounds' extremes over the boxes, or over ``over`` (a zonotope, :class:`~cocktail.affine.Affine`
         [K, n], inside the boxes): ``A c + b +- (|A G| 1 + |A| r)``, tighter when the set is thin and tilted."""
         if over is not None:
-            def extremes(A, b, sign):
+            def centre_spread(A):
                 spread = (A @ over.G).abs().sum(-1) + (A.abs() @ over.r.unsqueeze(-1)).squeeze(-1)
-                return (A @ over.c.unsqueeze(-1)).squeeze(-1) + b + sign * spread
-            return extremes(self.A_l, self.b_l, -1), extremes(self.A_u, self.b_u, 1)
+                return (A @ over.c.unsqueeze(-1)).squeeze(-1), spread
+            c_l, s_l = centre_spread(self.A_l)
+            # one map for both bounds (a linear prefix: a first layer's pre-activations): its spread once, which is
+            # most of a certified proof's time on a one-hidden-layer network
+            c_u, s_u = (c_l, s_l) if self.A_u is self.A_l else centre_spread(self.A_u)
+            return c_l + self.b_l - s_l, c_u + self.b_u + s_u
         c, r = ((lo + hi) / 2).unsqueeze(-1), ((hi - lo) / 2).unsqueeze(-1)
         lower = (self.A_l @ c - self.A_l.abs() @ r).squeeze(-1) + self.b_l
         upper = (self.A_u @ c + self.A_u.abs() @ r).squeeze(-1) + self.b_u
