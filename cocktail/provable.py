@@ -81,7 +81,7 @@ def lqr_network(plant: ControlSystem, hidden: list[int], seed: int, samples: int
 
 def candidate_settings(refine: DictConfig, key: str) -> DictConfig:
     """A refine candidate's training settings: ``refine``'s, but those ``refine.<key>`` sets itself."""
-    own = {k: v for k, v in refine[key].items() if k not in ("enabled", "hidden")}
+    own = {k: v for k, v in refine[key].items() if k not in ("enabled", "hidden", "margin")}  # the start's
     return OmegaConf.merge(OmegaConf.to_container(refine, resolve=True), own)
 
 

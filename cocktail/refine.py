@@ -63,7 +63,8 @@ def stage_refine(ctx: Context) -> dict:
         runs["linear"] = (linear_start(plant), candidate_settings(r, "linear"))
     if r.lqr_network.enabled:
         hidden = cfg.distill.hidden if r.lqr_network.hidden is None else r.lqr_network.hidden
-        runs["lqr_network"] = (lqr_network(plant, list(hidden), int(cfg.seed)), candidate_settings(r, "lqr_network"))
+        start = lqr_network(plant, list(hidden), int(cfg.seed), margin=r.lqr_network.margin)
+        runs["lqr_network"] = (start, candidate_settings(r, "lqr_network"))
     plain = MLPController.load(artefact(ctx.run_dir, "kappa_D"))
     budget = r.lipschitz_budget * controller_spectral_product(plain) if r.lipschitz_budget else None
     refined, cards = {}, {}

@@ -47,6 +47,7 @@ def validate(cfg: DictConfig) -> None:
     # the LQR-started candidates' own settings over refine's (already checked), by the same rules
     for key in ("linear", "lqr_network"):
         validate_closed_loop(candidate_settings(cfg.refine, key), f"refine.{key}")
+    require(cfg.refine.lqr_network.margin > 0, "refine.lqr_network.margin", "must be > 0")
     hidden = cfg.refine.lqr_network.hidden
     require(not cfg.refine.lqr_network.enabled or
             min(cfg.distill.hidden if hidden is None else hidden, default=0) >= len(cfg.system.state_names),

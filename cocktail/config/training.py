@@ -173,6 +173,9 @@ class LqrNetworkConfig:
 
     enabled: bool = False
     hidden: Optional[list[int]] = None  # its widths; None: kappa*'s (distill.hidden)
+    # every neuron active on this x the box the LQR's trajectories visit (below 1: kinks inside it, and the start is
+    # the LQR only on that share)
+    margin: float = 1.5
     lr: float = 3e-2
     energy_weight: float = 30.0
     stability_weight: float = 30.0
