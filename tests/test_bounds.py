@@ -75,3 +75,30 @@ def test_crown_through_a_weight_every_box_shares_equals_the_plain_product():
             torch.testing.assert_close(A, (W * slope) @ first.weight.double(), rtol=0, atol=1e-12)
             plain = second.bias.double() + (W * offset).sum(-1) + (W * slope) @ first.bias.double()
             torch.testing.assert_close(bias, plain, rtol=0, atol=1e-12)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), width=st.integers(2, 24), depth=st.integers(1, 3), scale=st.floats(0.01, 2.0),
+       parallel=st.booleans())
+def test_relu_bounds_over_a_zonotope_take_the_box_where_it_proves_a_neuron_stable(seed, width, depth, scale,
+                                                                                 parallel):
+    """A ReLU layer's pre-activation ranges over a zonotope are taken over its box for the neurons the box proves
+    stable: the relaxed network (every A and b) is exactly the one with the zonotope's ranges everywhere."""
+    from cocktail.affine import Affine
+    from cocktail.verify.bounds import LinearBounds, _backward, hidden_bounds
+
+    layers = random_net(seed, 3, width, depth, "relu", n_out=2)
+    g = torch.Generator().manual_seed(seed)
+    Z = Affine(torch.randn(6, 3, generator=g, dtype=torch.float64),
+               scale * torch.randn(6, 3, 7, generator=g, dtype=torch.float64), torch.zeros(6, 3, dtype=torch.float64))
+    lo, hi = Z.box()
+    everywhere = []  # the reference: every neuron's range over the zonotope
+    for i, layer in enumerate(layers):
+        if isinstance(layer, torch.nn.ReLU):
+            b = _backward(layers[:i], everywhere, layers[i - 1].out_features, 6, torch.float64)
+            everywhere.append(LinearBounds.concretize(b, lo, hi, Z))
+    assert len(hidden_bounds(layers, lo, hi, over=Z)) == len(everywhere)
+    fast, slow = crown(layers, lo, hi, over=Z, parallel=parallel), _backward(layers, everywhere, 2, 6, torch.float64,
+                                                                             parallel)
+    for a, b in ((fast.A_l, slow.A_l), (fast.A_u, slow.A_u), (fast.b_l, slow.b_l), (fast.b_u, slow.b_u)):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)

@@ -162,9 +162,26 @@ def hidden_bounds(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor,
     for i, layer in enumerate(layers):
         if isinstance(layer, ACTIVATIONS):
             prefix = layers[:i]
-            pre_bounds.append(_backward(prefix, pre_bounds, prefix[-1].out_features, lo.shape[0], lo.dtype)
-                              .concretize(lo, hi, over))
+            bounds = _backward(prefix, pre_bounds, prefix[-1].out_features, lo.shape[0], lo.dtype)
+            pre_bounds.append(_relu_range(bounds, lo, hi, over) if isinstance(layer, nn.ReLU) and over is not None
+                              else bounds.concretize(lo, hi, over))
     return pre_bounds
+
+
+def _relu_range(bounds: LinearBounds, lo: torch.Tensor, hi: torch.Tensor, over) -> tuple[torch.Tensor, torch.Tensor]:
+    """A ReLU layer's pre-activation bounds over the zonotope ``over`` for the neurons its boxes [lo, hi] leave
+    unstable, over the boxes for the rest. The relaxation is the same as with the zonotope's bounds everywhere: a
+    neuron the box proves stable is stable on the zonotope inside it, and a stable ReLU's lines are exact whatever
+    its range. The boxes' bounds cost [K, h, n], the zonotope's [K, h, generators]: a network whose neurons are stable
+    where the sets go (an LQR-started kappa*) is bounded at the cost of a box."""
+    l, u = bounds.concretize(lo, hi)
+    unstable = ((l < 0) & (u > 0)).any(0)  # neurons unstable in some box: those columns for every box
+    if unstable.any():
+        A_l = bounds.A_l[:, unstable]
+        A_u = A_l if bounds.A_u is bounds.A_l else bounds.A_u[:, unstable]
+        part = LinearBounds(A_l, bounds.b_l[:, unstable], A_u, bounds.b_u[:, unstable])
+        l[:, unstable], u[:, unstable] = part.concretize(lo, hi, over)
+    return l, u
 
 
 def crown(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor, over=None, parallel: bool = False) -> LinearBounds:
