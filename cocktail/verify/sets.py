@@ -6,6 +6,7 @@ the falsifier ask :func:`inside_X` (a set) and :func:`in_X` (states) the same qu
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import torch
@@ -14,10 +15,21 @@ from cocktail.affine import Affine
 from cocktail.systems import PlantModel
 
 
+_READ: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # plant -> its bounds, read from its config once
+
+
 def exact_bounds(plant: PlantModel) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     """X0 (``init``), X (``safe``, its box; ``halfspaces``: A [m, n], b [m] with A x <= b; ``avoid``: the boxes it
     leaves out, low and high [k, n]) and U (``control``) as the config states them, in float64: the plant's float32
-    buffers round 0.8 up to 0.8000000119 and 0.209 up to 0.2090000063, which would enlarge X and shrink X0."""
+    buffers round 0.8 up to 0.8000000119 and 0.209 up to 0.2090000063, which would enlarge X and shrink X0. Read
+    from the config once per plant (reading it at every step of a proof was a sixth of its time); each call gets its
+    own copies."""
+    if plant not in _READ:
+        _READ[plant] = _read_bounds(plant)
+    return {k: tuple(t.clone() for t in v) for k, v in _READ[plant].items()}
+
+
+def _read_bounds(plant: PlantModel) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     cfg = plant.cfg
     as64 = lambda box: (torch.tensor(list(box.low), dtype=torch.float64),  # noqa: E731
                         torch.tensor(list(box.high), dtype=torch.float64))
