@@ -14,7 +14,6 @@ import torch
 from cocktail.affine import Affine
 from cocktail.systems import PlantModel
 
-
 _READ: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # plant -> its bounds, read from its config once
 
 
