@@ -4,12 +4,12 @@ certified on X0 and measured for how far from linear it is on the states its clo
     python benchmarks/provable_tradeoff.py [--system cartpole] [--seed 0] \
         [--setting "margin=1.5,stability_weight=30" --setting "margin=0.5,lr=0.1" ...]
 
-Each setting overrides ``refine.lqr_network.*`` (the pipeline's own candidate, ``cocktail.provable.lqr_network``,
-trained by ``cocktail.closed_loop.train_closed_loop`` with the refine stage's settings and selection on the validation
-states). Reported per setting: validation S_r and e, the certified share of X0 (the verify stage's certified verifier,
-clean), and on 5,000 fresh states of X0 (seed 3) and every state their loops visit: how many of the neurons are ever
-inactive, and the residual of the best affine fit of u (RMS, over the RMS of u): 0 is a linear controller. Writes
-benchmarks/results/provable_tradeoff.json.
+Each setting overrides ``refine.lqr_network.*``, or any dotted key it names (``refine.eval_every=10``), of the
+pipeline's own candidate (``cocktail.provable.lqr_network``, trained by ``cocktail.closed_loop.train_closed_loop``
+with the refine stage's settings and selection on the validation states). Reported per setting: validation S_r and e,
+the certified share of X0 (the verify stage's certified verifier, clean), and on 5,000 fresh states of X0 (seed 3) and
+every state their loops visit: how many of the neurons are ever inactive, and the residual of the best affine fit of u
+(RMS, over the RMS of u): 0 is a linear controller. Writes benchmarks/results/provable_tradeoff.json.
 """
 
 from __future__ import annotations
@@ -64,7 +64,8 @@ def main() -> None:
     register()
     rows = []
     for setting in args.setting or DEFAULTS:
-        overrides = [f"refine.lqr_network.{kv}" for kv in setting.split(",") if kv]
+        # a key of refine.lqr_network, or a whole dotted key (refine.eval_every=10)
+        overrides = [kv if "." in kv.split("=")[0] else f"refine.lqr_network.{kv}" for kv in setting.split(",") if kv]
         with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
             cfg = compose("config", overrides=[f"system={args.system}", f"seed={args.seed}", *overrides])
         plant = make_plant(cfg.system, cfg.reward, 1, args.seed)
