@@ -177,7 +177,10 @@ class LqrNetworkConfig:
     # the LQR only on that share)
     margin: float = 1.5
     lr: float = 3e-2
-    energy_weight: float = 30.0
+    # a strong energy term, and validations often enough to catch its cheap iterates (its energy swings by about 10 %
+    # between validations); both chosen on cartpole (docs/verification.md)
+    energy_weight: float = 60.0
+    eval_every: int = 10
     stability_weight: float = 30.0
 
 
