@@ -27,7 +27,7 @@ from cocktail.config import register
 from cocktail.machine import machine
 from cocktail.metrics import Scorer
 from cocktail.nets import as_layers
-from cocktail.provable import candidate_settings, lqr_network
+from cocktail.provable import candidate_settings, lqr_network_start
 from cocktail.systems.base import make_plant
 from cocktail.systems.plant import validation_states
 from cocktail.verify.certify import certified_safe_rate
@@ -71,9 +71,8 @@ def main() -> None:
         plant = make_plant(cfg.system, cfg.reward, 1, args.seed)
         scorer = Scorer(cfg.system, cfg.reward, validation_states(plant, cfg.eval), seed=cfg.seed,
                         same_safety_level=cfg.eval.same_safety_level)
-        c = cfg.refine.lqr_network
         start = time.perf_counter()
-        net = lqr_network(plant, list(cfg.distill.hidden if c.hidden is None else c.hidden), args.seed, margin=c.margin)
+        net = lqr_network_start(cfg, plant)
         train = candidate_settings(cfg.refine, "lqr_network")
         net, card = train_closed_loop(net, plant, train, scorer, "lqr_network",
                                       attack_box=plant.attack_box(train.attack_frac), progress=False)

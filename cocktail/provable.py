@@ -79,6 +79,18 @@ def lqr_network(plant: ControlSystem, hidden: list[int], seed: int, samples: int
     return net
 
 
+def lqr_network_widths(cfg: DictConfig) -> list[int]:
+    """The LQR-started candidate's hidden widths: ``refine.lqr_network.hidden``, or kappa*'s (``distill.hidden``)."""
+    hidden = cfg.refine.lqr_network.hidden
+    return list(cfg.distill.hidden if hidden is None else hidden)
+
+
+def lqr_network_start(cfg: DictConfig, plant: ControlSystem) -> MLPController:
+    """The LQR-started candidate as ``cfg`` (the root config) sets it up: :func:`lqr_network` with its widths, the
+    run's seed and ``refine.lqr_network.margin``."""
+    return lqr_network(plant, lqr_network_widths(cfg), int(cfg.seed), margin=cfg.refine.lqr_network.margin)
+
+
 def candidate_settings(refine: DictConfig, key: str) -> DictConfig:
     """A refine candidate's training settings: ``refine``'s, but those ``refine.<key>`` sets itself."""
     own = {k: v for k, v in refine[key].items() if k not in ("enabled", "hidden", "margin")}  # the start's

@@ -19,7 +19,7 @@ from cocktail.methods import METHODS, artefact, teacher_path
 from cocktail.metrics import brief, equally_safe
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.ppo import load_policy
-from cocktail.provable import candidate_settings, certified_share, linear_start, lqr_network, most_provable
+from cocktail.provable import candidate_settings, certified_share, linear_start, lqr_network_start, most_provable
 from cocktail.systems import ControlSystem
 from cocktail.verify.lipschitz import controller_spectral_product
 
@@ -62,9 +62,7 @@ def stage_refine(ctx: Context) -> dict:
     if r.linear.enabled:
         runs["linear"] = (linear_start(plant), candidate_settings(r, "linear"))
     if r.lqr_network.enabled:
-        hidden = cfg.distill.hidden if r.lqr_network.hidden is None else r.lqr_network.hidden
-        start = lqr_network(plant, list(hidden), int(cfg.seed), margin=r.lqr_network.margin)
-        runs["lqr_network"] = (start, candidate_settings(r, "lqr_network"))
+        runs["lqr_network"] = (lqr_network_start(cfg, plant), candidate_settings(r, "lqr_network"))
     plain = MLPController.load(artefact(ctx.run_dir, "kappa_D"))
     budget = r.lipschitz_budget * controller_spectral_product(plain) if r.lipschitz_budget else None
     refined, cards = {}, {}

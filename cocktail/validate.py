@@ -16,7 +16,7 @@ from cocktail.config import ConfigError, RewardConfig, require
 from cocktail.distill import LOSSES as DISTILL_LOSSES
 from cocktail.experts import EXPERTS
 from cocktail.ppo import LOSSES as PPO_LOSSES
-from cocktail.provable import candidate_settings
+from cocktail.provable import candidate_settings, lqr_network_widths
 from cocktail.verify.run import validate_for_verification
 
 
@@ -48,9 +48,7 @@ def validate(cfg: DictConfig) -> None:
     for key in ("linear", "lqr_network"):
         validate_closed_loop(candidate_settings(cfg.refine, key), f"refine.{key}")
     require(cfg.refine.lqr_network.margin > 0, "refine.lqr_network.margin", "must be > 0")
-    hidden = cfg.refine.lqr_network.hidden
-    require(not cfg.refine.lqr_network.enabled or
-            min(cfg.distill.hidden if hidden is None else hidden, default=0) >= len(cfg.system.state_names),
+    require(not cfg.refine.lqr_network.enabled or min(lqr_network_widths(cfg), default=0) >= len(cfg.system.state_names),
             "refine.lqr_network.hidden", "every width must be >= the state's dimension (the LQR is inverted through)")
     require(cfg.direct.activation in ("relu", "tanh", "sigmoid"), "direct.activation", "must be relu, tanh or sigmoid")
     require(cfg.direct.output in ("linear", "tanh"), "direct.output", "must be linear or tanh")

@@ -30,11 +30,14 @@ def test_shipped_systems_validate(system):
         ("eval.max_attack_steps=0", "eval.max_attack_steps"),
         ("refine.patience=0", "refine.patience"),
         ("mix.patience=0", "mix.patience"),
+        ("refine.lqr_network.margin=0", "refine.lqr_network.margin"),
+        ("refine.lqr_network.energy_weight=-1", "refine.lqr_network.energy_weight"),
+        ("refine.lqr_network.enabled=true refine.lqr_network.hidden=[64,1]", "refine.lqr_network.hidden"),
     ],
 )
 def test_impossible_values_name_the_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-        validate(make_cfg(override))
+        validate(make_cfg(*override.split()))
 
 
 @pytest.mark.parametrize("override", ["system.taux=1", "system.horizon=abc", "stage=bogus", "system=nosuch"])

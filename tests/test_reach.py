@@ -298,28 +298,35 @@ def test_a_target_throughout_a_window_of_steps():
     assert Target(target.lo, target.hi, when="any", first=3).met(paths).tolist() == [True, False]
 
 
-@pytest.mark.parametrize("bound, expected", [(0.7, "Safe"), (0.5, "Unsafe")])
-def test_a_halfspace_of_X_is_one_constraint_for_the_plant_the_falsifier_and_the_proof(bound, expected):
-    """X = the box and s2 >= -bound (a half-space). The plant's own safe flag (what S_r and training count), the
-    verifier's simulations and its proof agree: from [0.5, 0.6]^2 the stabilised loop dips to s2 = -0.58."""
+def _stabilised_oscillator(plant) -> tuple:
+    """The oscillator under u = -(2 s1 + 3 s2) from [0.5, 0.6]^2 for 60 steps: the reach verifier's result, and
+    whether 4,000 trajectories stepped by the plant itself all stay safe by its own flag."""
     from cocktail.experts import LinearController
-    from cocktail.verify.sets import inside_X
 
-    cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]", "system.init={low: [0.5, 0.5], high: [0.6, 0.6]}",
-                   f"system.halfspaces=[{{a: [0.0, -1.0], b: {bound}}}]")
-    plant = ControlSystem(cfg.system, batch_size=1)
-    assert plant.in_safe_set(torch.tensor([[0.0, -bound + 0.01], [0.0, -bound - 0.01]]))[:, 0].tolist() == [True, False]
     layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
     lo, hi = torch.tensor([0.5, 0.5], dtype=torch.float64), torch.tensor([0.6, 0.6], dtype=torch.float64)
     r = reach(layers, plant, lo, hi, 60, max_splits=2, samples=2000)
-    assert r.verdict == expected
     s = lo + (hi - lo) * torch.rand(4000, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     safe = torch.ones(4000, dtype=torch.bool)
     for _ in range(60):
         s = plant.next_state(s.float(), plant.clip_control(-(s @ torch.tensor([2.0, 3.0], dtype=torch.float64))[:, None]
                                                             .float())).double()
         safe &= plant.in_safe_set(s.float())[:, 0]
-    assert bool(safe.all()) == (expected == "Safe")
+    return r, bool(safe.all())
+
+
+@pytest.mark.parametrize("bound, expected", [(0.7, "Safe"), (0.5, "Unsafe")])
+def test_a_halfspace_of_X_is_one_constraint_for_the_plant_the_falsifier_and_the_proof(bound, expected):
+    """X = the box and s2 >= -bound (a half-space). The plant's own safe flag (what S_r and training count), the
+    verifier's simulations and its proof agree: from [0.5, 0.6]^2 the stabilised loop dips to s2 = -0.58."""
+    from cocktail.verify.sets import inside_X
+
+    cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]", "system.init={low: [0.5, 0.5], high: [0.6, 0.6]}",
+                   f"system.halfspaces=[{{a: [0.0, -1.0], b: {bound}}}]")
+    plant = ControlSystem(cfg.system, batch_size=1)
+    assert plant.in_safe_set(torch.tensor([[0.0, -bound + 0.01], [0.0, -bound - 0.01]]))[:, 0].tolist() == [True, False]
+    r, safe = _stabilised_oscillator(plant)
+    assert r.verdict == expected and safe == (expected == "Safe")
     if expected == "Unsafe":
         assert r.violation == "leaves X" and r.counterexample[:, 1].min() < -bound
     # the support function is exact on a zonotope: a thin tilted set whose box crosses the half-space is inside
@@ -337,7 +344,6 @@ def test_an_avoid_box_is_one_constraint_for_the_plant_the_falsifier_the_proof_an
     falsifier and the proof agree on the stabilised oscillator from [0.5, 0.6]^2, whose s1 dips to -0.077 with s2 near
     0; the training penalty grows into the box and is ~0 far from it."""
     from cocktail.closed_loop import ClosedLoop
-    from cocktail.experts import LinearController
     from cocktail.verify.sets import in_X, inside_X
 
     cfg = make_cfg("system=oscillator", "system.disturbance=[0.0,0.0]", "system.init={low: [0.5, 0.5], high: [0.6, 0.6]}",
@@ -345,16 +351,8 @@ def test_an_avoid_box_is_one_constraint_for_the_plant_the_falsifier_the_proof_an
     plant = ControlSystem(cfg.system, batch_size=1)
     probe = torch.tensor([[-corner - 0.01, 0.0], [-corner + 0.01, 0.0], [-corner - 0.01, 0.46]])
     assert plant.in_safe_set(probe)[:, 0].tolist() == [False, True, True] == in_X(plant, probe).tolist()
-    layers = as_layers(LinearController(torch.tensor([[2.0, 3.0]], dtype=torch.float64)))
-    lo, hi = torch.tensor([0.5, 0.5], dtype=torch.float64), torch.tensor([0.6, 0.6], dtype=torch.float64)
-    r = reach(layers, plant, lo, hi, 60, max_splits=2, samples=2000)
-    s = lo + (hi - lo) * torch.rand(4000, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
-    safe = torch.ones(4000, dtype=torch.bool)
-    for _ in range(60):
-        s = plant.next_state(s.float(), plant.clip_control(-(s @ torch.tensor([2.0, 3.0], dtype=torch.float64))[:, None]
-                                                            .float())).double()
-        safe &= plant.in_safe_set(s.float())[:, 0]
-    assert r.verdict == expected and bool(safe.all()) == (expected == "Safe")
+    r, safe = _stabilised_oscillator(plant)
+    assert r.verdict == expected and safe == (expected == "Safe")
     if expected == "Unsafe":
         assert r.violation == "leaves X" and not in_X(plant, r.counterexample).all()
     boxes = torch.tensor([[-1.0, -1.0], [-corner + 0.01, -1.0]], dtype=torch.float64)  # [lo] of 0.5-wide boxes
