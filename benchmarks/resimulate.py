@@ -4,7 +4,8 @@
     python benchmarks/resimulate.py RUN_DIR --states 0     # Gymnasium plants: the run's own evaluation states
 
 Reads ``controllers/*.onnx`` (run in onnxruntime, not the torch modules) and the run's ``.hydra/config.yaml``, and
-closes the loop with a plain torch loop over the plant's dynamics function (not the TorchRL env): a check, by
+closes the loop with a plain torch loop over the plant's dynamics function (not the TorchRL env; a continuous-time
+plant's ODE integrated here, RK4 with 100 steps a period in float64): a check, by
 another path, that the numbers in results.json survive on states no stage has seen. A Gymnasium plant is
 re-simulated in the env itself: TorchRL's ``GymWrapper`` around a ``gymnasium.vector.SyncVectorEnv`` (no
 autoreset), each sub-env put in its initial state through its own API (MuJoCo ``set_state``, classic ``state``, or
@@ -95,13 +96,32 @@ def gym_loop(system, session, s0: torch.Tensor, chunk: int = 1000) -> tuple[torc
     return torch.cat(safe), torch.cat(energy).float()
 
 
+def rk4(ode, substeps: int = 100):
+    """The step of a continuous-time plant, apart from Cocktail's integrator: RK4 with ``substeps`` steps a period
+    in float64 (the plant's own simulation takes ``system.substeps`` in float32), the control held."""
+    def step(s, u, tau, **params):
+        x, u, h = s.double(), u.double(), tau / substeps
+        for _ in range(substeps):
+            k1 = ode(x, u, **params)
+            k2 = ode(x + h / 2 * k1, u, **params)
+            k3 = ode(x + h / 2 * k2, u, **params)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + ode(x + h * k3, u, **params))
+        return x.to(s.dtype)
+    return step
+
+
+def step_function(system):
+    """The plant's step ``f(s, u, tau, **params)`` as its YAML names it (a continuous-time one through :func:`rk4`)."""
+    return get_method(system.dynamics) if system.get("ode") is None else rk4(get_method(system.ode))
+
+
 def resimulate(run_dir: Path, n: int, seed: int) -> dict:
     cfg = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
     system = cfg.system
     if system.get("gym") is not None:
         return resimulate_gym(cfg, run_dir, n, seed)
-    dynamics = get_method(system.dynamics)
     params = {k: float(v) for k, v in system.params.items()}
+    dynamics = step_function(system)
     tensor = lambda v: torch.tensor(list(v), dtype=torch.float32)  # noqa: E731
     lo, hi = tensor(system.init.low), tensor(system.init.high)
     safe_lo, safe_hi, dist = tensor(system.safe.low), tensor(system.safe.high), tensor(system.disturbance)

@@ -6,7 +6,7 @@ For every partition file the certified verifier wrote (``figures/certified_<cont
 ``certified_<controller>_eps<eps>.pt`` under attack), takes the corners (up to 16) and ``--interior`` random points of
 every certified box and closes the loop by another path than the verifier's: the exported ONNX controller
 (``controllers/<controller>.onnx``, run in onnxruntime) and the plant's dynamics function in a plain torch loop, for
-the certified horizon, with random disturbances within the plant's bound. Under attack every starting state is also
+the certified horizon (a continuous-time plant's ODE by RK4, 100 float64 steps a period), with random disturbances within the plant's bound. Under attack every starting state is also
 run under three attacks within the budget: random corners of the box, a constant one (the corner that points at X's
 nearest face, held for the whole horizon) and one that shows the controller a state nearer X's centre at every step.
 Prints, per partition file, the trajectories run and how many left X; any one is a soundness defect. Writes
@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import onnxruntime
 import torch
-from hydra.utils import get_method
 from omegaconf import OmegaConf
+from resimulate import step_function  # a sibling script: benchmarks/ is on the path when run as one
 
 from cocktail.io import save_json
 
@@ -39,7 +39,7 @@ def starts(lo: torch.Tensor, hi: torch.Tensor, interior: int, g: torch.Generator
 def resimulate_partition(path: Path, run_dir: Path, cfg, interior: int, seed: int) -> dict:
     part = torch.load(path, weights_only=True)
     system = cfg.system
-    dynamics = get_method(system.dynamics)
+    dynamics = step_function(system)
     params = {k: float(v) for k, v in system.params.items()}
     t64 = lambda v: torch.tensor(list(v), dtype=torch.float64)  # noqa: E731
     safe_lo, safe_hi, dist = t64(system.safe.low), t64(system.safe.high), t64(system.disturbance)

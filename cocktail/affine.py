@@ -153,14 +153,16 @@ class Affine:
         return out * self if k % 2 else out
 
     def reciprocal(self) -> "Affine":
-        """1/x on a range that excludes 0: 1/c - d/c^2 + R, |R| <= rad^2 / min|x|^3."""
+        """1/x: 1/c - d/c^2 + R, |R| <= rad^2 / min|x|^3, where the range excludes 0; where it does not (a set too
+        wide for the plant's division), unbounded: such a row is never proved, and the others still are."""
         lo, hi = self.box()
-        if ((lo <= 0) & (hi >= 0)).any():
-            raise ValueError("division by an affine form whose range contains 0")
-        m = torch.minimum(lo.abs(), hi.abs())
-        rad = self.radius()
-        c = self.c
-        return Affine(1 / c, -self.G / (c**2).unsqueeze(-1), self.r / c**2 + rad**2 / m**3)
+        zero = ~((lo > 0) | (hi < 0))  # also a NaN range
+        c = torch.where(zero, 1.0, self.c)
+        m = torch.where(zero, 1.0, torch.minimum(lo.abs(), hi.abs()))
+        rad = torch.where(zero, 0.0, self.radius())
+        r = torch.where(zero, torch.inf, torch.where(zero, 0.0, self.r) / c**2 + rad**2 / m**3)
+        G = torch.where(zero.unsqueeze(-1), 0.0, -self.G / (c**2).unsqueeze(-1))
+        return Affine(torch.where(zero, 0.0, 1 / c), G, r)
 
     def __truediv__(self, other):
         if _foreign(other):

@@ -144,15 +144,22 @@ def distil(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig, loss: str, t
 
 def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig, loss: str, kappa_d: MLPController,
                         plant: ControlSystem, rollout_plant: ControlSystem, select: Callable[[nn.Module], dict],
-                        logger: Logger | None = None):
-    """kappa*, never less safe than it could be by construction: :func:`distil` with the robust ``loss`` at each of
-    ``d.strengths`` in turn (its FGSM probability, budget and L2 weight scaled together), until the student is as
-    safe as the teacher on ``select``'s validation states by the one selection rule
-    (:func:`cocktail.metrics.equally_safe`). If no strength is, the strongest student the rule counts as safe as the
-    safest of them and ``kappa_d`` (strength 0: robustness given up for safety) is kept. What each strength gave is
-    ``stats["robustness"]``."""
-    teacher_metrics, tried, spent = select(teacher), {}, 0.0
+                        logger: Logger | None = None,
+                        robustness: Callable[[nn.Module], dict[str, float]] | None = None):
+    """kappa*, never less safe nor less robust than it could be by construction: :func:`distil` with the robust
+    ``loss`` at each of ``d.strengths`` in turn (its FGSM probability, budget and L2 weight scaled together), until
+    the student is as safe as the teacher on ``select``'s validation states by the one selection rule
+    (:func:`cocktail.metrics.equally_safe`) and, with ``robustness`` (budget -> worst S_r over the attacks on
+    validation), no less safe than ``kappa_d`` under attack at any budget. If no strength is both, the strongest
+    student no less robust than ``kappa_d`` that the rule counts as safe as the safest of them and ``kappa_d``
+    (strength 0: robustness given up for safety) is kept. What each strength gave is ``stats["robustness"]``."""
+    teacher_metrics, tried, worst, spent = select(teacher), {}, {}, 0.0
+    floor = robustness(kappa_d) if robustness is not None else {}
     students = {}  # strength -> (student, stats, aggregated buffer)
+
+    def as_robust(strength: float) -> bool:
+        return all(worst[strength][eps] >= rate for eps, rate in floor.items())
+
     for strength in d.strengths:
         scaled = OmegaConf.merge(d, {"p": d.p * strength, "l2": d.l2 * strength, "delta_frac": d.delta_frac * strength,
                                      "delta": None if d.delta is None else [x * strength for x in d.delta]})
@@ -160,19 +167,25 @@ def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig,
         students[strength] = distil(buffer, teacher, scaled, loss, tag, plant, rollout_plant, select, logger)
         spent += students[strength][1]["wall_time_s"]
         tried[strength] = select(students[strength][0])
-        if strength in equally_safe({"teacher": teacher_metrics, strength: tried[strength]}):
+        worst[strength] = robustness(students[strength][0]) if robustness is not None else {}
+        safe = strength in equally_safe({"teacher": teacher_metrics, strength: tried[strength]})
+        if safe and as_robust(strength):
             break
-        log.info("kappa_star at strength %g: less safe than its teacher on validation (%.4f against %.4f)",
-                 strength, tried[strength]["safe_rate"], teacher_metrics["safe_rate"])
-    else:  # the strongest of the students the rule counts as safe as the safest of them, kappa_D included
-        tried[0.0] = select(kappa_d)
+        log.info("kappa_star at strength %g: %s on validation (S_r %.4f against the teacher's %.4f; worst under "
+                 "attack %s against kappa_D's %s)", strength, "less robust than kappa_D" if safe else
+                 "less safe than its teacher", tried[strength]["safe_rate"], teacher_metrics["safe_rate"],
+                 worst[strength], floor)
+    else:  # the strongest student no less robust than kappa_D and as safe as the safest of them, kappa_D included
+        tried[0.0], worst[0.0] = select(kappa_d), floor
         students[0.0] = (copy.deepcopy(kappa_d), {}, None)
-        strength = equally_safe(tried)[0]
-        log.warning("kappa_star: no robust strength kept its teacher's safety on validation; strength %g kept", strength)
+        strength = equally_safe({s: m for s, m in tried.items() if as_robust(s)})[0]
+        log.warning("kappa_star: no robust strength kept its teacher's safety and kappa_D's robustness on validation; "
+                    "strength %g kept", strength)
     student, stats, aggregated = students[strength]
     stats = {**stats, "wall_time_s": spent, "robustness": {
-        "strength": strength, "teacher_safe_rate": teacher_metrics["safe_rate"],
-        "tried": [{"strength": k, "safe_rate": m["safe_rate"], "energy": m["energy"]} for k, m in tried.items()]}}
+        "strength": strength, "teacher_safe_rate": teacher_metrics["safe_rate"], "kappa_D_worst": floor,
+        "tried": [{"strength": k, "safe_rate": m["safe_rate"], "energy": m["energy"], "worst": worst[k]}
+                  for k, m in tried.items()]}}
     return student, stats, aggregated
 
 

@@ -45,6 +45,18 @@ class EverySetting(nn.Module):
             return self.controller(state + torch.cat(delta))
 
 
+def worst_over_attacks(controller: nn.Module, scorer: Scorer, attacks, seed: int) -> dict[str, float]:
+    """Budget (``"0.1"``) -> the least S_r of ``controller`` over the attacks at that budget, on ``scorer``'s states:
+    the worst case Table II reports, here on the validation states."""
+    attacks, _ = runnable(attacks, scorer.plant)
+    settings = attack_settings(attacks)
+    worst: dict[str, float] = {}
+    for (_, _, eps), m in zip(settings, scorer.blocks(EverySetting(controller, attacks, scorer.plant, seed),
+                                                      1 + len(settings))[1:], strict=True):
+        worst[f"{eps:g}"] = min(worst.get(f"{eps:g}", 1.0), m["safe_rate"])
+    return worst
+
+
 def evaluate_methods(methods: dict[str, nn.Module], scorer: Scorer, attacks, seed: int, logger=None,
                      progress: bool = True) -> dict:
     """Per method: S_r (with 95% interval) and e, clean and per attack setting, and L (both units).

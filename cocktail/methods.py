@@ -72,11 +72,18 @@ def selections(run_dir: Path) -> dict[str, str]:
     out = {m: load_json(p)["selected"] for m, p in cards.items() if p.is_file() and "selected" in load_json(p)}
     if cards["A_W"].is_file() and "teacher" in load_json(cards["A_W"]):  # A_W or A_W∇: what the students learned from
         out["teacher"] = load_json(cards["A_W"])["teacher"]
-    robust = RunDir(run_dir).of(Stage.distill) / "kappa_star.json"  # the robust strength that kept the teacher's safety
-    strength = load_json(robust)["training"].get("robustness", {}).get("strength") if robust.is_file() else None
+    strength = (robust_tradeoff(run_dir) or {}).get("strength")
     if strength is not None:
-        out["robust_strength"] = f"{strength:g}" if strength else "0 (kappa_D's weights: none kept the teacher's safety)"
+        out["robust_strength"] = f"{strength:g}" if strength else ("0 (kappa_D's weights: none kept the teacher's "
+                                                                   "safety and kappa_D's robustness)")
     return out
+
+
+def robust_tradeoff(run_dir: Path) -> dict | None:
+    """What each robust distillation strength gave on validation (S_r, e, worst S_r under attack per budget), the
+    teacher's S_r and kappa_D's worst case, and the strength kept (``distill/kappa_star.json``); None before it ran."""
+    card = RunDir(run_dir).of(Stage.distill) / "kappa_star.json"
+    return load_json(card)["training"].get("robustness") if card.is_file() else None
 
 
 _reported_missing: set[Path] = set()  # once per run, not once per stage

@@ -24,14 +24,21 @@ from cocktail.closed_loop import NotDifferentiable, check_differentiable, saved_
 from cocktail.config import ZOO, Stage, register
 from cocktail.context import EARLY_EVALUATION, SIDE_LANE, Context, stage
 from cocktail.distill import collect_teacher_data, distil, robust_without_loss
-from cocktail.evaluate import SIDE, EvaluationShare, evaluate_claimed, evaluate_methods, evaluation_set_record
+from cocktail.evaluate import (
+    SIDE,
+    EvaluationShare,
+    evaluate_claimed,
+    evaluate_methods,
+    evaluation_set_record,
+    worst_over_attacks,
+)
 from cocktail.experts.ddpg import expert_reward, save_expert, snapshot_score, train_card, train_ddpg
 from cocktail.export import export_controller
 from cocktail.io import ArtefactError, load_json, load_torch, save_bytes, save_json, save_torch
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
 from cocktail.machine import machine
-from cocktail.methods import artefact, load_methods, selections, teacher_path
+from cocktail.methods import artefact, load_methods, robust_tradeoff, selections, teacher_path
 from cocktail.metrics import brief, choose
 from cocktail.mixing import MixedController
 from cocktail.nets import MLPController
@@ -214,9 +221,10 @@ def stage_switch(ctx: Context) -> dict:
     return {**stats["best"], "wall_time_s": stats["wall_time_s"]}
 
 
-@stage(Stage.distill, reads=("eval", "expert", "distill"), writes=("distill/*",))
+@stage(Stage.distill, reads=("eval", "expert", "distill", "attack"), writes=("distill/*",))
 def stage_distill(ctx: Context) -> dict:
-    """Distil A_W into kappa_D (MSE) and kappa* (``distill.robust``) from a saved replay buffer."""
+    """Distil A_W into kappa_D (MSE) and kappa* (``distill.robust``) from a saved replay buffer; kappa*'s robust
+    strength is chosen on validation, clean and under the evaluation's attacks (:func:`robust_without_loss`)."""
     cfg, d = ctx.cfg, ctx.cfg.distill
     path = teacher_path(ctx.run_dir)
     if not path.is_file():
@@ -240,8 +248,9 @@ def stage_distill(ctx: Context) -> dict:
         if method == "kappa_D":
             student, stats, aggregated = distil(buffer, teacher, d, loss, method, *plants, ctx.validation, ctx.logger)
         else:  # never less safe than its teacher: the robust strength is chosen on validation
-            student, stats, aggregated = robust_without_loss(buffer, teacher, d, loss, students["kappa_D"], *plants,
-                                                             ctx.validation, ctx.logger)
+            student, stats, aggregated = robust_without_loss(
+                buffer, teacher, d, loss, students["kappa_D"], *plants, ctx.validation, ctx.logger,
+                robustness=lambda c: worst_over_attacks(c, ctx.validation, _attacks(cfg), int(cfg.seed)))
         if aggregated is not None:
             save_buffer(aggregated, out / f"buffer_{method}.pt")
         metrics = ctx.validation(student)
@@ -290,7 +299,8 @@ def stage_evaluate(ctx: Context) -> dict:
     out["wall_time_s"] = time.perf_counter() - start
     results = {"system": cfg.system.name, "seed": int(cfg.seed),
                "eval": {"num_initial_states": int(cfg.eval.num_initial_states), "seed": int(cfg.eval.seed)},
-               "energy_unit": cfg.system.energy_unit, "selected": selections(ctx.run_dir), **out,
+               "energy_unit": cfg.system.energy_unit, "selected": selections(ctx.run_dir),
+               "robust_distillation": robust_tradeoff(ctx.run_dir), **out,
                # the S_r no controller beats on these states; a state some method saves needs no LP
                "saveable": saveable_bound(plant, ctx.evaluation.states, saved_by(plant, *methods.values()))}
     save_json(results, ctx.paths.results)

@@ -159,6 +159,11 @@ def test_one_batched_evaluation_gives_the_numbers_of_one_simulation_per_setting(
             assert got["safe_rate_ci95"] == expected["safe_rate_ci95"]
     # the settings really differ (the comparison is not between identical blocks)
     assert len({batched["steep"][label]["energy"] for label in batched["steep"] if label != "lipschitz"}) > 5
+    from cocktail.evaluate import worst_over_attacks  # the distillation's robustness check: Table II's worst case
+
+    worst = {f"{e:g}": min(batched["steep"][label]["safe_rate"] for label, _, eps in attack_settings(cfg.attack)
+                           if eps == e) for e in (0.1, 0.15)}
+    assert worst_over_attacks(controller, scorer, cfg.attack, seed=3) == worst
 
 
 def test_block_budgets_perturb_each_block_as_a_separate_attack_would():

@@ -330,3 +330,18 @@ def test_the_invariant_grid_is_capped_and_stepped_within_the_memory_budget():
     with memory_budget(1e-4):  # ~100 kB: a few boxes a batch
         batched = invariant_set([lin], plant, cells_per_dim=16)
     assert torch.equal(whole.cells, batched.cells) and whole.area_fraction > 0.2
+
+
+def test_x0_grid_has_fewer_cells_a_dimension_in_more_dimensions():
+    """verifier.certified.max_cells (1296) keeps X0's grid at 16^2 in 2-D and cuts it to 10^3, 6^4 and 3^6 cells:
+    the boxes tile X0 exactly, dealt into the parts without loss."""
+    from cocktail.verify.certify import cells_per_dimension, grid_parts
+
+    cap = make_cfg("system=oscillator").verifier.certified.max_cells
+    assert [cells_per_dimension(16, n, cap) for n in (2, 3, 4, 6)] == [16, 10, 6, 3]
+    assert cells_per_dimension(16, 4, None) == 16
+    plant = ControlSystem(make_cfg("system=double_pendulum").system, batch_size=1)
+    parts = grid_parts(plant, 16, 2, cap)
+    lo, hi = torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])
+    assert len(lo) == 6**4 and [len(p[0]) for p in parts] == [648, 648]
+    torch.testing.assert_close((hi - lo).prod(-1).sum(), (plant.init_high - plant.init_low).double().prod())

@@ -78,6 +78,11 @@ def test_polynomial_expert_threed_formula():
 def test_polynomial_expert_on_each_plant(system):
     _, plant = plant_of(system)
     n = plant.state_dim
+    if plant.control_dim > 1:  # it gives one control: refused before anything runs, by name
+        with pytest.raises(ConfigError, match=rf"expert\.polynomial_threed: a polynomial expert gives one control; "
+                                              rf"{system} takes 2"):
+            validate(make_cfg(f"system={system}", "expert=[polynomial_threed]"))
+        return
     expert = PolynomialController([1.0, -2.0], [[1] + [0] * (n - 1), [0] * (n - 1) + [2]], scale=0.5)
     check_expert(expert, plant, True)
 

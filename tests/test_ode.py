@@ -125,6 +125,34 @@ def test_the_archcomp_plants_enclose_their_exact_flow(name):
     assert torch.isfinite(out_lo).all() and (nxt >= out_lo).all() and (nxt <= out_hi).all()
 
 
+def test_a_set_too_wide_for_a_division_is_unbounded_and_the_others_still_enclosed():
+    """1/x of affine forms: rows whose range excludes 0 contain 1/x at 2,000 samples of their symbols; a row whose
+    range holds 0 is unbounded (never proved) instead of failing the batch. On the double pendulum (whose equations
+    divide by cos(th1 - th2)^2 / 2 - 1) a box of every angle gets an unbounded step, the X0 box beside it a finite one."""
+    g = torch.Generator().manual_seed(3)
+    c = torch.tensor([[2.0], [-1.5], [0.2]], dtype=torch.float64)
+    G = torch.tensor([[[0.5, -0.3]], [[0.2, 0.4]], [[0.3, 0.1]]], dtype=torch.float64)
+    x = Affine(c, G, torch.full((3, 1), 0.1, dtype=torch.float64))
+    inv = x.reciprocal()
+    assert torch.isinf(inv.r[2]).all() and torch.isfinite(inv.r[:2]).all()
+    eps = torch.rand(2000, 2, generator=g, dtype=torch.float64) * 2 - 1
+    e = (torch.rand(2000, 2, generator=g, dtype=torch.float64) * 2 - 1) * 0.1
+    values = c[:2, 0] + eps @ G[:2, 0].T + e  # [samples, rows]
+    form = inv.c[:2, 0] + eps @ inv.G[:2, 0].T
+    assert ((1 / values - form).abs() <= inv.r[:2, 0] + 1e-12).all()
+
+    from cocktail.verify.archcomp import INSTANCES
+
+    plant = next(i for i in INSTANCES if i.name == "double_pendulum_more_robust").plant()
+    lo = torch.tensor([[1.0] * 4, [-3.0, -3.0, 1.0, 1.0]], dtype=torch.float64)
+    hi = torch.tensor([[1.3] * 4, [3.0, 3.0, 1.3, 1.3]], dtype=torch.float64)
+    u = Affine(torch.zeros(2, 2, dtype=torch.float64), torch.zeros(2, 2, 4, dtype=torch.float64),
+               torch.full((2, 2), 0.5, dtype=torch.float64))
+    out_lo, out_hi = plant.enclose_step(Affine.from_box(lo, hi), u).box()
+    assert torch.isfinite(out_lo[0]).all() and torch.isfinite(out_hi[0]).all()
+    assert not (torch.isfinite(out_lo[1]) & torch.isfinite(out_hi[1])).all()
+
+
 def test_the_time_derivatives_are_those_of_the_flow():
     """The second and third time derivatives from nested dual numbers equal autograd's J_f f and J_(J_f f) f on the
     double pendulum (sin, cos, products, a division) at random states: the flow enclosure's Taylor terms are the ODE's."""

@@ -50,10 +50,8 @@ def cartpole_by_hand(s, u, tau=0.02, m_p=0.1, m_t=1.1, g=9.8, l=1.0):
     x_acc = (psi - m_p * l * math.cos(th) * th_acc) / m_t
     return [x + tau * xd, xd + tau * x_acc, th + tau * thd, thd + tau * th_acc]
 
-def tora_by_hand(s, u, tau=1.0, steps=1000):
-    """Benchmark9-Tora's ODE (x4' = u - 10) over one period, RK4 with 1,000 steps (the exact flow to ~1e-12)."""
-    def f(x):
-        return np.array([x[1], -x[0] + 0.1 * math.sin(x[2]), x[3], u - 10.0])
+def rk4_by_hand(f, s, tau, steps=1000):
+    """The flow of ds/dt = f(s) over tau: RK4 with 1,000 steps (the exact flow to ~1e-12)."""
     x, h = np.array(s, dtype=np.float64), tau / steps
     for _ in range(steps):
         k1 = f(x)
@@ -64,6 +62,24 @@ def tora_by_hand(s, u, tau=1.0, steps=1000):
     return list(x)
 
 
+def tora_by_hand(s, u, tau=1.0):
+    """Benchmark9-Tora's ODE (x4' = u - 10)."""
+    return rk4_by_hand(lambda x: np.array([x[1], -x[0] + 0.1 * math.sin(x[2]), x[3], u - 10.0]), s, tau)
+
+
+def double_pendulum_by_hand(s, u, tau=0.02):
+    """Double_Pendulum/dynamics_dp.m as the suite writes it (m = 0.5, L = 0.5, c = 0, g = 1)."""
+    t1, t2 = u
+
+    def f(x):
+        th1, th2, u1, u2 = x
+        c, sn = math.cos(th1 - th2), math.sin(th1 - th2)
+        inner = sn * u1**2 + 8 * t2 + 2 * math.sin(th2) - c * (-(sn * u2**2) / 2 + 4 * t1 + 2 * math.sin(th1))
+        return np.array([u1, u2, 4 * t1 + 2 * math.sin(th1) - (u2**2 * sn) / 2 + c * inner / (2 * (c**2 / 2 - 1)),
+                         -inner / (c**2 / 2 - 1)])
+    return rk4_by_hand(f, s, tau)
+
+
 CASES = {
     "oscillator": (oscillator_by_hand, [[0.5, -1.2], [1.9, 1.9], [-1.0, 0.3]], [3.0, -20.0, 0.0]),
     "threed": (threed_by_hand, [[0.1, -0.2, 0.3], [0.4, 0.4, -0.45], [0.0, 0.0, 0.0]], [2.5, -10.0, 0.0]),
@@ -72,6 +88,8 @@ CASES = {
     "cartpole": (cartpole_by_hand, [[0.1, -0.1, 0.05, 0.2], [-0.2, 0.15, -0.19, -0.2], [0.0] * 4], [10.0, -30.0, 0.0]),
     # continuous time: the plant's RK4 (10 substeps, float32) against the exact flow
     "tora": (tora_by_hand, [[0.65, -0.65, -0.35, 0.55], [1.0, 0.5, -1.5, 0.0], [0.0] * 4], [10.0, 12.5, 0.0], 1e-5),
+    "double_pendulum": (double_pendulum_by_hand, [[1.1, 1.2, 1.0, 1.3], [-0.4, 1.4, 0.5, -1.0], [0.0] * 4],
+                        [[3.0, -2.0], [-8.0, 8.0], [0.0, 0.0]], 1e-5),
 }
 
 
@@ -80,10 +98,11 @@ def test_step_matches_paper_equations(system):
     by_hand, states, controls, *tolerance = CASES[system]
     n = len(states[0])
     env = plant(system, len(states), 0, f"system.disturbance=[{','.join(['0.0'] * n)}]")
-    nxt = step_from(env, states, [[u] for u in controls])
+    u = np.array(controls, dtype=np.float64).reshape(len(states), -1)  # a scalar control per state, or a vector
+    nxt = step_from(env, states, u.tolist())
     expected = np.array([by_hand(s, u) for s, u in zip(states, controls, strict=True)])
     np.testing.assert_allclose(nxt["state"].numpy(), expected, atol=tolerance[0] if tolerance else 1e-6, rtol=0)
-    np.testing.assert_allclose(nxt["u"].numpy()[:, 0], controls, atol=0)
+    np.testing.assert_allclose(nxt["u"].numpy(), u, atol=0)
 
 
 def test_control_is_clipped_to_U():

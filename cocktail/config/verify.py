@@ -59,6 +59,8 @@ class CertifiedConfig:
     the certified invariant set) by reachability with splitting."""
 
     cells: int = 16  # grid cells per dimension of X0 before splitting
+    # fewer cells per dimension where cells^n would exceed this in all: 16 in 2-D, 10 in 3-D, 6 in 4-D, 3 in 6-D
+    max_cells: int = 1296
     # rounds of halving the cells not yet proved (the undecided ones and those holding the safe region's boundary)
     max_splits: int = 10
     max_boxes: int = 20_000  # cap on the boxes propagated in one round (shared evenly by the parts)

@@ -126,7 +126,8 @@ def _check_path(cfg: DictConfig, key: str, system) -> None:
 
 
 def _check_polynomial(cfg: DictConfig, key: str, system) -> None:
-    n = len(system.state_names)
+    n, m = len(system.state_names), len(system.control.low)
+    require(m == 1, key, f"a polynomial expert gives one control; {system.name} takes {m}")
     require(len(cfg.coefficients) > 0, f"{key}.coefficients", "needs at least one term")
     require(len(cfg.powers) == len(cfg.coefficients), f"{key}.powers", "needs one row per coefficient")
     for row in cfg.powers:

@@ -244,7 +244,7 @@ def invariant_set(layers, plant: PlantModel, cells_per_dim: int, max_generators:
     lo_x, hi_x = exact_bounds(plant)["safe"]
     if not (lo_x.isfinite().all() and hi_x.isfinite().all()):
         raise ValueError("an invariant set needs a bounded safe set X")
-    cells_per_dim = min(cells_per_dim, int(max_cells ** (1 / n) + 1e-9))
+    cells_per_dim = cells_per_dimension(cells_per_dim, n, max_cells)
     size = (hi_x - lo_x) / cells_per_dim
     index = torch.stack(torch.meshgrid(*[torch.arange(cells_per_dim)] * n, indexing="ij"), -1).reshape(-1, n)
     c_lo = lo_x + index * size
@@ -287,11 +287,18 @@ def _all_kept(grid: torch.Tensor, first: torch.Tensor, last: torch.Tensor) -> to
     return total >= count - 0.5
 
 
-def grid_parts(plant: PlantModel, cells_per_dim: int, parts: int) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """X0 cut into ``cells_per_dim^n`` equal boxes (lo, hi [K, n]), dealt by their flat index into ``parts`` parts:
-    neighbouring cells go to different parts, so the costly ones (along the safe region's boundary) are shared
-    about evenly."""
+def cells_per_dimension(cells: int, n: int, max_cells: int | None) -> int:
+    """``cells`` a dimension, fewer where ``cells^n`` would exceed ``max_cells`` (None: no cap)."""
+    return cells if max_cells is None else max(1, min(cells, int(max_cells ** (1 / n) + 1e-9)))
+
+
+def grid_parts(plant: PlantModel, cells_per_dim: int, parts: int,
+               max_cells: int | None = None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """X0 cut into ``cells_per_dim^n`` equal boxes (lo, hi [K, n]; fewer a dimension where that exceeds
+    ``max_cells``), dealt by their flat index into ``parts`` parts: neighbouring cells go to different parts, so the
+    costly ones (along the safe region's boundary) are shared about evenly."""
     n = plant.state_dim
+    cells_per_dim = cells_per_dimension(cells_per_dim, n, max_cells)
     lo0, hi0 = exact_bounds(plant)["init"]
     size = (hi0 - lo0) / cells_per_dim
     index = torch.stack(torch.meshgrid(*[torch.arange(cells_per_dim)] * n, indexing="ij"), -1).reshape(-1, n)
@@ -343,7 +350,7 @@ def certified_parts(layers, plant: PlantModel, v, seed: int = 0, attack: torch.T
     c = v.certified
     which = list(range(c.parts)) if which is None else list(which)
     if initial is None:
-        cells = grid_parts(plant, c.cells, c.parts)
+        cells = grid_parts(plant, c.cells, c.parts, c.max_cells)
         initial = [cells[k] for k in which]
     steps = plant.horizon if c.steps is None else c.steps
     if not any(len(lo) for lo, _ in initial):  # nothing to try: no absorber needed

@@ -28,7 +28,7 @@ from cocktail.methods import artefact, skipped_on_purpose
 from cocktail.registry import Registry
 from cocktail.systems import PlantModel, check_plant_function, evaluation_states, make_model, validate_system
 from cocktail.verify.bernstein import approximate
-from cocktail.verify.certify import PartsProof, certified_parts, invariant_set
+from cocktail.verify.certify import PartsProof, cells_per_dimension, certified_parts, invariant_set
 from cocktail.verify.lipschitz import local_lipschitz, sampled_lower_bound, spectral_product
 from cocktail.verify.reach import memory_budget, reach
 from cocktail.verify.readers import check_input_size, load_layers
@@ -64,7 +64,9 @@ def validate_verifier(v: DictConfig, n: int) -> None:
     require(c.cells > 0 and c.max_boxes > 0 and c.max_splits >= 0 and c.counterexamples >= 0,
             "verifier.certified", "cells and max_boxes must be > 0, max_splits and counterexamples >= 0")
     require(all(e >= 0 for e in c.eps), "verifier.certified.eps", "attack budgets must be >= 0")
-    require(1 <= c.parts <= c.cells ** n, "verifier.certified.parts", f"must be in [1, cells^n = {c.cells ** n}]")
+    grid = cells_per_dimension(c.cells, n, c.max_cells) ** n
+    require(c.max_cells > 0, "verifier.certified.max_cells", "must be > 0")
+    require(1 <= c.parts <= grid, "verifier.certified.parts", f"must be in [1, the grid's {grid} cells]")
     require(c.attack_generators is None or c.attack_generators >= n, "verifier.certified.attack_generators",
             f"must be null or >= the state dimension ({n})")
     require(0 < v.reach.init_frac <= 1, "verifier.reach.init_frac", "must be in (0, 1]")
@@ -251,7 +253,7 @@ def certified_rate(plant, v: DictConfig, job: Job, eps: float | None, proof: Par
         save_bytes(png_bytes(fig), job.out_dir / f"certified_{job.name}{suffix}.png")
     return {"certified_fraction_of_X0": r.certified_fraction, "falsified_fraction_of_X0": r.falsified_fraction,
             "evaluation_states_certified": certified_states, "steps": steps,
-            "cells_per_dim": c.cells, "parts": c.parts, "boxes": len(r.boxes_lo), "rounds": r.rounds,
+            "cells_per_dim": cells_per_dimension(c.cells, plant.state_dim, c.max_cells), "parts": c.parts, "boxes": len(r.boxes_lo), "rounds": r.rounds,
             **(proof.absorbers or {"invariant_set": "none", "return_box": None}),
             "partition_file": str(partition_file), "time_s": elapsed}
 
@@ -316,7 +318,7 @@ def verify_controllers(cfg: DictConfig, run_dir: Path) -> dict:
     c = cfg.verifier.certified
     # a second process pays where certification takes longer than starting one (about 5 s): a grid of 64 cells or more
     costly = "certified" in cfg.verifier.kinds and not_applicable("certified", plant) is None and c.parts > 1 and \
-        c.cells ** plant.state_dim >= 64
+        cells_per_dimension(c.cells, plant.state_dim, c.max_cells) ** plant.state_dim >= 64
     share = RunDir(run_dir).of(Stage.verify) / "side_lane"
     lane = None
     if cfg.parallel and costly and lanes_available():

@@ -38,6 +38,7 @@ verifier:
     steps: 20
   invariant:
     cells: 16
+    max_cells: 4096   # 16^3 in 3-D, 8^4 in 4-D
   reach:
     samples: 1000
     max_splits: 2

@@ -5,8 +5,7 @@ distill:
   hidden: [64]
   l2: 3.0e-4
 verifier:
-  certified:   # 6^n cells of X0: the 16^n default is too many boxes in 4-D
-    cells: 6
+  certified:   # 6^4 cells of X0, as verifier.certified.max_cells allows in 4-D
     # no split round: a split cell of X0 is no easier to certify here, and a round costs as much as the first one
     max_splits: 0
     # the slow cart mode keeps every attack symbol for ~200 steps: fewer generators box them and certify nothing

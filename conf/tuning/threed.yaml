@@ -1,7 +1,7 @@
 # @package _global_
 # The paper's reachability case (Fig. 5): 15 steps from a small box in the upper left of X.
 verifier:
-  certified:   # 8^n cells of X0: the 16^n default is too many boxes in 3-D
+  certified:   # 8^3 cells of X0, where max_cells would allow 10^3: split rounds refine them
     cells: 8
     # the last split rounds, under attack, cost the most for the least: a cap on the boxes of a round
     max_boxes: 8000
