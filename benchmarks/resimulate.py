@@ -186,7 +186,9 @@ def main() -> None:
         ek = "energy_normalised" if rows[0]["energy_normalised"] is not None else "energy"
 
         def cell(key, scale=1.0):
-            v = [scale * x[key] for x in rows if x[key] is not None]
+            v = [scale * x[key] for x in rows if x[key] is not None and x[key] == x[key]]  # no NaN: nothing safe
+            if not v:
+                return "-"
             return f"{statistics.mean(v):.2f}" + (f" ± {statistics.stdev(v):.2f}" if len(v) > 1 else "")
         rate = cell("safe_rate", 100)
         if len(rows) == 1:

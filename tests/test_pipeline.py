@@ -65,6 +65,9 @@ def test_smoke_pipeline_end_to_end(system, tmp_path_factory):
     assert len(experts) == 2 and METHODS <= set(results["methods"])
     attacks = [f"{a}@{e}" for a in ("noise", "fgsm", "pgd", "safety") for e in ("0.1", "0.15")]
     assert results["attacks"] == attacks
+    tradeoff = results["robust_distillation"]  # kappa*'s strength, chosen on validation clean and under attack
+    assert set(tradeoff["kappa_D_worst"]) == {"0.1", "0.15"} and tradeoff["strength"] in [
+        t["strength"] for t in tradeoff["tried"]]
     bound = results["saveable"]["safe_rate"]  # the proof's bound on any controller, so on every method, attacked too
     for name, entry in results["methods"].items():
         for setting in ["clean", *attacks]:
