@@ -160,7 +160,7 @@ class Affine:
         c = torch.where(zero, 1.0, self.c)
         m = torch.where(zero, 1.0, torch.minimum(lo.abs(), hi.abs()))
         rad = torch.where(zero, 0.0, self.radius())
-        r = torch.where(zero, torch.inf, torch.where(zero, 0.0, self.r) / c**2 + rad**2 / m**3)
+        r = torch.where(zero, torch.inf, self.r / c**2 + rad**2 / m**3)
         G = torch.where(zero.unsqueeze(-1), 0.0, -self.G / (c**2).unsqueeze(-1))
         return Affine(torch.where(zero, 0.0, 1 / c), G, r)
 

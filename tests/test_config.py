@@ -27,6 +27,7 @@ def test_shipped_systems_validate(system):
         ("refine.linear.iterations=0", "refine.linear.iterations"),
         ("refine.linear.attack_frac=-0.1", "refine.linear.attack_frac"),
         ("refine.linear.lr=0", "refine.linear.lr"),
+        ("verifier.certified.max_cells=0", "verifier.certified.max_cells"),
         ("eval.max_attack_steps=0", "eval.max_attack_steps"),
         ("refine.patience=0", "refine.patience"),
         ("mix.patience=0", "mix.patience"),

@@ -64,8 +64,8 @@ def validate_verifier(v: DictConfig, n: int) -> None:
     require(c.cells > 0 and c.max_boxes > 0 and c.max_splits >= 0 and c.counterexamples >= 0,
             "verifier.certified", "cells and max_boxes must be > 0, max_splits and counterexamples >= 0")
     require(all(e >= 0 for e in c.eps), "verifier.certified.eps", "attack budgets must be >= 0")
-    grid = cells_per_dimension(c.cells, n, c.max_cells) ** n
     require(c.max_cells > 0, "verifier.certified.max_cells", "must be > 0")
+    grid = cells_per_dimension(c.cells, n, c.max_cells) ** n
     require(1 <= c.parts <= grid, "verifier.certified.parts", f"must be in [1, the grid's {grid} cells]")
     require(c.attack_generators is None or c.attack_generators >= n, "verifier.certified.attack_generators",
             f"must be null or >= the state dimension ({n})")
@@ -253,7 +253,8 @@ def certified_rate(plant, v: DictConfig, job: Job, eps: float | None, proof: Par
         save_bytes(png_bytes(fig), job.out_dir / f"certified_{job.name}{suffix}.png")
     return {"certified_fraction_of_X0": r.certified_fraction, "falsified_fraction_of_X0": r.falsified_fraction,
             "evaluation_states_certified": certified_states, "steps": steps,
-            "cells_per_dim": cells_per_dimension(c.cells, plant.state_dim, c.max_cells), "parts": c.parts, "boxes": len(r.boxes_lo), "rounds": r.rounds,
+            "cells_per_dim": cells_per_dimension(c.cells, plant.state_dim, c.max_cells), "parts": c.parts,
+            "boxes": len(r.boxes_lo), "rounds": r.rounds,
             **(proof.absorbers or {"invariant_set": "none", "return_box": None}),
             "partition_file": str(partition_file), "time_s": elapsed}
 
