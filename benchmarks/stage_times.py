@@ -1,10 +1,13 @@
 """Wall time of each pipeline stage, per run, from the run dirs of a (multi)run; with --patience, what early stopping
-would have done to each PPO trainer (mix, switch) of those runs.
+would have done to each trainer of those runs; with --split, where each trainer's time went (its steps: rollouts and
+backward passes; its validations; its checkpoints).
 
     python benchmarks/stage_times.py outputs/sweep_default
     python benchmarks/stage_times.py outputs/sweep_default --patience 3 5 8
+    python benchmarks/stage_times.py outputs/sweep_default --split
 
-Stage times come from ``stages/<stage>.json`` (``wall_time_s`` where the stage records it); ``total`` is the span of
+Stage times come from ``stages/<stage>.json`` (the scheduler's ``stage_wall_s``; in older run dirs ``wall_time_s``
+where the stage records it, which leaves out a stage's bookkeeping); ``total`` is the span of
 the run's log (first to last line of ``main.log``), which includes plant, report and start-up.
 """
 
@@ -17,7 +20,9 @@ STAGES = ["switch", "mix", "distill", "refine", "direct", "evaluate", "verify"]
 
 
 def seconds(stage: dict, name: str) -> float | None:
-    if name == "distill":  # one entry per student
+    if "stage_wall_s" in stage:  # the scheduler's own clock, start to marker (cocktail.context.WALL)
+        return stage["stage_wall_s"]
+    if name == "distill":  # one entry per student (without the robustness checks)
         return sum(v.get("wall_time_s", 0) for v in stage.values() if isinstance(v, dict)) or None
     if name == "verify":  # controller -> verifier -> time
         return sum(t or 0 for k, c in stage.items() if k != "reads" for t in c.values()) or None
@@ -52,31 +57,70 @@ def patience_table(root: Path, patiences: list[int]) -> None:
 
     from cocktail.metrics import Selection
 
-    def replay(history: list[dict], patience: int | None) -> tuple[str, int | None]:
+    def replay(history: list[dict], key: str, patience: int | None) -> tuple[str, dict, int | None]:
         selection, stale = Selection(), 0
         for i, h in enumerate(history):
-            metrics = {k: math.nan if v is None else v for k, v in h.items() if k != "frames"}
-            stale = 0 if selection.offer(f"frames {h['frames']}", metrics, None) else stale + 1
+            metrics = {k: math.nan if v is None else v for k, v in h.items() if k != key}
+            stale = 0 if selection.offer(f"{key} {h[key]}", metrics, None) else stale + 1
             if patience is not None and stale >= patience and i < len(history) - 1:
-                return selection.chosen[0], h["frames"]
-        return selection.chosen[0], None
+                return *selection.chosen[:2], h[key]
+        return *selection.chosen[:2], None
+
+    def gap(kept: dict, best: dict) -> str:  # the early iterate's validation S_r and e against the full run's choice
+        return (f"S_r {100 * (kept['safe_rate'] - best['safe_rate']):+.2f} pts, "
+                f"e {100 * (kept['energy'] / best['energy'] - 1):+.1f} %")
 
     print("| run | trainer | chosen at | " + " | ".join(f"patience {p}" for p in patiences) + " |")
     print("|---|---|---|" + "---|" * len(patiences))
-    for card in sorted([*root.rglob("mix/card.json"), *root.rglob("switch/card.json")]):
-        history = json.loads(card.read_text())["history"]
-        chosen, _ = replay(history, None)
-        cells = []
-        for p in patiences:
-            kept, stop = replay(history, p)
-            saved = 0 if stop is None else 1 - stop / history[-1]["frames"]
-            cells.append(f"{'same' if kept == chosen else '**other**'}, {100 * saved:.0f} % of the frames saved")
-        print(f"| {card.parents[1].relative_to(root)} | {card.parent.name} | {chosen} | " + " | ".join(cells) + " |")
+    for results in sorted(root.rglob("results.json")):
+        for name, card in trainer_cards(results.parent).items():
+            if "history" not in card:  # a refine candidate of an older run dir
+                continue
+            history = card["history"]
+            key = next(k for k in ("frames", "iteration", "generation") if k in history[0])
+            chosen, best, _ = replay(history, key, None)
+            cells = []
+            for p in patiences:
+                kept, metrics, stop = replay(history, key, p)
+                saved = 0 if stop is None else 1 - stop / history[-1][key]
+                which = "same" if kept == chosen else f"**other** ({gap(metrics, best)})"
+                cells.append(f"{which}, {100 * saved:.0f} % saved")
+            print(f"| {results.parent.relative_to(root)} | {name} | {chosen} | " + " | ".join(cells) + " |")
+
+
+def trainer_cards(run: Path) -> dict[str, dict]:
+    """Every trainer's card in a run: name -> the dict holding its ``history`` and ``seconds``."""
+    cards = {}
+    for stage in ("mix", "switch", "refine", "direct"):
+        path = run / stage / "card.json"
+        if not path.is_file():
+            continue
+        card = json.loads(path.read_text())
+        if stage == "refine" and "candidates" in card:
+            cards.update({f"refine:{n}": c for n, c in card["candidates"].items()})
+        elif "history" in card:
+            cards[stage] = card
+        if isinstance(card.get("gradient"), dict) and "history" in card["gradient"]:
+            cards["mix_gradient"] = card["gradient"]
+    return cards
+
+
+def split_table(root: Path) -> None:
+    print("| run | trainer | wall (s) | steps (s) | validation (s) | checkpoints (s) |")
+    print("|---|---|---|---|---|---|")
+    for results in sorted(root.rglob("results.json")):
+        for name, card in trainer_cards(results.parent).items():
+            split = card.get("seconds") or {}
+            cells = [card.get("wall_time_s"), *(split.get(k) for k in ("steps", "validation", "checkpoints"))]
+            print(f"| {results.parent.relative_to(root)} | {name} | "
+                  + " | ".join("-" if c is None else f"{c:.1f}" for c in cells) + " |")
 
 
 if __name__ == "__main__":
     if "--patience" in sys.argv:
         at = sys.argv.index("--patience")
         patience_table(Path(sys.argv[1]), [int(p) for p in sys.argv[at + 1:]])
+    elif "--split" in sys.argv:
+        split_table(Path(sys.argv[1]))
     else:
         main(Path(sys.argv[1]))

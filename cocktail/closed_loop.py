@@ -273,7 +273,8 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     controller.load_state_dict(best_state)
     history = loop.history
     card = {"selected": selected, "best": best, "history": history, "skipped_steps": skipped,
-            "wall_time_s": seconds, "iterations": int(train.iterations), "stopped_at": loop.stopped_at,
+            "wall_time_s": seconds, "seconds": loop.seconds, "iterations": int(train.iterations),
+            "stopped_at": loop.stopped_at,
             **({"saveable_pool": len(pool), "saveable_pool_s": pool_s} if pool is not None else {})}
     return controller.eval(), card
 

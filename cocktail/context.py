@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import fnmatch
 import shutil
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -33,6 +34,7 @@ STATE_SETTINGS = {"validation": ("num_validation_states", "validation_seed"),
 
 
 READS = "reads"  # a marker's record of every setting its stage read, with its value (cocktail.reads.ReadLog)
+WALL = "stage_wall_s"  # and the seconds the stage took, start to marker, whatever it records itself
 PLANT_SETTINGS = ("system", "reward", "seed")  # every stage builds the plant, and seeds from the run's seed
 
 
@@ -73,13 +75,14 @@ def stage(which: Stage, reads: tuple[str, ...] = (), writes: tuple[str, ...] = (
 
 
 def marker(run_dir: Path, stage: Stage) -> Path:
-    """``stages/<stage>.json``: the stage finished (its summary, and under :data:`READS` the settings it read)."""
+    """``stages/<stage>.json``: the stage finished (its summary; under :data:`READS` the settings it read, under
+    :data:`WALL` its wall time)."""
     return RunDir(run_dir).marker(stage)
 
 
 def summary(run_dir: Path, stage: Stage) -> dict:
     """A finished stage's summary, as the stage returned it."""
-    return {k: v for k, v in load_json(marker(run_dir, stage)).items() if k != READS}
+    return {k: v for k, v in load_json(marker(run_dir, stage)).items() if k not in (READS, WALL)}
 
 
 def reads(run_dir: Path, stage: Stage) -> dict | None:
@@ -149,6 +152,7 @@ class Context:
     lane: SideLane | None = None  # the process running ``lane_stages`` (parallel=true), if any
     lane_stages: tuple[Stage, ...] = ()
     lane_evaluates: bool = False  # the side lane also evaluates every method refine cannot change (EARLY_EVALUATION)
+    lane_refines: bool = False  # the side lane also trains the refine candidates it claims (cocktail.refine)
     _scorers: dict = field(default_factory=dict)
     _experts: nn.ModuleDict | None = None
 
@@ -169,6 +173,12 @@ class Context:
         for stage in stages:
             if self.lane is not None and stage in self.lane_stages:
                 self.lane.wait_for(marker(self.run_dir, stage), stage.value)
+
+    def wait_for_main(self, *stages: Stage) -> None:
+        """In the side lane: block until the main process has finished ``stages`` (it stops this lane if it fails)."""
+        for stage in stages:
+            while not marker(self.run_dir, stage).is_file():
+                time.sleep(0.5)
 
     def plant(self, batch_size: int = 1, seed: int | None = None, reward=None) -> ControlSystem:
         cfg = self.cfg

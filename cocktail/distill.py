@@ -154,7 +154,17 @@ def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig,
     student no less robust than ``kappa_d`` that the rule counts as safe as the safest of them and ``kappa_d``
     (strength 0: robustness given up for safety) is kept. What each strength gave is ``stats["robustness"]``."""
     teacher_metrics, tried, worst, spent = select(teacher), {}, {}, 0.0
-    floor = robustness(kappa_d) if robustness is not None else {}
+    checks = {"seconds": 0.0}  # the robustness checks' time, apart from the training
+
+    def robustness_of(student: nn.Module) -> dict[str, float]:
+        if robustness is None:
+            return {}
+        start = time.perf_counter()
+        out = robustness(student)
+        checks["seconds"] += time.perf_counter() - start
+        return out
+
+    floor = robustness_of(kappa_d)
     students = {}  # strength -> (student, stats, aggregated buffer)
 
     def as_robust(strength: float) -> bool:
@@ -167,7 +177,7 @@ def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig,
         students[strength] = distil(buffer, teacher, scaled, loss, tag, plant, rollout_plant, select, logger)
         spent += students[strength][1]["wall_time_s"]
         tried[strength] = select(students[strength][0])
-        worst[strength] = robustness(students[strength][0]) if robustness is not None else {}
+        worst[strength] = robustness_of(students[strength][0])
         safe = strength in equally_safe({"teacher": teacher_metrics, strength: tried[strength]})
         if safe and as_robust(strength):
             break
@@ -182,7 +192,7 @@ def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig,
         log.warning("kappa_star: no robust strength kept its teacher's safety and kappa_D's robustness on validation; "
                     "strength %g kept", strength)
     student, stats, aggregated = students[strength]
-    stats = {**stats, "wall_time_s": spent, "robustness": {
+    stats = {**stats, "wall_time_s": spent, "robustness_check_s": checks["seconds"], "robustness": {
         "strength": strength, "teacher_safe_rate": teacher_metrics["safe_rate"], "kappa_D_worst": floor,
         "tried": [{"strength": k, "safe_rate": m["safe_rate"], "energy": m["energy"], "worst": worst[k]}
                   for k, m in tried.items()]}}

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import shutil
 import time
 from pathlib import Path
 
@@ -13,6 +12,7 @@ from torch import nn
 from cocktail.attacks import make_attack, runnable
 from cocktail.config import Stage
 from cocktail.io import save_json
+from cocktail.lanes import SIDE, WorkShare  # noqa: F401 (SIDE: who the side lane is, for the stages)
 from cocktail.layout import RunDir
 from cocktail.machine import machine
 from cocktail.metrics import Scorer
@@ -87,44 +87,15 @@ def evaluation_set_record(states: torch.Tensor, eval_cfg) -> dict:
     return {"kind": "cocktail.evaluation_states", "states": states, "eval": dict(eval_cfg)}
 
 
-class EvaluationShare:
-    """How the two processes share the evaluate stage: each takes the next method no one has claimed (an exclusive
-    create of ``evaluate/claims/<method>``, holding who took it) and writes its entry of results.json to
-    ``evaluate/methods/<method>.json``. So the two finish together, whatever each was busy with when it started."""
+class EvaluationShare(WorkShare):
+    """How the two processes share the evaluate stage (:class:`~cocktail.lanes.WorkShare`): each method's entry of
+    results.json goes to ``evaluate/methods/<method>.json``."""
 
     def __init__(self, run_dir: Path):
-        own = RunDir(run_dir).of(Stage.evaluate)
-        self.claims, self.entries = own / "claims", own / "methods"
-
-    def clear(self) -> None:
-        """Forget an interrupted run's claims and entries: they must not be read as this one's."""
-        shutil.rmtree(self.claims, ignore_errors=True)
-        shutil.rmtree(self.entries, ignore_errors=True)
-
-    def claim(self, method: str, who: str) -> bool:
-        """Whether ``who`` gets ``method`` (no one had it)."""
-        self.claims.mkdir(parents=True, exist_ok=True)
-        try:
-            with open(self.claims / _file_name(method), "x") as f:
-                f.write(who)
-        except FileExistsError:
-            return False
-        return True
+        super().__init__(RunDir(run_dir).of(Stage.evaluate), "methods")
 
     def entry(self, method: str) -> Path:
-        return self.entries / f"{_file_name(method)}.json"
-
-    def by(self, method: str) -> str | None:
-        """Who claimed ``method`` (None: no one yet)."""
-        path = self.claims / _file_name(method)
-        return path.read_text() if path.is_file() else None
-
-
-def _file_name(method: str) -> str:
-    return method.replace(":", "_")  # expert:lqr -> expert_lqr, as the exported controllers
-
-
-SIDE = "side lane"  # who claims the methods the second process evaluates
+        return self.result(method)
 
 
 def evaluate_claimed(methods: dict[str, nn.Module], share: EvaluationShare, scorer: Scorer, attacks, seed: int,

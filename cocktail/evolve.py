@@ -92,6 +92,6 @@ def train_without_gradients(controller: nn.Module, plant: ControlSystem, es, sel
     seconds = loop.run(step, evaluate)
     selected, best, flat = loop.selection.chosen
     card = {"selected": selected, "best": best, "history": loop.history, "wall_time_s": seconds,
-            "generations": int(es.generations), "population": int(es.population),
+            "seconds": loop.seconds, "generations": int(es.generations), "population": int(es.population),
             "rollouts": int(es.generations) * int(es.population) * int(es.states)}
     return with_weights(base, flat), card

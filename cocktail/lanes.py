@@ -1,10 +1,11 @@
 """A second process for independent work (``parallel=true``), so that one run uses both cores.
 
-The pipeline (:func:`cocktail.stages.run`) gives it two jobs. A_S (``switch``) and the ``direct`` baseline need
+The pipeline (:func:`cocktail.stages.run`) gives it three jobs. A_S (``switch``) and the ``direct`` baseline need
 nothing the chain ``mix -> distill -> refine`` makes, so they run beside the chain; the main process waits for them
-only where it needs them (A_S when A_W is selected, ``direct`` before ``evaluate``). After them the lane evaluates
+only where it needs them (A_S when A_W is selected, ``direct`` before ``evaluate``). After them the lane trains the
+refine candidates it claims first (where there are several, :func:`cocktail.refine.refine_some`), then evaluates
 every method but kappa* while ``refine`` runs (in a resumed run, ``evaluate`` splits the methods between two
-processes instead). Every stage and every method's evaluation seeds its own randomness, so the results are those of
+processes instead). The two processes share such pieces of work through a :class:`WorkShare`. Every stage and every method's evaluation seeds its own randomness, so the results are those of
 one process (``tests/test_sweeps.py`` compares them).
 
 The lane writes its markers and artefacts into the run dir like the main process, and logs to the run's
@@ -19,6 +20,7 @@ import ctypes
 import logging
 import multiprocessing
 import os
+import shutil
 import signal
 import sys
 import time
@@ -136,3 +138,52 @@ class SideLane:
         if self.process.is_alive():
             self.process.terminate()
         self.process.join()
+
+
+class WorkShare:
+    """How the two processes share a stage's independent pieces of work (an evaluate stage's methods, refine's
+    candidates): each takes the next piece no one has claimed, by an exclusive create of ``<directory>/claims/<name>``
+    holding who took it, and leaves its result in ``<directory>/<results>/``. So the two finish together, whatever
+    each was busy with when it started.
+
+    Example:
+        >>> import tempfile
+        >>> share = WorkShare(Path(tempfile.mkdtemp()), "entries")
+        >>> share.claim("kappa_D", "main process"), share.claim("kappa_D", "side lane"), share.by("kappa_D")
+        (True, False, 'main process')
+    """
+
+    def __init__(self, directory: Path, results: str):
+        self.claims, self.results = Path(directory) / "claims", Path(directory) / results
+
+    def clear(self) -> None:
+        """Forget an interrupted run's claims and results: they must not be read as this one's."""
+        shutil.rmtree(self.claims, ignore_errors=True)
+        shutil.rmtree(self.results, ignore_errors=True)
+
+    def claim(self, name: str, who: str) -> bool:
+        """Whether ``who`` gets ``name`` (no one had it)."""
+        self.claims.mkdir(parents=True, exist_ok=True)
+        try:
+            with open(self.claims / file_name(name), "x") as f:
+                f.write(who)
+        except FileExistsError:
+            return False
+        return True
+
+    def result(self, name: str, suffix: str = ".json") -> Path:
+        return self.results / f"{file_name(name)}{suffix}"
+
+    def by(self, name: str) -> str | None:
+        """Who claimed ``name`` (None: no one yet)."""
+        path = self.claims / file_name(name)
+        return path.read_text() if path.is_file() else None
+
+
+def file_name(name: str) -> str:
+    return name.replace(":", "_")  # expert:lqr -> expert_lqr, as the exported controllers
+
+
+SIDE = "side lane"  # who claims the pieces the second process takes
+MAIN = "main process"
+

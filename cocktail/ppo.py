@@ -198,7 +198,7 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
     weights_net.load_state_dict(best_state)
     stats = {"wall_time_s": seconds, "frames": (loop.stopped_at or iterations) * train.frames_per_batch,
              "best": best, "iterate": selected, "history": loop.history, "resumed_from_iteration": done_iterations,
-             "stopped_at": loop.stopped_at}
+             "stopped_at": loop.stopped_at, "seconds": loop.seconds}
     return controller.eval(), stats
 
 

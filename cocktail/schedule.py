@@ -20,7 +20,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from cocktail.config import AttackConfig, Config, ConfigError, ExpertConfig, Stage, SystemConfig, register, to_container
-from cocktail.context import EARLY_EVALUATION, READS, SIDE_LANE, STAGES, Context, marker, reads, summary
+from cocktail.context import EARLY_EVALUATION, READS, SIDE_LANE, STAGES, WALL, Context, marker, reads, summary
 from cocktail.evaluate import EvaluationShare
 from cocktail.experts import build_expert
 from cocktail.io import exclusive, json_safe, load_json, save_json
@@ -28,6 +28,7 @@ from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
 from cocktail.layout import RunDir
 from cocktail.reads import ReadLog, changed, current, shown
+from cocktail.refine import CandidateShare, refine_some
 from cocktail.report.tables import attacked_rates, certified_rates, markdown
 from cocktail.stages import evaluate_some  # also declares the stages (STAGES)
 from cocktail.systems import make_plant
@@ -212,14 +213,18 @@ def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage]
     for stage in stages:
         if stage in side:
             if ctx.lane is None:
-                evaluates = Stage.evaluate in stages and not (reuse and marker(ctx.run_dir, Stage.evaluate).is_file())
+                evaluates, refines = (s in stages and not (reuse and marker(ctx.run_dir, s).is_file())
+                                      for s in (Stage.evaluate, Stage.refine))
                 if evaluates:
                     EvaluationShare(ctx.run_dir).clear()  # an interrupted run's
-                label = ", ".join(s.value for s in side) + (", then evaluate (every method but kappa* it claims)"
-                                                            if evaluates else "")
-                ctx.lane = SideLane(side_lane, (ctx.cfg, ctx.run_dir, list(side), evaluates), label,
+                if refines:
+                    CandidateShare(ctx.run_dir).clear()
+                label = ", ".join(s.value for s in side) + (", then refine (the candidates it claims)" if refines
+                                                            else "") + (", then evaluate (every method but kappa* it "
+                                                                        "claims)" if evaluates else "")
+                ctx.lane = SideLane(side_lane, (ctx.cfg, ctx.run_dir, list(side), evaluates, refines), label,
                                     ctx.paths.log)
-                ctx.lane_stages, ctx.lane_evaluates = tuple(side), evaluates
+                ctx.lane_stages, ctx.lane_evaluates, ctx.lane_refines = tuple(side), evaluates, refines
             continue
         done = marker(ctx.run_dir, stage)
         if reuse and done.is_file():
@@ -228,9 +233,10 @@ def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage]
             continue
         # inside stage=all a stage resumes its own partial work (checkpoints); a stage named explicitly starts afresh
         ctx.log_for(stage, afresh=not reuse)
+        start = time.perf_counter()
         with ReadLog(ctx.cfg) as read:
             out[stage.value] = STAGES[stage].run(ctx)
-        save_json({**out[stage.value], READS: read.values}, done)
+        save_json({**out[stage.value], READS: read.values, WALL: time.perf_counter() - start}, done)
         undeclared = STAGES[stage].undeclared(read.values)
         if undeclared:  # what it made is kept (its marker is written): a re-run goes on from there
             raise UndeclaredRead(f"stage {stage.value} read settings it does not declare: {_listed(undeclared)}; "
@@ -241,18 +247,19 @@ def run_stages(ctx: Context, stages: list[Stage], reuse: bool, side: list[Stage]
     return out
 
 
-def side_lane(cfg: DictConfig, run_dir: Path, stages: list[Stage], evaluates: bool) -> None:
+def side_lane(cfg: DictConfig, run_dir: Path, stages: list[Stage], evaluates: bool, refines: bool = False) -> None:
     """The side lane's process (:mod:`cocktail.lanes`): its own context, the same stages and markers; then, with
+    ``refines``, once the main process has finished distill, the refine candidates it claims first; then, with
     ``evaluates``, once the main process has finished mix and distill, the evaluation of every method but kappa*."""
     register()  # the config's resolvers (``${cocktail.zoo:}``), which a new process has not registered yet
     torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
     ctx = Context(cfg, run_dir, resume=not cfg.fresh)
     run_stages(ctx, stages, reuse=True)
+    if refines:
+        refine_some(ctx)
     if evaluates:
-        for stage in EARLY_EVALUATION["after"]:
-            while not marker(run_dir, stage).is_file():  # the main process makes them (and stops this lane if it fails)
-                time.sleep(0.5)
+        ctx.wait_for_main(*EARLY_EVALUATION["after"])
         ctx.log_for(Stage.evaluate, afresh=False)
         evaluate_some(cfg, run_dir, ctx=ctx)
     if ctx.logger is not None:

@@ -60,6 +60,8 @@ class TrainLoop:
         self.held = HeldLog(logger)  # logged once the checkpoint covers it
         self.selection, self.history, self.done = Selection(), [], 0
         self.patience, self.stale, self.stopped_at = patience, 0, None  # stale: evaluations since the choice changed
+        # where run()'s time went (this process's steps; a resumed run's earlier part is not in it)
+        self.seconds = {"steps": 0.0, "validation": 0.0, "checkpoints": 0.0}
 
     def resume(self) -> int:
         """Restore the last checkpoint, if there is one; returns the steps it had done (0 without one)."""
@@ -93,23 +95,30 @@ class TrainLoop:
 
     def run(self, step: Callable[[int], None], evaluate: Callable[[int], None]) -> float:
         """``step(it)`` for every step not done yet; ``evaluate(it + 1)`` and checkpoints at their cadence. Returns
-        the seconds it took."""
+        the seconds it took; :attr:`seconds` splits them between the steps, the validations and the checkpoints."""
         start = time.perf_counter()
         bar = progress_bar(total=self.iterations, initial=self.done, desc=self.tag, show=self.progress)
+        clock = time.perf_counter
         for it in range(self.done, self.iterations if self.stopped_at is None else self.done):  # a stopped run is done
+            t = clock()
             step(it)
+            self.seconds["steps"] += clock() - t
             bar.update()
             last = it + 1 == self.iterations
             evaluated = (it + 1) % self.eval_every == 0 or last
             if evaluated:
+                t = clock()
                 evaluate(it + 1)
+                self.seconds["validation"] += clock() - t
                 if not last and self.patience is not None and self.stale >= self.patience:
                     self.stopped_at, last = it + 1, True
                     log.info("%s: stopped at iteration %d of %d: no better iterate on validation in %d evaluations",
                              self.tag, it + 1, self.iterations, self.stale)
             if (self.checkpoint_every is None and evaluated) or last or (
                     self.checkpoint_every is not None and (it + 1) % self.checkpoint_every == 0):
+                t = clock()
                 self.save(it + 1)
+                self.seconds["checkpoints"] += clock() - t
             if self.stopped_at is not None:
                 break
         bar.close()

@@ -34,20 +34,25 @@ def test_slurm_launcher_config_composes():
     assert "SlurmLauncher" in proc.stdout and "cpus_per_task: 2" in proc.stdout
 
 
+def tiny_cfg(*extra):
+    return make_cfg("system=oscillator", "budget=smoke", "eval.num_initial_states=40", "attack=[fgsm]",
+                    "attack.fgsm.eps=[0.1]", "distill.steps=100", "mix.total_frames=3200", "switch.total_frames=3200",
+                    "verifier=none",  # results.json does not depend on verification
+                    "parallel=false",  # a side lane costs a second process's start (torch's import): asked for below
+                    *extra)
+
+
 def tiny(run_dir, *extra):
-    cfg = make_cfg("system=oscillator", "budget=smoke", "eval.num_initial_states=40", "attack=[fgsm]",
-                   "attack.fgsm.eps=[0.1]", "distill.steps=100", "mix.total_frames=3200", "switch.total_frames=3200",
-                   "verifier=none",  # results.json does not depend on verification
-                   "parallel=false",  # a side lane costs a second process's start (torch's import): asked for below
-                   *extra)
-    run(cfg, run_dir)
+    run(tiny_cfg(*extra), run_dir)
     return json.loads((run_dir / "results.json").read_text())
 
 
 @pytest.mark.slow  # an end-to-end run: `pytest -m 'not slow'` leaves it out
 def test_same_config_and_seed_give_the_same_results(tmp_path):
-    """Also with A_S and direct in a second process (parallel=true, the default) against one process."""
-    a, b = tiny(tmp_path / "a", "parallel=true"), tiny(tmp_path / "b")
+    """Also with A_S, direct and a refine candidate (of two) in a second process (parallel=true, the default)
+    against one process."""
+    two = "refine.linear.enabled=true"
+    a, b = tiny(tmp_path / "a", "parallel=true", two), tiny(tmp_path / "b", two)
     lane_log = (tmp_path / "a" / "main.log").read_text()  # the side lane's own lines
     assert "(side lane) switch:" in lane_log and "(side lane) direct:" in lane_log
     claims = {f.name: f.read_text() for f in (tmp_path / "a" / "evaluate" / "claims").iterdir()}
@@ -58,8 +63,38 @@ def test_same_config_and_seed_give_the_same_results(tmp_path):
         r.pop("wall_time_s")
         r.pop("machine")
     assert a == b
-    c = tiny(tmp_path / "c", "seed=1")
+    c = tiny(tmp_path / "c", "seed=1", two)
     assert c["methods"]["A_W"] != a["methods"]["A_W"] or c["methods"]["kappa_star"] != a["methods"]["kappa_star"]
+
+
+@pytest.mark.slow  # an end-to-end run: `pytest -m 'not slow'` leaves it out
+def test_refine_candidates_trained_in_the_side_lane_give_the_same_kappa_star(tmp_path):
+    """The side lane's share of refine (refine_some) stands in for the main process's training, number for number."""
+    from cocktail.config import Stage
+    from cocktail.context import STAGES, Context
+    from cocktail.refine import CandidateShare, refine_some
+
+    extra = ("refine.linear.enabled=true",)  # two candidates: the network and the linear one
+    tiny(tmp_path, *extra)
+    card = tmp_path / "refine" / "card.json"
+    alone = json.loads(card.read_text())
+    assert {c["trained_by"] for c in alone["candidates"].values()} == {"main process"}
+    ctx = Context(tiny_cfg(*extra), tmp_path, resume=False)
+    CandidateShare(tmp_path).clear()
+    refine_some(ctx)  # as the side lane would: it claims every candidate no one has, from the last
+
+    class Lane:  # the side lane has finished: what the main process waits for is there
+        def wait_for(self, path, what):
+            assert path.is_file(), what
+
+    ctx.lane, ctx.lane_refines = Lane(), True
+    STAGES[Stage.refine].run(ctx)
+    shared = json.loads(card.read_text())
+    assert {c["trained_by"] for c in shared["candidates"].values()} == {"side lane"}
+    for key in ("selected", "best", "history"):
+        assert shared[key] == alone[key]
+    for name, c in alone["candidates"].items():
+        assert shared["candidates"][name]["validation"] == c["validation"]
 
 
 @pytest.mark.slow  # an end-to-end run: `pytest -m 'not slow'` leaves it out

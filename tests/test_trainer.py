@@ -34,3 +34,14 @@ def test_patience_stops_after_that_many_evaluations_without_a_better_iterate(tmp
     assert more == [] and again.stopped_at == 5 and again.selection.chosen[0] == "iteration 2"
     full, all_steps = toy(tmp_path / "b", patience=None, scores=scores)
     assert full.stopped_at is None and len(all_steps) == 10 and full.selection.chosen[0] == "iteration 7"
+
+
+def test_the_loop_splits_its_time_between_steps_validations_and_checkpoints():
+    import time
+
+    loop = TrainLoop("toy", iterations=4, eval_every=2)
+    total = loop.run(lambda it: time.sleep(0.01), lambda at: time.sleep(0.03))
+    split = loop.seconds
+    assert set(split) == {"steps", "validation", "checkpoints"}
+    assert 0.04 <= split["steps"] < 0.06 + 0.05 and 0.06 <= split["validation"] < 0.06 + 0.05
+    assert sum(split.values()) <= total

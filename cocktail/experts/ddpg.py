@@ -160,7 +160,8 @@ def _train_ddpg(name, plant, train, logger, progress, checkpoint, score):
 
     wall = loop.run(step, evaluate)
     collector.shutdown()
-    stats = {"frames": loop.iterations * fpb, "wall_time_s": wall, "resumed_from_frame": resumed_from}
+    stats = {"frames": loop.iterations * fpb, "wall_time_s": wall, "seconds": loop.seconds,
+             "resumed_from_frame": resumed_from}
     if best is not None:
         actor_net.load_state_dict(best.pop("actor"))
         stats["snapshot"] = best  # which snapshot was kept, at what validation S_r
