@@ -5,7 +5,8 @@
 #   bash benchmarks/paper_sweep.sh && python -m cocktail.report outputs/sweep_paper
 set -euo pipefail
 root=${1:-outputs/sweep_paper}
-common=(seed=0,1,2 hydra/launcher=joblib hydra.launcher.n_jobs=2 parallel=false)  # one job per core already
+# one job per core already; PPO for its whole budget, as the paper's Table I was measured (no early stop)
+common=(seed=0,1,2 hydra/launcher=joblib hydra.launcher.n_jobs=2 parallel=false mix.patience=null switch.patience=null)
 python -m cocktail.main -m system=oscillator,cartpole,threed "expert=[paper_a,paper_b]" "${common[@]}" \
   "hydra.sweep.dir=$root/pairs"
 python -m cocktail.main -m system=threed_release "expert=[paper_a,polynomial_threed]" "${common[@]}" \

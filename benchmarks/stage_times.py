@@ -6,8 +6,8 @@ backward passes; its validations; its checkpoints).
     python benchmarks/stage_times.py outputs/sweep_default --patience 3 5 8
     python benchmarks/stage_times.py outputs/sweep_default --split
 
-Stage times come from ``stages/<stage>.json`` (the scheduler's ``stage_wall_s``; in older run dirs ``wall_time_s``
-where the stage records it, which leaves out a stage's bookkeeping); ``total`` is the span of
+Stage times come from ``stages/<stage>.json`` (the scheduler's ``stage_wall_s``; in older run dirs the time between
+a marker and the one before it in its process); ``total`` is the span of
 the run's log (first to last line of ``main.log``), which includes plant, report and start-up.
 """
 
@@ -19,14 +19,28 @@ from pathlib import Path
 STAGES = ["switch", "mix", "distill", "refine", "direct", "evaluate", "verify"]
 
 
-def seconds(stage: dict, name: str) -> float | None:
-    if "stage_wall_s" in stage:  # the scheduler's own clock, start to marker (cocktail.context.WALL)
-        return stage["stage_wall_s"]
-    if name == "distill":  # one entry per student (without the robustness checks)
-        return sum(v.get("wall_time_s", 0) for v in stage.values() if isinstance(v, dict)) or None
-    if name == "verify":  # controller -> verifier -> time
-        return sum(t or 0 for k, c in stage.items() if k != "reads" for t in c.values()) or None
-    return stage.get("wall_time_s")
+MAIN = ["plant", "experts", "mix", "distill", "refine", "evaluate", "export", "verify", "report"]
+LANE = ["switch", "direct"]  # the side lane's, started after plant (and experts)
+
+
+def spans(run: Path) -> dict[str, float]:
+    """Each finished stage's wall time: the scheduler's own clock where the marker has it (``stage_wall_s``), else
+    (older run dirs) the time between its marker and the one before it in its process, which counts a stage's
+    bookkeeping that its own ``wall_time_s`` leaves out (mix's A_W∇, distill's robustness checks)."""
+    markers = {p.stem: p for p in (run / "stages").glob("*.json") if p.stem != "config"}
+    out = {}
+    for order in (MAIN, LANE):
+        previous = markers.get("experts", markers.get("plant")) if order is LANE else None
+        for name in order:
+            if name not in markers:
+                continue
+            record = json.loads(markers[name].read_text())
+            if "stage_wall_s" in record:
+                out[name] = record["stage_wall_s"]
+            elif previous is not None:
+                out[name] = markers[name].stat().st_mtime - previous.stat().st_mtime
+            previous = markers[name]
+    return out
 
 
 def log_span(log: Path) -> float | None:
@@ -43,8 +57,8 @@ def main(root: Path) -> None:
     for results in sorted(root.rglob("results.json")):
         run = results.parent
         r = json.loads(results.read_text())
-        stage = {p.stem: json.loads(p.read_text()) for p in (run / "stages").glob("*.json") if p.stem != "config"}
-        cells = [seconds(stage.get(s, {}), s) for s in STAGES]
+        wall = spans(run)
+        cells = [wall.get(s) for s in STAGES]
         total = log_span(run / "main.log") if (run / "main.log").is_file() else None
         print(f"| {run.relative_to(root)} | {r['system']} | {r['seed']} | "
               + " | ".join("-" if c is None else f"{c:.0f}" for c in [*cells, total]) + " |")
@@ -72,8 +86,9 @@ def patience_table(root: Path, patiences: list[int]) -> None:
 
     print("| run | trainer | chosen at | " + " | ".join(f"patience {p}" for p in patiences) + " |")
     print("|---|---|---|" + "---|" * len(patiences))
-    for results in sorted(root.rglob("results.json")):
-        for name, card in trainer_cards(results.parent).items():
+    for config in sorted(root.rglob("stages/config.json")):  # every run dir, finished or not
+        run = config.parents[1]
+        for name, card in trainer_cards(run).items():
             if "history" not in card:  # a refine candidate of an older run dir
                 continue
             history = card["history"]
@@ -85,7 +100,7 @@ def patience_table(root: Path, patiences: list[int]) -> None:
                 saved = 0 if stop is None else 1 - stop / history[-1][key]
                 which = "same" if kept == chosen else f"**other** ({gap(metrics, best)})"
                 cells.append(f"{which}, {100 * saved:.0f} % saved")
-            print(f"| {results.parent.relative_to(root)} | {name} | {chosen} | " + " | ".join(cells) + " |")
+            print(f"| {run.relative_to(root)} | {name} | {chosen} | " + " | ".join(cells) + " |")
 
 
 def trainer_cards(run: Path) -> dict[str, dict]:

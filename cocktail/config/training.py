@@ -93,7 +93,9 @@ class PPOConfig:
     critic_coeff: float = 0.5
     max_grad_norm: float = 1.0
     eval_every: int = 10  # iterations between evaluations on the validation states
-    patience: Optional[int] = None  # stop after this many evaluations without a better iterate (None: all iterations)
+    # stop after this many evaluations without a better iterate (None: all iterations); 10 gave every default run's
+    # PPO trainers the iterate the whole run chose, on 0-50 % fewer frames (docs/benchmarks.md, "Early stopping")
+    patience: Optional[int] = 10
 
 
 @dataclass
