@@ -5,8 +5,9 @@ nothing the chain ``mix -> distill -> refine`` makes, so they run beside the cha
 only where it needs them (A_S when A_W is selected, ``direct`` before ``evaluate``). After them the lane trains the
 refine candidates it claims first (where there are several, :func:`cocktail.refine.refine_some`), then evaluates
 every method but kappa* while ``refine`` runs (in a resumed run, ``evaluate`` splits the methods between two
-processes instead). The two processes share such pieces of work through a :class:`WorkShare`. Every stage and every method's evaluation seeds its own randomness, so the results are those of
-one process (``tests/test_sweeps.py`` compares them).
+processes instead). The two processes share such pieces of work through a :class:`WorkShare`. Every stage and
+every method's evaluation seeds its own randomness, so the results are those of one process (``tests/test_sweeps.py``
+compares them).
 
 The lane writes its markers and artefacts into the run dir like the main process, and logs to the run's
 ``main.log``. It dies with the main process (Linux ``PR_SET_PDEATHSIG``), so a killed run leaves no orphan behind,

@@ -71,7 +71,7 @@ def test_same_config_and_seed_give_the_same_results(tmp_path):
 def test_refine_candidates_trained_in_the_side_lane_give_the_same_kappa_star(tmp_path):
     """The side lane's share of refine (refine_some) stands in for the main process's training, number for number."""
     from cocktail.config import Stage
-    from cocktail.context import STAGES, Context
+    from cocktail.context import STAGES, WALL, Context, marker, summary
     from cocktail.refine import CandidateShare, refine_some
 
     extra = ("refine.linear.enabled=true",)  # two candidates: the network and the linear one
@@ -89,6 +89,8 @@ def test_refine_candidates_trained_in_the_side_lane_give_the_same_kappa_star(tmp
 
     ctx.lane, ctx.lane_refines = Lane(), True
     STAGES[Stage.refine].run(ctx)
+    done = load_json(marker(tmp_path, Stage.refine))  # the pipeline's marker: its stage's own clock, not its summary
+    assert done[WALL] > 0 and WALL not in summary(tmp_path, Stage.refine)
     shared = json.loads(card.read_text())
     assert {c["trained_by"] for c in shared["candidates"].values()} == {"side lane"}
     for key in ("selected", "best", "history"):

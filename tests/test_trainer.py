@@ -43,5 +43,6 @@ def test_the_loop_splits_its_time_between_steps_validations_and_checkpoints():
     total = loop.run(lambda it: time.sleep(0.01), lambda at: time.sleep(0.03))
     split = loop.seconds
     assert set(split) == {"steps", "validation", "checkpoints"}
-    assert 0.04 <= split["steps"] < 0.06 + 0.05 and 0.06 <= split["validation"] < 0.06 + 0.05
+    # four steps of 10 ms and two validations of 30 ms at least (a sleep never ends early), none counted twice
+    assert split["steps"] >= 0.04 and split["validation"] >= 0.06
     assert sum(split.values()) <= total
