@@ -145,18 +145,19 @@ def distil(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig, loss: str, t
 def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig, loss: str, kappa_d: MLPController,
                         plant: ControlSystem, rollout_plant: ControlSystem, select: Callable[[nn.Module], dict],
                         logger: Logger | None = None,
-                        robustness: Callable[[nn.Module], dict[str, float]] | None = None):
+                        robustness: Callable[[nn.Module], dict[str, dict]] | None = None):
     """kappa*, never less safe nor less robust than it could be by construction: :func:`distil` with the robust
     ``loss`` at each of ``d.strengths`` in turn (its FGSM probability, budget and L2 weight scaled together), until
     the student is as safe as the teacher on ``select``'s validation states by the one selection rule
-    (:func:`cocktail.metrics.equally_safe`) and, with ``robustness`` (budget -> worst S_r over the attacks on
-    validation), no less safe than ``kappa_d`` under attack at any budget. If no strength is both, the strongest
-    student no less robust than ``kappa_d`` that the rule counts as safe as the safest of them and ``kappa_d``
-    (strength 0: robustness given up for safety) is kept. What each strength gave is ``stats["robustness"]``."""
+    (:func:`cocktail.metrics.equally_safe`) and, with ``robustness`` (budget -> the summary of the least safe attack
+    on validation, :func:`cocktail.evaluate.worst_over_attacks`), not shown less safe than ``kappa_d``'s worst case
+    at any budget by the same rule. If no strength is both, the strongest student no less robust than ``kappa_d``
+    that the rule counts as safe as the safest of them and ``kappa_d`` (strength 0: robustness given up for safety)
+    is kept. What each strength gave (S_r, clean and worst) is ``stats["robustness"]``."""
     teacher_metrics, tried, worst, spent = select(teacher), {}, {}, 0.0
     checks = {"seconds": 0.0}  # the robustness checks' time, apart from the training
 
-    def robustness_of(student: nn.Module) -> dict[str, float]:
+    def robustness_of(student: nn.Module) -> dict[str, dict]:
         if robustness is None:
             return {}
         start = time.perf_counter()
@@ -167,8 +168,12 @@ def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig,
     floor = robustness_of(kappa_d)
     students = {}  # strength -> (student, stats, aggregated buffer)
 
-    def as_robust(strength: float) -> bool:
-        return all(worst[strength][eps] >= rate for eps, rate in floor.items())
+    def as_robust(strength: float) -> bool:  # the worst cases are paired too: same states, same disturbance
+        return all("student" in equally_safe({"kappa_D": kappa_d_worst, "student": worst[strength][eps]})
+                   for eps, kappa_d_worst in floor.items())
+
+    def rates(worst_cases: dict[str, dict]) -> dict[str, float]:
+        return {eps: m["safe_rate"] for eps, m in worst_cases.items()}
 
     for strength in d.strengths:
         scaled = OmegaConf.merge(d, {"p": d.p * strength, "l2": d.l2 * strength, "delta_frac": d.delta_frac * strength,
@@ -184,7 +189,7 @@ def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig,
         log.info("kappa_star at strength %g: %s on validation (S_r %.4f against the teacher's %.4f; worst under "
                  "attack %s against kappa_D's %s)", strength, "less robust than kappa_D" if safe else
                  "less safe than its teacher", tried[strength]["safe_rate"], teacher_metrics["safe_rate"],
-                 worst[strength], floor)
+                 rates(worst[strength]), rates(floor))
     else:  # the strongest student no less robust than kappa_D and as safe as the safest of them, kappa_D included
         tried[0.0], worst[0.0] = select(kappa_d), floor
         students[0.0] = (copy.deepcopy(kappa_d), {}, None)
@@ -193,8 +198,8 @@ def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig,
                     "strength %g kept", strength)
     student, stats, aggregated = students[strength]
     stats = {**stats, "wall_time_s": spent, "robustness_check_s": checks["seconds"], "robustness": {
-        "strength": strength, "teacher_safe_rate": teacher_metrics["safe_rate"], "kappa_D_worst": floor,
-        "tried": [{"strength": k, "safe_rate": m["safe_rate"], "energy": m["energy"], "worst": worst[k]}
+        "strength": strength, "teacher_safe_rate": teacher_metrics["safe_rate"], "kappa_D_worst": rates(floor),
+        "tried": [{"strength": k, "safe_rate": m["safe_rate"], "energy": m["energy"], "worst": rates(worst[k])}
                   for k, m in tried.items()]}}
     return student, stats, aggregated
 

@@ -45,15 +45,17 @@ class EverySetting(nn.Module):
             return self.controller(state + torch.cat(delta))
 
 
-def worst_over_attacks(controller: nn.Module, scorer: Scorer, attacks, seed: int) -> dict[str, float]:
-    """Budget (``"0.1"``) -> the least S_r of ``controller`` over the attacks at that budget, on ``scorer``'s states:
-    the worst case Table II reports, here on the validation states."""
+def worst_over_attacks(controller: nn.Module, scorer: Scorer, attacks, seed: int) -> dict[str, dict]:
+    """Budget (``"0.1"``) -> the summary of ``controller``'s least safe attack at that budget on ``scorer``'s states
+    (the first of equally safe ones): the worst case Table II reports, here on the validation states, with the
+    states it kept safe where ``scorer`` records them, for the paired test of :func:`cocktail.metrics.equally_safe`."""
     attacks, _ = runnable(attacks, scorer.plant)
     settings = attack_settings(attacks)
-    worst: dict[str, float] = {}
+    worst: dict[str, dict] = {}
     for (_, _, eps), m in zip(settings, scorer.blocks(EverySetting(controller, attacks, scorer.plant, seed),
                                                       1 + len(settings))[1:], strict=True):
-        worst[f"{eps:g}"] = min(worst.get(f"{eps:g}", 1.0), m["safe_rate"])
+        if f"{eps:g}" not in worst or m["safe_rate"] < worst[f"{eps:g}"]["safe_rate"]:
+            worst[f"{eps:g}"] = m
     return worst
 
 

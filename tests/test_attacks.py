@@ -163,7 +163,7 @@ def test_one_batched_evaluation_gives_the_numbers_of_one_simulation_per_setting(
 
     worst = {f"{e:g}": min(batched["steep"][label]["safe_rate"] for label, _, eps in attack_settings(cfg.attack)
                            if eps == e) for e in (0.1, 0.15)}
-    assert worst_over_attacks(controller, scorer, cfg.attack, seed=3) == worst
+    assert {eps: m["safe_rate"] for eps, m in worst_over_attacks(controller, scorer, cfg.attack, seed=3).items()} == worst
 
 
 def test_block_budgets_perturb_each_block_as_a_separate_attack_would():

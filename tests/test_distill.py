@@ -162,13 +162,15 @@ def test_no_progress_bar_when_the_output_is_not_a_terminal(capfd, monkeypatch):
     ((150, 200), None, 0.5, [1.0, 0.5]),         # half strength is
     ((150, 150, 200), None, 0.0, [1.0, 0.5, 0.0]),  # neither, and kappa_D is safer than both: its weights
     ((150, 150, 150), None, 1.0, [1.0, 0.5, 0.0]),  # none as safe as the teacher, all as safe as each other: strongest
-    ((200, 200), (0.4, 0.6), 0.5, [1.0, 0.5]),   # full strength as safe, but less robust than kappa_D (0.5)
-    ((200, 200, 200), (0.4, 0.45), 0.0, [1.0, 0.5, 0.0]),  # both less robust: kappa_D's weights
+    ((200, 200), (80, 120), 0.5, [1.0, 0.5]),    # full strength as safe, but less robust than kappa_D (100 states)
+    ((200, 200, 200), (80, 90), 0.0, [1.0, 0.5, 0.0]),  # both less robust: kappa_D's weights
+    ((200,), (97,), 1.0, [1.0]),                 # 3 states fewer under attack: not shown less robust (p = 1/8)
+    ((200, 200), (94, 97), 0.5, [1.0, 0.5]),     # 6 fewer is (p = 1/64)
 ])
 def test_kappa_star_is_never_less_safe_than_it_could_be(safe, worst, strength, tried):
     """The robust distillation's strength goes down distill.strengths until kappa* is as safe as its teacher on
     validation (the one rule: a sign test on the states only one of the two keeps) and, where its worst case under
-    attack is measured, no less robust than kappa_D; if none is both, the strongest of the students no less robust
+    attack is measured, not shown less robust than kappa_D by the same test; if none is both, the strongest of the students no less robust
     and as safe as the safest of them, kappa_D (strength 0) among them."""
     from cocktail.distill import robust_without_loss
     from cocktail.metrics import pack_flags
@@ -183,13 +185,15 @@ def test_kappa_star_is_never_less_safe_than_it_could_be(safe, worst, strength, t
             students.append(controller)
         return next(i for i, s in enumerate(students) if s is controller)
 
-    def select(controller):  # the teacher keeps all 200 validation states; the i-th student safe[i] of them
-        kept = 200 if controller is TEACHER else safe[index(controller)]
+    def flagged(kept: int) -> dict:  # the first `kept` of the 200 validation states safe
         flags = torch.arange(200) < kept
         return {"safe_rate": kept / 200, "energy": 1.0, "safe_states": pack_flags(flags), "same_safety_level": 0.05}
 
-    def robustness(controller):  # kappa_D's worst case 0.5 at eps 0.1; the i-th robust student's worst[i]
-        return {"0.1": 0.5 if controller is kappa_d else worst[index(controller)]}
+    def select(controller):  # the teacher keeps all 200 validation states; the i-th student safe[i] of them
+        return flagged(200 if controller is TEACHER else safe[index(controller)])
+
+    def robustness(controller):  # under attack at eps 0.1 kappa_D keeps 100 states; the i-th robust student worst[i]
+        return {"0.1": flagged(100 if controller is kappa_d else worst[index(controller)])}
 
     student, stats, _ = robust_without_loss(teacher_buffer(400), TEACHER, d, "fgsm_prob", kappa_d, plant, plant,
                                             select, robustness=None if worst is None else robustness)
@@ -197,5 +201,7 @@ def test_kappa_star_is_never_less_safe_than_it_could_be(safe, worst, strength, t
     assert robustness["strength"] == strength and robustness["teacher_safe_rate"] == 1.0
     assert [t["strength"] for t in robustness["tried"]] == tried
     assert robustness["kappa_D_worst"] == ({} if worst is None else {"0.1": 0.5})
+    robust = [t["worst"] for t in robustness["tried"] if t["strength"]]  # what each robust student's worst case was
+    assert robust == ([{}] * len(robust) if worst is None else [{"0.1": w / 200} for w in worst[:len(robust)]])
     same = all(torch.equal(a, b) for a, b in zip(student.state_dict().values(), kappa_d.state_dict().values()))
     assert same == (strength == 0.0) and student is not kappa_d  # kappa_D's weights in a copy, or a robust student
