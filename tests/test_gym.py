@@ -43,9 +43,10 @@ def test_the_plant_steps_as_the_env_itself_from_the_same_state(system):
     s = sample_box(plant.init_low, plant.init_high, 16, g).double()
     u = sample_box(plant.u_low, plant.u_high, 16, g).double()
     got = plant.next_state(s, u)
+    mujoco = hasattr(env, "model")
     for i in range(16):  # the env's own step, through its public API, from the same state
-        if system == "inverted_pendulum":
-            env.set_state(s[i, :2].numpy(), s[i, 2:].numpy())
+        if mujoco:
+            env.set_state(s[i, :env.model.nq].numpy(), s[i, env.model.nq:].numpy())
             env.step(u[i].numpy())
             want = np.concatenate([env.data.qpos, env.data.qvel])
         else:
@@ -53,28 +54,32 @@ def test_the_plant_steps_as_the_env_itself_from_the_same_state(system):
             env.step(u[i].numpy())
             want = env.state
         np.testing.assert_allclose(got[i].numpy(), want, atol=1e-9, rtol=0)
-    if system == "inverted_pendulum":
+    if mujoco:
         assert plant.dynamics.rollout is not None  # the batched MuJoCo path, checked against the env, is in use
 
 
 @pytest.mark.parametrize("system", GYM_SYSTEMS)
 def test_shipped_experts_act_as_their_own_libraries_say(system):
-    from stable_baselines3 import SAC
+    from stable_baselines3 import SAC, TD3
 
     cfg, plant = plant_of(system)
     experts = build_experts(cfg.expert, plant)
-    obs = plant.observe(sample_box(plant.init_low, plant.init_high, 32, torch.Generator().manual_seed(1)))
-    model = SAC.load(cfg.expert.sb3_sac.path, device="cpu")
-    want, _ = model.predict(obs.numpy(), deterministic=True)  # SB3's own path: numpy in, scaled action out
-    sac = experts["sb3_sac"]
-    np.testing.assert_allclose(sac(obs).detach().numpy(), want, atol=1e-5)
-    # its L is read from its weights: the layers are the network it runs
-    layers = as_layers(sac)
-    torch.testing.assert_close(nn.Sequential(*layers)(obs.double()).float(), sac(obs).detach(), atol=1e-5, rtol=0)
-    assert spectral_product(layers) > 0
-    obs.requires_grad_(True)
-    (grad,) = torch.autograd.grad(sac(obs).sum(), obs)  # differentiable: attacks and A_W's export go through it
-    assert torch.isfinite(grad).all() and grad.abs().sum() > 0
+    shipped = [name for name, e in cfg.expert.items() if e.kind == "sb3"]
+    assert shipped
+    for name in shipped:
+        obs = plant.observe(sample_box(plant.init_low, plant.init_high, 32, torch.Generator().manual_seed(1)))
+        model = {"sb3_sac": SAC, "sb3_td3": TD3}[name].load(cfg.expert[name].path, device="cpu")
+        want, _ = model.predict(obs.numpy(), deterministic=True)  # SB3's own path: numpy in, scaled action out
+        actor = experts[name]
+        np.testing.assert_allclose(actor(obs).detach().numpy(), want, atol=1e-5)
+        # its L is read from its weights: the layers are the network it runs
+        layers = as_layers(actor)
+        torch.testing.assert_close(nn.Sequential(*layers)(obs.double()).float(), actor(obs).detach(), atol=1e-5,
+                                   rtol=0)
+        assert spectral_product(layers) > 0
+        obs.requires_grad_(True)
+        (grad,) = torch.autograd.grad(actor(obs).sum(), obs)  # differentiable: attacks and A_W's export go through it
+        assert torch.isfinite(grad).all() and grad.abs().sum() > 0
 
 
 def test_the_lqr_of_a_black_box_comes_from_its_central_differences():

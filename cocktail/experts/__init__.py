@@ -115,7 +115,7 @@ def _checkpoint(name: str, cfg: DictConfig, plant: ControlSystem, run_dir: Path 
     if retrained is not None and retrained.is_file():
         return retrained
     if not path.is_file() and path.parent.parent == ZOO:  # a zoo expert this system does not ship
-        shipped = sorted(p.stem for p in path.parent.glob("*.pt"))
+        shipped = sorted(p.stem for p in path.parent.glob("*") if p.suffix in (".pt", ".zip", ".onnx"))
         raise ArtefactError(f"system {plant.cfg.name} has no zoo expert {name!r} ({path}); its zoo holds "
                             f"{shipped}, and lqr works on every plant; or train it: stage=experts expert=[{name}]")
     return path
