@@ -236,7 +236,7 @@ def test_group_options_are_looked_up_in_every_config_dir():
     user_conf = str(ROOT / "docs" / "examples" / "user_plant" / "conf")
     check_group_options(["--config-dir", user_conf, "system=pendulum", "expert=[lqr]"])
     check_group_options([f"hydra.searchpath=[file://{user_conf}]", "-m", "system=pendulum,oscillator"])
-    options = "cartpole, double_pendulum, gym_pendulum, inverted_pendulum, oscillator"
+    options = "cartpole, double_pendulum, gym_pendulum, inverted_double_pendulum, inverted_pendulum, oscillator"
     with pytest.raises(ConfigError, match=f"no system .pendulum.; the options are {options}"):
         check_group_options(["-m", "system=oscillator,pendulum"])
 
