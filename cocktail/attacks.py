@@ -198,6 +198,11 @@ def capped(attacks, max_steps: int | None) -> dict:
     return {name: OmegaConf.merge(a, {"steps": min(int(a.steps), int(max_steps))}) for name, a in attacks.items()}
 
 
+def configured(cfg) -> dict:
+    """The run's attacks as every stage runs them: ``cfg.attack``, capped at ``cfg.eval.max_attack_steps``."""
+    return capped(cfg.attack, cfg.eval.max_attack_steps)
+
+
 def make_attack(cfg, eps: float | list[float], plant, seed: int = 0) -> Attack:
     """An attack from its config (``conf/attack/*.yaml``) at budget ``eps`` (a fraction of the attack scale), or at
     several budgets at once, one per block of the batch (see :class:`Attack`)."""

@@ -27,6 +27,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.record.loggers import Logger
 
 from cocktail.checkpoint import seeded
+from cocktail.evaluate import not_less_robust
 from cocktail.keys import KEYS
 from cocktail.metrics import Selection, as_policy, equally_safe
 from cocktail.nets import MLPController, MLPSpec
@@ -168,9 +169,8 @@ def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig,
     floor = robustness_of(kappa_d)
     students = {}  # strength -> (student, stats, aggregated buffer)
 
-    def as_robust(strength: float) -> bool:  # the worst cases are paired too: same states, same disturbance
-        return all("student" in equally_safe({"kappa_D": kappa_d_worst, "student": worst[strength][eps]})
-                   for eps, kappa_d_worst in floor.items())
+    def as_robust(strength: float) -> bool:
+        return not_less_robust(worst[strength], floor)
 
     def rates(worst_cases: dict[str, dict]) -> dict[str, float]:
         return {eps: m["safe_rate"] for eps, m in worst_cases.items()}

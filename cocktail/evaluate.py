@@ -15,7 +15,7 @@ from cocktail.io import save_json
 from cocktail.lanes import SIDE, WorkShare  # noqa: F401 (SIDE: who the side lane is, for the stages)
 from cocktail.layout import RunDir
 from cocktail.machine import machine
-from cocktail.metrics import Scorer
+from cocktail.metrics import Scorer, equally_safe
 from cocktail.progress import progress_bar
 from cocktail.verify.lipschitz import lipschitz_entry
 
@@ -57,6 +57,13 @@ def worst_over_attacks(controller: nn.Module, scorer: Scorer, attacks, seed: int
         if f"{eps:g}" not in worst or m["safe_rate"] < worst[f"{eps:g}"]["safe_rate"]:
             worst[f"{eps:g}"] = m
     return worst
+
+
+def not_less_robust(worst: dict[str, dict], floor: dict[str, dict]) -> bool:
+    """Whether ``worst`` (:func:`worst_over_attacks` of a controller) is, at every budget of ``floor`` (another
+    controller's, on the same states), not shown less safe by the selection rule's paired sign test
+    (:func:`cocktail.metrics.equally_safe`): same states, same disturbance, so the worst cases are paired too."""
+    return all("this" in equally_safe({"floor": floor[eps], "this": worst[eps]}) for eps in floor)
 
 
 def evaluate_methods(methods: dict[str, nn.Module], scorer: Scorer, attacks, seed: int, logger=None,

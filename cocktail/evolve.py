@@ -6,13 +6,18 @@ same training states and disturbances (common random numbers: candidates are com
 the share of the horizon each trajectory spends outside X plus a small energy term. As the gradient refine does,
 every ``eval_every`` generations the distribution's mean is offered to the selection on the validation states
 (:class:`~cocktail.trainer.TrainLoop`), the start among the candidates: nothing less safe than the distilled kappa*
-comes back. A killed run restarts the stage (the strategy's state is not a tensors-only checkpoint).
+comes back. With ``robust``, the chosen mean must also pass it, else the start comes back (the refine stage's test:
+not less safe under attack than kappa_D on validation, as the distillation's rule asks of kappa*): the cost sees no
+attack, so nothing else would stop it trading robustness for clean safety. It is asked once, of the chosen mean only,
+as each test simulates every attack on the validation states. A killed run restarts the stage (the strategy's state is not a tensors-only checkpoint).
 """
 
 from __future__ import annotations
 
 import copy
 import logging
+import time
+from typing import Callable
 
 import numpy as np
 import torch
@@ -61,9 +66,11 @@ def population_cost(base: nn.Module, candidates: torch.Tensor, plant: ControlSys
 
 
 def train_without_gradients(controller: nn.Module, plant: ControlSystem, es, select, tag: str = "refine_es",
-                            logger=None, progress: bool = False) -> tuple[nn.Module, dict]:
+                            logger=None, progress: bool = False,
+                            robust: Callable[[nn.Module], bool] | None = None) -> tuple[nn.Module, dict]:
     """CMA-ES from ``controller``'s weights (``es`` is a :class:`~cocktail.config.GradientFreeConfig`); ``select``
-    scores a controller on validation. Returns the chosen controller (the start, if no mean beat it) and its card."""
+    scores a controller on validation, ``robust`` (optional) vets the chosen one. Returns the chosen controller (the
+    start, if no mean beat it or the chosen one failed ``robust``) and its card."""
     import cma  # only where a plant gives no gradient
 
     base = copy.deepcopy(controller).eval()
@@ -91,7 +98,11 @@ def train_without_gradients(controller: nn.Module, plant: ControlSystem, es, sel
 
     seconds = loop.run(step, evaluate)
     selected, best, flat = loop.selection.chosen
+    refused, checked = None, time.perf_counter()  # refused: the chosen mean, if the test sent the start back
+    if selected != "start" and robust is not None and not robust(with_weights(base, flat)):
+        refused, (selected, (best, flat)) = selected, ("start", loop.selection.kept["start"])
     card = {"selected": selected, "best": best, "history": loop.history, "wall_time_s": seconds,
             "seconds": loop.seconds, "generations": int(es.generations), "population": int(es.population),
-            "rollouts": int(es.generations) * int(es.population) * int(es.states)}
+            "rollouts": int(es.generations) * int(es.population) * int(es.states),
+            "refused_less_robust": refused, "robustness_check_s": time.perf_counter() - checked}
     return with_weights(base, flat), card

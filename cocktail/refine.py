@@ -8,11 +8,14 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torch import nn
 
+from cocktail.attacks import configured
 from cocktail.checkpoint import load_buffer, seeded
 from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
 from cocktail.config import Stage
 from cocktail.context import Context, stage
+from cocktail.evaluate import not_less_robust, worst_over_attacks
 from cocktail.evolve import train_without_gradients
 from cocktail.io import load_json, load_torch, save_json
 from cocktail.lanes import MAIN, SIDE, WorkShare
@@ -42,7 +45,7 @@ def _differentiable_plant(ctx: Context, stage: str, quiet: bool = False) -> tupl
     return plant, ""
 
 
-@stage(Stage.refine, reads=("eval", "expert", "refine", "distill.batch_size", "distill.hidden",  # and the verifier's:
+@stage(Stage.refine, reads=("eval", "expert", "refine", "attack", "distill.batch_size", "distill.hidden",  # verifier's:
                             "verifier.certified", "verifier.reach", "verifier.invariant", "verifier.memory_gb"),
        writes=("refine/*", "saveable/*"))  # it chooses between candidates by their certified shares
 def stage_refine(ctx: Context) -> dict:
@@ -198,11 +201,19 @@ def stage_direct(ctx: Context) -> dict:
 
 def _refine_without_gradients(ctx: Context, why: str) -> dict:
     """refine on a plant no gradient flows through: CMA-ES from the distilled kappa* (:mod:`cocktail.evolve`), kept
-    only if chosen over it on validation."""
-    es, out = ctx.cfg.refine.gradient_free, ctx.paths.of(Stage.refine)
+    only if chosen over it on validation and, as the distillation asks of kappa*, not less safe than kappa_D under
+    attack there (:func:`cocktail.evaluate.not_less_robust`)."""
+    es, out, seed = ctx.cfg.refine.gradient_free, ctx.paths.of(Stage.refine), int(ctx.cfg.seed)
     distilled_path = ctx.run_dir / METHODS["kappa_star"].extra["path"]
+
+    def worst(controller: nn.Module) -> dict:
+        return worst_over_attacks(controller, ctx.validation, configured(ctx.cfg), seed)
+
+    floor = worst(MLPController.load(ctx.run_dir / METHODS["kappa_D"].extra["path"]))
     refined, card = train_without_gradients(MLPController.load(distilled_path), ctx.plant(), es, ctx.validation,
-                                            logger=ctx.logger, progress=False)
+                                            logger=ctx.logger, progress=False,
+                                            robust=lambda c: not_less_robust(worst(c), floor))
+    card["kappa_D_worst"] = {eps: m["safe_rate"] for eps, m in floor.items()}
     target = ctx.run_dir / METHODS["kappa_star"].extra["refined"]
     accepted = card["selected"] != "start"
     card["selected"] = f"refined without gradients ({card['selected']})" if accepted else "distilled"

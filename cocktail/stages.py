@@ -18,7 +18,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
 
-from cocktail.attacks import capped
+from cocktail.attacks import configured
 from cocktail.checkpoint import load_buffer, save_buffer
 from cocktail.closed_loop import NotDifferentiable, check_differentiable, saved_by, train_closed_loop
 from cocktail.config import ZOO, Stage, register
@@ -250,7 +250,7 @@ def stage_distill(ctx: Context) -> dict:
         else:  # never less safe than its teacher: the robust strength is chosen on validation
             student, stats, aggregated = robust_without_loss(
                 buffer, teacher, d, loss, students["kappa_D"], *plants, ctx.validation, ctx.logger,
-                robustness=lambda c: worst_over_attacks(c, ctx.validation, _attacks(cfg), int(cfg.seed)))
+                robustness=lambda c: worst_over_attacks(c, ctx.validation, configured(cfg), int(cfg.seed)))
         if aggregated is not None:
             save_buffer(aggregated, out / f"buffer_{method}.pt")
         metrics = ctx.validation(student)
@@ -286,7 +286,7 @@ def stage_evaluate(ctx: Context) -> dict:
     later = EARLY_EVALUATION["changed_later"]  # first: the side lane leaves them to this process
     order = [n for n in methods if n in later] + [n for n in methods if n not in later]
     try:
-        evaluate_claimed({n: methods[n] for n in order}, share, ctx.evaluation, _attacks(cfg), int(cfg.seed),
+        evaluate_claimed({n: methods[n] for n in order}, share, ctx.evaluation, configured(cfg), int(cfg.seed),
                          "main process", ctx.logger)
         for name in methods:
             if lane is not None:
@@ -294,7 +294,7 @@ def stage_evaluate(ctx: Context) -> dict:
     finally:
         if started is not None:
             started.close()
-    out = evaluate_methods({}, ctx.evaluation, _attacks(cfg), seed=int(cfg.seed))  # the settings' labels
+    out = evaluate_methods({}, ctx.evaluation, configured(cfg), seed=int(cfg.seed))  # the settings' labels
     out["methods"] = {name: load_json(share.entry(name)) for name in methods}
     out["wall_time_s"] = time.perf_counter() - start
     results = {"system": cfg.system.name, "seed": int(cfg.seed),
@@ -309,10 +309,6 @@ def stage_evaluate(ctx: Context) -> dict:
     return {"wall_time_s": out["wall_time_s"]}
 
 
-def _attacks(cfg: DictConfig) -> dict:
-    return capped(cfg.attack, cfg.eval.max_attack_steps)
-
-
 def evaluate_some(cfg: DictConfig, run_dir: Path, names: list[str] | None = None, ctx: Context | None = None) -> None:
     """The side lane's share of ``evaluate``: of the methods ``names`` (None: every method but kappa*), those it
     claims before the main process does (:class:`EvaluationShare`)."""
@@ -323,7 +319,7 @@ def evaluate_some(cfg: DictConfig, run_dir: Path, names: list[str] | None = None
         ctx.log_for(Stage.evaluate, afresh=False)
     methods = load_methods(ctx.experts, ctx.plant(), run_dir, report_missing=False)  # the main process reports them
     names = [n for n in methods if n not in EARLY_EVALUATION["changed_later"]] if names is None else names
-    evaluate_claimed({n: methods[n] for n in names}, EvaluationShare(run_dir), ctx.evaluation, _attacks(cfg),
+    evaluate_claimed({n: methods[n] for n in names}, EvaluationShare(run_dir), ctx.evaluation, configured(cfg),
                      int(cfg.seed), SIDE, ctx.logger)
 
 

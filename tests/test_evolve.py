@@ -62,3 +62,28 @@ def test_cma_es_improves_a_weak_start_and_never_returns_a_worse_one():
     kept, card = train_without_gradients(good, plant, wild, select)
     assert card["selected"] == "start" and max(h["safe_rate"] for h in card["history"][1:]) < select(good)["safe_rate"]
     torch.testing.assert_close(parameters_to_vector(kept.parameters()), parameters_to_vector(good.parameters()))
+
+
+def test_a_mean_the_robustness_check_refuses_is_never_chosen():
+    """refine's guard (the refined kappa* not less safe than kappa_D under attack): asked once, of the chosen mean;
+    if it refuses, the start comes back. A guard that passes everything changes nothing."""
+    plant, select = oscillator()
+    torch.manual_seed(0)
+    start = MLPController(MLPSpec(2, 1, [8]))
+    es = OmegaConf.structured(GradientFreeConfig(generations=4, population=8, states=32, eval_every=2, sigma=0.5))
+    plain, card_plain = train_without_gradients(start, plant, es, select)
+    assert card_plain["selected"] != "start" and card_plain["refused_less_robust"] is None
+    asked = []
+
+    def refuse(controller) -> bool:
+        asked.append(parameters_to_vector(controller.parameters()))
+        return False
+
+    kept, card = train_without_gradients(start, plant, es, select, robust=refuse)
+    assert card["selected"] == "start" and card["refused_less_robust"] == card_plain["selected"]
+    torch.testing.assert_close(asked, [parameters_to_vector(plain.parameters())])  # once, the chosen mean
+    torch.testing.assert_close(parameters_to_vector(kept.parameters()), parameters_to_vector(start.parameters()))
+    assert card["best"] == select(start) and card["history"] == card_plain["history"]
+    passed, card_passed = train_without_gradients(start, plant, es, select, robust=lambda c: True)
+    assert card_passed["selected"] == card_plain["selected"] and card_passed["refused_less_robust"] is None
+    torch.testing.assert_close(parameters_to_vector(passed.parameters()), parameters_to_vector(plain.parameters()))
