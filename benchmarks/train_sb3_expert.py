@@ -1,9 +1,9 @@
 """Train a Stable-Baselines3 expert on a Gymnasium plant's own env, as a user of SB3 would: its own reward, its own
-reset distribution, nothing of Cocktail's. The zoo's ``sb3_sac.zip`` experts were made by this script.
+reset distribution, nothing of Cocktail's. The zoo's ``sb3_*.zip`` experts were made by this script.
 
     python benchmarks/train_sb3_expert.py system=inverted_pendulum --steps 20000 --seed 0
     python benchmarks/train_sb3_expert.py system=gym_pendulum --steps 20000 --seed 0
-    python benchmarks/train_sb3_expert.py system=inverted_double_pendulum --algo td3 --steps 50000 --seed 0
+    python benchmarks/train_sb3_expert.py system=inverted_double_pendulum --algo td3 --steps 100000 --seed 0
 
 Writes ``cocktail/zoo/<system>/sb3_<algo>.zip`` (or ``--out``) and its card ``.json`` beside it, in the zoo's format
 (docs/experts.md): the budget, the seed, the machine, the wall time, the env's own mean episode return over 10
@@ -69,7 +69,8 @@ def main(argv: list[str] | None = None) -> None:
     start = time.perf_counter()
     model.learn(total_timesteps=args.steps)
     wall = time.perf_counter() - start
-    mean, std = evaluate_policy(model, Monitor(gymnasium.make(env_id)), n_eval_episodes=10, deterministic=True)
+    mean, std = evaluate_policy(model, Monitor(gymnasium.make(env_id, **gym.get("kwargs", {}))), n_eval_episodes=10,
+                                deterministic=True)
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
     cfg = make_cfg(f"system={name}", f"expert=[{expert}]", f"expert.{expert}.path={out}")

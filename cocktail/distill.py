@@ -27,7 +27,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.record.loggers import Logger
 
 from cocktail.checkpoint import seeded
-from cocktail.evaluate import not_less_robust
+from cocktail.evaluate import not_less_robust, safe_rates
 from cocktail.keys import KEYS
 from cocktail.metrics import Selection, as_policy, equally_safe
 from cocktail.nets import MLPController, MLPSpec
@@ -172,9 +172,6 @@ def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig,
     def as_robust(strength: float) -> bool:
         return not_less_robust(worst[strength], floor)
 
-    def rates(worst_cases: dict[str, dict]) -> dict[str, float]:
-        return {eps: m["safe_rate"] for eps, m in worst_cases.items()}
-
     for strength in d.strengths:
         scaled = OmegaConf.merge(d, {"p": d.p * strength, "l2": d.l2 * strength, "delta_frac": d.delta_frac * strength,
                                      "delta": None if d.delta is None else [x * strength for x in d.delta]})
@@ -189,7 +186,7 @@ def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig,
         log.info("kappa_star at strength %g: %s on validation (S_r %.4f against the teacher's %.4f; worst under "
                  "attack %s against kappa_D's %s)", strength, "less robust than kappa_D" if safe else
                  "less safe than its teacher", tried[strength]["safe_rate"], teacher_metrics["safe_rate"],
-                 rates(worst[strength]), rates(floor))
+                 safe_rates(worst[strength]), safe_rates(floor))
     else:  # the strongest student no less robust than kappa_D and as safe as the safest of them, kappa_D included
         tried[0.0], worst[0.0] = select(kappa_d), floor
         students[0.0] = (copy.deepcopy(kappa_d), {}, None)
@@ -198,8 +195,8 @@ def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig,
                     "strength %g kept", strength)
     student, stats, aggregated = students[strength]
     stats = {**stats, "wall_time_s": spent, "robustness_check_s": checks["seconds"], "robustness": {
-        "strength": strength, "teacher_safe_rate": teacher_metrics["safe_rate"], "kappa_D_worst": rates(floor),
-        "tried": [{"strength": k, "safe_rate": m["safe_rate"], "energy": m["energy"], "worst": rates(worst[k])}
+        "strength": strength, "teacher_safe_rate": teacher_metrics["safe_rate"], "kappa_D_worst": safe_rates(floor),
+        "tried": [{"strength": k, "safe_rate": m["safe_rate"], "energy": m["energy"], "worst": safe_rates(worst[k])}
                   for k, m in tried.items()]}}
     return student, stats, aggregated
 

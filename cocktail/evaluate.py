@@ -59,6 +59,11 @@ def worst_over_attacks(controller: nn.Module, scorer: Scorer, attacks, seed: int
     return worst
 
 
+def safe_rates(worst: dict[str, dict]) -> dict[str, float]:
+    """Budget -> S_r of :func:`worst_over_attacks`' summaries: what a card reports of them."""
+    return {eps: m["safe_rate"] for eps, m in worst.items()}
+
+
 def not_less_robust(worst: dict[str, dict], floor: dict[str, dict]) -> bool:
     """Whether ``worst`` (:func:`worst_over_attacks` of a controller) is, at every budget of ``floor`` (another
     controller's, on the same states), not shown less safe by the selection rule's paired sign test

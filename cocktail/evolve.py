@@ -9,7 +9,8 @@ every ``eval_every`` generations the distribution's mean is offered to the selec
 comes back. With ``robust``, the chosen mean must also pass it, else the start comes back (the refine stage's test:
 not less safe under attack than kappa_D on validation, as the distillation's rule asks of kappa*): the cost sees no
 attack, so nothing else would stop it trading robustness for clean safety. It is asked once, of the chosen mean only,
-as each test simulates every attack on the validation states. A killed run restarts the stage (the strategy's state is not a tensors-only checkpoint).
+as each test simulates every attack on the validation states. A killed run restarts the stage (the strategy's state
+is not a tensors-only checkpoint).
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ from cocktail.checkpoint import load_buffer, seeded
 from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
 from cocktail.config import Stage
 from cocktail.context import Context, stage
-from cocktail.evaluate import not_less_robust, worst_over_attacks
+from cocktail.evaluate import not_less_robust, safe_rates, worst_over_attacks
 from cocktail.evolve import train_without_gradients
 from cocktail.io import load_json, load_torch, save_json
 from cocktail.lanes import MAIN, SIDE, WorkShare
@@ -213,7 +213,7 @@ def _refine_without_gradients(ctx: Context, why: str) -> dict:
     refined, card = train_without_gradients(MLPController.load(distilled_path), ctx.plant(), es, ctx.validation,
                                             logger=ctx.logger, progress=False,
                                             robust=lambda c: not_less_robust(worst(c), floor))
-    card["kappa_D_worst"] = {eps: m["safe_rate"] for eps, m in floor.items()}
+    card["kappa_D_worst"] = safe_rates(floor)
     target = ctx.run_dir / METHODS["kappa_star"].extra["refined"]
     accepted = card["selected"] != "start"
     card["selected"] = f"refined without gradients ({card['selected']})" if accepted else "distilled"

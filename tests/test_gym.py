@@ -199,6 +199,8 @@ def test_user_env_example_runs_the_whole_pipeline_with_its_own_sb3_expert(tmp_pa
     assert "Gymnasium env" in results["attacks_skipped"]["safety"]
     refine = json.loads((run / "refine" / "card.json").read_text())  # no gradient: CMA-ES refines kappa*
     assert "Gymnasium env" in refine["why_gradient_free"] and refine["generations"] == 2
+    # the refined mean was vetted against kappa_D's worst case under attack on validation, at every budget
+    assert set(refine["kappa_D_worst"]) == {"0.1", "0.15"} and "refused_less_robust" in refine
     assert [h["generation"] for h in refine["history"]] == [0, 1, 2]
     assert "Gymnasium env" in json.loads((run / "stages" / "direct.json").read_text())["skipped"]
     verified = json.loads((run / "verification.json").read_text())["controllers"]["kappa_star"]
