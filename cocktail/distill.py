@@ -154,7 +154,8 @@ def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig,
     on validation, :func:`cocktail.evaluate.worst_over_attacks`), not shown less safe than ``kappa_d``'s worst case
     at any budget by the same rule. If no strength is both, the strongest student no less robust than ``kappa_d``
     that the rule counts as safe as the safest of them and ``kappa_d`` (strength 0: robustness given up for safety)
-    is kept. What each strength gave (S_r, clean and worst) is ``stats["robustness"]``."""
+    is kept. What each strength gave (S_r, clean and worst) is ``stats["robustness"]``, kappa_D's worst cases
+    (:func:`cocktail.evaluate.worst_over_attacks`' summaries) ``stats["kappa_D_worst"]``."""
     teacher_metrics, tried, worst, spent = select(teacher), {}, {}, 0.0
     checks = {"seconds": 0.0}  # the robustness checks' time, apart from the training
 
@@ -194,10 +195,13 @@ def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig,
         log.warning("kappa_star: no robust strength kept its teacher's safety and kappa_D's robustness on validation; "
                     "strength %g kept", strength)
     student, stats, aggregated = students[strength]
-    stats = {**stats, "wall_time_s": spent, "robustness_check_s": checks["seconds"], "robustness": {
-        "strength": strength, "teacher_safe_rate": teacher_metrics["safe_rate"], "kappa_D_worst": safe_rates(floor),
-        "tried": [{"strength": k, "safe_rate": m["safe_rate"], "energy": m["energy"], "worst": safe_rates(worst[k])}
-                  for k, m in tried.items()]}}
+    tradeoff = {"strength": strength, "teacher_safe_rate": teacher_metrics["safe_rate"],
+                "kappa_D_worst": safe_rates(floor),
+                "tried": [{"strength": k, "safe_rate": m["safe_rate"], "energy": m["energy"],
+                           "worst": safe_rates(worst[k])} for k, m in tried.items()]}
+    # kappa_D's worst cases with the states each kept safe: the floor refine holds its kappa* to, not computed again
+    stats = {**stats, "wall_time_s": spent, "robustness_check_s": checks["seconds"], "robustness": tradeoff,
+             "kappa_D_worst": floor}
     return student, stats, aggregated
 
 

@@ -28,14 +28,15 @@ def attack_settings(attacks) -> list[tuple[str, object, float]]:
 
 
 class EverySetting(nn.Module):
-    """A controller on a batch of ``1 + len(settings)`` blocks of rows: the first clean, then each attack setting
-    of ``attacks`` (in :func:`attack_settings` order). An attack perturbs all of its budgets' blocks in one call."""
+    """A controller on a batch of ``1 + len(settings)`` blocks of rows: the first clean (unless ``clean=False``),
+    then each attack setting of ``attacks`` (in :func:`attack_settings` order). An attack perturbs all of its
+    budgets' blocks in one call."""
 
-    def __init__(self, controller: nn.Module, attacks, plant, seed: int):
+    def __init__(self, controller: nn.Module, attacks, plant, seed: int, clean: bool = True):
         super().__init__()
         self.controller = controller
         self.attacks = [make_attack(a, [float(e) for e in a.eps], plant, seed=seed) for a in attacks.values()]
-        self.sizes = [1] + [len(a.eps) for a in attacks.values()]
+        self.sizes = [int(clean)] + [len(a.eps) for a in attacks.values()]
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         rows = state.shape[0] // sum(self.sizes)
@@ -52,8 +53,10 @@ def worst_over_attacks(controller: nn.Module, scorer: Scorer, attacks, seed: int
     attacks, _ = runnable(attacks, scorer.plant)
     settings = attack_settings(attacks)
     worst: dict[str, dict] = {}
-    for (_, _, eps), m in zip(settings, scorer.blocks(EverySetting(controller, attacks, scorer.plant, seed),
-                                                      1 + len(settings))[1:], strict=True):
+    if not settings:
+        return worst
+    every = EverySetting(controller, attacks, scorer.plant, seed, clean=False)  # clean S_r is the selection's
+    for (_, _, eps), m in zip(settings, scorer.blocks(every, len(settings)), strict=True):
         if f"{eps:g}" not in worst or m["safe_rate"] < worst[f"{eps:g}"]["safe_rate"]:
             worst[f"{eps:g}"] = m
     return worst

@@ -95,6 +95,11 @@ class RunDir:
         per controller (``certified/<method>/verification.json``)."""
         return [self.verification, *sorted(self.root.glob("certified/*/verification.json"))]
 
+    def student_card(self, method: str) -> Path:
+        """A distilled student's card (``kappa_D``, ``kappa_star``): how it was trained, what it scored on validation
+        and, for kappa*, the robust strength's trade-off and kappa_D's worst cases under attack."""
+        return self.of(Stage.distill) / f"{method}.json"
+
     def teacher_pairs(self) -> Path:
         """The distillation's replay buffer of (state, teacher control) pairs, which refine also samples."""
         return self.of(Stage.distill) / "buffer.pt"

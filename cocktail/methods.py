@@ -82,7 +82,7 @@ def selections(run_dir: Path) -> dict[str, str]:
 def robust_tradeoff(run_dir: Path) -> dict | None:
     """What each robust distillation strength gave on validation (S_r, e, worst S_r under attack per budget), the
     teacher's S_r and kappa_D's worst case, and the strength kept (``distill/kappa_star.json``); None before it ran."""
-    card = RunDir(run_dir).of(Stage.distill) / "kappa_star.json"
+    card = RunDir(run_dir).student_card("kappa_star")
     return load_json(card)["training"].get("robustness") if card.is_file() else None
 
 

@@ -199,6 +199,13 @@ def stage_direct(ctx: Context) -> dict:
     return {**card["best"], "wall_time_s": card["wall_time_s"]}
 
 
+def _kappa_d_worst(ctx: Context) -> dict | None:
+    """kappa_D's worst cases under attack on validation as the distillation computed them (its card), if it did: the
+    same states and attacks, since the scheduler refuses a refine whose settings the distillation read otherwise."""
+    card = ctx.paths.student_card("kappa_star")
+    return load_json(card)["training"].get("kappa_D_worst") if card.is_file() else None
+
+
 def _refine_without_gradients(ctx: Context, why: str) -> dict:
     """refine on a plant no gradient flows through: CMA-ES from the distilled kappa* (:mod:`cocktail.evolve`), kept
     only if chosen over it on validation and, as the distillation asks of kappa*, not less safe than kappa_D under
@@ -209,7 +216,9 @@ def _refine_without_gradients(ctx: Context, why: str) -> dict:
     def worst(controller: nn.Module) -> dict:
         return worst_over_attacks(controller, ctx.validation, configured(ctx.cfg), seed)
 
-    floor = worst(MLPController.load(ctx.run_dir / METHODS["kappa_D"].extra["path"]))
+    floor = _kappa_d_worst(ctx)
+    if floor is None:  # a run dir distilled before the card kept them
+        floor = worst(MLPController.load(ctx.run_dir / METHODS["kappa_D"].extra["path"]))
     refined, card = train_without_gradients(MLPController.load(distilled_path), ctx.plant(), es, ctx.validation,
                                             logger=ctx.logger, progress=False,
                                             robust=lambda c: not_less_robust(worst(c), floor))

@@ -239,9 +239,9 @@ def stage_distill(ctx: Context) -> dict:
         save_buffer(buffer, buffer_path)
     results, students = {}, {}
     for method, loss in (("kappa_D", "mse"), ("kappa_star", d.robust)):
-        if ctx.resume and (out / f"{method}.json").is_file():  # finished before the run was interrupted
+        if ctx.resume and ctx.paths.student_card(method).is_file():  # finished before the run was interrupted
             students[method] = MLPController.load(out / f"{method}.pt")  # refuses a corrupt checkpoint, naming it
-            results[method] = load_json(out / f"{method}.json")["validation"]
+            results[method] = load_json(ctx.paths.student_card(method))["validation"]
             log.info("%s: reused from %s", method, out)
             continue
         plants = (ctx.plant(), ctx.plant(d.num_rollouts, seed=d.seed))  # the loss's, and DAgger's rollouts
@@ -258,7 +258,7 @@ def stage_distill(ctx: Context) -> dict:
                 "architecture": asdict(student.spec), "distill": OmegaConf.to_container(d, resolve=True),
                 "training": stats, "validation": metrics, "machine": machine()}
         student.save(out / f"{method}.pt", card=card)
-        save_json(card, out / f"{method}.json")
+        save_json(card, ctx.paths.student_card(method))
         log.info("%s: %s (%.0f s)", method, brief(metrics), stats["wall_time_s"])
         results[method], students[method] = {**metrics, "wall_time_s": stats["wall_time_s"]}, student
     return results

@@ -13,9 +13,10 @@ from cocktail.rollout import alive_mask, simulate, trajectory_metrics
 from cocktail.systems import ControlSystem, make_plant
 
 
-def figure_attack_control(plant: ControlSystem, states: torch.Tensor, methods: dict, attack_cfg, attack_name: str,
-                          eps: float, seed: int, system_name: str):
-    """Fig. 3 of the paper: the normalised control signal u(t)/u_max under attack, kappa_D against kappa*."""
+def figure_attack_control(plant: ControlSystem, one: ControlSystem, states: torch.Tensor, methods: dict, attack_cfg,
+                          attack_name: str, eps: float, seed: int, system_name: str):
+    """Fig. 3 of the paper: the normalised control signal u(t)/u_max under attack, kappa_D against kappa*, from one
+    state (simulated by ``one``, the plant with a batch of one)."""
     names = [n for n in ("kappa_D", "kappa_star") if n in methods]
     # the first evaluation state from which both students are safe without attack: the same for both
     both_safe = torch.ones(len(states), dtype=torch.bool)
@@ -24,10 +25,9 @@ def figure_attack_control(plant: ControlSystem, states: torch.Tensor, methods: d
     index = int(both_safe.nonzero()[0]) if both_safe.any() else 0
     signals = {}
     for name in names:
-        attack = make_attack(attack_cfg, eps, plant, seed=seed)
-        traj = simulate(plant, as_policy(AttackedController(methods[name], attack)), states)
-        u = traj["next", "u"][index, :, 0] / plant.u_high[0]
-        signals[_label(name)] = u[alive_mask(traj)[index]]
+        attack = make_attack(attack_cfg, eps, one, seed=seed)
+        traj = simulate(one, as_policy(AttackedController(methods[name], attack)), states[index:index + 1])
+        signals[_label(name)] = (traj["next", "u"][0, :, 0] / one.u_high[0])[alive_mask(traj)[0]]
     start = ", ".join(f"{v:.2f}" for v in states[index].tolist())
     return control_signals(signals, f"{system_name}: control under {attack_name}@{eps:g} from s(0) = ({start})")
 
@@ -66,7 +66,8 @@ def run_figures(cfg, methods: dict, states: torch.Tensor) -> dict:
     names = list(cfg.system.state_names)
     figures = {}
     if "fgsm" in cfg.attack:
-        figures["attack_control"] = figure_attack_control(plant, states, methods, cfg.attack.fgsm, "fgsm", 0.1,
+        one = make_plant(cfg.system, cfg.reward, 1, int(cfg.seed))
+        figures["attack_control"] = figure_attack_control(plant, one, states, methods, cfg.attack.fgsm, "fgsm", 0.1,
                                                           int(cfg.seed), cfg.system.name)
     regions = [n for n in methods if n.startswith("expert:")][:2] + [n for n in ("A_S", "A_W", "kappa_star")
                                                                       if n in methods]
