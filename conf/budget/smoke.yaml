@@ -31,11 +31,11 @@ distill:
 verifier:
   bernstein:
     max_partitions: 64
-  certified:   # a coarse proof of the first 20 steps: the smoke run checks that the verifier runs, not its share
+  certified:   # a coarse proof of the first 10 steps: the smoke run checks that the verifier runs, not its share
     cells: 2
     max_splits: 0
     counterexamples: 2
-    steps: 20
+    steps: 10
   invariant:
     cells: 16
     max_cells: 4096   # 16^3 in 3-D, 8^4 in 4-D
