@@ -20,6 +20,19 @@ def png_bytes(fig: Figure) -> bytes:
     return buf.getvalue()
 
 
+def save_figure(fig: Figure, path, logger=None, tag: str | None = None):
+    """Render ``fig`` once: its PNG written atomically to ``path`` and, with a logger, the same image to TensorBoard
+    under ``tag`` (its ``add_figure`` would render the figure a second time)."""
+    from matplotlib.image import imread
+
+    from cocktail.io import save_bytes
+
+    png = png_bytes(fig)
+    if logger is not None:
+        logger.experiment.add_image(tag, imread(io.BytesIO(png), format="png"), dataformats="HWC")
+    return save_bytes(png, path)
+
+
 def control_signals(signals: dict[str, torch.Tensor], title: str) -> Figure:
     """Fig. 3 of the paper: ``u(t) / u_max`` of several controllers from one initial state."""
     fig = Figure(figsize=(7, 3))

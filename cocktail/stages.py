@@ -34,7 +34,7 @@ from cocktail.evaluate import (
 )
 from cocktail.experts.ddpg import expert_reward, save_expert, snapshot_score, train_card, train_ddpg
 from cocktail.export import export_controller
-from cocktail.io import ArtefactError, load_json, load_torch, save_bytes, save_json, save_torch
+from cocktail.io import ArtefactError, load_json, load_torch, save_json, save_torch
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
 from cocktail.machine import machine
@@ -195,7 +195,7 @@ def _gradient_mixture(ctx: Context, policy: MixedController, start: str) -> dict
 
 def _weight_figure(ctx: Context, a_w: MixedController, winner: str) -> None:
     """The learned weights over a 2-D slice of X0 (the other dimensions at X0's centre), one map per expert."""
-    from cocktail.plots import maps, png_bytes, slice_grid  # here: matplotlib's import (1 s) for the stages that draw
+    from cocktail.plots import maps, save_figure, slice_grid  # here: matplotlib's import (1 s) for the stages that draw
 
     plant, names = ctx.plant(), list(ctx.cfg.system.state_names)
     grid, extent = slice_grid(plant.init_low, plant.init_high)
@@ -204,9 +204,7 @@ def _weight_figure(ctx: Context, a_w: MixedController, winner: str) -> None:
     bound = ctx.cfg.mix.bound
     fig = maps({f"weight of {e}": w[..., i] for i, e in enumerate(ctx.experts)}, extent, names,
                f"{ctx.cfg.system.name}: A_W weights over X0 (selected: {winner})", vmin=-bound, vmax=bound)
-    if ctx.logger is not None:
-        ctx.logger.experiment.add_figure("mix/weights_over_X0", fig, close=False)
-    save_bytes(png_bytes(fig), ctx.paths.figure("mix_weights"))
+    save_figure(fig, ctx.paths.figure("mix_weights"), ctx.logger, "mix/weights_over_X0")
 
 
 @stage(Stage.switch, reads=("eval", "expert", "switch"), writes=("switch/*",))

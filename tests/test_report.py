@@ -105,3 +105,24 @@ def test_the_resimulation_refuses_a_dir_that_is_no_run_or_holds_no_export(tmp_pa
                               capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2 and f"{run} {message}" in proc.stderr, proc.stderr[-1000:]
         assert not (run / "resimulation.json").exists()
+
+
+def test_a_figure_is_rendered_once_into_its_png_and_tensorboard(tmp_path):
+    """save_figure writes the PNG and logs the very same pixels to TensorBoard (no second rendering)."""
+    import io
+    from types import SimpleNamespace
+
+    from matplotlib.figure import Figure
+    from matplotlib.image import imread
+
+    from cocktail.plots import save_figure
+
+    fig = Figure(figsize=(2, 1))
+    fig.subplots().plot([0, 1], [1, 0])
+    logged = {}
+    experiment = SimpleNamespace(add_image=lambda tag, img, dataformats: logged.update({tag: (img, dataformats)}))
+    path = save_figure(fig, tmp_path / "f.png", SimpleNamespace(experiment=experiment), "report/f")
+    img, formats = logged["report/f"]
+    assert formats == "HWC" and img.shape[2] == 4 and img.shape[0] > 10
+    assert (imread(io.BytesIO(path.read_bytes()), format="png") == img).all()
+    assert save_figure(fig, tmp_path / "g.png").read_bytes() == path.read_bytes()  # no logger: the PNG alone

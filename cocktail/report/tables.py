@@ -87,15 +87,13 @@ def markdown(results: dict, tables: tuple[str, ...] = ("I", "II", "attacks"), ce
 
 def write_report(results: dict, figures: dict, run_dir: Path, logger=None) -> Path:
     """results.md and figures/*.png into the run dir (and the figures into TensorBoard)."""
-    from cocktail.plots import png_bytes  # here: the tables alone need no matplotlib
+    from cocktail.plots import save_figure  # here: the tables alone need no matplotlib
 
     text = markdown(results, certified=certified_rates(run_dir), certified_attacked=attacked_rates(run_dir)) + (
         "\n## Figures\n") + "".join(
         f"\n![{k}](figures/{k}.png)\n" for k in figures)
     for key, fig in figures.items():
-        if logger is not None:
-            logger.experiment.add_figure(f"report/{key}", fig, close=False)
-        save_bytes(png_bytes(fig), RunDir(run_dir).figure(key))
+        save_figure(fig, RunDir(run_dir).figure(key), logger, f"report/{key}")
     return save_bytes(text.encode(), RunDir(run_dir).report)
 
 

@@ -19,7 +19,7 @@ from torch import nn
 
 from cocktail.affine import NotEnclosable
 from cocktail.config import ConfigError, Stage, refuse_unknown_keys, register, require, require_box
-from cocktail.io import ArtefactError, load_json, load_torch, save_bytes, save_json, save_torch
+from cocktail.io import ArtefactError, load_json, load_torch, save_json, save_torch
 from cocktail.lanes import SideLane
 from cocktail.lanes import available as lanes_available
 from cocktail.layout import RunDir
@@ -147,11 +147,11 @@ def verify_reach(layers, plant, v: DictConfig, job: Job) -> dict:
     r = reach(layers, plant, lo, hi, v.reach.steps, v.reach.max_splits, v.reach.max_generators, v.reach.samples,
               seed=job.seed, target=target, tightness=v.reach.tightness)
     final_lo, final_hi = r.hull(r.steps)
-    from cocktail.plots import png_bytes, reach_sets  # here, as in every verifier that draws: matplotlib's import
+    from cocktail.plots import reach_sets, save_figure  # here, as in every verifier that draws: matplotlib's import
 
     fig = reach_sets(r.simulated, [r.hull(t) for t in range(len(r.boxes))], names,
                      f"{plant.cfg.name}: {job.name}, {r.steps} steps, {r.verdict}")
-    save_bytes(png_bytes(fig), job.out_dir / f"reach_{job.name}.png")
+    save_figure(fig, job.out_dir / f"reach_{job.name}.png")
     out = {"verdict": r.verdict, "steps": r.steps, "initial_box": [lo.tolist(), hi.tolist()],
            "property": "stay in X" if target is None else
            f"stay in X and reach {[target.lo.tolist(), target.hi.tolist()]} at {v.reach.target_when} step",
@@ -176,11 +176,11 @@ def verify_invariant(layers, plant, v: DictConfig, job: Job) -> dict:
         lo, size = r.grid_lo, r.cell_size
         extent = [lo[0].item(), (lo[0] + size[0] * r.cells.shape[0]).item(),
                   lo[1].item(), (lo[1] + size[1] * r.cells.shape[1]).item()]
-        from cocktail.plots import grid_image, png_bytes
+        from cocktail.plots import grid_image, save_figure
 
         fig = grid_image(r.cells, extent, names,
                          f"{plant.cfg.name}: {job.name}, invariant {100 * r.area_fraction:.1f}% of X")
-        save_bytes(png_bytes(fig), job.out_dir / f"invariant_{job.name}.png")
+        save_figure(fig, job.out_dir / f"invariant_{job.name}.png")
     return {"area_fraction_of_X": r.area_fraction, "cells_per_dim": r.cells.shape[0],
             "iterations": r.iterations, "time_s": r.time_s, "certified": r.area_fraction > 0}
 
@@ -246,11 +246,11 @@ def certified_rate(plant, v: DictConfig, job: Job, eps: float | None, proof: Par
                                 job.out_dir / f"certified_{job.name}{suffix}.pt")
     if plant.state_dim == 2:
         under = "" if attack is None else f" under attack {suffix.removeprefix('_eps')}"
-        from cocktail.plots import partition, png_bytes
+        from cocktail.plots import partition, save_figure
 
         fig = partition(r.boxes_lo, r.boxes_hi, r.certified, r.falsified, job.states, list(plant.cfg.state_names),
                         f"{plant.cfg.name}: {job.name}{under}, evaluation states certified {100 * certified_states:.1f}%")
-        save_bytes(png_bytes(fig), job.out_dir / f"certified_{job.name}{suffix}.png")
+        save_figure(fig, job.out_dir / f"certified_{job.name}{suffix}.png")
     return {"certified_fraction_of_X0": r.certified_fraction, "falsified_fraction_of_X0": r.falsified_fraction,
             "evaluation_states_certified": certified_states, "steps": steps,
             "cells_per_dim": cells_per_dimension(c.cells, plant.state_dim, c.max_cells), "parts": c.parts,

@@ -2,12 +2,12 @@
 # A tiny budget that runs the whole pipeline in well under a minute: for end-to-end tests, not for results.
 experts:
   max_frames: 4096   # experts.retrain=true / stage=experts: DDPG experts train for seconds
-eval:   # 32 states: the plants' batched steps cost per row, and MuJoCo's are the dearest
-  num_initial_states: 32
-  num_validation_states: 32
+eval:   # 16 states: the plants' batched steps cost per row, and MuJoCo's are the dearest
+  num_initial_states: 16
+  num_validation_states: 16
   max_attack_steps: 1   # PGD and the closed-loop attack at one gradient step: their code runs, not their strength
 report:
-  region_cells: 6   # Fig. 4 from 36 states, not 2,500
+  region_cells: 4   # Fig. 4 from 16 states, not 2,500
 mix:
   total_frames: 6400
   num_envs: 32
@@ -23,7 +23,7 @@ switch:
   epochs: 2
   eval_every: 2
 distill:
-  num_rollouts: 32
+  num_rollouts: 16
   steps: 300
   dagger_steps: 100
   dagger_rounds: 1   # DAgger's code runs once
