@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from cocktail.attacks import make_attack, runnable
+from cocktail.attacks import configured, make_attack, runnable
 from cocktail.config import Stage
 from cocktail.io import save_json
 from cocktail.lanes import SIDE, WorkShare  # noqa: F401 (SIDE: who the side lane is, for the stages)
@@ -60,6 +60,12 @@ def worst_over_attacks(controller: nn.Module, scorer: Scorer, attacks, seed: int
         if f"{eps:g}" not in worst or m["safe_rate"] < worst[f"{eps:g}"]["safe_rate"]:
             worst[f"{eps:g}"] = m
     return worst
+
+
+def validation_worst(ctx, controller: nn.Module) -> dict[str, dict]:
+    """:func:`worst_over_attacks` on a run's validation states under its attacks (``ctx``, a
+    :class:`cocktail.context.Context`): what the distillation and refine hold kappa* to against kappa_D."""
+    return worst_over_attacks(controller, ctx.validation, configured(ctx.cfg), int(ctx.cfg.seed))
 
 
 def safe_rates(worst: dict[str, dict]) -> dict[str, float]:

@@ -8,14 +8,12 @@ from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from torch import nn
 
-from cocktail.attacks import configured
 from cocktail.checkpoint import load_buffer, seeded
 from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
 from cocktail.config import Stage
 from cocktail.context import Context, stage
-from cocktail.evaluate import not_less_robust, safe_rates, worst_over_attacks
+from cocktail.evaluate import not_less_robust, safe_rates, validation_worst
 from cocktail.evolve import train_without_gradients
 from cocktail.io import load_json, load_torch, save_json
 from cocktail.lanes import MAIN, SIDE, WorkShare
@@ -210,18 +208,14 @@ def _refine_without_gradients(ctx: Context, why: str) -> dict:
     """refine on a plant no gradient flows through: CMA-ES from the distilled kappa* (:mod:`cocktail.evolve`), kept
     only if chosen over it on validation and, as the distillation asks of kappa*, not less safe than kappa_D under
     attack there (:func:`cocktail.evaluate.not_less_robust`)."""
-    es, out, seed = ctx.cfg.refine.gradient_free, ctx.paths.of(Stage.refine), int(ctx.cfg.seed)
+    es, out = ctx.cfg.refine.gradient_free, ctx.paths.of(Stage.refine)
     distilled_path = ctx.run_dir / METHODS["kappa_star"].extra["path"]
-
-    def worst(controller: nn.Module) -> dict:
-        return worst_over_attacks(controller, ctx.validation, configured(ctx.cfg), seed)
-
     floor = _kappa_d_worst(ctx)
     if floor is None:  # a run dir distilled before the card kept them
-        floor = worst(MLPController.load(ctx.run_dir / METHODS["kappa_D"].extra["path"]))
+        floor = validation_worst(ctx, MLPController.load(ctx.run_dir / METHODS["kappa_D"].extra["path"]))
     refined, card = train_without_gradients(MLPController.load(distilled_path), ctx.plant(), es, ctx.validation,
                                             logger=ctx.logger, progress=False,
-                                            robust=lambda c: not_less_robust(worst(c), floor))
+                                            robust=lambda c: not_less_robust(validation_worst(ctx, c), floor))
     card["kappa_D_worst"] = safe_rates(floor)
     target = ctx.run_dir / METHODS["kappa_star"].extra["refined"]
     accepted = card["selected"] != "start"

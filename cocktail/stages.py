@@ -30,7 +30,7 @@ from cocktail.evaluate import (
     evaluate_claimed,
     evaluate_methods,
     evaluation_set_record,
-    worst_over_attacks,
+    validation_worst,
 )
 from cocktail.experts.ddpg import expert_reward, save_expert, snapshot_score, train_card, train_ddpg
 from cocktail.export import export_controller
@@ -248,7 +248,7 @@ def stage_distill(ctx: Context) -> dict:
         else:  # never less safe than its teacher: the robust strength is chosen on validation
             student, stats, aggregated = robust_without_loss(
                 buffer, teacher, d, loss, students["kappa_D"], *plants, ctx.validation, ctx.logger,
-                robustness=lambda c: worst_over_attacks(c, ctx.validation, configured(cfg), int(cfg.seed)))
+                robustness=lambda c: validation_worst(ctx, c))
         if aggregated is not None:
             save_buffer(aggregated, out / f"buffer_{method}.pt")
         metrics = ctx.validation(student)

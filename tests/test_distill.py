@@ -201,6 +201,7 @@ def test_kappa_star_is_never_less_safe_than_it_could_be(safe, worst, strength, t
     assert robustness["strength"] == strength and robustness["teacher_safe_rate"] == 1.0
     assert [t["strength"] for t in robustness["tried"]] == tried
     assert robustness["kappa_D_worst"] == ({} if worst is None else {"0.1": 0.5})
+    assert stats["kappa_D_worst"] == ({} if worst is None else {"0.1": flagged(100)})  # with its states: refine's floor
     robust = [t["worst"] for t in robustness["tried"] if t["strength"]]  # what each robust student's worst case was
     assert robust == ([{}] * len(robust) if worst is None else [{"0.1": w / 200} for w in worst[:len(robust)]])
     same = all(torch.equal(a, b) for a, b in zip(student.state_dict().values(), kappa_d.state_dict().values()))

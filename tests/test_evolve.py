@@ -87,3 +87,22 @@ def test_a_mean_the_robustness_check_refuses_is_never_chosen():
     passed, card_passed = train_without_gradients(start, plant, es, select, robust=lambda c: True)
     assert card_passed["selected"] == card_plain["selected"] and card_passed["refused_less_robust"] is None
     torch.testing.assert_close(parameters_to_vector(passed.parameters()), parameters_to_vector(plain.parameters()))
+
+
+def test_refine_holds_kappa_star_to_the_worst_cases_the_distillation_kept(tmp_path):
+    """refine reads kappa_D's worst cases (with their safe states) from the distillation's card, or, for a run dir
+    distilled before the card kept them, finds none there and computes them itself."""
+    from types import SimpleNamespace
+
+    from cocktail.io import save_json
+    from cocktail.layout import RunDir
+    from cocktail.refine import _kappa_d_worst
+
+    ctx = SimpleNamespace(paths=RunDir(tmp_path))
+    assert _kappa_d_worst(ctx) is None  # nothing distilled yet
+    card = RunDir(tmp_path).student_card("kappa_star")
+    save_json({"training": {"robustness": {}}}, card)
+    assert _kappa_d_worst(ctx) is None  # an older card: rates only
+    worst = {"0.1": {"safe_rate": 0.5, "safe_states": "4:c0", "same_safety_level": 0.05}}
+    save_json({"training": {"kappa_D_worst": worst}}, card)
+    assert _kappa_d_worst(ctx) == worst
