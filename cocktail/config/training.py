@@ -179,11 +179,13 @@ class LqrNetworkConfig:
     # the LQR only on that share)
     margin: float = 1.5
     lr: float = 3e-2
-    # a strong energy term, and validations often enough to catch its cheap iterates (its energy swings by about 10 %
-    # between validations); both chosen on cartpole (docs/verification.md)
-    energy_weight: float = 60.0
+    # a strong energy term, chosen on cartpole (docs/verification.md)
+    energy_weight: float = 80.0
     eval_every: int = 10
     stability_weight: float = 30.0
+    # no FGSM iterations (refine's 0.5): alternating two objectives swung its energy by 10 % between validations, and
+    # without them it settles 3 N-steps cheaper on cartpole at 2 points of certificate (docs/verification.md)
+    adversarial: float = 0.0
 
 
 @dataclass

@@ -27,7 +27,7 @@ refine:
   lqr_network:
     enabled: true
   # certified shares within 5 points of the most certified candidate's count as equal, so energy decides between the
-  # neural candidate (97 % certified at 41 N-steps on validation, seed 0) and the linear one (100 % at 53)
+  # neural candidate (96 % certified at 39 N-steps on validation, seed 0) and the linear one (100 % at 52)
   certified_tolerance: 0.05
 # The 2x64 tanh direct baseline: more iterations at a higher rate and a strong energy term, each chosen on the
 # validation states by the selection rule; a smaller batch gives the same controller in half the time.
