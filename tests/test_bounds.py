@@ -56,6 +56,17 @@ def test_bernstein_error_bound_holds():
     assert finer.partitions > 1 and finer.epsilon <= result.epsilon / 4
 
 
+def test_bernstein_splits_stop_at_the_grid_point_budget():
+    """Bisection makes 2^n children a box and a box's bound costs (2 degree + 1)^n evaluations: max_points caps the
+    boxes where max_partitions would not (3-D, degree 1: 3^3 points a box)."""
+    layers = random_net(2, 3, 16, 1, "tanh")
+    lo, hi = -torch.ones(3, dtype=torch.float64), torch.ones(3, dtype=torch.float64)
+    by_boxes = approximate(layers, lo, hi, degree=1, target=1e-12, max_partitions=512)
+    by_points = approximate(layers, lo, hi, degree=1, target=1e-12, max_partitions=512, max_points=100 * 3**3)
+    assert by_boxes.partitions == 512 and by_points.partitions == 64  # 1, 8, 64: 512 boxes' points pass the budget
+    assert not by_points.reached_target and by_points.epsilon >= by_boxes.epsilon
+
+
 def test_crown_through_a_weight_every_box_shares_equals_the_plain_product():
     """The hidden layer behind a shared weight is relaxed through the layer before it in one product per sign of
     the weight; that must be exactly the plain backward step, W x (each box's slopes) then the layer before."""

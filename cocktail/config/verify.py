@@ -44,6 +44,9 @@ class BernsteinConfig:
     degree: int = 3
     target_frac: float = 0.05  # target error bound, as a fraction of the control bound u_max
     max_partitions: int = 4096
+    # and at most this many grid points over all boxes ((2 degree + 1)^n each): 4096 boxes bind up to 3-D, 1024 boxes
+    # in 4-D (4096 took 17x the time for half the error bound on cartpole), one box in 6-D
+    max_points: int = 1024 * 7**4
     region: str = "init"  # the box approximated: "init" (X0) or "safe" (X, where bounded)
 
 

@@ -88,16 +88,20 @@ def error_bounds(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor, de
 
 
 def approximate(layers: list[nn.Module], lo: torch.Tensor, hi: torch.Tensor, degree: int, target: float,
-                max_partitions: int = 4096, grid_points: int | None = None) -> BernsteinResult:
-    """Bernstein approximation of the network on [lo, hi] ([n]), partitioned until the error bound <= target."""
+                max_partitions: int = 4096, grid_points: int | None = None,
+                max_points: int | None = None) -> BernsteinResult:
+    """Bernstein approximation of the network on [lo, hi] ([n]), partitioned until the error bound <= target, or
+    until the next round of bisections would pass ``max_partitions`` boxes or ``max_points`` grid points in all (a
+    box's error bound costs ``grid_points^n`` network evaluations: the cap that binds from 4-D on)."""
     start = time.perf_counter()
     points = grid_points or 2 * degree + 1
     boxes_lo, boxes_hi = lo.double().unsqueeze(0), hi.double().unsqueeze(0)
     eps = error_bounds(layers, boxes_lo, boxes_hi, degree, points)
     n = lo.numel()
+    cap = max_partitions if max_points is None else min(max_partitions, max_points // points**n)
     while True:
         bad = eps > target
-        if not bad.any() or len(boxes_lo) + int(bad.sum()) * (2**n - 1) > max_partitions:
+        if not bad.any() or len(boxes_lo) + int(bad.sum()) * (2**n - 1) > cap:
             break
         # bisect the failing boxes along every dimension at once (2^n children each); only the children are bounded
         split_lo, split_hi = _bisect_all(boxes_lo[bad], boxes_hi[bad])

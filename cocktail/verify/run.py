@@ -55,6 +55,8 @@ def validate_verifier(v: DictConfig, n: int) -> None:
     for kind in v.kinds:
         VERIFIERS.check(kind, "verifier.kinds", ConfigError)
     require(v.reach.steps > 0, "verifier.reach.steps", "must be > 0")
+    require(v.bernstein.max_partitions > 0 and v.bernstein.max_points > 0, "verifier.bernstein.max_points",
+            "verifier.bernstein.max_partitions and max_points must be > 0")
     require(v.memory_gb > 0, "verifier.memory_gb", "must be > 0 (GB a verifier run may allocate)")
     require(0 <= v.reach.target_first <= v.reach.steps, "verifier.reach.target_first",
             "must be a step of the horizon, in [0, verifier.reach.steps]")
@@ -129,7 +131,7 @@ def verify_bernstein(layers, plant, v: DictConfig, job: Job) -> dict:
     if not (lo.isfinite().all() and hi.isfinite().all()):
         raise ConfigError("verifier.bernstein.region: X is unbounded on this plant; use region=init")
     r = approximate(layers, lo.double(), hi.double(), b.degree, b.target_frac * plant.u_high.abs().max().item(),
-                    b.max_partitions)
+                    b.max_partitions, max_points=b.max_points)
     return {"epsilon": r.epsilon, "degree": r.degree, "partitions": r.partitions,
             "target": r.target, "reached_target": r.reached_target, "time_s": r.time_s}
 

@@ -12,8 +12,6 @@ verifier:
     attack_generators: 400
   reach:
     steps: 20
-  bernstein:
-    max_partitions: 1024   # the 4096 default costs more than it gains in 4-D
 # Each closed-loop iteration costs 200 steps here: fewer iterations, and a stronger energy term (chosen on validation).
 refine:
   iterations: 150
