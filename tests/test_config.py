@@ -33,6 +33,9 @@ def test_shipped_systems_validate(system):
         ("mix.patience=0", "mix.patience"),
         ("refine.lqr_network.margin=0", "refine.lqr_network.margin"),
         ("refine.lqr_network.energy_weight=-1", "refine.lqr_network.energy_weight"),
+        ("refine.lqr_network.adversarial=1.5", "refine.lqr_network.adversarial"),
+        ("verifier.bernstein.max_points=0", "verifier.bernstein.max_points"),
+        ("verifier.bernstein.max_partitions=0", "verifier.bernstein.max_partitions"),
         ("refine.lqr_network.enabled=true refine.lqr_network.hidden=[64,1]", "refine.lqr_network.hidden"),
     ],
 )
@@ -78,6 +81,8 @@ def test_the_linear_candidate_trains_with_refines_settings_but_those_it_sets_its
     assert settings.energy_weight == cfg.refine.linear.energy_weight != cfg.refine.energy_weight
     assert settings.lr == cfg.refine.linear.lr != cfg.refine.lr
     assert settings.seed == 3  # the run's seed, resolved
+    lqr = candidate_settings(cfg.refine, "lqr_network")  # no FGSM iterations where refine's network has half
+    assert lqr.adversarial == 0 < cfg.refine.adversarial and lqr.energy_weight == cfg.refine.lqr_network.energy_weight
 
 
 @pytest.mark.parametrize("override, key", [("seed=-1", "seed"), ("expert=[]", "expert")])

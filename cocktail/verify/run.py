@@ -55,8 +55,8 @@ def validate_verifier(v: DictConfig, n: int) -> None:
     for kind in v.kinds:
         VERIFIERS.check(kind, "verifier.kinds", ConfigError)
     require(v.reach.steps > 0, "verifier.reach.steps", "must be > 0")
-    require(v.bernstein.max_partitions > 0 and v.bernstein.max_points > 0, "verifier.bernstein.max_points",
-            "verifier.bernstein.max_partitions and max_points must be > 0")
+    for cap in ("max_partitions", "max_points"):
+        require(v.bernstein[cap] > 0, f"verifier.bernstein.{cap}", "must be > 0")
     require(v.memory_gb > 0, "verifier.memory_gb", "must be > 0 (GB a verifier run may allocate)")
     require(0 <= v.reach.target_first <= v.reach.steps, "verifier.reach.target_first",
             "must be a step of the horizon, in [0, verifier.reach.steps]")
