@@ -136,10 +136,13 @@ def distil(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig, loss: str, t
            rollout_plant: ControlSystem, select: Callable[[nn.Module], dict], logger: Logger | None = None):
     """One student: fitted to the buffer with ``loss``, then its DAgger rounds (:func:`dagger`, every round a
     candidate on ``select``'s validation states: a refit on the student's own visits can also lose). Returns it, its
-    statistics and the aggregated buffer (None without rounds)."""
+    statistics (``wall_time_s``: the whole of it, every round's rollouts, fit and validation) and the aggregated
+    buffer (None without rounds)."""
+    start = time.perf_counter()
     student, stats = train_student(buffer, d, plant, loss, tag, logger)
     student, aggregated, stats["dagger"] = dagger(student, teacher, buffer, d, loss, rollout_plant, tag, logger,
                                                   select=select)
+    stats["wall_time_s"] = time.perf_counter() - start
     return student, stats, aggregated if d.dagger_rounds else None
 
 

@@ -19,7 +19,17 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from cocktail.config import AttackConfig, Config, ConfigError, ExpertConfig, Stage, SystemConfig, register, to_container
+from cocktail.config import (
+    AttackConfig,
+    Config,
+    ConfigError,
+    ExpertConfig,
+    Stage,
+    SystemConfig,
+    register,
+    scale_training,
+    to_container,
+)
 from cocktail.context import EARLY_EVALUATION, READS, SIDE_LANE, STAGES, WALL, Context, marker, reads, summary
 from cocktail.evaluate import EvaluationShare
 from cocktail.experts import build_expert
@@ -170,6 +180,7 @@ def check_experts(cfg: DictConfig, run_dir: Path) -> None:
 def run(cfg: DictConfig, run_dir: Path) -> dict:
     """Run ``cfg.stage`` (or the whole pipeline) into ``run_dir``; returns each stage's summary."""
     validate(cfg)
+    cfg = scale_training(cfg)
     check_experts(cfg, run_dir)
     with exclusive(run_dir):  # before anything is written: a second process on the dir is refused
         return _run_locked(cfg, run_dir)

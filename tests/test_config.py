@@ -37,6 +37,7 @@ def test_shipped_systems_validate(system):
         ("verifier.bernstein.max_points=0", "verifier.bernstein.max_points"),
         ("verifier.bernstein.max_partitions=0", "verifier.bernstein.max_partitions"),
         ("refine.lqr_network.enabled=true refine.lqr_network.hidden=[64,1]", "refine.lqr_network.hidden"),
+        ("train_scale=0", "train_scale"),
     ],
 )
 def test_impossible_values_name_the_key(override, key):
@@ -99,3 +100,26 @@ def test_an_expert_named_twice_is_refused_before_hydra_composes():
     with pytest.raises(ConfigError, match="ddpg_a more than once"):
         check_group_options(["system=oscillator", "expert=[ddpg_a,ddpg_a]"])
     check_group_options(["system=oscillator", "expert=[ddpg_a,lqr]"])
+
+
+def test_train_scale_multiplies_every_trainers_length_and_leaves_the_rest():
+    from cocktail.config import TRAINING_LENGTHS, scale_training
+    from cocktail.schedule import fingerprint
+
+    cfg = make_cfg("system=cartpole", "budget=fast", "mix.total_frames=100000")  # cartpole's tuning sets its own
+    fast = scale_training(cfg)
+    assert cfg.train_scale == 0.5 and cfg.refine.iterations == 150  # the composed config is left as it was
+    assert fast.refine.iterations == 75 and fast.direct.iterations == 250 and fast.distill.steps == 10_000
+    assert fast.mix.total_frames == 16 * 3200  # 50,000 to a whole number of PPO batches
+    before, after = fingerprint(cfg), fingerprint(fast)
+    assert {k for k in before if before[k] != after[k]} == set(TRAINING_LENGTHS)
+    assert scale_training(make_cfg("system=cartpole", "train_scale=0.001")).mix.total_frames == 3200  # one batch
+    assert scale_training(make_cfg("system=oscillator")).direct.iterations == 500  # 1: untouched
+
+
+def test_a_run_records_the_lengths_it_trained_for(tmp_path):
+    from cocktail.io import load_json
+
+    run(make_cfg("system=oscillator", "stage=plant", "eval.num_initial_states=50", "train_scale=0.5"), tmp_path)
+    saved = load_json(tmp_path / "stages" / "config.json")
+    assert saved["train_scale"] == 0.5 and saved["refine.iterations"] == 150 and saved["distill.steps"] == 10_000

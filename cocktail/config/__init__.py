@@ -21,6 +21,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from cocktail.config.base import Box, ConfigError, HalfSpace, refuse_unknown_keys, require, require_box, unknown_keys  # noqa: F401 (re-exported)
 from cocktail.config.system import GymConfig, RewardConfig, SystemConfig  # noqa: F401 (re-exported)
 from cocktail.config.training import (  # noqa: F401 (re-exported)
+    TRAINING_LENGTHS,
     ClosedLoopConfig,
     DDPGConfig,
     DirectConfig,
@@ -34,6 +35,7 @@ from cocktail.config.training import (  # noqa: F401 (re-exported)
     PPOConfig,
     RefineConfig,
     SnapshotConfig,
+    scale_training,
 )
 from cocktail.config.verify import (  # noqa: F401 (re-exported)
     AttackConfig,
@@ -83,6 +85,9 @@ class Config:
     num_threads: int = 1
     parallel: bool = True  # stage=all: a second process beside mix -> distill -> refine (cocktail/lanes.py)
     fresh: bool = False  # stage=all into an existing run dir: discard its finished stages instead of resuming
+    # every trainer's length times this (PPO's frames, the closed-loop iterations, the distillation's steps: the
+    # list is cocktail.config.TRAINING_LENGTHS); budget=fast sets 0.5 (docs/benchmarks.md: what it saves and costs)
+    train_scale: float = 1.0
 
 
 ZOO = Path(__file__).resolve().parents[1] / "zoo"

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from typing import Optional
 
-from omegaconf import II, MISSING
+from omegaconf import II, MISSING, DictConfig
 
 
 @dataclass
@@ -245,3 +246,27 @@ class ExpertsStageConfig:
     retrain: bool = False  # stage=all: train the neural experts instead of loading the zoo
     install_dir: Optional[str] = None  # stage=experts: also write the experts here (a checkout's cocktail/zoo/<system>)
     max_frames: Optional[int] = None  # a cap on every DDPG expert's train.total_frames (budget=smoke sets it)
+
+
+# every trainer's length: what ``train_scale`` multiplies (``budget=fast`` halves them all)
+TRAINING_LENGTHS = ("mix.total_frames", "switch.total_frames", "mix_gradient.iterations", "distill.steps",
+                    "distill.dagger_steps", "refine.iterations", "refine.linear.iterations",
+                    "refine.gradient_free.generations", "direct.iterations")
+
+
+def scale_training(cfg: DictConfig) -> DictConfig:
+    """A copy of ``cfg`` with every trainer's length (:data:`TRAINING_LENGTHS`) times ``cfg.train_scale``: PPO's
+    frames to a whole number of its batches, every length at least one batch or iteration. Taken once, where a run
+    starts (:func:`cocktail.schedule.run`), so the run dir's ``stages/config.json`` holds the lengths it trained for."""
+    scale = float(cfg.train_scale)
+    if scale == 1.0:
+        return cfg
+    cfg = copy.deepcopy(cfg)
+    for key in TRAINING_LENGTHS:
+        *parents, name = key.split(".")
+        node = cfg
+        for part in parents:
+            node = node[part]
+        unit = int(node.frames_per_batch) if name == "total_frames" else 1
+        node[name] = max(1, round(int(node[name]) * scale / unit)) * unit
+    return cfg
