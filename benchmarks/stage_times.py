@@ -1,6 +1,7 @@
 """Wall time of each pipeline stage, per run, from the run dirs of a (multi)run; with --patience, what early stopping
 would have done to each trainer of those runs; with --split, where each trainer's time went (its steps: rollouts and
-backward passes; its validations; its checkpoints).
+backward passes; its validations; its checkpoints; a distilled student's DAgger rollouts are its wall less the rest,
+and kappa*'s validations include its checks under attack).
 
     python benchmarks/stage_times.py outputs/sweep_default
     python benchmarks/stage_times.py outputs/sweep_default --patience 3 5 8
@@ -117,6 +118,13 @@ def trainer_cards(run: Path) -> dict[str, dict]:
             cards[stage] = card
         if isinstance(card.get("gradient"), dict) and "history" in card["gradient"]:
             cards["mix_gradient"] = card["gradient"]
+    for student in ("kappa_D", "kappa_star"):  # the students' fits (kappa*: every strength tried), no history
+        path = run / "distill" / f"{student}.json"
+        training = json.loads(path.read_text()).get("training", {}) if path.is_file() else {}
+        if "seconds" in training:
+            split = dict(training["seconds"])
+            split["validation"] += training.get("robustness_check_s", 0.0)  # kappa*'s checks under attack
+            cards[f"distill:{student}"] = {"wall_time_s": training["wall_time_s"], "seconds": split}
     return cards
 
 

@@ -138,11 +138,22 @@ def distil(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig, loss: str, t
     candidate on ``select``'s validation states: a refit on the student's own visits can also lose). Returns it, its
     statistics (``wall_time_s``: the whole of it, every round's rollouts, fit and validation) and the aggregated
     buffer (None without rounds)."""
-    start = time.perf_counter()
+    start, validating = time.perf_counter(), [0.0]
+
+    def timed_select(candidate: nn.Module) -> dict:
+        clock = time.perf_counter()
+        metrics = select(candidate)
+        validating[0] += time.perf_counter() - clock
+        return metrics
+
     student, stats = train_student(buffer, d, plant, loss, tag, logger)
     student, aggregated, stats["dagger"] = dagger(student, teacher, buffer, d, loss, rollout_plant, tag, logger,
-                                                  select=select)
-    stats["wall_time_s"] = time.perf_counter() - start
+                                                  select=timed_select)
+    wall = time.perf_counter() - start
+    fits = stats["wall_time_s"] + sum(r["wall_time_s"] for r in stats["dagger"]["rounds"])
+    # where the time went (benchmarks/stage_times.py --split): the fits' steps, the validations, DAgger's rollouts
+    stats["seconds"] = {"steps": fits, "validation": validating[0], "rollouts": wall - fits - validating[0]}
+    stats["wall_time_s"] = wall
     return student, stats, aggregated if d.dagger_rounds else None
 
 
@@ -203,8 +214,11 @@ def robust_without_loss(buffer: ReplayBuffer, teacher: nn.Module, d: DictConfig,
                 "tried": [{"strength": k, "safe_rate": m["safe_rate"], "energy": m["energy"],
                            "worst": safe_rates(worst[k])} for k, m in tried.items()]}
     # kappa_D's worst cases with the states each kept safe: the floor refine holds its kappa* to, not computed again
-    stats = {**stats, "wall_time_s": spent, "robustness_check_s": checks["seconds"], "robustness": tradeoff,
-             "kappa_D_worst": floor}
+    # every strength tried, as the stage spent it
+    seconds = {k: sum(s[1]["seconds"][k] for s in students.values() if "seconds" in s[1])
+               for k in ("steps", "validation", "rollouts")}
+    stats = {**stats, "wall_time_s": spent, "seconds": seconds, "robustness_check_s": checks["seconds"],
+             "robustness": tradeoff, "kappa_D_worst": floor}
     return student, stats, aggregated
 
 

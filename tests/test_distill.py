@@ -87,6 +87,27 @@ def test_dagger_hands_back_the_round_the_validation_selects():
     assert "selected" not in stats and not torch.equal(last.net[0].weight, start["net.0.weight"])
 
 
+def test_a_students_time_is_split_into_its_fits_validations_and_rollouts():
+    """stats["wall_time_s"] is the whole student (every DAgger round), and its split adds up to it."""
+    import time
+
+    from cocktail.distill import distil
+
+    cfg = make_cfg("distill.steps=100", "distill.dagger_rounds=2", "distill.dagger_steps=50", "distill.num_rollouts=8",
+                   "distill.hidden=[8]")
+    plant = make_plant(cfg.system, batch_size=cfg.distill.num_rollouts)
+
+    def slow(student):  # a validation that takes 50 ms, three times (the first fit and two rounds)
+        time.sleep(0.05)
+        return {"safe_rate": 1.0, "energy": 1.0}
+
+    _, stats, _ = distil(teacher_buffer(), TEACHER, cfg.distill, "mse", "d", plant, plant, slow)
+    split = stats["seconds"]
+    assert 0.15 <= split["validation"] < 0.5 and split["rollouts"] > 0
+    assert split["steps"] > sum(r["wall_time_s"] for r in stats["dagger"]["rounds"])  # and the first fit's
+    assert sum(split.values()) == pytest.approx(stats["wall_time_s"])
+
+
 def test_robust_distillation_lowers_the_lipschitz_constant():
     base = ["distill.steps=3000", "distill.hidden=[32]", "distill.delta=[0.3,0.3]"]
     plant = make_plant(make_cfg().system)
