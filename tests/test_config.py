@@ -109,12 +109,13 @@ def test_train_scale_multiplies_every_trainers_length_and_leaves_the_rest():
     cfg = make_cfg("system=cartpole", "budget=fast", "mix.total_frames=100000")  # cartpole's tuning sets its own
     fast = scale_training(cfg)
     assert cfg.train_scale == 0.5 and cfg.refine.iterations == 150  # the composed config is left as it was
-    assert fast.refine.iterations == 75 and fast.direct.iterations == 250 and fast.distill.steps == 10_000
+    assert fast.refine.iterations == 75 and fast.distill.steps == cfg.distill.steps // 2
+    assert fast.direct.iterations == cfg.direct.iterations == 500  # the baseline keeps its length
     assert fast.mix.total_frames == 16 * 3200  # 50,000 to a whole number of PPO batches
     before, after = fingerprint(cfg), fingerprint(fast)
     assert {k for k in before if before[k] != after[k]} == set(TRAINING_LENGTHS)
     assert scale_training(make_cfg("system=cartpole", "train_scale=0.001")).mix.total_frames == 3200  # one batch
-    assert scale_training(make_cfg("system=oscillator")).direct.iterations == 500  # 1: untouched
+    assert scale_training(make_cfg("system=oscillator")).refine.iterations == 300  # 1: untouched
 
 
 def test_a_run_records_the_lengths_it_trained_for(tmp_path):
@@ -122,4 +123,4 @@ def test_a_run_records_the_lengths_it_trained_for(tmp_path):
 
     run(make_cfg("system=oscillator", "stage=plant", "eval.num_initial_states=50", "train_scale=0.5"), tmp_path)
     saved = load_json(tmp_path / "stages" / "config.json")
-    assert saved["train_scale"] == 0.5 and saved["refine.iterations"] == 150 and saved["distill.steps"] == 10_000
+    assert saved["train_scale"] == 0.5 and saved["refine.iterations"] == 150 and saved["distill.steps"] == 5_000

@@ -85,8 +85,9 @@ class Config:
     num_threads: int = 1
     parallel: bool = True  # stage=all: a second process beside mix -> distill -> refine (cocktail/lanes.py)
     fresh: bool = False  # stage=all into an existing run dir: discard its finished stages instead of resuming
-    # every trainer's length times this (PPO's frames, the closed-loop iterations, the distillation's steps: the
-    # list is cocktail.config.TRAINING_LENGTHS); budget=fast sets 0.5 (docs/benchmarks.md: what it saves and costs)
+    # the length of every trainer that makes kappa* times this (PPO's frames, the closed-loop iterations, the
+    # distillation's steps: cocktail.config.TRAINING_LENGTHS; not the direct baseline's); budget=fast sets 0.5
+    # (docs/benchmarks.md: what it saves and costs)
     train_scale: float = 1.0
 
 

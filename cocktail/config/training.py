@@ -78,7 +78,7 @@ class PPOConfig:
     # Either way A_W is the best on validation among the PPO iterates, every expert and A_S (the paper's Proposition 1)
     warm_start: bool = False
     init_std: float = 0.5  # pre-tanh std of the initial Gaussian policy
-    total_frames: int = 640_000
+    total_frames: int = 320_000
     num_envs: int = 64
     frames_per_batch: int = 3200
     epochs: int = 4
@@ -117,9 +117,9 @@ class DistillConfig:
     pgd_steps: int = 5
     num_rollouts: int = 500  # initial states of the teacher's rollouts
     noisy_rollouts: bool = True  # as many again with observation noise in the Delta-box
-    steps: int = 20_000
+    steps: int = 10_000
     dagger_rounds: int = 2  # DAgger rounds: roll the student out, label its visits with A_W, refit (0: one-shot)
-    dagger_steps: int = 5_000
+    dagger_steps: int = 2_500
     batch_size: int = 256
     lr: float = 3e-3
     seed: int = II("seed")  # the run's seed
@@ -248,14 +248,16 @@ class ExpertsStageConfig:
     max_frames: Optional[int] = None  # a cap on every DDPG expert's train.total_frames (budget=smoke sets it)
 
 
-# every trainer's length: what ``train_scale`` multiplies (``budget=fast`` halves them all)
+# the lengths of the trainers that make kappa*: what ``train_scale`` multiplies (``budget=fast`` halves them). The
+# ``direct`` baseline keeps its own: at half length the oscillator's stops before its energy settles (2-3x the
+# energy), and a weakened baseline would flatter kappa* (docs/benchmarks.md, "A fast budget")
 TRAINING_LENGTHS = ("mix.total_frames", "switch.total_frames", "mix_gradient.iterations", "distill.steps",
                     "distill.dagger_steps", "refine.iterations", "refine.linear.iterations",
-                    "refine.gradient_free.generations", "direct.iterations")
+                    "refine.gradient_free.generations")
 
 
 def scale_training(cfg: DictConfig) -> DictConfig:
-    """A copy of ``cfg`` with every trainer's length (:data:`TRAINING_LENGTHS`) times ``cfg.train_scale``: PPO's
+    """A copy of ``cfg`` with the lengths of kappa*'s trainers (:data:`TRAINING_LENGTHS`) times ``cfg.train_scale``: PPO's
     frames to a whole number of its batches, every length at least one batch or iteration. Taken once, where a run
     starts (:func:`cocktail.schedule.run`), so the run dir's ``stages/config.json`` holds the lengths it trained for."""
     scale = float(cfg.train_scale)
