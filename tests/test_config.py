@@ -123,4 +123,4 @@ def test_a_run_records_the_lengths_it_trained_for(tmp_path):
 
     run(make_cfg("system=oscillator", "stage=plant", "eval.num_initial_states=50", "train_scale=0.5"), tmp_path)
     saved = load_json(tmp_path / "stages" / "config.json")
-    assert saved["train_scale"] == 0.5 and saved["refine.iterations"] == 150 and saved["distill.steps"] == 5_000
+    assert saved["train_scale"] == 0.5 and saved["refine.iterations"] == 150 and saved["distill.steps"] == 10_000

@@ -78,7 +78,7 @@ class PPOConfig:
     # Either way A_W is the best on validation among the PPO iterates, every expert and A_S (the paper's Proposition 1)
     warm_start: bool = False
     init_std: float = 0.5  # pre-tanh std of the initial Gaussian policy
-    total_frames: int = 320_000
+    total_frames: int = 640_000
     num_envs: int = 64
     frames_per_batch: int = 3200
     epochs: int = 4
@@ -117,9 +117,9 @@ class DistillConfig:
     pgd_steps: int = 5
     num_rollouts: int = 500  # initial states of the teacher's rollouts
     noisy_rollouts: bool = True  # as many again with observation noise in the Delta-box
-    steps: int = 10_000
+    steps: int = 20_000
     dagger_rounds: int = 2  # DAgger rounds: roll the student out, label its visits with A_W, refit (0: one-shot)
-    dagger_steps: int = 2_500
+    dagger_steps: int = 5_000
     batch_size: int = 256
     lr: float = 3e-3
     seed: int = II("seed")  # the run's seed
