@@ -257,9 +257,10 @@ TRAINING_LENGTHS = ("mix.total_frames", "switch.total_frames", "mix_gradient.ite
 
 
 def scale_training(cfg: DictConfig) -> DictConfig:
-    """A copy of ``cfg`` with the lengths of kappa*'s trainers (:data:`TRAINING_LENGTHS`) times ``cfg.train_scale``: PPO's
-    frames to a whole number of its batches, every length at least one batch or iteration. Taken once, where a run
-    starts (:func:`cocktail.schedule.run`), so the run dir's ``stages/config.json`` holds the lengths it trained for."""
+    """A copy of ``cfg`` with the lengths of kappa*'s trainers (:data:`TRAINING_LENGTHS`) times ``cfg.train_scale``:
+    PPO's frames to a whole number of its batches, every length at least one batch or iteration. Taken once, where a
+    run starts (:func:`cocktail.schedule.run`), so the run dir's ``stages/config.json`` holds the lengths it trained
+    for."""
     scale = float(cfg.train_scale)
     if scale == 1.0:
         return cfg
