@@ -122,9 +122,9 @@ def trainer_cards(run: Path) -> dict[str, dict]:
         path = run / "distill" / f"{student}.json"
         training = json.loads(path.read_text()).get("training", {}) if path.is_file() else {}
         if "seconds" in training:
-            split = dict(training["seconds"])
-            split["validation"] += training.get("robustness_check_s", 0.0)  # kappa*'s checks under attack
-            cards[f"distill:{student}"] = {"wall_time_s": training["wall_time_s"], "seconds": split}
+            split, checks = dict(training["seconds"]), training.get("robustness_check_s", 0.0)
+            split["validation"] += checks  # kappa*'s checks under attack, which its wall_time_s leaves out
+            cards[f"distill:{student}"] = {"wall_time_s": training["wall_time_s"] + checks, "seconds": split}
     return cards
 
 
