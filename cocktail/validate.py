@@ -27,7 +27,7 @@ def validate(cfg: DictConfig) -> None:
     each.
     """
     validate_for_verification(cfg)  # the keys, the plant, seed and threads, the evaluation set, the verifiers
-    require(cfg.train_scale > 0, "train_scale", "must be > 0 (every trainer's length is multiplied by it)")
+    require(cfg.train_scale > 0, "train_scale", "must be > 0 (it multiplies the length of kappa*'s trainers)")
     require(len(cfg.expert) > 0, "expert", "names no expert: give at least one, e.g. expert=[ddpg_a,ddpg_b]")
     require(cfg.report.region_cells >= 2, "report.region_cells", "must be >= 2 (cells per side of Fig. 4's grid)")
     require(cfg.eval.num_validation_states > 0, "eval.num_validation_states", "must be > 0")

@@ -6,7 +6,7 @@ import copy
 from dataclasses import dataclass, field
 from typing import Optional
 
-from omegaconf import II, MISSING, DictConfig
+from omegaconf import II, MISSING, DictConfig, OmegaConf
 
 
 @dataclass
@@ -266,10 +266,7 @@ def scale_training(cfg: DictConfig) -> DictConfig:
         return cfg
     cfg = copy.deepcopy(cfg)
     for key in TRAINING_LENGTHS:
-        *parents, name = key.split(".")
-        node = cfg
-        for part in parents:
-            node = node[part]
-        unit = int(node.frames_per_batch) if name == "total_frames" else 1
-        node[name] = max(1, round(int(node[name]) * scale / unit)) * unit
+        section, name = key.rsplit(".", 1)
+        unit = int(OmegaConf.select(cfg, f"{section}.frames_per_batch")) if name == "total_frames" else 1
+        OmegaConf.update(cfg, key, max(1, round(int(OmegaConf.select(cfg, key)) * scale / unit)) * unit)
     return cfg
