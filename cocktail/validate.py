@@ -55,12 +55,25 @@ def validate(cfg: DictConfig) -> None:
     require(cfg.direct.activation in ("relu", "tanh", "sigmoid"), "direct.activation", "must be relu, tanh or sigmoid")
     require(cfg.direct.output in ("linear", "tanh"), "direct.output", "must be linear or tanh")
     require(all(h > 0 for h in cfg.direct.hidden), "direct.hidden", "layer widths must be > 0")
+    _validate_gradient_free(cfg)
     for name, attack in cfg.attack.items():
         key = f"attack.{name}"
         ATTACKS.check(attack.kind, f"{key}.kind", ConfigError)
         require(len(attack.eps) > 0 and all(e >= 0 for e in attack.eps), f"{key}.eps", "needs budgets >= 0")
         require(attack.steps > 0 and attack.horizon > 0, f"{key}.steps", "steps and horizon must be > 0")
         require(0 <= attack.start <= 1, f"{key}.start", "is a fraction of the box, in [0, 1]")
+
+
+def _validate_gradient_free(cfg) -> None:
+    es, key = cfg.refine.gradient_free, "refine.gradient_free"
+    require(es.attack_eps >= 0 and es.attack_weight >= 0, f"{key}.attack_eps",
+            "attack_eps and attack_weight must be >= 0")
+    if es.attack is None:
+        return
+    require(es.attack in cfg.attack, f"{key}.attack",
+            f"names no attack of this run ({', '.join(cfg.attack) or 'none configured'})")
+    require(not ATTACKS[cfg.attack[es.attack].kind].extra.get("needs_plant_gradient"), f"{key}.attack",
+            f"{es.attack} needs gradients through the plant, which a plant refined without gradients has not")
 
 
 def validate_distill(d, n: int) -> None:

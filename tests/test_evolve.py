@@ -5,6 +5,7 @@ from conftest import make_cfg
 from omegaconf import OmegaConf
 from torch.nn.utils import parameters_to_vector
 
+from cocktail.attacks import Attack, AttackedController, input_gradient
 from cocktail.config import GradientFreeConfig
 from cocktail.evolve import population_cost, train_without_gradients, with_weights
 from cocktail.metrics import Scorer
@@ -44,6 +45,46 @@ def test_each_candidate_s_cost_is_its_own_rollout():
         alone = (1 - inside / plant.horizon + 0.01 * energy / (plant.horizon * plant.u_scale)).mean()
         torch.testing.assert_close(batched[k], alone, rtol=1e-5, atol=1e-6)
     assert batched.std() > 0  # the candidates really differ
+
+
+class SignOfOutput(Attack):
+    """A deterministic attack that needs each controller's own input gradient: delta = box * sign(d sum u / d obs)."""
+
+    def perturb(self, controller, state):
+        return self.row_box(state) * input_gradient(lambda x: controller(x).sum(-1), state, (), True).sign()
+
+
+def test_under_attack_each_candidate_reads_its_own_gradient_and_the_clean_cost_is_kept():
+    """The attacked block of each candidate costs what that candidate alone costs under the attack (its own
+    gradient, the same states and disturbances); weight 0 gives the clean cost, a budget of 0 (1 + weight) x it."""
+    plant, _ = oscillator()
+    torch.manual_seed(0)
+    base = MLPController(MLPSpec(2, 1, [8]))
+    x0 = parameters_to_vector(base.parameters()).detach()
+    candidates = torch.stack([x0, x0 + 0.3 * torch.randn_like(x0), x0 - 0.3 * torch.randn_like(x0)])
+    g = torch.Generator().manual_seed(1)
+    s0 = plant.init_low + (plant.init_high - plant.init_low) * torch.rand(16, 2, generator=g)
+    noise = (2 * torch.rand(plant.horizon, 16, 2, generator=g) - 1) * plant.disturbance
+    clean = population_cost(base, candidates, plant, s0, noise, 0.01)
+    attack = SignOfOutput(plant.attack_box(0.3))
+    attacked = population_cost(base, candidates, plant, s0, noise, 0.01, attack, attack_weight=1.0) - clean
+    for k, flat in enumerate(candidates):
+        alone = population_cost(base, flat[None], plant, s0, noise, 0.01, attack, attack_weight=1.0)[0] - clean[k]
+        torch.testing.assert_close(attacked[k], alone, rtol=1e-5, atol=1e-6)
+        controller, s = AttackedController(with_weights(base, flat), attack), s0.clone()
+        alive, inside, energy = torch.ones(16, dtype=torch.bool), torch.zeros(16), torch.zeros(16)
+        for t in range(plant.horizon):
+            u = plant.clip_control(controller(s))
+            energy += alive * u.abs().sum(-1)
+            s = torch.where(alive[:, None], plant.next_state(s, u, noise[t]), s)
+            alive &= plant.in_safe_set(s)[:, 0]
+            inside += alive
+        by_hand = (1 - inside / plant.horizon + 0.01 * energy / (plant.horizon * plant.u_scale)).mean()
+        torch.testing.assert_close(attacked[k], by_hand, rtol=1e-5, atol=1e-6)
+    assert (attacked > clean).any()  # the attack costs something here
+    torch.testing.assert_close(population_cost(base, candidates, plant, s0, noise, 0.01, attack, 0.0), clean)
+    nothing = SignOfOutput(plant.attack_box(0.0))
+    torch.testing.assert_close(population_cost(base, candidates, plant, s0, noise, 0.01, nothing, 0.5), 1.5 * clean)
 
 
 def test_cma_es_improves_a_weak_start_and_never_returns_a_worse_one():

@@ -202,6 +202,11 @@ class GradientFreeConfig:
     energy_weight: float = 0.01  # the cost: the share of the horizon spent outside X, plus this x the energy / (T u_max)
     eval_every: int = 5  # generations between offers of the distribution's mean to the selection on validation
     seed: int = 0
+    # an attack of cfg.attack (one that needs no plant gradient: noise, fgsm, pgd) the cost also rolls every candidate
+    # out under, at the budget attack_eps, weighted by attack_weight; None: the cost sees no attack
+    attack: Optional[str] = None
+    attack_eps: float = 0.1
+    attack_weight: float = 1.0
 
 
 @dataclass
