@@ -17,6 +17,7 @@ import torch
 from omegaconf import OmegaConf
 from torch import nn
 
+from cocktail.config import require
 from cocktail.registry import Registry
 
 # kind -> factory(box, plant, seed, cfg) for ``conf/attack/<name>.yaml``'s ``kind``
@@ -201,6 +202,19 @@ def capped(attacks, max_steps: int | None) -> dict:
 def configured(cfg) -> dict:
     """The run's attacks as every stage runs them: ``cfg.attack``, capped at ``cfg.eval.max_attack_steps``."""
     return capped(cfg.attack, cfg.eval.max_attack_steps)
+
+
+def attack_without_plant_gradient(cfg, name: str | None, key: str):
+    """The run's attack ``name`` (``cfg.attack``, capped as :func:`configured` caps it) for a use that has no
+    gradient through the plant, None for None; a :class:`ConfigError` naming ``key`` if the run has no such attack or
+    it needs that gradient."""
+    if name is None:
+        return None
+    require(name in cfg.attack, key, f"{name} is not an attack of this run ({', '.join(cfg.attack) or 'none'}); "
+            "name one of them, or null for none")
+    require(not ATTACKS[cfg.attack[name].kind].extra.get("needs_plant_gradient"), key,
+            f"{name} needs gradients through the plant, which this use has not")
+    return configured(cfg)[name]
 
 
 def make_attack(cfg, eps: float | list[float], plant, seed: int = 0) -> Attack:

@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from cocktail.attacks import configured, make_attack
+from cocktail.attacks import attack_without_plant_gradient, make_attack
 from cocktail.checkpoint import load_buffer, seeded
 from cocktail.closed_loop import NotDifferentiable, check_differentiable, train_closed_loop
 from cocktail.config import Stage
@@ -215,8 +215,8 @@ def _refine_without_gradients(ctx: Context, why: str) -> dict:
     if floor is None:  # a run dir distilled before the card kept them
         floor = validation_worst(ctx, MLPController.load(ctx.run_dir / METHODS["kappa_D"].extra["path"]))
     plant = ctx.plant()
-    attack = None if es.attack is None else make_attack(configured(ctx.cfg)[es.attack], es.attack_eps, plant,
-                                                        seed=int(es.seed))
+    attack = attack_without_plant_gradient(ctx.cfg, es.attack, "refine.gradient_free.attack")
+    attack = None if attack is None else make_attack(attack, es.attack_eps, plant, seed=int(es.seed))
     refined, card = train_without_gradients(MLPController.load(distilled_path), plant, es, ctx.validation,
                                             logger=ctx.logger, progress=False,
                                             robust=lambda c: not_less_robust(validation_worst(ctx, c), floor),

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from omegaconf import DictConfig
 
-from cocktail.attacks import ATTACKS
+from cocktail.attacks import ATTACKS, attack_without_plant_gradient
 from cocktail.config import ConfigError, RewardConfig, require
 from cocktail.distill import LOSSES as DISTILL_LOSSES
 from cocktail.experts import EXPERTS
@@ -65,15 +65,14 @@ def validate(cfg: DictConfig) -> None:
 
 
 def _validate_gradient_free(cfg) -> None:
+    """refine.gradient_free's attack: checked here where the plant is known to be a black box (a Gymnasium env);
+    elsewhere (a torch plant that turns out not differentiable) where refine takes this path
+    (:func:`cocktail.attacks.attack_without_plant_gradient`), so a run that never refines without gradients does not have to run it."""
     es, key = cfg.refine.gradient_free, "refine.gradient_free"
     require(es.attack_eps >= 0 and es.attack_weight >= 0, f"{key}.attack_eps",
             "attack_eps and attack_weight must be >= 0")
-    if es.attack is None:
-        return
-    require(es.attack in cfg.attack, f"{key}.attack",
-            f"names no attack of this run ({', '.join(cfg.attack) or 'none configured'})")
-    require(not ATTACKS[cfg.attack[es.attack].kind].extra.get("needs_plant_gradient"), f"{key}.attack",
-            f"{es.attack} needs gradients through the plant, which a plant refined without gradients has not")
+    if cfg.system.gym is not None and es.enabled:
+        attack_without_plant_gradient(cfg, es.attack, f"{key}.attack")
 
 
 def validate_distill(d, n: int) -> None:

@@ -1,16 +1,18 @@
 """Refinement without gradients (cocktail/evolve.py): the batched population cost and CMA-ES's selection."""
 
+import pytest
 import torch
 from conftest import make_cfg
 from omegaconf import OmegaConf
 from torch.nn.utils import parameters_to_vector
 
-from cocktail.attacks import Attack, AttackedController, input_gradient
-from cocktail.config import GradientFreeConfig
+from cocktail.attacks import Attack, AttackedController, attack_without_plant_gradient, input_gradient
+from cocktail.config import ConfigError, GradientFreeConfig
 from cocktail.evolve import population_cost, train_without_gradients, with_weights
 from cocktail.metrics import Scorer
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.systems import ControlSystem
+from cocktail.validate import validate
 
 
 def oscillator():
@@ -85,6 +87,23 @@ def test_under_attack_each_candidate_reads_its_own_gradient_and_the_clean_cost_i
     torch.testing.assert_close(population_cost(base, candidates, plant, s0, noise, 0.01, attack, 0.0), clean)
     nothing = SignOfOutput(plant.attack_box(0.0))
     torch.testing.assert_close(population_cost(base, candidates, plant, s0, noise, 0.01, nothing, 0.5), 1.5 * clean)
+
+
+def test_the_costs_attack_is_one_the_run_has_and_needs_no_plant_gradient():
+    """refine.gradient_free.attack names an attack of the run that a black box can run, or is refused naming the
+    key; on a torch plant it is asked only where refine takes that path, so a run without it need not have it."""
+    cfg = make_cfg("system=oscillator")
+    key = "refine.gradient_free.attack"
+    assert attack_without_plant_gradient(cfg, None, key) is None
+    assert attack_without_plant_gradient(cfg, "pgd", key).kind == "pgd"
+    with pytest.raises(ConfigError, match=key + ": fgsmm is not an attack of this run"):
+        attack_without_plant_gradient(cfg, "fgsmm", key)
+    with pytest.raises(ConfigError, match=key + ": safety needs gradients through the plant"):
+        attack_without_plant_gradient(cfg, "safety", key)
+    validate(make_cfg("system=oscillator", "attack=[fgsm]"))  # pgd by default, but never asked there
+    with pytest.raises(ConfigError, match=key + ": pgd is not an attack of this run"):
+        validate(make_cfg("system=gym_pendulum", "attack=[fgsm]"))
+    validate(make_cfg("system=gym_pendulum", "attack=[fgsm]", f"{key}=fgsm"))
 
 
 def test_cma_es_improves_a_weak_start_and_never_returns_a_worse_one():

@@ -203,8 +203,9 @@ class GradientFreeConfig:
     eval_every: int = 5  # generations between offers of the distribution's mean to the selection on validation
     seed: int = 0
     # an attack of cfg.attack (one that needs no plant gradient: noise, fgsm, pgd) the cost also rolls every candidate
-    # out under, at the budget attack_eps, weighted by attack_weight; None: the cost sees no attack
-    attack: Optional[str] = None
+    # out under, at the budget attack_eps, weighted by attack_weight, so that CMA-ES does not buy clean safety with
+    # robustness (which refine's guard would then refuse); None: the cost sees no attack, at half the rollouts
+    attack: Optional[str] = "pgd"
     attack_eps: float = 0.1
     attack_weight: float = 1.0
 
