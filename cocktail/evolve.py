@@ -135,5 +135,7 @@ def train_without_gradients(controller: nn.Module, plant: ControlSystem, es, sel
     card = {"selected": selected, "best": best, "history": loop.history, "wall_time_s": seconds,
             "seconds": loop.seconds, "generations": int(es.generations), "population": int(es.population),
             "rollouts": int(es.generations) * int(es.population) * int(es.states),
-            "refused_less_robust": refused, "robustness_check_s": time.perf_counter() - checked}
+            "refused_less_robust": refused, "robustness_check_s": time.perf_counter() - checked,
+            "cost_attack": None if attack is None else {"attack": es.attack, "eps": float(es.attack_eps),
+                                                        "weight": float(es.attack_weight)}}
     return with_weights(base, flat), card

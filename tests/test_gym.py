@@ -201,6 +201,7 @@ def test_user_env_example_runs_the_whole_pipeline_with_its_own_sb3_expert(tmp_pa
     assert "Gymnasium env" in refine["why_gradient_free"] and refine["generations"] == 2
     # the refined mean was vetted against kappa_D's worst case under attack on validation, at every budget
     assert set(refine["kappa_D_worst"]) == {"0.1", "0.15"} and "refused_less_robust" in refine
+    assert refine["cost_attack"] == {"attack": "pgd", "eps": 0.1, "weight": 1.0}  # the cost saw an attack too
     distilled = json.loads((run / "distill" / "kappa_star.json").read_text())["training"]["kappa_D_worst"]
     assert refine["kappa_D_worst"] == {eps: m["safe_rate"] for eps, m in distilled.items()}  # the distillation's floor
     assert [h["generation"] for h in refine["history"]] == [0, 1, 2]
