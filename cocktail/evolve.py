@@ -8,12 +8,12 @@ share from the same states with every candidate's observation under that attack 
 only the candidate's own input gradient, which a network has on any plant). As the gradient refine does,
 every ``eval_every`` generations the distribution's mean is offered to the selection on the validation states
 (:class:`~cocktail.trainer.TrainLoop`), the start among the candidates: nothing less safe than the distilled kappa*
-comes back. With ``robust``, the chosen mean must also pass it, else the start comes back (the refine stage's test:
-not less safe under attack than kappa_D on validation, as the distillation's rule asks of kappa*): without
-``es.attack`` the cost sees no attack, so nothing else would stop it trading robustness for clean safety, and with it
-the cost sees one attack at one budget where the test asks every one. It is asked once, of the chosen mean only,
-as each test simulates every attack on the validation states. A killed run restarts the stage (the strategy's state
-is not a tensors-only checkpoint).
+comes back. With ``robust`` (the refine stage's test: not less safe under attack than kappa_D on validation, as the
+distillation's rule asks of kappa*), the chosen mean must also pass it: without ``es.attack`` the cost sees no
+attack, so nothing else would stop it trading robustness for clean safety, and with it the cost sees one attack at
+one budget where the test asks every one at every budget. A mean it refuses leaves the selection, which chooses
+again, up to ``es.guard_tries`` means (each test simulates every attack on the validation states), then the start.
+A killed run restarts the stage (the strategy's state is not a tensors-only checkpoint).
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ from torch.func import functional_call
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
 from cocktail.attacks import Attack
+from cocktail.metrics import Selection
 from cocktail.systems import ControlSystem
 from cocktail.trainer import TrainLoop
 
@@ -128,10 +129,15 @@ def train_without_gradients(controller: nn.Module, plant: ControlSystem, es, sel
         loop.offer(f"generation {at}", at, select(with_weights(base, mean)), mean)
 
     seconds = loop.run(step, evaluate)
-    selected, best, flat = loop.selection.chosen
-    refused, checked = None, time.perf_counter()  # refused: the chosen mean, if the test sent the start back
-    if selected != "start" and robust is not None and not robust(with_weights(base, flat)):
-        refused, (selected, (best, flat)) = selected, ("start", loop.selection.kept["start"])
+    # the test asks the chosen mean; a refused one leaves the selection, which chooses again, up to es.guard_tries
+    # means in all, then the start
+    selection, refused, checked = Selection(dict(loop.selection.kept)), [], time.perf_counter()
+    selected, best, flat = selection.chosen
+    while selected != "start" and robust is not None and not robust(with_weights(base, flat)):
+        refused.append(selected)
+        del selection.kept[selected]
+        selected, best, flat = selection.chosen if len(refused) < es.guard_tries else ("start",
+                                                                                      *selection.kept["start"])
     card = {"selected": selected, "best": best, "history": loop.history, "wall_time_s": seconds,
             "seconds": loop.seconds, "generations": int(es.generations), "population": int(es.population),
             "rollouts": int(es.generations) * int(es.population) * int(es.states),

@@ -71,6 +71,7 @@ def _validate_gradient_free(cfg) -> None:
     es, key = cfg.refine.gradient_free, "refine.gradient_free"
     require(es.attack_eps >= 0 and es.attack_weight >= 0, f"{key}.attack_eps",
             "attack_eps and attack_weight must be >= 0")
+    require(es.guard_tries >= 1, f"{key}.guard_tries", "must be >= 1 (means the robustness test may be asked of)")
     if cfg.system.gym is not None and es.enabled:
         attack_without_plant_gradient(cfg, es.attack, f"{key}.attack")
 

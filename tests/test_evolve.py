@@ -9,7 +9,7 @@ from torch.nn.utils import parameters_to_vector
 from cocktail.attacks import Attack, AttackedController, attack_without_plant_gradient, input_gradient
 from cocktail.config import ConfigError, GradientFreeConfig
 from cocktail.evolve import population_cost, train_without_gradients, with_weights
-from cocktail.metrics import Scorer
+from cocktail.metrics import Scorer, choose
 from cocktail.nets import MLPController, MLPSpec
 from cocktail.systems import ControlSystem
 from cocktail.validate import validate
@@ -125,27 +125,42 @@ def test_cma_es_improves_a_weak_start_and_never_returns_a_worse_one():
 
 
 def test_a_mean_the_robustness_check_refuses_is_never_chosen():
-    """refine's guard (the refined kappa* not less safe than kappa_D under attack): asked once, of the chosen mean;
-    if it refuses, the start comes back. A guard that passes everything changes nothing."""
+    """refine's guard (the refined kappa* not less safe than kappa_D under attack) is asked of the chosen mean; a
+    refused one leaves the selection, which chooses again, up to guard_tries means, then the start comes back. A
+    guard that passes everything changes nothing."""
     plant, select = oscillator()
     torch.manual_seed(0)
     start = MLPController(MLPSpec(2, 1, [8]))
     es = OmegaConf.structured(GradientFreeConfig(generations=4, population=8, states=32, eval_every=2, sigma=0.5))
     plain, card_plain = train_without_gradients(start, plant, es, select)
-    assert card_plain["selected"] != "start" and card_plain["refused_less_robust"] is None
+    assert card_plain["selected"] != "start" and card_plain["refused_less_robust"] == []
+    offered = {("start" if h["generation"] == 0 else f"generation {h['generation']}"):
+               {k: v for k, v in h.items() if k != "generation"} for h in card_plain["history"]}
+    second = choose({k: m for k, m in offered.items() if k != card_plain["selected"]})
+    assert second != "start"  # two means to ask here
     asked = []
 
     def refuse(controller) -> bool:
         asked.append(parameters_to_vector(controller.parameters()))
         return False
 
-    kept, card = train_without_gradients(start, plant, es, select, robust=refuse)
-    assert card["selected"] == "start" and card["refused_less_robust"] == card_plain["selected"]
+    once = OmegaConf.merge(es, {"guard_tries": 1})
+    kept, card = train_without_gradients(start, plant, once, select, robust=refuse)
+    assert card["selected"] == "start" and card["refused_less_robust"] == [card_plain["selected"]]
     torch.testing.assert_close(asked, [parameters_to_vector(plain.parameters())])  # once, the chosen mean
     torch.testing.assert_close(parameters_to_vector(kept.parameters()), parameters_to_vector(start.parameters()))
     assert card["best"] == select(start) and card["history"] == card_plain["history"]
+    asked.clear()
+    kept, card = train_without_gradients(start, plant, es, select, robust=refuse)  # guard_tries 3: both means
+    assert card["selected"] == "start" and card["refused_less_robust"] == [card_plain["selected"], second]
+    assert len(asked) == 2
+    first_only = lambda c: not torch.equal(parameters_to_vector(c.parameters()), asked[0])  # noqa: E731
+    kept, card = train_without_gradients(start, plant, es, select, robust=first_only)
+    assert card["selected"] == second and card["refused_less_robust"] == [card_plain["selected"]]
+    torch.testing.assert_close(parameters_to_vector(kept.parameters()), asked[1])
+    assert card["best"] == offered[second]
     passed, card_passed = train_without_gradients(start, plant, es, select, robust=lambda c: True)
-    assert card_passed["selected"] == card_plain["selected"] and card_passed["refused_less_robust"] is None
+    assert card_passed["selected"] == card_plain["selected"] and card_passed["refused_less_robust"] == []
     torch.testing.assert_close(parameters_to_vector(passed.parameters()), parameters_to_vector(plain.parameters()))
 
 

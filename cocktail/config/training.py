@@ -208,6 +208,8 @@ class GradientFreeConfig:
     attack: Optional[str] = "pgd"
     attack_eps: float = 0.1
     attack_weight: float = 1.0
+    # means refine's robustness test may refuse (each refused one leaves the selection) before the start comes back
+    guard_tries: int = 3
 
 
 @dataclass
