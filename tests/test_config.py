@@ -38,8 +38,8 @@ def test_shipped_systems_validate(system):
         ("verifier.bernstein.max_partitions=0", "verifier.bernstein.max_partitions"),
         ("refine.lqr_network.enabled=true refine.lqr_network.hidden=[64,1]", "refine.lqr_network.hidden"),
         ("train_scale=0", "train_scale"),
-        ("system=gym_pendulum refine.gradient_free.attack=fgsmm", "refine.gradient_free.attack"),
-        ("system=gym_pendulum refine.gradient_free.attack=safety", "refine.gradient_free.attack"),
+        ("system=inverted_pendulum refine.gradient_free.attack=fgsmm", "refine.gradient_free.attack"),
+        ("system=inverted_pendulum refine.gradient_free.attack=safety", "refine.gradient_free.attack"),
         ("refine.gradient_free.attack_weight=-1", "refine.gradient_free.attack_eps"),
     ],
 )

@@ -102,8 +102,8 @@ def test_the_costs_attack_is_one_the_run_has_and_needs_no_plant_gradient():
         attack_without_plant_gradient(cfg, "safety", key)
     validate(make_cfg("system=oscillator", "attack=[fgsm]"))  # pgd by default, but never asked there
     with pytest.raises(ConfigError, match=key + ": pgd is not an attack of this run"):
-        validate(make_cfg("system=gym_pendulum", "attack=[fgsm]"))
-    validate(make_cfg("system=gym_pendulum", "attack=[fgsm]", f"{key}=fgsm"))
+        validate(make_cfg("system=inverted_pendulum", "attack=[fgsm]"))
+    validate(make_cfg("system=inverted_pendulum", "attack=[fgsm]", f"{key}=fgsm"))
 
 
 def test_cma_es_improves_a_weak_start_and_never_returns_a_worse_one():
