@@ -136,8 +136,9 @@ def train_without_gradients(controller: nn.Module, plant: ControlSystem, es, sel
     while selected != "start" and robust is not None and not robust(with_weights(base, flat)):
         refused.append(selected)
         del selection.kept[selected]
-        selected, best, flat = selection.chosen if len(refused) < es.guard_tries else ("start",
-                                                                                      *selection.kept["start"])
+        if len(refused) == es.guard_tries:  # no more tests: only the start is left to choose
+            selection.kept = {"start": selection.kept["start"]}
+        selected, best, flat = selection.chosen
     card = {"selected": selected, "best": best, "history": loop.history, "wall_time_s": seconds,
             "seconds": loop.seconds, "generations": int(es.generations), "population": int(es.population),
             "rollouts": int(es.generations) * int(es.population) * int(es.states),
