@@ -65,12 +65,12 @@ def validate(cfg: DictConfig) -> None:
 
 
 def _validate_gradient_free(cfg) -> None:
-    """refine.gradient_free's attack: checked here where the plant is known to be a black box (a Gymnasium env);
-    elsewhere (a torch plant that turns out not differentiable) where refine takes this path
-    (:func:`cocktail.attacks.attack_without_plant_gradient`), so a run that never refines without gradients does not have to run it."""
+    """refine.gradient_free's attack: checked here where the plant is known to be a black box (a Gymnasium env),
+    elsewhere (a torch plant that turns out not differentiable) where refine takes that path
+    (:func:`cocktail.attacks.attack_without_plant_gradient`): a run that never takes it need not run that attack."""
     es, key = cfg.refine.gradient_free, "refine.gradient_free"
-    require(es.attack_eps >= 0 and es.attack_weight >= 0, f"{key}.attack_eps",
-            "attack_eps and attack_weight must be >= 0")
+    for name in ("attack_eps", "attack_weight"):
+        require(es[name] >= 0, f"{key}.{name}", "must be >= 0")
     require(es.guard_tries >= 1, f"{key}.guard_tries", "must be >= 1 (means the robustness test may be asked of)")
     if cfg.system.gym is not None and es.enabled:
         attack_without_plant_gradient(cfg, es.attack, f"{key}.attack")

@@ -40,7 +40,9 @@ def test_shipped_systems_validate(system):
         ("train_scale=0", "train_scale"),
         ("system=inverted_pendulum refine.gradient_free.attack=fgsmm", "refine.gradient_free.attack"),
         ("system=inverted_pendulum refine.gradient_free.attack=safety", "refine.gradient_free.attack"),
-        ("refine.gradient_free.attack_weight=-1", "refine.gradient_free.attack_eps"),
+        ("refine.gradient_free.attack_weight=-1", "refine.gradient_free.attack_weight"),
+        ("refine.gradient_free.attack_eps=-0.1", "refine.gradient_free.attack_eps"),
+        ("refine.gradient_free.guard_tries=0", "refine.gradient_free.guard_tries"),
     ],
 )
 def test_impossible_values_name_the_key(override, key):

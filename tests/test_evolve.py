@@ -23,9 +23,8 @@ def oscillator():
     return plant, Scorer(cfg.system, cfg.reward, states, seed=3, same_safety_level=0.05)
 
 
-def test_each_candidate_s_cost_is_its_own_rollout():
-    """Three candidates stepped in one batch cost what each costs rolled out alone, step by step by hand."""
-    plant, _ = oscillator()
+def three_candidates(plant):
+    """A small network's weights and two perturbations of them, 16 states of X0 and their disturbances."""
     torch.manual_seed(0)
     base = MLPController(MLPSpec(2, 1, [8]))
     x0 = parameters_to_vector(base.parameters()).detach()
@@ -33,18 +32,30 @@ def test_each_candidate_s_cost_is_its_own_rollout():
     g = torch.Generator().manual_seed(1)
     s0 = plant.init_low + (plant.init_high - plant.init_low) * torch.rand(16, 2, generator=g)
     noise = (2 * torch.rand(plant.horizon, 16, 2, generator=g) - 1) * plant.disturbance
+    return base, candidates, s0, noise
+
+
+def cost_by_hand(controller, plant, s0, noise, energy_weight: float) -> torch.Tensor:
+    """population_cost's cost of one controller, rolled out step by step."""
+    s, B = s0.clone(), len(s0)
+    alive, inside, energy = torch.ones(B, dtype=torch.bool), torch.zeros(B), torch.zeros(B)
+    with torch.no_grad():  # an attack's input gradient is taken under its own enable_grad
+        for t in range(plant.horizon):
+            u = plant.clip_control(controller(s))
+            energy += alive * u.abs().sum(-1)
+            s = torch.where(alive[:, None], plant.next_state(s, u, noise[t]), s)
+            alive &= plant.in_safe_set(s)[:, 0]
+            inside += alive
+    return (1 - inside / plant.horizon + energy_weight * energy / (plant.horizon * plant.u_scale)).mean()
+
+
+def test_each_candidate_s_cost_is_its_own_rollout():
+    """Three candidates stepped in one batch cost what each costs rolled out alone, step by step by hand."""
+    plant, _ = oscillator()
+    base, candidates, s0, noise = three_candidates(plant)
     batched = population_cost(base, candidates, plant, s0, noise, 0.01)
     for k, flat in enumerate(candidates):
-        controller, s = with_weights(base, flat), s0.clone()
-        alive, inside, energy = torch.ones(16, dtype=torch.bool), torch.zeros(16), torch.zeros(16)
-        with torch.no_grad():
-            for t in range(plant.horizon):
-                u = plant.clip_control(controller(s))
-                energy += alive * u.abs().sum(-1)
-                s = torch.where(alive[:, None], plant.next_state(s, u, noise[t]), s)
-                alive &= plant.in_safe_set(s)[:, 0]
-                inside += alive
-        alone = (1 - inside / plant.horizon + 0.01 * energy / (plant.horizon * plant.u_scale)).mean()
+        alone = cost_by_hand(with_weights(base, flat), plant, s0, noise, 0.01)
         torch.testing.assert_close(batched[k], alone, rtol=1e-5, atol=1e-6)
     assert batched.std() > 0  # the candidates really differ
 
@@ -60,28 +71,14 @@ def test_under_attack_each_candidate_reads_its_own_gradient_and_the_clean_cost_i
     """The attacked block of each candidate costs what that candidate alone costs under the attack (its own
     gradient, the same states and disturbances); weight 0 gives the clean cost, a budget of 0 (1 + weight) x it."""
     plant, _ = oscillator()
-    torch.manual_seed(0)
-    base = MLPController(MLPSpec(2, 1, [8]))
-    x0 = parameters_to_vector(base.parameters()).detach()
-    candidates = torch.stack([x0, x0 + 0.3 * torch.randn_like(x0), x0 - 0.3 * torch.randn_like(x0)])
-    g = torch.Generator().manual_seed(1)
-    s0 = plant.init_low + (plant.init_high - plant.init_low) * torch.rand(16, 2, generator=g)
-    noise = (2 * torch.rand(plant.horizon, 16, 2, generator=g) - 1) * plant.disturbance
+    base, candidates, s0, noise = three_candidates(plant)
     clean = population_cost(base, candidates, plant, s0, noise, 0.01)
     attack = SignOfOutput(plant.attack_box(0.3))
     attacked = population_cost(base, candidates, plant, s0, noise, 0.01, attack, attack_weight=1.0) - clean
     for k, flat in enumerate(candidates):
         alone = population_cost(base, flat[None], plant, s0, noise, 0.01, attack, attack_weight=1.0)[0] - clean[k]
         torch.testing.assert_close(attacked[k], alone, rtol=1e-5, atol=1e-6)
-        controller, s = AttackedController(with_weights(base, flat), attack), s0.clone()
-        alive, inside, energy = torch.ones(16, dtype=torch.bool), torch.zeros(16), torch.zeros(16)
-        for t in range(plant.horizon):
-            u = plant.clip_control(controller(s))
-            energy += alive * u.abs().sum(-1)
-            s = torch.where(alive[:, None], plant.next_state(s, u, noise[t]), s)
-            alive &= plant.in_safe_set(s)[:, 0]
-            inside += alive
-        by_hand = (1 - inside / plant.horizon + 0.01 * energy / (plant.horizon * plant.u_scale)).mean()
+        by_hand = cost_by_hand(AttackedController(with_weights(base, flat), attack), plant, s0, noise, 0.01)
         torch.testing.assert_close(attacked[k], by_hand, rtol=1e-5, atol=1e-6)
     assert (attacked > clean).any()  # the attack costs something here
     torch.testing.assert_close(population_cost(base, candidates, plant, s0, noise, 0.01, attack, 0.0), clean)
