@@ -10,7 +10,45 @@ from torch import nn
 
 from cocktail.io import ArtefactError, load_torch, save_torch
 
-ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "sigmoid": nn.Sigmoid}
+
+class _Tanh(torch.autograd.Function):
+    """tanh as ``2 sigmoid(2x) - 1``: on this project's CPUs torch's own tanh costs 3-4x its sigmoid (174 against
+    46 us on a [1024, 64] float32 batch, docs/benchmarks.md), and the networks' tanh layers were most of a trained
+    loop's time. Within 2e-7 of tanh in float32; exported to ONNX as ``Tanh``; ``torch.func`` transforms apply."""
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(2 * x).mul_(2).sub_(1)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output):
+        ctx.save_for_backward(output)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (y,) = ctx.saved_tensors
+        return torch.ops.aten.tanh_backward(grad, y)  # grad * (1 - y^2), tanh's own backward
+
+    @staticmethod
+    def symbolic(g, x):
+        return g.op("Tanh", x)
+
+
+def tanh(x: torch.Tensor) -> torch.Tensor:
+    """``torch.tanh`` for the networks, computed faster (:class:`_Tanh`); first derivatives only."""
+    return _Tanh.apply(x)
+
+
+class Tanh(nn.Tanh):
+    """``nn.Tanh`` computed by :func:`tanh`: the networks' tanh layer (the verifiers see an ``nn.Tanh``)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return tanh(x)
+
+
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": Tanh, "sigmoid": nn.Sigmoid}
 # what a file holds (io.load_torch checks it): a controller checkpoint (distill/*.pt, experts, the zoo), and an
 # exported controllers/<method>.pt (cocktail.export)
 CHECKPOINT_KIND = "cocktail.controller"
@@ -67,7 +105,7 @@ class MLPController(nn.Module):
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         out = self.net(state)
-        return self.out_scale * torch.tanh(out) if self.spec.output == "tanh" else out
+        return self.out_scale * tanh(out) if self.spec.output == "tanh" else out
 
     def layers(self) -> list[nn.Module]:
         """The network as float64 ``[Linear, act, ..., Linear]`` (the tanh output and its scale as two more layers)."""
@@ -106,8 +144,9 @@ def double_layer(layer: nn.Module) -> nn.Module:
     """A float64 copy of a Linear (with its effective weight, parametrisations included) or an activation."""
     if isinstance(layer, nn.Linear):
         return linear_layer(layer.weight.detach(), layer.bias.detach())
-    if isinstance(layer, BOUNDABLE):
-        return type(layer)()
+    for activation in BOUNDABLE[1:]:  # the torch class itself (a fast Tanh is bounded as the tanh it computes)
+        if isinstance(layer, activation):
+            return activation()
     raise TypeError(f"cannot bound layer {layer!r}: only Linear, ReLU, Tanh and Sigmoid")
 
 
