@@ -10,34 +10,30 @@ from torch import nn
 
 from cocktail.io import ArtefactError, load_torch, save_torch
 
+_FAST_TANH_FROM = 16_384  # elements: below it torch's own tanh is as fast as the autograd.Function's call
+
 
 class _Tanh(torch.autograd.Function):
-    """tanh as ``2 sigmoid(2x) - 1``: on this project's CPUs torch's own tanh costs 3-4x its sigmoid (174 against
-    46 us on a [1024, 64] float32 batch, docs/benchmarks.md), and the networks' tanh layers were most of a trained
-    loop's time. Within 2e-7 of tanh in float32; exported to ONNX as ``Tanh``; ``torch.func`` transforms apply."""
-
-    generate_vmap_rule = True
+    """tanh as ``2 sigmoid(2x) - 1``, with tanh's own backward: on this project's CPUs torch's tanh costs 3-4x its
+    sigmoid (174 against 46 us on a [1024, 64] float32 batch, docs/benchmarks.md)."""
 
     @staticmethod
-    def forward(x: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(2 * x).mul_(2).sub_(1)
-
-    @staticmethod
-    def setup_context(ctx, inputs, output):
-        ctx.save_for_backward(output)
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        y = torch.sigmoid(2 * x).mul_(2).sub_(1)
+        ctx.save_for_backward(y)
+        return y
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
         (y,) = ctx.saved_tensors
-        return torch.ops.aten.tanh_backward(grad, y)  # grad * (1 - y^2), tanh's own backward
-
-    @staticmethod
-    def symbolic(g, x):
-        return g.op("Tanh", x)
+        return torch.ops.aten.tanh_backward(grad, y)  # grad * (1 - y^2)
 
 
 def tanh(x: torch.Tensor) -> torch.Tensor:
-    """``torch.tanh`` for the networks, computed faster (:class:`_Tanh`); first derivatives only."""
+    """``torch.tanh`` for the networks, faster on a training batch (:class:`_Tanh`, within 2e-7 in float32); torch's
+    own on small tensors, under ``torch.func`` transforms and when traced (an ONNX export then holds a ``Tanh``)."""
+    if torch.jit.is_tracing() or torch._C._are_functorch_transforms_active() or x.numel() < _FAST_TANH_FROM:
+        return torch.tanh(x)
     return _Tanh.apply(x)
 
 

@@ -14,14 +14,16 @@ from cocktail.nets import MLPController, MLPSpec, Tanh, as_layers, layers_from_r
 from cocktail.verify.lipschitz import spectral_product
 
 floats = st.floats(-40, 40, allow_nan=False, width=32)
+BATCH = 1024 * 64  # a training batch of a 64-unit layer: the fast path's size
 
 
 @settings(max_examples=200, deadline=None)
 @given(st.lists(floats, min_size=1, max_size=64))
 def test_tanh_is_torchs_within_float32_rounding_and_so_is_its_gradient(values):
-    x = torch.tensor(values, requires_grad=True)
+    x = torch.tensor(values).repeat(BATCH // len(values) + 1).requires_grad_(True)  # large enough for the fast path
     exact = torch.tanh(x.detach().double())
     y = tanh(x)
+    assert type(y.grad_fn).__name__ == "_TanhBackward"
     assert (y.double() - exact).abs().max() <= 2.5e-7
     assert y.abs().max() <= 1  # never outside tanh's range, as a bound on the network would assume
     (grad,) = torch.autograd.grad(y.sum(), x)
@@ -29,15 +31,18 @@ def test_tanh_is_torchs_within_float32_rounding_and_so_is_its_gradient(values):
 
 
 def test_tanh_at_the_ends_and_on_nan():
-    y = tanh(torch.tensor([0.0, float("inf"), -float("inf"), 1e30, -1e30, float("nan")]))
+    x = torch.tensor([0.0, float("inf"), -float("inf"), 1e30, -1e30, float("nan")]).repeat(BATCH // 6 + 1)
+    y = tanh(x)[:6]
     assert y[:5].tolist() == [0.0, 1.0, -1.0, 1.0, -1.0] and y[5].isnan()
 
 
-def test_tanh_under_vmap_and_jacrev_is_torchs():
-    x = torch.randn(8, 3)
-    jac = torch.func.vmap(torch.func.jacrev(lambda v: tanh(2 * v)))(x)
-    expected = torch.func.vmap(torch.func.jacrev(lambda v: torch.tanh(2 * v)))(x)
-    assert torch.allclose(jac, expected, atol=1e-6)
+def test_small_tensors_and_torch_func_transforms_get_torchs_own_tanh():
+    x = torch.randn(8, 3, requires_grad=True)
+    assert torch.equal(tanh(x), torch.tanh(x)) and type(tanh(x).grad_fn).__name__ == "TanhBackward0"
+    big = torch.randn(2, BATCH)  # each sample over the fast path's size, under vmap and grad
+    assert torch.equal(torch.func.vmap(tanh)(big), torch.tanh(big))
+    grad = torch.func.vmap(torch.func.grad(lambda v: tanh(2 * v).sum()))(big)
+    assert torch.allclose(grad, 2 * (1 - torch.tanh(2 * big) ** 2), atol=1e-6)
 
 
 def test_a_tanh_network_exports_as_tanh_and_is_bounded_as_torchs(tmp_path):
