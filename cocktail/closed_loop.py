@@ -38,7 +38,7 @@ from torchrl.record.loggers import Logger
 from cocktail.checkpoint import Checkpoint, seeded
 from cocktail.io import ArtefactError, load_torch, save_torch
 from cocktail.systems import ControlSystem
-from cocktail.trainer import TrainLoop, adam
+from cocktail.trainer import TrainLoop
 from cocktail.verify.bounds import ibp
 from cocktail.verify.lipschitz import differentiable_spectral_product
 from cocktail.verify.reach import proved_unsaveable
@@ -202,7 +202,7 @@ def _train(controller, plant, train, select, tag, teacher, teacher_states, attac
     closed = ClosedLoop(plant, train.margin, train.sharpness, truncate=train.truncate, exit_weight=train.exit_weight)
     controller = copy.deepcopy(controller).train()
     trainable = [p for p in controller.parameters() if p.requires_grad]  # a mixture's experts are frozen
-    optim = adam(trainable, train.lr)
+    optim = torch.optim.Adam(trainable, lr=train.lr)
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=train.iterations, eta_min=0.1 * train.lr)
     g = torch.Generator().manual_seed(train.seed)
     horizon, n = plant.horizon, plant.state_dim

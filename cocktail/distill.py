@@ -35,7 +35,6 @@ from cocktail.progress import progress_bar
 from cocktail.registry import Registry
 from cocktail.rollout import alive_mask, simulate
 from cocktail.systems import ControlSystem
-from cocktail.trainer import adam
 
 log = logging.getLogger(__name__)
 # A loss is the inputs a minibatch is fitted on (clean or adversarial) and whether the L2 term is added.
@@ -280,7 +279,7 @@ def train_student(buffer: ReplayBuffer, d: DictConfig, plant: ControlSystem, los
     with seeded(d.seed):  # the student's initialisation and the buffer's sampler draw from the global RNG
         student = make_student(d, plant) if start is None else start.train()
         delta = perturbation_box(d, plant)
-        optim = adam(student.parameters(), d.lr)
+        optim = torch.optim.Adam(student.parameters(), lr=d.lr)
         scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=steps, eta_min=0.05 * d.lr)
         g = torch.Generator().manual_seed(d.seed)
         lam = d.l2 if inputs.extra["l2"] else 0.0

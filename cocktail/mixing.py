@@ -16,7 +16,6 @@ from torchrl.data import Bounded, Composite, OneHot, Unbounded
 from torchrl.envs.transforms import Transform
 
 from cocktail.keys import KEYS, Keys
-from cocktail.nets import tanh
 from cocktail.systems import clip_box
 
 MODES = ("weights", "switch")
@@ -142,7 +141,7 @@ class MixedController(nn.Module):
         if self.mode == "switch":
             return nn.functional.one_hot(out.argmax(-1), out.shape[-1]).to(state.dtype)
         loc = out[..., : out.shape[-1] // 2]
-        return self.bound * tanh(loc)
+        return self.bound * torch.tanh(loc)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         return mix(self.weights(state), expert_controls(self.experts, state), self.u_low, self.u_high)

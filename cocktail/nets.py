@@ -10,41 +10,7 @@ from torch import nn
 
 from cocktail.io import ArtefactError, load_torch, save_torch
 
-_FAST_TANH_FROM = 16_384  # elements: below it torch's own tanh is as fast as the autograd.Function's call
-
-
-class _Tanh(torch.autograd.Function):
-    """tanh as ``2 sigmoid(2x) - 1``, with tanh's own backward: on this project's CPUs torch's tanh costs 3-4x its
-    sigmoid (174 against 46 us on a [1024, 64] float32 batch, docs/benchmarks.md)."""
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        y = torch.sigmoid(2 * x).mul_(2).sub_(1)
-        ctx.save_for_backward(y)
-        return y
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        (y,) = ctx.saved_tensors
-        return torch.ops.aten.tanh_backward(grad, y)  # grad * (1 - y^2)
-
-
-def tanh(x: torch.Tensor) -> torch.Tensor:
-    """``torch.tanh`` for the networks, faster on a training batch (:class:`_Tanh`, within 2e-7 in float32); torch's
-    own on small tensors, under ``torch.func`` transforms and when traced (an ONNX export then holds a ``Tanh``)."""
-    if torch.jit.is_tracing() or torch._C._are_functorch_transforms_active() or x.numel() < _FAST_TANH_FROM:
-        return torch.tanh(x)
-    return _Tanh.apply(x)
-
-
-class Tanh(nn.Tanh):
-    """``nn.Tanh`` computed by :func:`tanh`: the networks' tanh layer (the verifiers see an ``nn.Tanh``)."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return tanh(x)
-
-
-ACTIVATIONS = {"relu": nn.ReLU, "tanh": Tanh, "sigmoid": nn.Sigmoid}
+ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh, "sigmoid": nn.Sigmoid}
 # what a file holds (io.load_torch checks it): a controller checkpoint (distill/*.pt, experts, the zoo), and an
 # exported controllers/<method>.pt (cocktail.export)
 CHECKPOINT_KIND = "cocktail.controller"
@@ -101,7 +67,7 @@ class MLPController(nn.Module):
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         out = self.net(state)
-        return self.out_scale * tanh(out) if self.spec.output == "tanh" else out
+        return self.out_scale * torch.tanh(out) if self.spec.output == "tanh" else out
 
     def layers(self) -> list[nn.Module]:
         """The network as float64 ``[Linear, act, ..., Linear]`` (the tanh output and its scale as two more layers)."""
@@ -140,9 +106,8 @@ def double_layer(layer: nn.Module) -> nn.Module:
     """A float64 copy of a Linear (with its effective weight, parametrisations included) or an activation."""
     if isinstance(layer, nn.Linear):
         return linear_layer(layer.weight.detach(), layer.bias.detach())
-    for activation in BOUNDABLE[1:]:  # the torch class itself (a fast Tanh is bounded as the tanh it computes)
-        if isinstance(layer, activation):
-            return activation()
+    if isinstance(layer, BOUNDABLE):
+        return type(layer)()
     raise TypeError(f"cannot bound layer {layer!r}: only Linear, ReLU, Tanh and Sigmoid")
 
 

@@ -33,7 +33,7 @@ from cocktail.mixing import MixedController, MixingTransform
 from cocktail.nets import ACTIVATIONS
 from cocktail.registry import Registry
 from cocktail.systems import ControlSystem
-from cocktail.trainer import TrainLoop, adam
+from cocktail.trainer import TrainLoop
 
 log = logging.getLogger(__name__)
 POLICY_KIND = "cocktail.mixing_policy"  # A_W or A_S as PPO (or a selection among its candidates) made it
@@ -133,7 +133,7 @@ def _train_policy(plant, experts, mode, train, out_dir, select, logger, progress
     )
     advantage = GAE(gamma=train.gamma, lmbda=train.lmbda, value_network=critic, average_gae=False)
     loss = make_loss(actor, critic, train)
-    optim = adam(loss.parameters(), train.lr)
+    optim = torch.optim.Adam(loss.parameters(), lr=train.lr)
     iterations = max(1, train.total_frames // train.frames_per_batch)
     end_factor = 0.1 if train.lr_schedule == "linear" else 1.0
     scheduler = torch.optim.lr_scheduler.LinearLR(optim, 1.0, end_factor, total_iters=iterations)

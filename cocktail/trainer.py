@@ -35,12 +35,6 @@ from cocktail.progress import progress_bar
 log = logging.getLogger("cocktail")
 
 
-def adam(params, lr: float) -> torch.optim.Adam:
-    """The trainers' optimiser: Adam with torch's fused CPU kernel, which halves a step's time on these small
-    networks (where the unfused update's per-tensor ops cost as much as the distillation's forward pass)."""
-    return torch.optim.Adam(params, lr=lr, fused=True)
-
-
 class TrainLoop:
     """Iterations ``[done, iterations)`` of one trainer, resumable.
 

@@ -39,16 +39,8 @@ def spectral_product(layers) -> float:
         if isinstance(layer, nn.Linear):
             bound *= torch.linalg.matrix_norm(layer.weight.detach(), ord=2).item()
         else:
-            bound *= activation_lipschitz(layer)
+            bound *= ACTIVATION_LIPSCHITZ[type(layer)]
     return bound
-
-
-def activation_lipschitz(layer: nn.Module) -> float:
-    """The Lipschitz constant of an activation layer (of its torch class: ``cocktail.nets.Tanh`` is a tanh)."""
-    for activation, constant in ACTIVATION_LIPSCHITZ.items():
-        if isinstance(layer, activation):
-            return constant
-    raise TypeError(f"no Lipschitz constant for layer {layer!r}: only Linear, ReLU, Tanh and Sigmoid")
 
 
 def differentiable_spectral_product(controller: nn.Module) -> torch.Tensor:
@@ -57,8 +49,8 @@ def differentiable_spectral_product(controller: nn.Module) -> torch.Tensor:
     for m in controller.modules():
         if isinstance(m, nn.Linear):
             bound = bound * torch.linalg.matrix_norm(m.weight, ord=2)
-        elif isinstance(m, tuple(ACTIVATION_LIPSCHITZ)):
-            bound = bound * activation_lipschitz(m)
+        elif type(m) in ACTIVATION_LIPSCHITZ:
+            bound = bound * ACTIVATION_LIPSCHITZ[type(m)]
     return bound
 
 
